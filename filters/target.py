@@ -1,0 +1,94 @@
+"""Start-up from a known planar target (Davison's MonoSLAM starts from four known features).
+
+A chessboard of known geometry is detected in the first frames; its inner corners give the
+camera pose by PnP in the target's (world) frame, so the map starts with metric scale, and
+a few of those corners enter the filter as known XYZ features with a small covariance.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from .camera import CameraModel
+from .configuration import ConfigError
+from .geometry import invert_pose
+
+
+@dataclass(frozen=True)
+class TargetSpec:
+    """A chessboard target.
+
+    Attributes:
+        pattern_size: (cols, rows) of inner corners, as cv2.findChessboardCorners takes.
+        inner_corners_w: (cols*rows, 3) inner corners in the world frame, metres, in the
+            row-major order cv2.findChessboardCorners returns them.
+    """
+
+    pattern_size: tuple[int, int]
+    inner_corners_w: np.ndarray
+
+    def __post_init__(self) -> None:
+        cols, rows = self.pattern_size
+        if self.inner_corners_w.shape != (cols * rows, 3):
+            raise ConfigError(
+                f"target: {cols}x{rows} pattern needs {cols * rows} inner corners, got "
+                f"{self.inner_corners_w.shape}"
+            )
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any]) -> TargetSpec:
+        """Parse a ``target.yaml`` written by ``monoslam synth --target``."""
+        try:
+            size = tuple(int(v) for v in data["pattern_size"])
+            corners = np.asarray(data["inner_corners_w"], dtype=np.float64).reshape(-1, 3)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ConfigError(f"target: cannot read pattern_size/inner_corners_w: {exc}") from exc
+        if len(size) != 2:
+            raise ConfigError("target.pattern_size: expected [cols, rows]")
+        return cls((size[0], size[1]), corners)
+
+    def key_corner_indices(self) -> list[int]:
+        """Indices of the four extreme inner corners (the known features)."""
+        cols, rows = self.pattern_size
+        return [0, cols - 1, (rows - 1) * cols, rows * cols - 1]
+
+
+def detect_target(
+    gray: np.ndarray, camera: CameraModel, target: TargetSpec
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Find the chessboard and the camera pose.
+
+    Args:
+        gray: (H, W) uint8 image.
+    Returns:
+        (T_w_c (4, 4), corners_px (cols*rows, 2)) or None when the target is not found.
+    """
+    found, corners = cv2.findChessboardCorners(
+        gray, target.pattern_size,
+        flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE,
+    )
+    if not found:
+        return None
+    corners = cv2.cornerSubPix(
+        gray, corners, (5, 5), (-1, -1),
+        (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.01),
+    )
+    corners_px = corners.reshape(-1, 2).astype(np.float64)
+    # Undistort to ideal pixels ourselves so that every distortion model works with PnP.
+    rays, _ = camera.unproject(corners_px)
+    ok, rvec, tvec = cv2.solvePnP(
+        target.inner_corners_w.astype(np.float64), rays[:, :2].astype(np.float64),
+        np.eye(3), None, flags=cv2.SOLVEPNP_ITERATIVE,
+    )
+    if not ok:
+        return None
+    R_c_w, _ = cv2.Rodrigues(rvec)
+    T_c_w = np.eye(4)
+    T_c_w[:3, :3] = R_c_w
+    T_c_w[:3, 3] = tvec.ravel()
+    return invert_pose(T_c_w), corners_px
