@@ -1,0 +1,130 @@
+"""Trajectory plots (matplotlib, Agg canvas only, no pyplot state).
+
+:func:`plot_trajectories` draws a top view of one or several named estimates, already
+aligned into the ground-truth frame (see ``evaluation.Alignment.apply``), over the ground
+truth, and below it each estimate's position error over time. It serves ``monoslam eval
+--plot`` and any command that compares several runs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from monoslam.tools.evaluation import associate
+from monoslam.tools.trajectory import Trajectory
+
+AXIS_NAMES = "xyz"
+PLANES = ("auto", "xy", "xz", "yz")
+
+
+def choose_top_plane(positions_w: np.ndarray) -> tuple[int, int]:
+    """The two world axes with the largest extent (the smallest one is taken as "up"):
+    x-y for z-up worlds such as TUM mocap, x-z for camera-style y-down worlds.
+
+    Args:
+        positions_w: (N, 3) positions.
+    Returns:
+        (a, b) axis indices, a < b.
+    """
+    p = np.asarray(positions_w, dtype=np.float64).reshape(-1, 3)
+    extent = np.ptp(p, axis=0) if len(p) else np.zeros(3)
+    up = int(np.argmin(extent))
+    a, b = (i for i in range(3) if i != up)
+    return a, b
+
+
+def _plane_axes(plane: str, positions_w: np.ndarray) -> tuple[int, int]:
+    if plane not in PLANES:
+        raise ValueError(f"plane must be one of {list(PLANES)}, got {plane!r}")
+    if plane == "auto":
+        return choose_top_plane(positions_w)
+    return AXIS_NAMES.index(plane[0]), AXIS_NAMES.index(plane[1])
+
+
+def position_errors(
+    gt: Trajectory, est: Trajectory, max_dt_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Position error of ``est`` (already aligned) against ``gt`` at associated stamps.
+
+    Returns:
+        stamps_s (M,) ground-truth stamps, errors_m (M,) Euclidean distances.
+    """
+    gi, ei = associate(gt, est, max_dt_s)
+    errors = np.linalg.norm(gt.positions_w[gi] - est.positions_w[ei], axis=1)
+    return gt.stamps_s[gi], errors
+
+
+def plot_trajectories(
+    gt: Trajectory | None,
+    ests: Mapping[str, Trajectory],
+    out_png: str | Path,
+    title: str = "",
+    max_dt_s: float = 0.02,
+    plane: str = "auto",
+) -> Path:
+    """Write a PNG: top view of ``gt`` and the named estimates, and, when ``gt`` is given,
+    each estimate's position error over time below.
+
+    Args:
+        gt: ground truth (metres) or None.
+        ests: {name: trajectory already aligned into the ground-truth frame}.
+        out_png: output path (parent folders are created).
+        title: figure title.
+        max_dt_s: association tolerance of the error curves.
+        plane: ``auto`` (largest-extent plane, see :func:`choose_top_plane`) or
+            ``xy``/``xz``/``yz``.
+    Returns:
+        The written path.
+    """
+    if gt is None and not ests:
+        raise ValueError("nothing to plot: no ground truth and no estimate")
+    all_p = [t.positions_w for t in ests.values()]
+    if gt is not None:
+        all_p.insert(0, gt.positions_w)
+    a, b = _plane_axes(plane, gt.positions_w if gt is not None else np.vstack(all_p))
+
+    fig = Figure(figsize=(8, 9.5 if gt is not None else 7), dpi=100)
+    FigureCanvasAgg(fig)
+    if gt is not None:
+        grid = fig.add_gridspec(2, 1, height_ratios=(3, 1.2))
+        ax_top = fig.add_subplot(grid[0])
+        ax_err = fig.add_subplot(grid[1])
+    else:
+        ax_top = fig.add_subplot(1, 1, 1)
+    if gt is not None:
+        ax_top.plot(gt.positions_w[:, a], gt.positions_w[:, b], "k--", lw=1.2, zorder=3,
+                    label="ground truth")
+        ax_top.plot(gt.positions_w[0, a], gt.positions_w[0, b], "ko", ms=5)
+    for name, traj in ests.items():
+        (line,) = ax_top.plot(traj.positions_w[:, a], traj.positions_w[:, b], lw=1.2,
+                              label=name)
+        if len(traj):
+            ax_top.plot(traj.positions_w[0, a], traj.positions_w[0, b], "o", ms=4,
+                        color=line.get_color())
+    ax_top.set_xlabel(f"{AXIS_NAMES[a]} [m]")
+    ax_top.set_ylabel(f"{AXIS_NAMES[b]} [m]")
+    ax_top.set_aspect("equal", adjustable="datalim")
+    ax_top.grid(True, alpha=0.3)
+    ax_top.legend(loc="best", fontsize=8)
+    ax_top.set_title(title or "trajectories (top view)")
+
+    if gt is not None:
+        t0 = gt.stamps_s[0] if len(gt) else 0.0
+        for name, traj in ests.items():
+            stamps, errors = position_errors(gt, traj, max_dt_s)
+            if len(errors):
+                ax_err.plot(stamps - t0, errors, lw=1.0, label=name)
+        ax_err.set_xlabel("time since start of ground truth [s]")
+        ax_err.set_ylabel("position error [m]")
+        ax_err.grid(True, alpha=0.3)
+        if ests:
+            ax_err.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    return out
