@@ -1,0 +1,151 @@
+"""JCBB (Neira & Tardos 2001): planted compatible sets, brute-force agreement, the sparse
+joint innovation covariance, and the node budget."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from monoslam.filters.jcbb import (
+    JcbbConfig,
+    chi2_quantiles_even_dof,
+    jcbb,
+    jcbb_search,
+)
+
+
+def _joint_nis(nu: np.ndarray, S: np.ndarray, subset: np.ndarray) -> float:
+    rows = np.concatenate([[2 * j, 2 * j + 1] for j in subset]).astype(int)
+    v = nu[subset].ravel()
+    return float(v @ np.linalg.solve(S[np.ix_(rows, rows)], v))
+
+
+def _brute_force_max_size(nu: np.ndarray, S: np.ndarray, probability: float) -> int:
+    """Largest jointly compatible subset of the individually compatible candidates."""
+    N = nu.shape[0]
+    thr = chi2_quantiles_even_dof(N, probability)
+    indiv = [j for j in range(N) if _joint_nis(nu, S, np.array([j])) < thr[0]]
+    for size in range(len(indiv), 0, -1):
+        for subset in itertools.combinations(indiv, size):
+            if _joint_nis(nu, S, np.array(subset)) < thr[size - 1]:
+                return size
+    return 0
+
+
+def _shared_error_problem(
+    rng: np.random.Generator, n_in: int, n_out: int, shift_px: float = 8.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Innovations dominated by a common camera error (std 10 px, correlation ~0.98).
+
+    Inliers share the error +shift in u; outliers have -shift. Every candidate alone is well
+    inside its 99% gate, only the joint test can tell the groups apart.
+    """
+    N = n_in + n_out
+    H_cam = np.tile(np.eye(2), (N, 1))  # (2N, 2)
+    S = 100.0 * H_cam @ H_cam.T + 2.0 * np.eye(2 * N)
+    nu = rng.normal(0.0, 1.0, (N, 2))
+    nu[:n_in, 0] += shift_px
+    nu[n_in:, 0] -= shift_px
+    perm = rng.permutation(N)
+    rows = (2 * perm[:, None] + np.array([0, 1])).ravel()
+    inlier = np.arange(N) < n_in
+    return nu[perm], S[np.ix_(rows, rows)], inlier[perm]
+
+
+def _random_problem(rng: np.random.Generator, N: int) -> tuple[np.ndarray, np.ndarray]:
+    """Correlated S from a random sparse-ish H and a random prior; mixed innovations."""
+    n = 13 + 3 * N
+    A = rng.normal(size=(n, n)) / np.sqrt(n)
+    P = A @ A.T + 0.1 * np.eye(n)
+    H = np.zeros((2 * N, n))
+    for j in range(N):
+        H[2 * j : 2 * j + 2, :13] = rng.normal(size=(2, 13))
+        H[2 * j : 2 * j + 2, 13 + 3 * j : 16 + 3 * j] = rng.normal(size=(2, 3))
+    S = H @ P @ H.T + np.eye(2 * N)
+    L = np.linalg.cholesky(S)
+    nu = (L @ rng.normal(size=2 * N)).reshape(N, 2)
+    bad = rng.random(N) < 0.4
+    scale = np.sqrt(np.einsum("nii->n", S.reshape(N, 2, N, 2)[np.arange(N), :, np.arange(N)]))
+    nu[bad] += rng.choice([-1.0, 1.0], (bad.sum(), 2)) * 1.6 * scale[bad, None]
+    return nu, S
+
+
+def test_chi2_quantiles_match_tables() -> None:
+    q99 = chi2_quantiles_even_dof(10, 0.99)
+    assert q99[0] == pytest.approx(-2 * np.log(0.01), rel=1e-9)  # closed form for 2 dof
+    assert q99[1] == pytest.approx(13.2767, abs=1e-4)
+    assert q99[9] == pytest.approx(37.5662, abs=1e-4)
+    assert chi2_quantiles_even_dof(10, 0.95)[9] == pytest.approx(31.4104, abs=1e-4)
+    assert chi2_quantiles_even_dof(60, 0.99)[59] == pytest.approx(158.950, abs=1e-3)
+
+
+def test_finds_planted_compatible_set() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        nu, S, inlier = _shared_error_problem(rng, n_in=7, n_out=3)
+        res = jcbb_search(nu, S)
+        assert res.complete
+        np.testing.assert_array_equal(res.compatible, inlier)
+        assert res.joint_nis == pytest.approx(_joint_nis(nu, S, np.flatnonzero(inlier)))
+
+
+def test_agrees_with_brute_force() -> None:
+    rng = np.random.default_rng(11)
+    for trial in range(30):
+        N = 4 + trial % 7  # 4..10
+        nu, S = _random_problem(rng, N)
+        res = jcbb_search(nu, S, config=JcbbConfig(probability=0.99))
+        assert res.complete
+        best = _brute_force_max_size(nu, S, 0.99)
+        chosen = np.flatnonzero(res.compatible)
+        assert chosen.size == best, trial
+        if best:
+            thr = chi2_quantiles_even_dof(best, 0.99)[-1]
+            assert _joint_nis(nu, S, chosen) < thr
+            assert res.joint_nis == pytest.approx(_joint_nis(nu, S, chosen), rel=1e-9)
+
+
+def test_candidates_mask_and_lazy_columns() -> None:
+    rng = np.random.default_rng(5)
+    nu, S, inlier = _shared_error_problem(rng, n_in=6, n_out=2)
+    cand = np.ones(8, bool)
+    cand[np.flatnonzero(inlier)[0]] = False  # one feature has no candidate
+    calls: list[int] = []
+
+    def column(j: int) -> np.ndarray:
+        calls.append(j)
+        return S[:, 2 * j : 2 * j + 2]
+
+    a = jcbb(nu, S, cand)
+    b = jcbb(nu, column, cand)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(a, inlier & cand)
+    assert len(calls) == len(set(calls))  # each column block evaluated once
+    assert not np.isin(np.flatnonzero(~cand), calls).any()
+
+
+def test_individually_incompatible_candidate_is_never_paired() -> None:
+    nu = np.array([[0.5, 0.0], [40.0, 0.0], [-0.3, 0.2]])
+    S = np.eye(6) * 4.0
+    np.testing.assert_array_equal(jcbb(nu, S), [True, False, True])
+
+
+def test_node_budget_bounds_work_and_keeps_compatibility() -> None:
+    rng = np.random.default_rng(9)
+    nu, S, _ = _shared_error_problem(rng, n_in=12, n_out=12, shift_px=6.0)
+    full = jcbb_search(nu, S, config=JcbbConfig(max_nodes=10_000_000))
+    capped = jcbb_search(nu, S, config=JcbbConfig(max_nodes=30))
+    assert capped.nodes <= 30 and not capped.complete
+    chosen = np.flatnonzero(capped.compatible)
+    assert chosen.size >= 1
+    assert _joint_nis(nu, S, chosen) < chi2_quantiles_even_dof(chosen.size, 0.99)[-1]
+    assert full.complete and full.compatible.sum() >= chosen.size
+
+
+def test_all_compatible_visits_about_n_nodes() -> None:
+    rng = np.random.default_rng(2)
+    nu, S, _ = _shared_error_problem(rng, n_in=60, n_out=0)
+    res = jcbb_search(nu, S)
+    assert res.compatible.all() and res.complete
+    assert res.nodes <= 61
