@@ -1,0 +1,120 @@
+"""Front-end speed benchmark on a rendered synthetic sequence.
+
+Frames are rendered before timing starts, so only ``Frontend.process`` is measured. All
+variants run in the same process one after the other; compare them as ratios, since these
+machines are noisy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from monoslam.filters.config import FrontendConfig
+from monoslam.tools.dataset_base import Frame
+from monoslam.tools.offline import OfflineRun, run_frontend
+
+STAGES = ("predict", "search", "update", "map", "total")
+
+
+@dataclass
+class InMemorySequence:
+    """Pre-rendered frames with their camera and ground truth (a dataset look-alike)."""
+
+    camera: Any
+    groundtruth: Any
+    frames: list[Frame]
+
+    def __iter__(self) -> Any:
+        return iter(self.frames)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+
+def rendered_sequence(
+    frames: int, width: int, height: int, motion: str = "smooth", seed: int = 1
+) -> InMemorySequence:
+    """Render a ``monoslam synth`` sequence into memory."""
+    from monoslam.tools.synth import SynthOptions, generate
+
+    seq = generate(SynthOptions(width=width, height=height, frames=frames, motion=motion,
+                                seed=seed))
+    rendered = [
+        Frame(index=i, timestamp_s=float(t), gray=g, color=None, source=f"synth:{i}")
+        for i, (t, g) in enumerate(seq.frames())
+    ]
+    return InMemorySequence(seq.camera, seq.groundtruth, rendered)
+
+
+def with_feature_budget(config: FrontendConfig, n_features: int) -> FrontendConfig:
+    """The config with ``n_features`` in the state and as many kept measured as possible."""
+    map_cfg = dataclasses.replace(config.map, max_features=n_features,
+                                  target_measured=n_features,
+                                  max_new_per_frame=max(config.map.max_new_per_frame,
+                                                        n_features // 4))
+    return dataclasses.replace(config, map=map_cfg)
+
+
+def run_stats(run: OfflineRun) -> dict[str, float]:
+    """Median/p99 ms per stage, features, fps of one run (warm-up frames excluded)."""
+    skip = min(10, len(run.estimates) // 5)
+    est = run.estimates[skip:]
+    stages = run.stage_ms()
+    out: dict[str, float] = {}
+    for name in STAGES:
+        values = stages.get(name, np.zeros(len(run.estimates)))[skip:]
+        out[f"{name}_median_ms"] = float(np.median(values))
+        out[f"{name}_p99_ms"] = float(np.percentile(values, 99))
+    out["features_in_state"] = float(np.mean([e.n_features_in_state for e in est]))
+    out["features_measured"] = float(np.mean([e.n_measured for e in est]))
+    out["fps"] = 1e3 / float(np.mean(run.ms_per_frame[skip:]))
+    return out
+
+
+def bench_frontend(
+    config: FrontendConfig,
+    budgets: tuple[int, ...] = (25, 50, 100, 200),
+    frames: int = 150,
+    width: int = 640,
+    height: int = 480,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run the default configuration and each feature budget on the same frames."""
+    seq = rendered_sequence(frames, width, height)
+    result: dict[str, Any] = {"frames": frames, "size": f"{width}x{height}"}
+    result["default"] = run_stats(run_frontend(seq, config, progress=progress))
+    result["budgets"] = {
+        n: run_stats(run_frontend(seq, with_feature_budget(config, n), progress=progress))
+        for n in budgets
+    }
+    return result
+
+
+def format_bench(result: dict[str, Any]) -> str:
+    """Markdown tables of a :func:`bench_frontend` result."""
+    d = result["default"]
+    lines = [
+        f"front end on {result['frames']} synthetic frames, {result['size']}, BLAS 1 thread",
+        "",
+        "| stage | median ms | p99 ms |",
+        "|---|---|---|",
+    ]
+    lines += [f"| {s} | {d[f'{s}_median_ms']:.2f} | {d[f'{s}_p99_ms']:.2f} |" for s in STAGES]
+    lines += [
+        "",
+        f"features in state {d['features_in_state']:.1f}, measured per frame "
+        f"{d['features_measured']:.1f}, {d['fps']:.1f} fps",
+        "",
+        "| feature budget | in state | measured | median ms | p99 ms | fps |",
+        "|---|---|---|---|---|---|",
+    ]
+    for n, s in result["budgets"].items():
+        lines.append(
+            f"| {n} | {s['features_in_state']:.1f} | {s['features_measured']:.1f} | "
+            f"{s['total_median_ms']:.2f} | {s['total_p99_ms']:.2f} | {s['fps']:.1f} |"
+        )
+    return "\n".join(lines)

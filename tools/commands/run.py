@@ -1,0 +1,115 @@
+"""``monoslam run DATASET``: the EKF front end over a dataset, offline."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from monoslam.tools.config import add_config_arguments, config_from_args
+from monoslam.tools.trajectory import write_tum
+
+NAME = "run"
+HELP = "run the EKF MonoSLAM front end over a dataset and summarise (ATE where GT exists)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("dataset", help="dataset folder or video (TUM, EuRoC, KITTI, images)")
+    add_config_arguments(parser)
+    parser.add_argument("--camera", metavar="FILE", help="camera file (default: beside data)")
+    parser.add_argument("--fps", type=float, help="frame rate of an image folder")
+    parser.add_argument("--skip-bad", action="store_true", help="skip unreadable frames")
+    parser.add_argument("--max-frames", type=int, help="stop after this many frames")
+    parser.add_argument("--target", metavar="FILE",
+                        help="start from this known target (default: target.yaml beside "
+                             "the data, if present)")
+    parser.add_argument("--no-target", action="store_true", help="ignore target.yaml")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random choices")
+    parser.add_argument("--out", metavar="TRAJ.txt", help="write the trajectory (TUM)")
+    parser.add_argument("--video", metavar="OUT.mp4", help="write an annotated video")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def _find_target(args: argparse.Namespace) -> Path | None:
+    if args.no_target:
+        return None
+    if args.target:
+        return Path(args.target)
+    beside = Path(args.dataset) / "target.yaml"
+    return beside if beside.is_file() else None
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """Human-readable lines of a run summary."""
+
+    def num(key: str, fmt: str) -> str:
+        v = summary.get(key)
+        return "n/a" if v is None else format(v, fmt)
+
+    lines = [
+        f"frames               {summary['frames']} (skipped {summary['frames_skipped']})",
+        f"tracked fraction     {num('tracked_fraction', '.3f')}"
+        f"  (lost frames {summary['lost_frames']}, re-initialisations "
+        f"{summary['reinitialisations']})",
+        f"ms per frame         median {num('ms_per_frame_median', '.2f')}"
+        f"  p99 {num('ms_per_frame_p99', '.2f')}  ({num('fps', '.1f')} fps)",
+        f"features             in state {num('features_in_state_mean', '.1f')}"
+        f"  measured per frame {num('features_measured_mean', '.1f')}",
+    ]
+    if summary.get("ate_rmse_m") is not None:
+        lines.append(
+            f"ATE sim3 RMSE        {num('ate_rmse_m', '.4f')} m"
+            f"  ({num('ate_percent_of_path', '.2f')} % of {num('path_length_m', '.3f')} m path,"
+            f" scale {num('scale', '.4f')}, {summary['associated_poses']} poses)"
+        )
+    if summary.get("ate_se3_rmse_m") is not None:
+        lines.append(f"ATE se3 RMSE         {num('ate_se3_rmse_m', '.4f')} m (metric, no scale)")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from monoslam.tools.datasets import open_dataset
+    from monoslam.tools.offline import OfflineRun, load_target, run_frontend, summarise
+
+    config = config_from_args(args)
+    if config is None:
+        return 0
+    dataset = open_dataset(args.dataset, camera_path=args.camera, fps=args.fps,
+                           skip_bad=args.skip_bad, max_frames=args.max_frames)
+    target_path = _find_target(args)
+    target = load_target(target_path) if target_path else None
+    writer = None
+    on_estimate = None
+    if args.video:
+        from monoslam.tools.visualize import AnnotatedVideoWriter, render_annotated
+
+        fps = 30.0
+        writer = AnnotatedVideoWriter(args.video, fps)
+        history: list[np.ndarray] = []
+
+        def on_estimate(estimate: Any, gray: np.ndarray) -> None:
+            history.append(estimate.T_w_c[:3, 3].copy())
+            writer.write(render_annotated(gray, estimate, dataset.camera, np.array(history)))
+
+    try:
+        result: OfflineRun = run_frontend(dataset, config.frontend, target=target,
+                                          seed=args.seed, progress=sys.stderr.isatty(),
+                                          on_estimate=on_estimate)
+    finally:
+        if writer is not None:
+            writer.close()
+    if not result.estimates:
+        raise ValueError("no frame was processed")
+    if args.out:
+        write_tum(args.out, result.trajectory)
+    summary = summarise(result, dataset.groundtruth)
+    summary["dataset"] = str(args.dataset)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(format_summary(summary))
+    return 0

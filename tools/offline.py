@@ -1,0 +1,170 @@
+"""Run the front end over a dataset offline and summarise the run.
+
+BLAS is pinned to one thread while the filter runs: OpenBLAS spreads EKF-sized products
+over threads and is several times slower for them on these machines (DESIGN.md).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from threadpoolctl import threadpool_limits
+from tqdm import tqdm
+
+from monoslam.filters.camera import CameraModel
+from monoslam.filters.config import FrontendConfig
+from monoslam.filters.estimate import Estimate, TrackingState
+from monoslam.filters.frontend import Frontend
+from monoslam.filters.target import TargetSpec
+from monoslam.tools.trajectory import Trajectory
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class OfflineRun:
+    """The result of one offline run.
+
+    Attributes:
+        estimates: one Estimate per processed frame.
+        ms_per_frame: (N,) wall time of ``Frontend.process`` per frame, milliseconds.
+        camera: the camera used.
+        skipped_frames: frames rejected by the front end (bad size, timestamp), by index.
+        used_target: True when the run started from a known target (metric scale).
+    """
+
+    estimates: list[Estimate] = field(default_factory=list)
+    ms_per_frame: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    camera: CameraModel | None = None
+    skipped_frames: list[int] = field(default_factory=list)
+    used_target: bool = False
+    reinitialisations: int = 0
+
+    @property
+    def trajectory(self) -> Trajectory:
+        """Camera-to-world poses of the frames that were started (not waiting for a
+        target)."""
+        started = [e for e in self.estimates if e.n_features_in_state > 0]
+        if not started:
+            return Trajectory(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 4)))
+        return Trajectory.from_poses(
+            np.array([e.timestamp for e in started]), np.stack([e.T_w_c for e in started])
+        )
+
+    def stage_ms(self) -> dict[str, np.ndarray]:
+        """Per-stage wall times, (N,) arrays in ms (0 where the stage did not run)."""
+        names = sorted({k for e in self.estimates for k in e.timing_ms})
+        return {n: np.array([e.timing_ms.get(n, 0.0) for e in self.estimates]) for n in names}
+
+
+def load_target(path: str | Path) -> TargetSpec:
+    """Read a ``target.yaml`` (as written by ``monoslam synth --target``)."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise ValueError(f"{path}: cannot read target file: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: target file is not a mapping")
+    return TargetSpec.from_mapping(data)
+
+
+def run_frontend(
+    dataset: Any,
+    config: FrontendConfig,
+    *,
+    target: TargetSpec | None = None,
+    seed: int = 0,
+    progress: bool = True,
+    on_estimate: Callable[[Estimate, np.ndarray], None] | None = None,
+) -> OfflineRun:
+    """Run the EKF front end over every frame of ``dataset``.
+
+    Args:
+        dataset: a ``monoslam.tools.datasets`` dataset (``camera``, iterable of Frames with
+            ``index``, ``timestamp_s``, ``gray``) or a synthetic sequence with the same.
+        config: the front-end configuration.
+        target: a known start-up target (metric scale) or None.
+        seed: seed of the front end's random choices.
+        progress: show a tqdm bar on stderr.
+        on_estimate: called with (estimate, gray image) after every frame (videos, sinks).
+    """
+    camera: CameraModel = dataset.camera
+    frontend = Frontend(camera, config, seed=seed, target=target)
+    run = OfflineRun(camera=camera, used_target=target is not None)
+    times: list[float] = []
+    frames: Iterable[Any] = dataset
+    total = len(dataset) if hasattr(dataset, "__len__") else None
+    with threadpool_limits(limits=1):
+        for frame in tqdm(frames, total=total, disable=not progress, unit="frame",
+                          desc="frontend", leave=False):
+            t0 = time.perf_counter()
+            try:
+                estimate = frontend.process(frame.gray, frame.timestamp_s, frame.index)
+            except ValueError as exc:
+                log.warning("frame %d skipped: %s", frame.index, exc)
+                run.skipped_frames.append(frame.index)
+                continue
+            times.append((time.perf_counter() - t0) * 1e3)
+            run.estimates.append(estimate)
+            if on_estimate is not None:
+                on_estimate(estimate, frame.gray)
+    run.ms_per_frame = np.array(times)
+    run.reinitialisations = frontend.n_reinitialisations
+    if target is not None and not any(e.n_features_in_state for e in run.estimates):
+        log.warning("the start-up target was never found")
+    return run
+
+
+def summarise(run: OfflineRun, groundtruth: Trajectory | None) -> dict[str, Any]:
+    """The run's summary as JSON-ready data (keys documented in the README)."""
+    from monoslam.tools.evaluation import evaluate
+
+    est = run.estimates
+    n = len(est)
+    ms = run.ms_per_frame
+    summary: dict[str, Any] = {
+        "frames": n,
+        "frames_skipped": len(run.skipped_frames),
+        "tracked_fraction": (sum(e.state == TrackingState.TRACKING for e in est) / n
+                             if n else 0.0),
+        "lost_frames": sum(e.state == TrackingState.LOST for e in est),
+        "reinitialisations": run.reinitialisations,
+        "ms_per_frame_median": float(np.median(ms)) if n else None,
+        "ms_per_frame_p99": float(np.percentile(ms, 99)) if n else None,
+        "fps": float(1e3 / np.mean(ms)) if n else None,
+        "features_in_state_mean": float(np.mean([e.n_features_in_state for e in est]))
+        if n else 0.0,
+        "features_measured_mean": float(np.mean([e.n_measured for e in est])) if n else 0.0,
+        "ate_rmse_m": None,
+        "ate_percent_of_path": None,
+        "ate_se3_rmse_m": None,
+        "scale": None,
+        "path_length_m": None,
+        "associated_poses": 0,
+        "started_from_target": run.used_target,
+    }
+    for stage, values in run.stage_ms().items():
+        summary[f"ms_{stage}_median"] = float(np.median(values))
+    traj = run.trajectory
+    if groundtruth is not None and len(traj) >= 3:
+        try:
+            res = evaluate(groundtruth, traj, align="sim3")
+        except ValueError as exc:
+            log.warning("evaluation failed: %s", exc)
+        else:
+            summary.update(
+                ate_rmse_m=res.ate_rmse, ate_percent_of_path=res.ate_percent_of_path,
+                scale=res.scale, path_length_m=res.gt_path_length_m,
+                associated_poses=res.n_associated,
+            )
+            if run.used_target:
+                summary["ate_se3_rmse_m"] = evaluate(groundtruth, traj, align="se3").ate_rmse
+    return summary
