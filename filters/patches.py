@@ -1,0 +1,366 @@
+"""Patch descriptors of map features and their warping to the current view.
+
+A feature's appearance is stored once, when it is initialised (Davison 2007 sec. 3.3):
+
+- the *descriptor*: a small ``size_px`` square patch (11-15 px; default 13 as in Civera
+  et al. 2010), zero-mean and unit-variance, matched by normalised cross-correlation;
+- the *reference patch*: a larger raw patch (default 31 px) around the same pixel, from
+  which the descriptor is re-rendered for the current viewpoint.
+
+Warping (Davison 2007 sec. 3.6, Civera et al. 2010 sec. 5): the feature is taken to lie on
+a small plane through its 3D point ``p_w`` whose normal ``n_w`` is the initialisation ray
+(the reference camera's viewing direction of the feature). Between the reference camera
+``ref`` and the current camera ``cur`` that plane induces the homography
+
+    H_cur_ref = K (R_cr + t_cr n_r^T / d_r) K^-1,
+
+with T_c_r = (R_cr, t_cr) mapping reference-camera points to the current camera, n_r the
+plane normal in the reference frame and d_r = n_r^T p_r > 0 its distance from the reference
+centre (for points X_r on the plane n_r^T X_r / d_r = 1, so X_c = R_cr X_r + t_cr =
+(R_cr + t_cr n_r^T / d_r) X_r). Written with the plane as n^T X + d = 0 (d < 0 here) this is
+the familiar K (R - t n^T / d) K^-1. Only the reference patch is warped (cv2.warpPerspective
+to a ``size_px`` output), never the whole frame.
+
+With lens distortion the homography holds between *undistorted* pixels only; for a
+:class:`CameraModel` with distortion the warp is the local homography fitted to four plane
+points around the feature projected through the full camera model in both views, which
+includes the local effect of the distortion.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .camera import CameraModel
+from .configuration import ConfigError, setting
+
+_FLAT_STD = 1e-3  # grey levels: a patch with less spread is flat and gets no descriptor scale
+
+
+@dataclass(frozen=True)
+class PatchConfig:
+    """Patch sizes and warping (the ``patches:`` section)."""
+
+    size_px: int = setting(13, low=5, high=41, doc="descriptor side, px (odd)")
+    reference_size_px: int = setting(31, low=5, high=101,
+                                     doc="stored reference patch side for warping, px (odd)")
+    warp: bool = setting(True, doc="warp the descriptor to the predicted viewpoint")
+    max_scale_change: float = setting(3.0, low=1.0, high=20.0,
+                                      doc="do not warp beyond this scale change (ratio)")
+
+    def validate(self) -> None:
+        if self.size_px % 2 != 1 or self.reference_size_px % 2 != 1:
+            raise ConfigError("patches: size_px and reference_size_px must be odd")
+        if self.reference_size_px < self.size_px:
+            raise ConfigError("patches: reference_size_px must be >= size_px")
+
+
+def patch_fits(shape_hw: tuple[int, ...], uv_px: np.ndarray, size: int) -> bool:
+    """True when a ``size`` square centred on ``uv_px`` lies inside an image of
+    ``shape_hw`` = (H, W) (pixel centres, so bilinear sampling needs no border)."""
+    h = (size - 1) / 2.0
+    u, v = float(uv_px[0]), float(uv_px[1])
+    return bool(
+        np.isfinite(u) and np.isfinite(v)
+        and u - h >= 0.0 and v - h >= 0.0
+        and u + h <= shape_hw[1] - 1 and v + h <= shape_hw[0] - 1
+    )
+
+
+def extract_raw_patch(gray: np.ndarray, uv_px: np.ndarray, size: int) -> np.ndarray | None:
+    """Raw grey values of the ``size`` x ``size`` patch centred on ``uv_px``.
+
+    Args:
+        gray: (H, W) uint8 or float32 image.
+        uv_px: (2,) centre (u, v); sub-pixel centres are sampled bilinearly.
+        size: odd side length.
+    Returns:
+        (size, size) float32 grey levels, or None when the patch does not fit in the image.
+    """
+    if size % 2 != 1:
+        raise ValueError(f"patch size must be odd, got {size}")
+    if not patch_fits(gray.shape, uv_px, size):
+        return None
+    centre = (float(uv_px[0]), float(uv_px[1]))
+    return np.asarray(cv2.getRectSubPix(gray, (size, size), centre, patchType=cv2.CV_32F))
+
+
+def normalise_patch(patch: np.ndarray) -> np.ndarray:
+    """Zero-mean, unit-variance copy of a patch (float32); a flat patch becomes zeros."""
+    p = np.asarray(patch, dtype=np.float32)
+    p = p - np.float32(p.mean())
+    std = float(p.std())
+    if std < _FLAT_STD:
+        return np.zeros_like(p)
+    return np.asarray(p / np.float32(std))
+
+
+def extract_patch(gray: np.ndarray, uv_px: np.ndarray, size: int) -> np.ndarray | None:
+    """The normalised patch descriptor at ``uv_px``: (size, size) float32, zero mean and
+    unit variance, or None when the patch does not fit in the image."""
+    raw = extract_raw_patch(gray, uv_px, size)
+    return None if raw is None else normalise_patch(raw)
+
+
+def ncc(a: np.ndarray, b: np.ndarray) -> float:
+    """Zero-mean normalised cross-correlation of two equal-size patches, in [-1, 1]
+    (0 when either is flat)."""
+    a = np.asarray(a, dtype=np.float64).ravel()
+    b = np.asarray(b, dtype=np.float64).ravel()
+    a = a - a.mean()
+    b = b - b.mean()
+    den = float(np.sqrt((a @ a) * (b @ b)))
+    return 0.0 if den < 1e-12 else float(a @ b) / den
+
+
+def plane_homography(
+    K: np.ndarray,
+    T_w_c_ref: np.ndarray,
+    T_w_c_cur: np.ndarray,
+    p_w: np.ndarray | None,
+    n_w: np.ndarray,
+) -> np.ndarray:
+    """Homography of reference pixels to current pixels induced by a plane.
+
+    Args:
+        K: (3, 3) intrinsics (undistorted pixels).
+        T_w_c_ref, T_w_c_cur: (4, 4) camera-to-world poses of the two views.
+        p_w: (3,) a point of the plane (the feature), world frame; None for a point at
+            infinity, which gives the infinite homography K R_cr K^-1.
+        n_w: (3,) plane normal in the world frame (any length; Davison/Civera: the
+            initialisation ray).
+    Returns:
+        (3, 3) H_cur_ref with x_cur ~ H_cur_ref x_ref (homogeneous pixels).
+    Raises:
+        ValueError: when the plane passes through the reference camera centre.
+    """
+    T_c_r = np.linalg.inv(T_w_c_cur) @ T_w_c_ref
+    R_cr, t_cr = T_c_r[:3, :3], T_c_r[:3, 3]
+    K = np.asarray(K, dtype=np.float64)
+    if p_w is None:
+        M = R_cr
+    else:
+        R_wr, t_wr = T_w_c_ref[:3, :3], T_w_c_ref[:3, 3]
+        n_r = R_wr.T @ (np.asarray(n_w, dtype=np.float64) / np.linalg.norm(n_w))
+        p_r = R_wr.T @ (np.asarray(p_w, dtype=np.float64) - t_wr)
+        d_r = float(n_r @ p_r)
+        if abs(d_r) < 1e-12:
+            raise ValueError("plane through the reference camera centre: no homography")
+        # X_c = (R_cr + t_cr n_r^T / d_r) X_r for X_r on the plane (module docstring)
+        M = R_cr + np.outer(t_cr, n_r) / d_r
+    return np.asarray(K @ M @ np.linalg.inv(K))
+
+
+def local_plane_homography(
+    camera: CameraModel,
+    uv_ref_px: np.ndarray,
+    T_w_c_ref: np.ndarray,
+    T_w_c_cur: np.ndarray,
+    p_w: np.ndarray,
+    n_w: np.ndarray,
+    half_px: float,
+) -> np.ndarray | None:
+    """The plane homography around one feature for a camera with lens distortion.
+
+    The four pixels uv_ref +- half_px (corners of a square) are back-projected through
+    ``camera`` in the reference view, intersected with the plane (p_w, n_w), projected
+    into the current view (with distortion) and the homography fitted to these four
+    correspondences (cv2.getPerspectiveTransform).
+
+    Returns:
+        (3, 3) H_cur_ref in distorted pixels, or None when a ray misses the plane or a
+        point falls behind the current camera.
+    """
+    uv_ref = np.asarray(uv_ref_px, dtype=np.float64)
+    offsets = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * half_px
+    src = uv_ref[None, :] + offsets
+    rays_r, _ = camera.unproject(src)
+    R_wr, t_wr = T_w_c_ref[:3, :3], T_w_c_ref[:3, 3]
+    rays_w = rays_r @ R_wr.T
+    n = np.asarray(n_w, dtype=np.float64)
+    denom = rays_w @ n
+    if np.any(np.abs(denom) < 1e-12):
+        return None
+    lam = float(n @ (np.asarray(p_w, dtype=np.float64) - t_wr)) / denom
+    if np.any(lam <= 0):
+        return None
+    X_w = t_wr[None, :] + lam[:, None] * rays_w
+    T_c_w = np.linalg.inv(T_w_c_cur)
+    X_c = X_w @ T_c_w[:3, :3].T + T_c_w[:3, 3]
+    if np.any(X_c[:, 2] <= 1e-9):
+        return None
+    dst, _ = camera.project(X_c)
+    return np.asarray(cv2.getPerspectiveTransform(src.astype(np.float32),
+                                                  dst.astype(np.float32)), dtype=np.float64)
+
+
+def warp_reference_patch(
+    reference_patch: np.ndarray,
+    uv_ref_px: np.ndarray,
+    H_cur_ref: np.ndarray,
+    size: int,
+    max_scale_change: float = 3.0,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Render the ``size`` square descriptor seen in the current view from the reference
+    patch, by the homography H_cur_ref (reference pixels -> current pixels).
+
+    Args:
+        reference_patch: (S, S) raw grey reference patch centred on ``uv_ref_px``.
+        uv_ref_px: (2,) the feature's pixel in the reference image.
+        H_cur_ref: (3, 3) homography of full-image pixels.
+        size: odd output side.
+        max_scale_change: refuse (None) when the local scale of H changes by more.
+    Returns:
+        (template (size, size) float32 normalised, uv_cur_px (2,) the feature's predicted
+        pixel = H uv_ref, which is the template centre), or None when the warped footprint
+        leaves the reference patch, the scale change is too large, or H is degenerate.
+    """
+    S = reference_patch.shape[0]
+    uv_ref = np.asarray(uv_ref_px, dtype=np.float64)
+    x = H_cur_ref @ np.array([uv_ref[0], uv_ref[1], 1.0])
+    if not np.isfinite(x).all() or abs(x[2]) < 1e-12:
+        return None
+    uv_cur = x[:2] / x[2]
+    c_ref, c_cur = (S - 1) / 2.0, (size - 1) / 2.0
+    # patch coordinates: p_patch = p_img - (uv - c)
+    T_ref = np.array([[1.0, 0.0, uv_ref[0] - c_ref], [0.0, 1.0, uv_ref[1] - c_ref],
+                      [0.0, 0.0, 1.0]])
+    T_cur = np.array([[1.0, 0.0, c_cur - uv_cur[0]], [0.0, 1.0, c_cur - uv_cur[1]],
+                      [0.0, 0.0, 1.0]])
+    A = T_cur @ H_cur_ref @ T_ref  # reference-patch pixels -> current-template pixels
+    try:
+        A_inv = np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        return None
+    # footprint of the template's corners in the reference patch
+    corners = np.array([[0, 0, 1], [size - 1, 0, 1], [size - 1, size - 1, 1],
+                        [0, size - 1, 1]], dtype=np.float64).T
+    back = A_inv @ corners
+    if np.any(back[2] <= 1e-12):
+        return None
+    back = back[:2] / back[2]
+    if back.min() < 0.0 or back.max() > S - 1:
+        return None
+    # local scale at the centre: sqrt |det| of the affine part of A_inv around c_cur
+    J = _homography_jacobian(A_inv, np.array([c_cur, c_cur]))
+    scale = np.sqrt(abs(np.linalg.det(J)))
+    if not (1.0 / max_scale_change <= scale <= max_scale_change):
+        return None
+    warped = cv2.warpPerspective(
+        np.asarray(reference_patch, dtype=np.float32), A, (size, size),
+        flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE,
+    )
+    return normalise_patch(warped), uv_cur
+
+
+def _homography_jacobian(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(2, 2) derivative of the map x -> H x (dehomogenised) at ``xy``."""
+    x = H @ np.array([xy[0], xy[1], 1.0])
+    w = x[2]
+    return np.asarray((H[:2, :2] * w - np.outer(x[:2], H[2, :2])) / w**2)
+
+
+@dataclass(frozen=True)
+class FeatureAppearance:
+    """What a feature looked like when it was initialised.
+
+    Attributes:
+        descriptor: (s, s) float32 normalised patch (the unwarped template).
+        reference: (S, S) float32 raw grey reference patch for warping.
+        uv_ref_px: (2,) pixel of the feature in the reference image.
+        T_w_c_ref: (4, 4) camera-to-world pose of the reference view (the estimate then).
+        n_w: (3,) unit plane normal in the world frame, along the initialisation ray
+            (from the reference camera towards the feature).
+    """
+
+    descriptor: np.ndarray
+    reference: np.ndarray
+    uv_ref_px: np.ndarray
+    T_w_c_ref: np.ndarray
+    n_w: np.ndarray
+
+
+def make_appearance(
+    gray: np.ndarray,
+    uv_px: np.ndarray,
+    camera: CameraModel,
+    T_w_c: np.ndarray,
+    config: PatchConfig,
+) -> FeatureAppearance | None:
+    """Store a new feature's descriptor and reference patch (None if either does not
+    fit in the image)."""
+    uv = np.asarray(uv_px, dtype=np.float64).reshape(2)
+    desc = extract_patch(gray, uv, config.size_px)
+    ref = extract_raw_patch(gray, uv, config.reference_size_px)
+    if desc is None or ref is None:
+        return None
+    ray_c, _ = camera.unproject(uv[None, :])
+    n_w = np.asarray(T_w_c, dtype=np.float64)[:3, :3] @ ray_c[0]
+    return FeatureAppearance(
+        descriptor=desc, reference=ref, uv_ref_px=uv.copy(),
+        T_w_c_ref=np.array(T_w_c, dtype=np.float64), n_w=n_w / np.linalg.norm(n_w),
+    )
+
+
+def warp_patch(
+    reference_patch: np.ndarray,
+    uv_ref_px: np.ndarray,
+    camera: CameraModel | np.ndarray,
+    T_w_c_ref: np.ndarray,
+    T_w_c_cur: np.ndarray,
+    p_w: np.ndarray | None,
+    n_w: np.ndarray,
+    size: int,
+    max_scale_change: float = 3.0,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Predict a feature's appearance in the current view (Davison 2007 sec. 3.6).
+
+    Args:
+        reference_patch: (S, S) raw reference patch centred on ``uv_ref_px``.
+        uv_ref_px: (2,) the feature's pixel in the reference view.
+        camera: a :class:`CameraModel` (distortion handled by a local fit, see the module
+            docstring) or a (3, 3) K of an undistorted camera.
+        T_w_c_ref, T_w_c_cur: (4, 4) camera-to-world poses of the reference and current view.
+        p_w: (3,) current estimate of the feature's point, world frame; None for a point at
+            infinity (inverse depth rho <= 0: the rotation-only homography).
+        n_w: (3,) plane normal (the initialisation ray), world frame.
+        size: odd side of the template to render.
+        max_scale_change: refuse to warp beyond this scale ratio.
+    Returns:
+        (template (size, size) float32 normalised, uv_cur_px (2,) where H puts the feature),
+        or None when no sensible warp exists (then match the unwarped descriptor or skip).
+    """
+    H: np.ndarray | None
+    if isinstance(camera, CameraModel) and camera.has_distortion and p_w is not None:
+        half = min((reference_patch.shape[0] - 1) / 2.0, 2.0 * size)
+        H = local_plane_homography(camera, uv_ref_px, T_w_c_ref, T_w_c_cur, p_w, n_w, half)
+    else:
+        K = camera.K if isinstance(camera, CameraModel) else np.asarray(camera)
+        try:
+            H = plane_homography(K, T_w_c_ref, T_w_c_cur, p_w, n_w)
+        except ValueError:
+            H = None
+    if H is None:
+        return None
+    return warp_reference_patch(reference_patch, uv_ref_px, H, size, max_scale_change)
+
+
+def predict_template(
+    appearance: FeatureAppearance,
+    camera: CameraModel | np.ndarray,
+    T_w_c_cur: np.ndarray,
+    p_w: np.ndarray | None,
+    config: PatchConfig,
+) -> np.ndarray:
+    """The template to search for this frame: the warped descriptor when ``config.warp``
+    and a warp exists, else the stored descriptor. (size_px, size_px) float32."""
+    if config.warp:
+        out = warp_patch(appearance.reference, appearance.uv_ref_px, camera,
+                         appearance.T_w_c_ref, T_w_c_cur, p_w, appearance.n_w,
+                         appearance.descriptor.shape[0], config.max_scale_change)
+        if out is not None:
+            return out[0]
+    return appearance.descriptor
