@@ -1,0 +1,318 @@
+"""The EKF state: camera block plus features, in preallocated storage with one writer.
+
+Layout (Davison et al. 2007 PAMI, sec. 3.1; Civera et al. 2008 TRO for inverse depth)::
+
+    x = [ x_v (13) | y_1 (3 or 6) | y_2 | ... ]
+    x_v = r_w[0:3]  q_wc[3:7] (w, x, y, z)  v_w[7:10] (m/s, world)  omega_c[10:13] (rad/s, camera)
+
+``x`` and ``P`` live in arrays of ``capacity`` rows that grow by doubling, so adding a
+feature never reallocates in steady state. Each feature owns a slice with a stable integer
+id. The public ``x`` / ``P`` / ``x_v`` / ``P_vv`` are *read-only* views: only the methods of
+:class:`FilterState` write them (prediction, update, add, remove, reparametrise), so no code
+can add a feature without its cross-covariances (the OpenVINS ``StateHelper`` idea).
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+CAMERA_DIM = 13
+CAM = slice(0, CAMERA_DIM)
+
+
+class FeatureKind(enum.Enum):
+    """Parametrisation of a map feature; the value is its dimension."""
+
+    INVERSE_DEPTH = 6  # y = (x0, y0, z0, theta, phi, rho), Montiel/Civera/Davison 2006
+    XYZ = 3  # y = p_w
+
+
+@dataclass(frozen=True)
+class FeatureSlot:
+    """Where one feature lives in the state: ``x[start : start + kind.value]``."""
+
+    feature_id: int
+    kind: FeatureKind
+    start: int
+
+    @property
+    def size(self) -> int:
+        return self.kind.value
+
+    @property
+    def sl(self) -> slice:
+        return slice(self.start, self.start + self.kind.value)
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
+class FilterState:
+    """Mean ``x`` (n,) and covariance ``P`` (n, n) of the camera and its map.
+
+    Args:
+        x_v: (13,) initial camera state.
+        P_vv: (13, 13) its covariance.
+        capacity: initial storage rows (grows by doubling when exceeded).
+    """
+
+    def __init__(self, x_v: np.ndarray, P_vv: np.ndarray, capacity: int = 1213) -> None:
+        x_v = np.asarray(x_v, dtype=np.float64).reshape(CAMERA_DIM)
+        P_vv = np.asarray(P_vv, dtype=np.float64).reshape(CAMERA_DIM, CAMERA_DIM)
+        capacity = max(int(capacity), CAMERA_DIM)
+        self._x = np.zeros(capacity)
+        self._P = np.zeros((capacity, capacity))
+        self._n = CAMERA_DIM
+        self._x[:CAMERA_DIM] = x_v
+        self._P[:CAMERA_DIM, :CAMERA_DIM] = 0.5 * (P_vv + P_vv.T)
+        self._slots: list[FeatureSlot] = []
+        self._by_id: dict[int, FeatureSlot] = {}
+        self._next_id = 0
+
+    # ------------------------------------------------------------------ read access
+    @property
+    def n(self) -> int:
+        """Current state dimension."""
+        return self._n
+
+    @property
+    def capacity(self) -> int:
+        return self._x.shape[0]
+
+    @property
+    def x(self) -> np.ndarray:
+        """(n,) read-only view of the mean."""
+        return _readonly(self._x[: self._n])
+
+    @property
+    def P(self) -> np.ndarray:
+        """(n, n) read-only view of the covariance."""
+        return _readonly(self._P[: self._n, : self._n])
+
+    @property
+    def x_v(self) -> np.ndarray:
+        """(13,) read-only view of the camera state."""
+        return _readonly(self._x[:CAMERA_DIM])
+
+    @property
+    def P_vv(self) -> np.ndarray:
+        """(13, 13) read-only view of the camera covariance."""
+        return _readonly(self._P[:CAMERA_DIM, :CAMERA_DIM])
+
+    def slots(self) -> list[FeatureSlot]:
+        """Feature slots in state order."""
+        return list(self._slots)
+
+    def slot(self, feature_id: int) -> FeatureSlot:
+        try:
+            return self._by_id[feature_id]
+        except KeyError:
+            raise KeyError(f"no feature with id {feature_id} in the state") from None
+
+    def feature_ids(self) -> list[int]:
+        return [s.feature_id for s in self._slots]
+
+    def __contains__(self, feature_id: object) -> bool:
+        return feature_id in self._by_id
+
+    @property
+    def n_features(self) -> int:
+        return len(self._slots)
+
+    def feature_starts(self, feature_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Start index (N,) and size (N,) of each listed feature's slice."""
+        slots = [self._by_id[int(i)] for i in feature_ids]
+        starts = np.fromiter((s.start for s in slots), dtype=np.intp, count=len(slots))
+        sizes = np.fromiter((s.size for s in slots), dtype=np.intp, count=len(slots))
+        return starts, sizes
+
+    def copy(self) -> FilterState:
+        """A deep copy (for tests and what-if evaluation)."""
+        other = FilterState(self.x_v, self.P_vv, capacity=self.capacity)
+        other._x[: self._n] = self._x[: self._n]
+        other._P[: self._n, : self._n] = self._P[: self._n, : self._n]
+        other._n = self._n
+        other._slots = list(self._slots)
+        other._by_id = dict(self._by_id)
+        other._next_id = self._next_id
+        return other
+
+    # ------------------------------------------------------------------ storage
+    def _reserve(self, n_needed: int) -> None:
+        cap = self.capacity
+        if n_needed <= cap:
+            return
+        while cap < n_needed:
+            cap *= 2
+        x = np.zeros(cap)
+        P = np.zeros((cap, cap))
+        x[: self._n] = self._x[: self._n]
+        P[: self._n, : self._n] = self._P[: self._n, : self._n]
+        self._x, self._P = x, P
+
+    def _resize_block(self, start: int, old_size: int, new_size: int) -> None:
+        """Make the block at ``start`` ``new_size`` wide, shifting everything after it.
+        Contents of the (new) block are left undefined; slots after it are shifted."""
+        shift = new_size - old_size
+        if shift == 0:
+            return
+        n = self._n
+        self._reserve(n + shift)
+        tail_old = slice(start + old_size, n)
+        tail_new = slice(start + new_size, n + shift)
+        # numpy copies overlapping slices correctly (it buffers when memory overlaps)
+        self._x[tail_new] = self._x[tail_old]
+        self._P[tail_new, :n] = self._P[tail_old, :n]
+        self._P[: n + shift, tail_new] = self._P[: n + shift, tail_old]
+        self._n = n + shift
+        if shift < 0:
+            self._x[self._n : n] = 0.0
+            self._P[self._n : n, :n] = 0.0
+            self._P[:n, self._n : n] = 0.0
+        moved = []
+        for s in self._slots:
+            if s.start > start:
+                s = FeatureSlot(s.feature_id, s.kind, s.start + shift)
+                self._by_id[s.feature_id] = s
+            moved.append(s)
+        self._slots = moved
+
+    # ------------------------------------------------------------------ writers
+    def add_feature(
+        self,
+        kind: FeatureKind,
+        y: np.ndarray,
+        dy_dxv: np.ndarray,
+        dy_dm: np.ndarray,
+        R_m: np.ndarray,
+    ) -> int:
+        """Append a feature ``y = g(x_v, m)`` initialised from the camera and a measurement.
+
+        Covariances (first order, Davison 2007 sec. 3.6 / Civera 2008 sec. III-C)::
+
+            P_yy      = J_v P_vv J_v^T + J_m R_m J_m^T
+            P_y,rest  = J_v P_v,rest
+
+        Args:
+            kind: parametrisation, ``y`` has ``kind.value`` = k entries.
+            y: (k,) feature mean.
+            dy_dxv: (k, 13) Jacobian with respect to the camera state.
+            dy_dm: (k, m) Jacobian with respect to the measurement / prior m.
+            R_m: (m, m) covariance of m.
+        Returns:
+            the new feature's stable id.
+        """
+        k = kind.value
+        y = np.asarray(y, dtype=np.float64).reshape(k)
+        J_v = np.asarray(dy_dxv, dtype=np.float64).reshape(k, CAMERA_DIM)
+        J_m = np.asarray(dy_dm, dtype=np.float64).reshape(k, -1)
+        R_m = np.asarray(R_m, dtype=np.float64).reshape(J_m.shape[1], J_m.shape[1])
+        n = self._n
+        self._reserve(n + k)
+        cross = J_v @ self._P[:CAMERA_DIM, :n]  # (k, n)
+        P_yy = cross[:, :CAMERA_DIM] @ J_v.T + J_m @ R_m @ J_m.T
+        new = slice(n, n + k)
+        self._x[new] = y
+        self._P[new, :n] = cross
+        self._P[:n, new] = cross.T
+        self._P[new, new] = 0.5 * (P_yy + P_yy.T)
+        self._n = n + k
+        fid = self._next_id
+        self._next_id += 1
+        slot = FeatureSlot(fid, kind, n)
+        self._slots.append(slot)
+        self._by_id[fid] = slot
+        return fid
+
+    def add_feature_with_covariance(self, kind: FeatureKind, y: np.ndarray,
+                                    P_yy: np.ndarray) -> int:
+        """Append a feature known independently of the state (e.g. a target corner with
+        surveyed coordinates): zero cross-covariance, covariance ``P_yy`` (k, k)."""
+        k = kind.value
+        return self.add_feature(kind, y, np.zeros((k, CAMERA_DIM)), np.eye(k), P_yy)
+
+    def remove_feature(self, feature_id: int) -> None:
+        """Delete a feature and its rows/columns (marginalisation of a Gaussian)."""
+        slot = self.slot(feature_id)
+        self._resize_block(slot.start, slot.size, 0)
+        self._slots = [s for s in self._slots if s.feature_id != feature_id]
+        del self._by_id[feature_id]
+
+    def reparametrise(
+        self, feature_id: int, kind: FeatureKind, y_new: np.ndarray, dynew_dy: np.ndarray
+    ) -> None:
+        """Replace feature ``y`` by ``y_new = g(y)`` in place (e.g. inverse depth -> XYZ,
+        Civera 2008 sec. VI), keeping its id and position in the state.
+
+        ``P_new,rest = J P_y,rest`` and ``P_new,new = J P_yy J^T`` with J = dynew_dy (k2, k).
+        """
+        slot = self.slot(feature_id)
+        k, k2 = slot.size, kind.value
+        J = np.asarray(dynew_dy, dtype=np.float64).reshape(k2, k)
+        y_new = np.asarray(y_new, dtype=np.float64).reshape(k2)
+        n = self._n
+        rows = J @ self._P[slot.sl, :n]  # (k2, n)
+        P_new = rows[:, slot.sl] @ J.T
+        # everything except the old block, in the order it will have after resizing
+        rest = np.r_[0 : slot.start, slot.start + k : n]
+        rows_rest = rows[:, rest]
+        self._resize_block(slot.start, k, k2)
+        n2 = self._n
+        new = slice(slot.start, slot.start + k2)
+        rest2 = np.r_[0 : slot.start, slot.start + k2 : n2]
+        self._x[new] = y_new
+        self._P[new, rest2] = rows_rest
+        self._P[rest2, new] = rows_rest.T
+        self._P[new, new] = 0.5 * (P_new + P_new.T)
+        new_slot = FeatureSlot(feature_id, kind, slot.start)
+        self._by_id[feature_id] = new_slot
+        self._slots = [new_slot if s.feature_id == feature_id else s for s in self._slots]
+
+    def apply_camera_transition(
+        self, x_v_new: np.ndarray, F: np.ndarray, Q: np.ndarray
+    ) -> None:
+        """Prediction: x_v <- x_v_new, P_vv <- F P_vv F^T + Q, P_vy <- F P_vy.
+
+        Only the camera rows and columns change (Davison 2007 sec. 3.4): the map is static.
+        F, Q: (13, 13).
+        """
+        n = self._n
+        self._x[:CAMERA_DIM] = x_v_new
+        P = self._P
+        if n > CAMERA_DIM:
+            P_vy = F @ P[:CAMERA_DIM, CAMERA_DIM:n]
+            P[:CAMERA_DIM, CAMERA_DIM:n] = P_vy
+            P[CAMERA_DIM:n, :CAMERA_DIM] = P_vy.T
+        P_vv = F @ P[:CAMERA_DIM, :CAMERA_DIM] @ F.T + Q
+        P[:CAMERA_DIM, :CAMERA_DIM] = 0.5 * (P_vv + P_vv.T)
+
+    def apply_update(
+        self, dx: np.ndarray, P_new: np.ndarray | None = None,
+        *, downdate: np.ndarray | None = None,
+    ) -> None:
+        """Correct the mean ``x += dx`` (n,) and replace the covariance.
+
+        Either ``P_new`` (n, n) is given, or ``downdate`` B (n, m) with
+        ``P <- P - B B^T`` computed in place (the Kalman form P - W S W^T with
+        B = W L, S = L L^T), or neither (mean only). The result is symmetrised.
+        """
+        n = self._n
+        self._x[:n] += np.asarray(dx, dtype=np.float64).reshape(n)
+        P = self._P[:n, :n]
+        if P_new is not None:
+            P[...] = P_new
+        elif downdate is not None:
+            # numpy routes B @ B.T to BLAS syrk: an exactly symmetric product
+            P -= downdate @ downdate.T
+        else:
+            return
+        # symmetrise: rounding in the products leaves an O(eps) skew part that would
+        # otherwise grow over thousands of updates
+        P += P.T
+        P *= 0.5

@@ -1,0 +1,139 @@
+"""EKF update exploiting the sparsity of H, and the pose covariance for the Estimate record.
+
+Each measurement row pair H_j is non-zero only in the 13 camera columns and its own
+feature's 3 or 6 columns (Davison 2007 sec. 3.5), so
+
+    P H^T   = P[:, cam] Hv^T + P[:, feat_j] Hy_j^T         (n, 2M), two thin products
+    S       = H P H^T + sigma^2 I  from the rows of P H^T   (2M, 2M)
+    W       = P H^T S^-1,   dx = W nu,   P <- P - W S W^T
+
+No dense n x n H product is ever formed. The covariance update is computed as
+P - B B^T with B = P H^T L^-T, S = L L^T (Cholesky): B B^T equals W S W^T exactly, is
+symmetric by construction (numpy maps B @ B.T to BLAS syrk), and subtracting it costs one
+n x n x 2M product. P stays positive definite to rounding because S is PD (the Cholesky
+factorisation fails loudly otherwise) and the result is symmetrised after every update.
+The Joseph form (I - WH) P (I - WH)^T + W R W^T would guarantee PD under a sub-optimal gain
+but costs O(n^3) per update; with the optimal gain it is algebraically the same as the
+form used here, so it is not used.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .measurement import MeasurementPrediction, feature_columns
+from .motion import quat_right_matrix
+from .state import CAMERA_DIM, FilterState
+
+
+def _stacked_jacobians(
+    pred: MeasurementPrediction, idx: np.ndarray, n: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Hv (2M, 13), Hy (M, 2, 6) and the (M, 6) feature column windows of rows idx."""
+    Hv = pred.dh_dxv[idx].reshape(-1, CAMERA_DIM)
+    Hy = pred.dh_dy[idx]
+    cols = feature_columns(pred.starts[idx], n)
+    return Hv, Hy, cols
+
+
+def _gain_terms(
+    state: FilterState, pred: MeasurementPrediction, idx: np.ndarray, sigma_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """P H^T (n, 2M) and the lower Cholesky factor L of S (2M, 2M)."""
+    if pred.dh_dxv.ndim != 3:
+        raise ValueError("the prediction was made without Jacobians")
+    P = state.P
+    n = state.n
+    Hv, Hy, cols = _stacked_jacobians(pred, idx, n)
+    M = Hy.shape[0]
+    # P[:, cam] Hv^T  +  P[:, feat_j] Hy_j^T   for each measurement j
+    PHt = P[:, :CAMERA_DIM] @ Hv.T  # (n, 2M)
+    P_feat = P[:, cols]  # (n, M, 6)
+    PHt += np.einsum("nmk,mik->nmi", P_feat, Hy).reshape(n, 2 * M)
+    # S = H (P H^T): the camera rows of PHt, plus each feature's own rows
+    S = Hv @ PHt[:CAMERA_DIM]  # (2M, 2M)
+    S += np.einsum("mik,mkc->mic", Hy, PHt[cols]).reshape(2 * M, 2 * M)
+    S = 0.5 * (S + S.T)
+    S[np.diag_indices(2 * M)] += sigma_px**2
+    L = np.linalg.cholesky(S)
+    return PHt, L
+
+
+def _innovation(pred: MeasurementPrediction, idx: np.ndarray, z_px: np.ndarray) -> np.ndarray:
+    z = np.asarray(z_px, dtype=np.float64).reshape(-1, 2)
+    if z.shape[0] != idx.shape[0]:
+        raise ValueError(f"{idx.shape[0]} rows selected but {z.shape[0]} measurements")
+    return (z - pred.uv_px[idx]).reshape(-1)
+
+
+def kalman_correction(
+    state: FilterState,
+    pred: MeasurementPrediction,
+    idx: np.ndarray,
+    z_px: np.ndarray,
+    sigma_px: float,
+) -> np.ndarray:
+    """The mean correction dx = P H^T S^-1 (z - h) (n,) for rows ``idx``; P untouched.
+    Used by 1-point RANSAC to build hypotheses (Civera et al. 2010, Alg. 1)."""
+    idx = np.asarray(idx, dtype=np.intp).reshape(-1)
+    if idx.size == 0:
+        return np.zeros(state.n)
+    nu = _innovation(pred, idx, z_px)
+    PHt, L = _gain_terms(state, pred, idx, sigma_px)
+    Linv = np.linalg.inv(L)
+    return np.asarray(PHt @ (Linv.T @ (Linv @ nu)))
+
+
+def ekf_update(
+    state: FilterState,
+    pred: MeasurementPrediction,
+    idx: np.ndarray,
+    z_px: np.ndarray,
+    sigma_px: float,
+) -> None:
+    """Batch EKF update with the measurements ``z_px`` (M, 2) of the rows ``idx`` (M,) of
+    ``pred`` (which must carry Jacobians, predicted from the current state layout)."""
+    idx = np.asarray(idx, dtype=np.intp).reshape(-1)
+    if idx.size == 0:
+        return
+    nu = _innovation(pred, idx, z_px)
+    PHt, L = _gain_terms(state, pred, idx, sigma_px)
+    Linv = np.linalg.inv(L)
+    B = PHt @ Linv.T  # (n, 2M): W S W^T = B B^T
+    dx = B @ (Linv @ nu)
+    state.apply_update(dx, downdate=B)
+
+
+def normalised_innovation_squared(
+    state: FilterState, pred: MeasurementPrediction, idx: np.ndarray, z_px: np.ndarray,
+    sigma_px: float,
+) -> float:
+    """nu^T S^-1 nu of the joint measurement of rows ``idx`` (chi2 with 2M dof)."""
+    idx = np.asarray(idx, dtype=np.intp).reshape(-1)
+    nu = _innovation(pred, idx, z_px)
+    _, L = _gain_terms(state, pred, idx, sigma_px)
+    e = np.linalg.solve(L, nu)
+    return float(e @ e)
+
+
+def pose_error_jacobian(q_wc: np.ndarray) -> np.ndarray:
+    """(3, 4) Jacobian of the world-frame rotation error delta_theta_w wrt q at q_hat.
+
+    With R = exp([dtheta]x) R_hat, q = dq x q_hat and dq ~ (1, dtheta/2), so
+    dtheta = 2 vec(q x q_hat^*): d dtheta / dq = 2 [0 I] R(q_hat^*), where R(p) is the
+    right-multiplication matrix. Its null space contains q_hat (a change of norm is not a
+    rotation), so the normalisation of q needs no extra factor.
+    """
+    qn = np.asarray(q_wc, dtype=np.float64) / np.linalg.norm(q_wc)
+    conj = qn * np.array([1.0, -1.0, -1.0, -1.0])
+    return np.asarray(2.0 * quat_right_matrix(conj)[1:, :] / np.linalg.norm(q_wc))
+
+
+def pose_covariance_w(x_v: np.ndarray, P_vv: np.ndarray) -> np.ndarray:
+    """(6, 6) covariance of (delta_r_w, delta_theta_w) from the (r, q) block of P_vv
+    (see monoslam.filters.estimate for the convention)."""
+    J = np.zeros((6, 7))
+    J[:3, :3] = np.eye(3)
+    J[3:, 3:7] = pose_error_jacobian(np.asarray(x_v)[3:7])
+    C = J @ np.asarray(P_vv)[:7, :7] @ J.T
+    return np.asarray(0.5 * (C + C.T))
