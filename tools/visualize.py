@@ -1,0 +1,447 @@
+"""The annotated frame of ``monoslam run --video``, in the look of Davison's MonoSLAM and
+the ENSTA videos, drawn with OpenCV only (a few milliseconds per frame).
+
+Left, the camera image with, per feature of the :class:`~monoslam.filters.estimate.Estimate`:
+
+- the predicted pixel and its **3-sigma** innovation ellipse from ``FeatureReport.S``
+  (Mahalanobis distance 3, i.e. chi2(2) = 9, 98.9 %; ``n_sigma`` changes it; the gate of
+  Civera et al. 2010, chi2(2) 95 %, is ``n_sigma = 2.45``);
+- the measured pixel joined to the prediction by a line;
+- a colour for the search outcome: green matched (an inlier of the update), red searched
+  but not matched (a measurement rejected as an outlier is also marked with an x), blue
+  predicted in view but not searched (no ellipse, e.g. too large);
+- a marker for the parametrisation: circle for inverse-depth, square for XYZ;
+- the feature id;
+
+and a status line (frame, tracking state, features in the state / measured, ms per frame).
+
+Right, a top view of the map: feature positions with their 3-sigma position covariance
+ellipses (the marginal on the ground plane), the camera trajectory, and the current camera
+with its frustum and 3-sigma position-uncertainty ellipse, auto-scaled. The ground plane
+defaults to x-z, the plane of a camera-style world (y down, as the filter's world started
+at the first camera); ``plane="xy"`` suits z-up worlds.
+
+:class:`AnnotatedVideoWriter` writes the frames with a codec that works in
+opencv-python-headless here (mp4v for .mp4, MJPG for .avi/.mkv).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from types import MappingProxyType, TracebackType
+
+import cv2
+import numpy as np
+from monoslam.filters.camera import CameraModel
+from monoslam.filters.estimate import Estimate, FeatureReport, TrackingState
+
+# BGR colours
+GREEN = (0, 200, 0)
+RED = (0, 0, 255)
+BLUE = (255, 96, 0)
+GREY = (160, 160, 160)
+WHITE = (255, 255, 255)
+YELLOW = (0, 220, 255)
+CYAN = (255, 255, 0)
+ORANGE = (0, 140, 255)
+PANEL_BG = (32, 32, 32)
+STATE_COLOURS = MappingProxyType({
+    TrackingState.TRACKING: GREEN,
+    TrackingState.INITIALISING: YELLOW,
+    TrackingState.LOST: RED,
+})
+
+# cv2.ellipse / cv2.circle take fixed-point coordinates with this many fractional bits
+_SHIFT = 3
+_ONE = 1 << _SHIFT
+_MAX_PX = 1 << 14  # coordinates beyond this are clipped (cv2 needs int32 after the shift)
+FONT = cv2.FONT_HERSHEY_SIMPLEX
+PLANE_AXES = MappingProxyType({"xz": (0, 2), "xy": (0, 1), "yz": (1, 2)})
+
+
+def feature_status(f: FeatureReport) -> str:
+    """The search outcome of one feature in this frame: ``matched``, ``rejected``
+    (measured, but not accepted by the update), ``missed`` (searched, no match),
+    ``not_searched`` (predicted in view without a search ellipse) or ``not_predicted``."""
+    if f.matched:
+        return "matched"
+    if f.uv_measured is not None:
+        return "rejected"
+    if f.S is not None:
+        return "missed"
+    if f.uv_predicted is not None:
+        return "not_searched"
+    return "not_predicted"
+
+
+def status_colour(status: str) -> tuple[int, int, int]:
+    """BGR colour of a :func:`feature_status` value."""
+    if status == "matched":
+        return GREEN
+    if status in ("rejected", "missed"):
+        return RED
+    if status == "not_searched":
+        return BLUE
+    return GREY
+
+
+def ellipse_axes(cov_2x2: np.ndarray, n_sigma: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Half-axes and orientation of the ``n_sigma`` ellipses of 2x2 covariances
+    (closed-form eigen-decomposition; negative eigenvalues are clipped to 0).
+
+    Args:
+        cov_2x2: (..., 2, 2) symmetric covariances.
+        n_sigma: Mahalanobis radius.
+    Returns:
+        major (...), minor (...): half-axis lengths in the covariance's units;
+        angle_deg (...): angle of the major axis from the first axis towards the second.
+    """
+    cov = np.asarray(cov_2x2, dtype=np.float64)
+    a, c = cov[..., 0, 0], cov[..., 1, 1]
+    b = 0.5 * (cov[..., 0, 1] + cov[..., 1, 0])
+    mean = 0.5 * (a + c)
+    radius = np.hypot(0.5 * (a - c), b)
+    major = n_sigma * np.sqrt(np.maximum(mean + radius, 0.0))
+    minor = n_sigma * np.sqrt(np.maximum(mean - radius, 0.0))
+    angle = 0.5 * np.degrees(np.arctan2(2.0 * b, a - c))
+    return major, minor, angle
+
+
+def _fixed(x: float, y: float) -> tuple[int, int]:
+    """Float pixel -> fixed-point int pixel for the cv2 ``shift`` argument (clipped)."""
+    x = min(max(x, -_MAX_PX), _MAX_PX)
+    y = min(max(y, -_MAX_PX), _MAX_PX)
+    return round(x * _ONE), round(y * _ONE)
+
+
+def _draw_ellipses(img: np.ndarray, centres_px: np.ndarray, covs: np.ndarray,
+                   n_sigma: float, colours: list[tuple[int, int, int]],
+                   px_per_unit: float = 1.0) -> None:
+    """Draw the ``n_sigma`` ellipses of ``covs`` (N, 2, 2), given in image axes (y down),
+    around ``centres_px`` (N, 2), scaled by ``px_per_unit``. Non-finite ones are skipped."""
+    if len(centres_px) == 0:
+        return
+    major, minor, angle = ellipse_axes(covs, n_sigma)
+    limit = float(_MAX_PX)
+    major_px = np.minimum(major * px_per_unit, limit)
+    minor_px = np.minimum(minor * px_per_unit, limit)
+    ok = (np.isfinite(major_px) & np.isfinite(minor_px) & np.isfinite(angle)
+          & np.all(np.isfinite(centres_px), axis=1))
+    for i in np.nonzero(ok)[0].tolist():
+        cv2.ellipse(img, _fixed(float(centres_px[i, 0]), float(centres_px[i, 1])),
+                    (round(float(major_px[i]) * _ONE), round(float(minor_px[i]) * _ONE)),
+                    float(angle[i]), 0.0, 360.0, colours[i], 1, cv2.LINE_AA, _SHIFT)
+
+
+def _draw_marker(img: np.ndarray, u: float, v: float, parametrisation: str,
+                 colour: tuple[int, int, int], size: float = 3.0) -> None:
+    """Circle for inverse-depth, square for XYZ features."""
+    if parametrisation == "xyz":
+        cv2.rectangle(img, _fixed(u - size, v - size), _fixed(u + size, v + size), colour, 1,
+                      cv2.LINE_AA, _SHIFT)
+    else:
+        cv2.circle(img, _fixed(u, v), round(size * _ONE), colour, 1, cv2.LINE_AA, _SHIFT)
+
+
+def _frame_ms(estimate: Estimate) -> float | None:
+    timing = estimate.timing_ms
+    if not timing:
+        return None
+    if "total" in timing:
+        return float(timing["total"])
+    return float(sum(timing.values()))
+
+
+def _status_text(estimate: Estimate) -> str:
+    ms = _frame_ms(estimate)
+    parts = [
+        f"#{estimate.frame_index}",
+        f"t={estimate.timestamp:.2f}s",
+        str(estimate.state.value),
+        f"feat {estimate.n_features_in_state}",
+        f"meas {estimate.n_measured}",
+    ]
+    if ms is not None:
+        parts.append(f"{ms:.1f} ms")
+    if estimate.reinitialised:
+        parts.append("REINIT")
+    return "  ".join(parts)
+
+
+def draw_image_annotations(
+    image_bgr: np.ndarray, estimate: Estimate, n_sigma: float = 3.0, show_ids: bool = True
+) -> None:
+    """Draw features and the status line onto ``image_bgr`` (H, W, 3) uint8, in place."""
+    shown = [f for f in estimate.features
+             if f.uv_predicted is not None and np.all(np.isfinite(f.uv_predicted))]
+    colours = [status_colour(feature_status(f)) for f in shown]
+    with_s = [i for i, f in enumerate(shown) if f.S is not None]
+    if with_s:
+        _draw_ellipses(image_bgr,
+                       np.array([shown[i].uv_predicted for i in with_s], dtype=np.float64),
+                       np.array([shown[i].S for i in with_s], dtype=np.float64),
+                       n_sigma, [colours[i] for i in with_s])
+    for f, colour in zip(shown, colours):
+        assert f.uv_predicted is not None
+        u, v = float(f.uv_predicted[0]), float(f.uv_predicted[1])
+        _draw_marker(image_bgr, u, v, f.parametrisation, colour)
+        if f.uv_measured is not None and np.all(np.isfinite(f.uv_measured)):
+            zu, zv = float(f.uv_measured[0]), float(f.uv_measured[1])
+            cv2.line(image_bgr, _fixed(u, v), _fixed(zu, zv), colour, 1, cv2.LINE_AA, _SHIFT)
+            if f.matched:
+                cv2.circle(image_bgr, _fixed(zu, zv), round(1.5 * _ONE), colour, -1,
+                           cv2.LINE_AA, _SHIFT)
+            else:  # measured, rejected by the update: an x
+                d = 3.0
+                cv2.line(image_bgr, _fixed(zu - d, zv - d), _fixed(zu + d, zv + d), colour, 1,
+                         cv2.LINE_AA, _SHIFT)
+                cv2.line(image_bgr, _fixed(zu + d, zv - d), _fixed(zu - d, zv + d), colour, 1,
+                         cv2.LINE_AA, _SHIFT)
+        if show_ids:
+            cv2.putText(image_bgr, str(f.feature_id), (round(u) + 5, round(v) - 5), FONT, 0.33,
+                        colour, 1, cv2.LINE_AA)
+    cv2.rectangle(image_bgr, (0, 0), (image_bgr.shape[1] - 1, 17), (0, 0, 0), -1)
+    cv2.putText(image_bgr, _status_text(estimate), (4, 13), FONT, 0.42,
+                STATE_COLOURS.get(estimate.state, WHITE), 1, cv2.LINE_AA)
+
+
+class _TopView:
+    """World (plane axes a, b) -> panel pixels: a to the right, b upwards."""
+
+    def __init__(self, size_px: tuple[int, int], centre_ab: np.ndarray, px_per_unit: float):
+        self.width, self.height = size_px
+        self.centre_ab = centre_ab
+        self.px_per_unit = px_per_unit
+
+    def to_px(self, p_ab: np.ndarray) -> np.ndarray:
+        """(..., 2) plane coordinates -> (..., 2) pixels (x right, y down)."""
+        d = (np.asarray(p_ab, dtype=np.float64) - self.centre_ab) * self.px_per_unit
+        return np.stack([0.5 * self.width + d[..., 0], 0.5 * self.height - d[..., 1]], axis=-1)
+
+    def cov_to_px_axes(self, cov_ab: np.ndarray) -> np.ndarray:
+        """(..., 2, 2) plane covariances -> the same in panel axes (b flipped, as the
+        panel's rows grow downwards), still in units^2."""
+        flip = np.array([[1.0, 0.0], [0.0, -1.0]])
+        return np.asarray(flip @ cov_ab @ flip)
+
+
+def _nice_length(target: float) -> float:
+    """1, 2 or 5 times a power of ten, at most ``target`` (> 0)."""
+    exponent = math.floor(math.log10(target))
+    for mult in (5.0, 2.0, 1.0):
+        if mult * 10.0**exponent <= target:
+            return mult * 10.0**exponent
+    return 10.0**exponent
+
+
+def _view_for(
+    positions_ab: np.ndarray, feature_ab: np.ndarray, size_px: tuple[int, int],
+    extent: float | None,
+) -> _TopView:
+    """Auto-scale: the trajectory and camera fully, features robustly (2-98 percentiles,
+    so a far inverse-depth point does not shrink the map), 10 % margin."""
+    pts = [positions_ab]
+    if len(feature_ab) >= 1:
+        lo, hi = np.percentile(feature_ab, [2, 98], axis=0)
+        pts.append(np.stack([lo, hi]))
+    allp = np.vstack(pts)
+    lo, hi = allp.min(axis=0), allp.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    if extent is not None:
+        span = float(extent)
+    else:
+        span = 1.2 * float(np.max(hi - lo))
+        if span < 1e-6:  # a lone camera at the start: show one unit
+            span = 1.0
+    px_per_unit = min(size_px) / span
+    return _TopView(size_px, centre, px_per_unit)
+
+
+def draw_top_view(
+    panel: np.ndarray, estimate: Estimate, camera: CameraModel,
+    history_positions_w: np.ndarray, plane: str = "xz", n_sigma: float = 3.0,
+    extent: float | None = None,
+) -> None:
+    """Draw the map panel (Hp, Wp, 3) uint8 in place (see the module docstring).
+
+    Args:
+        history_positions_w: (K, 3) past camera positions, oldest first.
+        plane: ground plane, ``xz`` (y-down worlds), ``xy`` (z-up) or ``yz``.
+        extent: fixed width of the view in world units; None auto-scales.
+    """
+    if plane not in PLANE_AXES:
+        raise ValueError(f"plane must be one of {sorted(PLANE_AXES)}, got {plane!r}")
+    a, b = PLANE_AXES[plane]
+    ab = [a, b]
+    hp, wp = panel.shape[:2]
+    panel[:] = PANEL_BG
+    T_w_c = np.asarray(estimate.T_w_c, dtype=np.float64)
+    r_w = T_w_c[:3, 3]
+    history = np.asarray(history_positions_w, dtype=np.float64).reshape(-1, 3)
+    history = history[np.all(np.isfinite(history), axis=1)]
+    feats = [f for f in estimate.features if np.all(np.isfinite(f.p_w))]
+    feature_ab = (np.array([np.asarray(f.p_w)[ab] for f in feats]) if feats
+                  else np.zeros((0, 2)))
+    view = _view_for(np.vstack([history[:, ab], r_w[ab][None]]), feature_ab, (wp, hp), extent)
+
+    if feats:
+        covs = view.cov_to_px_axes(
+            np.array([f.cov_p_w for f in feats], dtype=np.float64)[:, ab][:, :, ab])
+        centres = view.to_px(feature_ab)
+        colours = [status_colour(feature_status(f)) for f in feats]
+        _draw_ellipses(panel, centres, covs, n_sigma, colours, px_per_unit=view.px_per_unit)
+        for (cu, cv), colour in zip(centres.tolist(), colours):
+            cv2.circle(panel, _fixed(cu, cv), round(1.5 * _ONE), colour, -1, cv2.LINE_AA,
+                       _SHIFT)
+
+    if len(history) >= 2:
+        pts = np.clip(view.to_px(history[:, ab]), -_MAX_PX, _MAX_PX)
+        cv2.polylines(panel, [np.round(pts * _ONE).astype(np.int32)], False, ORANGE, 1,
+                      cv2.LINE_AA, _SHIFT)
+
+    # frustum: rays through the image corners, cut at a depth of 8 % of the view
+    corners_px = np.array([[0.0, 0.0], [camera.width - 1.0, 0.0],
+                           [camera.width - 1.0, camera.height - 1.0],
+                           [0.0, camera.height - 1.0]])
+    rays_c, _ = camera.unproject(corners_px)
+    depth = 0.08 * min(wp, hp) / view.px_per_unit
+    corners_w = (rays_c * depth) @ T_w_c[:3, :3].T + r_w
+    cu, cv = view.to_px(r_w[ab]).tolist()
+    k_px = np.clip(view.to_px(corners_w[:, ab]), -_MAX_PX, _MAX_PX)
+    for ku, kv in k_px.tolist():
+        cv2.line(panel, _fixed(cu, cv), _fixed(ku, kv), CYAN, 1, cv2.LINE_AA, _SHIFT)
+    cv2.polylines(panel, [np.round(k_px * _ONE).astype(np.int32)], True, CYAN, 1,
+                  cv2.LINE_AA, _SHIFT)
+    cov_r = np.asarray(estimate.pose_cov_w, dtype=np.float64)[:3, :3][np.ix_(ab, ab)]
+    _draw_ellipses(panel, np.array([[cu, cv]]), view.cov_to_px_axes(cov_r)[None], n_sigma,
+                   [YELLOW], px_per_unit=view.px_per_unit)
+    cv2.circle(panel, _fixed(cu, cv), round(2.5 * _ONE), CYAN, -1, cv2.LINE_AA, _SHIFT)
+
+    # scale bar, axis names and a legend
+    bar = _nice_length(0.25 * min(wp, hp) / view.px_per_unit)
+    bar_px = bar * view.px_per_unit
+    y0 = hp - 12
+    cv2.line(panel, (10, y0), (10 + round(bar_px), y0), WHITE, 2)
+    cv2.putText(panel, f"{bar:g}", (12, y0 - 5), FONT, 0.38, WHITE, 1, cv2.LINE_AA)
+    cv2.putText(panel, f"top view {plane[0]} right, {plane[1]} up", (6, 14), FONT, 0.38,
+                WHITE, 1, cv2.LINE_AA)
+    legend = (("matched", GREEN), ("searched, missed", RED), ("not searched", BLUE),
+              ("not in view", GREY), ("o inv-depth  [] xyz", WHITE))
+    for i, (label, colour) in enumerate(legend):
+        cv2.putText(panel, label, (6, 30 + 13 * i), FONT, 0.35, colour, 1, cv2.LINE_AA)
+
+
+def render_annotated(
+    gray: np.ndarray,
+    estimate: Estimate,
+    camera: CameraModel,
+    history_positions_w: np.ndarray,
+    side_px: int | None = None,
+    plane: str = "xz",
+    n_sigma: float = 3.0,
+    map_extent: float | None = None,
+) -> np.ndarray:
+    """One annotated video frame.
+
+    Args:
+        gray: (H, W) uint8 camera image (a (H, W, 3) BGR image is accepted too).
+        estimate: the front end's output for this frame.
+        camera: the camera model (frustum corners).
+        history_positions_w: (K, 3) camera positions of the previous frames.
+        side_px: width of the map panel; default H (a square panel).
+        plane: ground plane of the top view (see :func:`draw_top_view`).
+        n_sigma: Mahalanobis radius of every ellipse (3 by default).
+        map_extent: fixed width of the top view in world units; None auto-scales.
+    Returns:
+        (H, W + side_px, 3) uint8 BGR.
+    """
+    gray = np.asarray(gray)
+    if gray.dtype != np.uint8 or gray.ndim not in (2, 3):
+        raise ValueError(f"expected an (H, W) uint8 image, got {gray.shape} {gray.dtype}")
+    h = gray.shape[0]
+    side = h if side_px is None else int(side_px)
+    if side < 1:
+        raise ValueError(f"side_px must be positive, got {side}")
+    if gray.ndim == 2:
+        left = cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
+    else:
+        left = np.ascontiguousarray(gray).copy()
+    draw_image_annotations(left, estimate, n_sigma=n_sigma)
+    panel = np.empty((h, side, 3), dtype=np.uint8)
+    draw_top_view(panel, estimate, camera, history_positions_w, plane=plane,
+                  n_sigma=n_sigma, extent=map_extent)
+    out = np.hstack([left, panel])
+    return out
+
+
+class VideoWriterError(OSError):
+    """The video file cannot be written (no working codec, unwritable path)."""
+
+
+class AnnotatedVideoWriter:
+    """Write BGR frames to a video file; the codec follows the suffix (checked with
+    opencv-python-headless 5.1 here: ``mp4v`` for .mp4, ``MJPG`` for .avi and .mkv; H.264
+    ``avc1`` does not open). The file is opened on the first frame, whose size fixes the
+    video's; use as a context manager or call :meth:`close`."""
+
+    FOURCCS = MappingProxyType({".mp4": ("mp4v",), ".avi": ("MJPG", "XVID"), ".mkv": ("MJPG",)})
+
+    def __init__(self, path: str | Path, fps: float) -> None:
+        self.path = Path(path)
+        if fps <= 0:
+            raise ValueError(f"video fps must be positive, got {fps}")
+        suffix = self.path.suffix.lower()
+        if suffix not in self.FOURCCS:
+            raise VideoWriterError(
+                f"{self.path}: unsupported video type {suffix!r}; use one of "
+                f"{sorted(self.FOURCCS)}"
+            )
+        self.fps = float(fps)
+        self.fourcc: str | None = None
+        self.frames_written = 0
+        self._size: tuple[int, int] | None = None
+        self._writer: cv2.VideoWriter | None = None
+
+    def _open(self, width: int, height: int) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tried = self.FOURCCS[self.path.suffix.lower()]
+        for code in tried:
+            writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter.fourcc(*code), self.fps,
+                                     (width, height))
+            if writer.isOpened():
+                self._writer, self.fourcc, self._size = writer, code, (width, height)
+                return
+            writer.release()
+        raise VideoWriterError(
+            f"{self.path}: OpenCV could not open a video writer (tried fourcc {list(tried)} "
+            f"for {width}x{height}); try another suffix (.mp4 or .avi)"
+        )
+
+    def write(self, frame_bgr: np.ndarray) -> None:
+        """Append one (H, W, 3) uint8 BGR frame; every frame must have the first's size."""
+        frame = np.asarray(frame_bgr)
+        if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+            raise ValueError(f"expected an (H, W, 3) uint8 frame, got {frame.shape} "
+                             f"{frame.dtype}")
+        h, w = frame.shape[:2]
+        if self._writer is None:
+            self._open(w, h)
+        elif self._size != (w, h):
+            raise ValueError(f"frame size {w}x{h} differs from the video's {self._size}")
+        assert self._writer is not None
+        self._writer.write(np.ascontiguousarray(frame))
+        self.frames_written += 1
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None
+
+    def __enter__(self) -> AnnotatedVideoWriter:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
