@@ -101,11 +101,12 @@ def ellipse_axes(cov_2x2: np.ndarray, n_sigma: float
     cov = np.asarray(cov_2x2, dtype=np.float64)
     a, c = cov[..., 0, 0], cov[..., 1, 1]
     b = 0.5 * (cov[..., 0, 1] + cov[..., 1, 0])
-    mean = 0.5 * (a + c)
-    radius = np.hypot(0.5 * (a - c), b)
-    major = n_sigma * np.sqrt(np.maximum(mean + radius, 0.0))
-    minor = n_sigma * np.sqrt(np.maximum(mean - radius, 0.0))
-    angle = 0.5 * np.degrees(np.arctan2(2.0 * b, a - c))
+    with np.errstate(invalid="ignore"):  # non-finite inputs give NaN, skipped by callers
+        mean = 0.5 * (a + c)
+        radius = np.hypot(0.5 * (a - c), b)
+        major = n_sigma * np.sqrt(np.maximum(mean + radius, 0.0))
+        minor = n_sigma * np.sqrt(np.maximum(mean - radius, 0.0))
+        angle = 0.5 * np.degrees(np.arctan2(2.0 * b, a - c))
     return major, minor, angle
 
 
@@ -329,8 +330,10 @@ def draw_top_view(
                 WHITE, 1, cv2.LINE_AA)
     legend = (("matched", GREEN), ("searched, missed", RED), ("not searched", BLUE),
               ("not in view", GREY), ("o inv-depth  [] xyz", WHITE))
-    for i, (label, colour) in enumerate(legend):
-        cv2.putText(panel, label, (6, 30 + 13 * i), FONT, 0.35, colour, 1, cv2.LINE_AA)
+    for i, (label, colour) in enumerate(reversed(legend)):  # bottom right, upwards
+        (text_w, _), _ = cv2.getTextSize(label, FONT, 0.35, 1)
+        cv2.putText(panel, label, (wp - 6 - text_w, hp - 8 - 13 * i), FONT, 0.35, colour, 1,
+                    cv2.LINE_AA)
 
 
 def render_annotated(
