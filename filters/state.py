@@ -300,19 +300,22 @@ class FilterState:
 
         Either ``P_new`` (n, n) is given, or ``downdate`` B (n, m) with
         ``P <- P - B B^T`` computed in place (the Kalman form P - W S W^T with
-        B = W L, S = L L^T), or neither (mean only). The result is symmetrised.
+        B = W L, S = L L^T), or neither (mean only). P stays exactly symmetric.
         """
         n = self._n
         self._x[:n] += np.asarray(dx, dtype=np.float64).reshape(n)
         P = self._P[:n, :n]
-        if P_new is not None:
-            P[...] = P_new
-        elif downdate is not None:
-            # numpy routes B @ B.T to BLAS syrk: an exactly symmetric product
+        if downdate is not None and P_new is None:
+            # P is kept exactly symmetric by every writer of this class, and numpy routes
+            # B @ B.T to BLAS syrk, whose result is exactly symmetric too; their difference
+            # is then exactly symmetric element by element, so no symmetrisation pass
+            # (which costs as much as the product itself at n ~ 600) is needed here.
             P -= downdate @ downdate.T
-        else:
             return
-        # symmetrise: rounding in the products leaves an O(eps) skew part that would
-        # otherwise grow over thousands of updates
+        if P_new is None:
+            return
+        P[...] = P_new
+        # symmetrise a caller-supplied P: rounding in its products leaves an O(eps) skew
+        # part that would otherwise grow over thousands of updates
         P += P.T
         P *= 0.5

@@ -9,9 +9,12 @@ feature's 3 or 6 columns (Davison 2007 sec. 3.5), so
 
 No dense n x n H product is ever formed. The covariance update is computed as
 P - B B^T with B = P H^T L^-T, S = L L^T (Cholesky): B B^T equals W S W^T exactly, is
-symmetric by construction (numpy maps B @ B.T to BLAS syrk), and subtracting it costs one
-n x n x 2M product. P stays positive definite to rounding because S is PD (the Cholesky
-factorisation fails loudly otherwise) and the result is symmetrised after every update.
+exactly symmetric (numpy maps B @ B.T to BLAS syrk), and subtracting it costs one
+n x n x 2M product. P stays exactly symmetric (every writer in FilterState keeps it so, and
+the difference of two exactly symmetric matrices is exactly symmetric, which saves a
+symmetrisation pass as expensive as the product), and positive (semi-)definite to rounding
+because the subtracted term is the Schur complement of a PD S (the Cholesky factorisation
+raises numpy.linalg.LinAlgError if S is not PD, rather than silently corrupting P).
 The Joseph form (I - WH) P (I - WH)^T + W R W^T would guarantee PD under a sub-optimal gain
 but costs O(n^3) per update; with the optimal gain it is algebraically the same as the
 form used here, so it is not used.
