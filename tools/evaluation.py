@@ -105,6 +105,16 @@ class EvaluationResult:
     stamps_s: np.ndarray
     ate_errors_m: np.ndarray
 
+    @property
+    def scale(self) -> float:
+        """The alignment's scale (estimate units -> metres)."""
+        return float(self.alignment.scale)
+
+    @property
+    def ate_rmse(self) -> float:
+        """Alias of :attr:`ate_rmse_m`."""
+        return self.ate_rmse_m
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready scalars (plus the alignment as nested lists)."""
         return {
