@@ -1,0 +1,203 @@
+"""1-point RANSAC for EKF filtering (Civera, Grasa, Davison, Montiel 2010, JFR 27(5)).
+
+Algorithm 1 of the paper, then the rescue of high-innovation inliers (sec. 3.3):
+
+1. Hypotheses from single matches. The EKF prior is strong enough that one match fixes the
+   state: ``x_hyp = x + K_i (z_i - h_i)`` (mean only, P untouched; ``kalman_correction``).
+2. Support: re-predict every matched feature at ``x_hyp`` (no Jacobians) and count those whose
+   reprojection error is below ``threshold_px``. The threshold is deliberately low because
+   the high-innovation inliers are rescued afterwards. Civera's code uses the measurement
+   noise standard deviation (1 px); the default here is 2 px (2 sigma): on the synthetic
+   scenes of ``tests/test_ransac.py`` it halves the hypotheses (7.5 instead of 19 with no
+   outliers, 11 instead of 24 with 30 %) and doubles the low-innovation set, with the same
+   precision (1.0) and recall (0.97-0.99).
+3. The number of hypotheses adapts to the best support so far (paper eq. 1 with m = 1):
+   ``n_hyp = log(1 - p) / log(1 - inlier_ratio)``. With one match per hypothesis there are
+   only as many distinct hypotheses as matches, so each match is tried at most once, in a
+   random order drawn from the caller's generator.
+4. EKF update with the low-innovation inliers of the best hypothesis (``ekf_update``).
+5. Rescue: re-predict the remaining matches at the updated state with new Jacobians and
+   innovation covariances; those inside the chi2(2) gate (``rescue_probability``) are
+   high-innovation inliers and enter a second update.
+
+Before the hypotheses, matches outside the chi2(2) gate of their *prior* innovation
+covariance ``S`` (``prior_gate_probability``) are rejected outright: they are not
+individually compatible (the paper's z_IC). Active search already matches inside its gate,
+so this only matters for matches from elsewhere (e.g. KLT tracks).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import CameraModel
+from .configuration import ConfigError, setting
+from .measurement import MeasurementPrediction, innovation_covariances, predict_measurements
+from .state import FilterState
+from .update import ekf_update, kalman_correction
+
+
+@dataclass(frozen=True)
+class RansacConfig:
+    """1-point RANSAC parameters (Civera et al. 2010; defaults from their MATLAB code except
+    ``threshold_px``, see the module docstring).
+
+    Attributes:
+        threshold_px: reprojection error below which a match supports a hypothesis, px.
+        probability: wanted probability that at least one hypothesis is outlier-free.
+        max_hypotheses: hard cap on hypotheses per frame.
+        rescue_probability: chi2(2) gate of the high-innovation inlier rescue.
+        prior_gate_probability: chi2(2) gate on the prior innovation (1.0 disables it).
+    """
+
+    threshold_px: float = setting(2.0, low=0.05, high=100.0, doc="support threshold, px")
+    probability: float = setting(0.99, low=0.5, high=0.999999, doc="P(one clean hypothesis)")
+    max_hypotheses: int = setting(1000, low=1, high=100_000, doc="hypotheses per frame")
+    rescue_probability: float = setting(0.99, low=0.5, high=0.999999, doc="rescue chi2 gate")
+    prior_gate_probability: float = setting(0.9999, low=0.5, high=1.0, doc="prior chi2 gate")
+
+    def validate(self) -> None:
+        if self.threshold_px <= 0:
+            raise ConfigError(f"ransac.threshold_px must be > 0, got {self.threshold_px}")
+
+
+@dataclass(frozen=True)
+class RansacResult:
+    """Outcome of one frame's 1-point RANSAC update. Indices are rows of the input ``pred``.
+
+    Attributes:
+        low_innovation_inliers: (L,) int, supporters of the best hypothesis (first update).
+        rescued: (R,) int, high-innovation inliers accepted by the rescue (second update).
+        outliers: (O,) int, matched rows rejected.
+        hypotheses: number of hypotheses evaluated.
+        inlier_ratio: best support / number of individually compatible matches.
+    """
+
+    low_innovation_inliers: np.ndarray
+    rescued: np.ndarray
+    outliers: np.ndarray
+    hypotheses: int
+    inlier_ratio: float
+
+    @property
+    def inliers(self) -> np.ndarray:
+        """(L + R,) int, all accepted rows, sorted."""
+        return np.sort(np.concatenate([self.low_innovation_inliers, self.rescued]))
+
+
+def chi2_2dof_quantile(probability: float) -> float:
+    """Quantile of chi2 with 2 degrees of freedom: -2 ln(1 - p) (closed form)."""
+    return math.inf if probability >= 1.0 else -2.0 * math.log1p(-probability)
+
+
+def hypotheses_needed(inlier_ratio: float, probability: float) -> float:
+    """Civera et al. 2010, eq. 1 with a 1-point model: log(1 - p) / log(1 - inlier_ratio)."""
+    if inlier_ratio >= 1.0:
+        return 1.0
+    if inlier_ratio <= 0.0:
+        return math.inf
+    return math.log1p(-probability) / math.log1p(-inlier_ratio)
+
+
+def _nis(nu: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """nu^T S^-1 nu for (N, 2) innovations and (N, 2, 2) covariances: (N,)."""
+    a, b, d = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
+    det = a * d - b * b
+    return (d * nu[:, 0] ** 2 - 2 * b * nu[:, 0] * nu[:, 1] + a * nu[:, 1] ** 2) / det
+
+
+def one_point_ransac(
+    state: FilterState,
+    camera: CameraModel,
+    pred: MeasurementPrediction,
+    S: np.ndarray,
+    z_px: np.ndarray,
+    matched: np.ndarray,
+    sigma_px: float,
+    rng: np.random.Generator,
+    config: RansacConfig,
+) -> RansacResult:
+    """1-point RANSAC, low-innovation update, rescue and second update (modifies ``state``).
+
+    Args:
+        state: ``FilterState`` at the predicted mean.
+        camera: camera model for the re-predictions.
+        pred: ``MeasurementPrediction`` of N features at the predicted mean, with Jacobians.
+        S: (N, 2, 2) prior innovation covariances of ``pred``, pixels^2.
+        z_px: (N, 2) measured pixels (rows where ``matched`` is False are ignored).
+        matched: (N,) bool, features with a measurement this frame.
+        sigma_px: measurement noise standard deviation, pixels.
+        rng: seeded generator that orders the hypotheses.
+        config: thresholds and hypothesis budget.
+    """
+    z_px = np.asarray(z_px, dtype=np.float64).reshape(-1, 2)
+    N = z_px.shape[0]
+    matched = np.asarray(matched, bool) & np.asarray(pred.visible, bool)
+    nu = np.where(matched[:, None], z_px - pred.uv_px, 0.0)
+    nis = np.full(N, np.inf)
+    nis[matched] = _nis(nu[matched], np.asarray(S)[matched])
+    cand = np.flatnonzero(matched & (nis < chi2_2dof_quantile(config.prior_gate_probability)))
+    empty = np.zeros(0, dtype=np.int64)
+    if cand.size == 0:
+        return RansacResult(empty, empty, np.flatnonzero(matched), 0, 0.0)
+
+    # --- hypotheses (Algorithm 1, lines 1-12)
+    ids = np.asarray(pred.feature_ids)[cand]
+    z_cand = z_px[cand]
+    x_prior = np.array(state.x, copy=True)
+    best = np.zeros(cand.size, bool)
+    n_needed = math.inf
+    order = rng.permutation(cand.size)
+    n_hyp = 0
+    while n_hyp < min(order.size, config.max_hypotheses) and n_hyp < n_needed:
+        c = cand[order[n_hyp]]
+        n_hyp += 1
+        dx = kalman_correction(state, pred, np.array([c]), z_px[c : c + 1], sigma_px)
+        p_hyp = predict_measurements(
+            state, camera, feature_ids=ids, x=x_prior + dx, with_jacobians=False
+        )
+        err_px = np.linalg.norm(z_cand - p_hyp.uv_px, axis=1)
+        support = (err_px < config.threshold_px) & np.asarray(p_hyp.visible, bool)
+        if support.sum() > best.sum():
+            best = support
+            n_needed = hypotheses_needed(best.sum() / cand.size, config.probability)
+    low = cand[best]
+
+    # --- update with the low-innovation inliers (Algorithm 1, line 13)
+    if low.size:
+        ekf_update(state, pred, low, z_px[low], sigma_px)
+
+    # --- rescue of high-innovation inliers (sec. 3.3): new h, H and S at the updated state
+    rest = cand[~best]
+    rescued = empty
+    if rest.size:
+        if low.size:
+            pred_r = predict_measurements(
+                state, camera, feature_ids=np.asarray(pred.feature_ids)[rest]
+            )
+            S_r = innovation_covariances(state, pred_r, sigma_px)
+            rows_r = np.arange(rest.size)
+        else:  # nothing changed the state: the prior prediction is still valid
+            pred_r, S_r, rows_r = pred, np.asarray(S), rest
+        uv_r = np.asarray(pred_r.uv_px)[rows_r]
+        nis_r = _nis(z_px[rest] - uv_r, np.asarray(S_r)[rows_r])
+        ok = np.asarray(pred_r.visible, bool)[rows_r] & (
+            nis_r < chi2_2dof_quantile(config.rescue_probability)
+        )
+        if ok.any():
+            ekf_update(state, pred_r, rows_r[ok], z_px[rest[ok]], sigma_px)
+        rescued = rest[ok]
+
+    accepted = np.zeros(N, bool)
+    accepted[low] = True
+    accepted[rescued] = True
+    return RansacResult(
+        low_innovation_inliers=low,
+        rescued=rescued,
+        outliers=np.flatnonzero(matched & ~accepted),
+        hypotheses=n_hyp,
+        inlier_ratio=float(best.sum() / cand.size),
+    )
