@@ -193,6 +193,10 @@ def test_too_few_or_degenerate_poses_are_clear_errors(rng):
     still = Trajectory(gt.stamps_s, np.zeros((50, 3)), gt.quats_wxyz)
     with pytest.raises(EvaluationError, match="do not move"):
         evaluate(gt, still, align="sim3")
+    broken = gt.positions_w.copy()
+    broken[7] = np.nan
+    with pytest.raises(EvaluationError, match="1 non-finite poses"):
+        evaluate(gt, Trajectory(gt.stamps_s, broken, gt.quats_wxyz))
     with pytest.raises(EvaluationError, match="align"):
         evaluate(gt, gt, align="affine")
 

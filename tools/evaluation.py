@@ -288,6 +288,14 @@ def evaluate(
         raise EvaluationError(f"align must be one of {list(ALIGN_METHODS)}, got {align!r}")
     if rpe_delta_frames < 1:
         raise EvaluationError(f"rpe_delta_frames must be >= 1, got {rpe_delta_frames}")
+    for name, traj in (("ground truth", gt), ("estimate", est)):
+        bad = ~(np.all(np.isfinite(traj.positions_w), axis=1)
+                & np.all(np.isfinite(traj.quats_wxyz), axis=1))
+        if np.any(bad):
+            raise EvaluationError(
+                f"the {name} has {int(bad.sum())} non-finite poses (first at t = "
+                f"{traj.stamps_s[np.argmax(bad)]:.6f} s)"
+            )
     gt_idx, est_idx = associate(gt, est, max_dt_s)
     n = len(gt_idx)
     if n < MIN_POSES_FOR_ALIGNMENT:
