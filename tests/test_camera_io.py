@@ -153,6 +153,13 @@ def test_save_camera_round_trip(tmp_path: Path) -> None:
     assert load_camera(path) == camera
 
 
+def test_save_civera_camera_round_trip(tmp_path: Path) -> None:
+    camera = CameraModel(640, 480, 525.06, 524.25, 308.65, 236.54, "civera",
+                         (-7.613e-03, 9.388e-04, 0.00702161875, 0.007027222916667))
+    save_camera(tmp_path / "camera.yaml", camera)
+    assert load_camera(tmp_path / "camera.yaml") == camera
+
+
 def test_kitti_calib_p0(tmp_path: Path) -> None:
     path = tmp_path / "calib.txt"
     p0 = "7.07e+02 0 6.01e+02 0 0 7.08e+02 1.83e+02 0 0 0 1 0"

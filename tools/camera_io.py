@@ -121,10 +121,18 @@ def load_kitti_calib(path: str | Path, width: int, height: int, key: str = "P0")
 
 
 def save_camera(path: str | Path, camera: CameraModel) -> None:
-    """Write ``camera`` as a monoslam ``camera.yaml`` (parent folders are created)."""
+    """Write ``camera`` as a monoslam ``camera.yaml`` (parent folders are created).
+
+    A ``civera`` camera is written with the keys ``K1 K2 dx_mm dy_mm`` of
+    ``../shared/data/handheld_desk/camera.yaml``, the form ``CameraModel.from_mapping``
+    reads that model from."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(yaml.safe_dump(camera.to_mapping(), sort_keys=False))
+    mapping = camera.to_mapping()
+    if camera.distortion_model == "civera":
+        del mapping["distortion_model"], mapping["distortion"]
+        mapping.update(zip(("K1", "K2", "dx_mm", "dy_mm"), camera.distortion))
+    path.write_text(yaml.safe_dump(mapping, sort_keys=False))
 
 
 def read_camera_mapping(path: Path) -> dict[str, Any]:

@@ -1,7 +1,8 @@
 """EuRoC ASL sequences (``mav0/``): ``cam0/data.csv`` (``timestamp [ns],filename``),
 images in ``cam0/data/``, the camera in ``cam0/sensor.yaml`` (or a ``camera.yaml`` in the
-sequence folder, or ``camera_path``), and the ground truth of the body (IMU) frame in
-``state_groundtruth_estimate0/data.csv`` (``t[ns], p_w (3), q_wb (w x y z), ...``).
+sequence folder, ``mav0/`` or ``mav0/cam0/``, or ``camera_path``), and the ground truth of
+the body (IMU) frame in ``state_groundtruth_estimate0/data.csv``
+(``t[ns], p_w (3), q_wb (w x y z), ...``).
 
 The ground truth is turned into the camera's pose with the sensor.yaml extrinsics:
 ``T_w_c = T_w_b @ T_b_c`` where ``T_b_c`` is EuRoC's ``T_BS`` of cam0.
@@ -83,10 +84,11 @@ def open_euroc(mav0: Path, camera_path: str | Path | None,
     """Open an EuRoC ``mav0`` folder (see the module docstring)."""
     sequence = mav0.parent if mav0.name == "mav0" else mav0
     sensor_yaml = mav0 / "cam0" / "sensor.yaml"
-    camera = find_camera(camera_path, [sequence])
+    beside = list(dict.fromkeys([sequence, mav0, mav0 / "cam0"]))
+    camera = find_camera(camera_path, beside)
     if camera is None:
         if not sensor_yaml.is_file():
-            raise no_camera_error(str(sequence), [sequence])
+            raise no_camera_error(str(sequence), beside)
         camera = load_camera(sensor_yaml)
     stamps_s, files = read_camera_csv(mav0 / "cam0" / "data.csv")
     groundtruth = None
