@@ -1,16 +1,112 @@
-"""Configuration of the live service (the ``service:`` section). Imports no zenoh."""
+"""Configuration of the live service (the ``service:`` section). Imports no zenoh.
+
+    service:
+      key_prefix: monoslam            # keys are <key_prefix>/<camera>/<topic>
+      cameras:                        # empty: serve every camera seen on <prefix>/*/image
+        - {name: cam0, calibration: calib/cam0.yaml}   # calibration "" -> ask the publisher
+      ros2_inputs:
+        - {topic: /camera/image_raw, camera: cam0}
+      zenoh: {mode: peer, listen: [tcp/127.0.0.1:7447], connect: [], multicast_scouting: false}
+
+Every value is validated on load (``monoslam.filters.configuration``).
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-from monoslam.filters.configuration import setting
+from monoslam.filters.configuration import ConfigError, setting
+
+
+@dataclass(frozen=True)
+class CameraEntry:
+    """One camera the service serves: its name (the ``<camera>`` in every key) and an
+    optional calibration file (monoslam ``camera.yaml`` or OpenCV YAML); empty means the
+    calibration is queried from the publisher on ``<prefix>/<camera>/calibration``."""
+
+    name: str = setting("cam0", doc="camera name, one key chunk")
+    calibration: str = setting("", doc="calibration file path, or empty")
+
+    def validate(self) -> None:
+        check_key_chunk(self.name, "name")
+
+
+@dataclass(frozen=True)
+class Ros2Input:
+    """A ROS 2 image topic (``sensor_msgs/msg/Image`` or ``CompressedImage`` on rmw_zenoh)
+    fed into the front end of camera ``camera``."""
+
+    topic: str = setting("/camera/image_raw", doc="ROS 2 topic name")
+    camera: str = setting("cam0", doc="camera name it feeds")
+
+    def validate(self) -> None:
+        check_key_chunk(self.camera, "camera")
+        if not self.topic.strip("/"):
+            raise ConfigError(f"topic: {self.topic!r} is empty")
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How the zenoh session connects (mirrors zenoh's own flags)."""
+
+    mode: str = setting("peer", choices=("peer", "client", "router"), doc="zenoh mode")
+    connect: tuple[str, ...] = setting((), doc="endpoints to connect to, e.g. tcp/host:7447")
+    listen: tuple[str, ...] = setting((), doc="endpoints to listen on")
+    multicast_scouting: bool = setting(True, doc="multicast discovery of peers")
+    config_file: str = setting("", doc="a zenoh JSON5 config file applied first")
+
+
+def check_key_chunk(name: str, what: str) -> None:
+    """A camera name must be one non-empty zenoh key chunk without wildcards."""
+    bad = set("/*$?#") & set(name)
+    if not name or bad or name.strip() != name:
+        raise ConfigError(
+            f"{what}: {name!r} is not a valid camera name (non-empty, no '/', '*', '$', "
+            "'?', '#', no surrounding spaces)"
+        )
 
 
 @dataclass(frozen=True)
 class ServiceConfig:
-    """Service parameters."""
+    """Service parameters. Units in the names."""
 
     max_payload_bytes: int = setting(
         64 * 1024 * 1024, low=1024, doc="largest accepted image sample, bytes"
     )
+    max_image_pixels: int = setting(
+        4096 * 4096, low=1, doc="largest accepted width*height (the declared size)"
+    )
+    key_prefix: str = setting("monoslam", doc="first chunk(s) of every key")
+    cameras: tuple[CameraEntry, ...] = setting((), doc="served cameras; empty: any camera")
+    max_cameras: int = setting(8, low=1, high=64, doc="front ends created at most")
+    ros2_inputs: tuple[Ros2Input, ...] = setting((), doc="ROS 2 image topics to accept")
+    ros2_domain: int = setting(0, low=0, high=232, doc="ROS_DOMAIN_ID of rmw_zenoh keys")
+    publish_ros2_pose: bool = setting(
+        False, doc="also publish geometry_msgs/PoseStamped CDR on an rmw_zenoh key"
+    )
+    map_rate_hz: float = setting(2.0, low=0.0, high=100.0, doc="map messages at most, Hz")
+    status_period_s: float = setting(1.0, low=0.05, high=60.0, doc="status period, s")
+    annotated_rate_hz: float = setting(
+        0.0, low=0.0, high=60.0, doc="annotated JPEG rate, Hz (0: off)"
+    )
+    latency_window: int = setting(1000, low=10, high=100000, doc="frames in latency stats")
+    publisher_timeout_s: float = setting(
+        2.0, low=0.1, high=3600.0, doc="silence after which a stream counts as restarted"
+    )
+    restart_backjump_s: float = setting(
+        1.0, low=0.0, high=3600.0,
+        doc="a timestamp this far back restarts the stream (smaller: out of order)",
+    )
+    sink_queue_frames: int = setting(
+        8, low=1, high=1024, doc="bounded queue of each estimate sink (map, backend)"
+    )
+    log_every_s: float = setting(5.0, low=0.0, high=3600.0, doc="repeat a bad-input log")
+    frontend_seed: int = setting(0, low=0, doc="seed of each camera's front end")
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+
+    def validate(self) -> None:
+        for chunk in self.key_prefix.split("/"):
+            check_key_chunk(chunk, "key_prefix")
+        names = [c.name for c in self.cameras]
+        if len(names) != len(set(names)):
+            raise ConfigError("cameras: a camera name appears twice")

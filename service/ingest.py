@@ -1,0 +1,139 @@
+"""Frame ingestion: a one-item slot where the newest frame wins, and the stream gate that
+rejects duplicate / out-of-order timestamps and notices a publisher restart.
+
+Nothing here queues: a producer that is faster than its consumer overwrites the slot and
+the overwritten item is reported (counted as ``busy``), so the consumer always takes the
+newest frame and never works through a backlog.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Generic, TypeVar
+
+from .errors import DropReason, InputError
+
+T = TypeVar("T")
+
+
+class LatestSlot(Generic[T]):
+    """Holds at most one item. ``put`` never blocks; ``take`` blocks until an item or
+    ``close``."""
+
+    def __init__(self, on_replaced: Callable[[T], None] | None = None) -> None:
+        self._cond = threading.Condition()
+        self._item: T | None = None
+        self._closed = False
+        self._on_replaced = on_replaced
+
+    def put(self, item: T) -> bool:
+        """Store ``item``; True when it replaced an item nobody took (that one is dropped).
+        Items put after ``close`` are discarded (returns False)."""
+        with self._cond:
+            if self._closed:
+                return False
+            replaced = self._item
+            self._item = item
+            self._cond.notify()
+        if replaced is not None and self._on_replaced is not None:
+            self._on_replaced(replaced)
+        return replaced is not None
+
+    def take(self, timeout_s: float | None = None) -> T | None:
+        """The newest item (emptying the slot), or None on timeout or once closed."""
+        with self._cond:
+            if self._item is None and not self._closed:
+                self._cond.wait(timeout_s)
+            item, self._item = self._item, None
+            return item if not self._closed else None
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._item = None
+            self._cond.notify_all()
+
+    @property
+    def closed(self) -> bool:
+        with self._cond:
+            return self._closed
+
+
+@dataclass(frozen=True)
+class Admission:
+    """The gate's verdict on an admitted frame. ``restart``: it starts a new stream (its
+    timestamp went back; the front end is reset); ``resumed``: it follows a silence longer
+    than the publisher timeout with a later timestamp (counted, no reset); ``epoch``
+    counts the streams seen so far."""
+
+    restart: bool
+    resumed: bool
+    epoch: int
+
+
+class StreamGate:
+    """Timestamp order of one camera stream.
+
+    A frame is admitted when its timestamp is later than the last admitted one. Equal
+    timestamps are duplicates and earlier ones are out of order, unless the stream
+    restarted: the timestamp jumped back by more than ``restart_backjump_s`` (a looped
+    file, a restarted synthetic publisher), or it went back at all after the publisher was
+    silent for longer than ``publisher_timeout_s`` (a publisher that came back).
+    """
+
+    def __init__(self, publisher_timeout_s: float = 2.0, restart_backjump_s: float = 1.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self._timeout_s = publisher_timeout_s
+        self._backjump_ns = int(restart_backjump_s * 1e9)
+        self._clock = clock
+        self._last_stamp_ns: int | None = None
+        self._last_arrival_s = 0.0
+        self._epoch = 0
+
+    def admit(self, stamp_ns: int) -> Admission:
+        """Admit a frame or raise InputError (``duplicate_timestamp``/``out_of_order``)."""
+        now = self._clock()
+        last = self._last_stamp_ns
+        silent = now - self._last_arrival_s > self._timeout_s
+        if last is None or stamp_ns > last:
+            resumed = last is not None and silent
+            self._accept(stamp_ns, now)
+            return Admission(restart=False, resumed=resumed, epoch=self._epoch)
+        if silent or last - stamp_ns > self._backjump_ns:
+            self._epoch += 1
+            self._accept(stamp_ns, now)
+            return Admission(restart=True, resumed=False, epoch=self._epoch)
+        self._last_arrival_s = now
+        if stamp_ns == last:
+            raise InputError(DropReason.DUPLICATE_TIMESTAMP, f"timestamp {stamp_ns} ns again")
+        raise InputError(DropReason.OUT_OF_ORDER,
+                         f"timestamp {stamp_ns} ns is {(last - stamp_ns) * 1e-6:.3f} ms "
+                         "before the last frame")
+
+    def _accept(self, stamp_ns: int, now: float) -> None:
+        self._last_stamp_ns = stamp_ns
+        self._last_arrival_s = now
+
+    def reset(self) -> None:
+        """Forget the stream (after a filter reset): the next frame starts a new epoch."""
+        if self._last_stamp_ns is not None:
+            self._epoch += 1
+        self._last_stamp_ns = None
+
+
+class SequenceTracker:
+    """Counts sequence numbers skipped by the transport (``sequence_gaps``)."""
+
+    def __init__(self) -> None:
+        self._last: int | None = None
+
+    def missing(self, seq: int) -> int:
+        """Frames missing between the previous sequence number and ``seq`` (0 on a
+        restart, where the number goes back)."""
+        last, self._last = self._last, seq
+        if last is None or seq <= last:
+            return 0
+        return seq - last - 1

@@ -1,0 +1,113 @@
+"""JSON messages the service publishes: pose, map and status (documented in README.md).
+
+Each ``*_message`` function builds a plain dict (numbers and lists only) from the front
+end's :class:`~monoslam.filters.estimate.Estimate`; :func:`to_json` / :func:`from_json`
+are the byte encodings. Quaternions are ``q_wc`` scalar first (w, x, y, z), named so.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+from monoslam.filters.estimate import Estimate
+from monoslam.filters.geometry import rotmat_to_quat
+
+POSE_SCHEMA = "monoslam/pose/1"
+MAP_SCHEMA = "monoslam/map/1"
+STATUS_SCHEMA = "monoslam/status/1"
+
+
+def _floats(a: np.ndarray | None, ndigits: int = 9) -> list[float] | None:
+    if a is None:
+        return None
+    return [round(float(v), ndigits) for v in np.asarray(a, dtype=np.float64).ravel()]
+
+
+def pose_message(
+    camera: str,
+    estimate: Estimate,
+    seq: int,
+    latency_ms: dict[str, float],
+    sent_ns: int,
+) -> dict[str, Any]:
+    """One pose message.
+
+    Args:
+        camera: camera name.
+        estimate: the front end's output for the frame.
+        seq: sequence number of the frame (from its header).
+        latency_ms: ``receive_to_start`` (waiting), ``frontend`` and ``total`` (sample
+            received to pose published), milliseconds.
+        sent_ns: the frame's publish wall-clock time (header), echoed so that a client
+            can measure end-to-end latency on the same clock.
+    """
+    T = np.asarray(estimate.T_w_c, dtype=np.float64)
+    return {
+        "schema": POSE_SCHEMA,
+        "camera": camera,
+        "seq": int(seq),
+        "stamp_s": float(estimate.timestamp),
+        "position_w": _floats(T[:3, 3]),
+        "q_wc_wxyz": _floats(rotmat_to_quat(T[:3, :3])),
+        "pose_cov_w": _floats(estimate.pose_cov_w, 12),
+        "v_w": _floats(estimate.v_w),
+        "omega_c": _floats(estimate.omega_c),
+        "state": str(estimate.state),
+        "n_features": int(estimate.n_features_in_state),
+        "n_matched": int(estimate.n_measured),
+        "reinitialised": bool(estimate.reinitialised),
+        "latency_ms": {k: round(float(v), 3) for k, v in latency_ms.items()},
+        "sent_ns": int(sent_ns),
+    }
+
+
+def map_message(camera: str, estimate: Estimate, seq: int) -> dict[str, Any]:
+    """The map of one frame: every feature with id, position, 3x3 covariance (row-major)
+    and status (``parametrisation``, ``matched``, ``predicted`` in view)."""
+    features = []
+    for f in estimate.features:
+        features.append({
+            "id": int(f.feature_id),
+            "p_w": _floats(f.p_w),
+            "cov_p_w": _floats(f.cov_p_w, 12),
+            "parametrisation": f.parametrisation,
+            "matched": bool(f.matched),
+            "predicted": f.uv_predicted is not None,
+        })
+    return {
+        "schema": MAP_SCHEMA,
+        "camera": camera,
+        "seq": int(seq),
+        "stamp_s": float(estimate.timestamp),
+        "features": features,
+    }
+
+
+def to_json(message: dict[str, Any]) -> bytes:
+    """Compact UTF-8 JSON bytes."""
+    return json.dumps(message, separators=(",", ":"), allow_nan=False).encode("utf-8")
+
+
+def from_json(data: bytes) -> dict[str, Any]:
+    """Parse a message; ValueError when it is not a JSON object."""
+    value = json.loads(data.decode("utf-8"))
+    if not isinstance(value, dict):
+        raise ValueError("message is not a JSON object")
+    return value
+
+
+def safe_json(message: dict[str, Any]) -> bytes:
+    """Like :func:`to_json` but non-finite numbers (a diverged filter) become null."""
+
+    def clean(v: Any) -> Any:
+        if isinstance(v, float):
+            return v if np.isfinite(v) else None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [clean(x) for x in v]
+        return v
+
+    return to_json(clean(message))

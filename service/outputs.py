@@ -1,0 +1,130 @@
+"""What the service sends per processed frame: pose (every frame, from the worker), map and
+annotated image (rate-limited sinks on their own threads). Transport-free: each takes a
+``put(payload: bytes)`` callable, so tests run them without zenoh."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+
+from .codecs import encode_image
+from .frames import ProcessedFrame
+from .messages import map_message, pose_message, safe_json
+from .ros2 import Ros2Codec, pack_rmw_attachment
+
+Put = Callable[[bytes], None]
+PutWithAttachment = Callable[[bytes, bytes], None]
+
+
+class PosePublisher:
+    """Publishes the JSON pose of every processed frame (a result handler: it runs on the
+    worker thread right after the front end, so the pose leaves without queueing)."""
+
+    def __init__(self, put: Put, ros2_put: PutWithAttachment | None = None,
+                 ros2_codec: Ros2Codec | None = None, frame_id: str = "world",
+                 gid: bytes = b"\x00" * 16) -> None:
+        self._put = put
+        self._ros2_put = ros2_put
+        self._ros2 = ros2_codec or Ros2Codec()
+        self._frame_id = frame_id
+        self._gid = gid
+        self._ros2_seq = 0
+
+    def __call__(self, frame: ProcessedFrame) -> None:
+        message = pose_message(frame.camera, frame.estimate, frame.seq, frame.latency_ms,
+                               frame.sent_ns)
+        self._put(safe_json(message))
+        if self._ros2_put is not None:
+            stamp_ns = round(frame.estimate.timestamp * 1e9)
+            cdr = self._ros2.encode_pose_stamped(
+                stamp_ns, self._frame_id, np.asarray(message["position_w"]),
+                np.asarray(message["q_wc_wxyz"]))
+            self._ros2_put(cdr, pack_rmw_attachment(self._ros2_seq, time.time_ns(), self._gid))
+            self._ros2_seq += 1
+
+
+def _map_signature(frame: ProcessedFrame) -> tuple[tuple[int, bool, tuple[float, ...]], ...]:
+    """What counts as a map change: ids, match flags, positions to 0.1 mm."""
+    return tuple(
+        (f.feature_id, f.matched, tuple(np.round(np.asarray(f.p_w, dtype=float), 4).tolist()))
+        for f in frame.estimate.features
+    )
+
+
+class MapPublisher:
+    """An estimate sink: the JSON map at most ``rate_hz`` times a second, and only when
+    it changed."""
+
+    name = "map"
+
+    def __init__(self, put: Put, rate_hz: float,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self._put = put
+        self._period_s = 1.0 / rate_hz if rate_hz > 0 else float("inf")
+        self._clock = clock
+        self._next_s = 0.0
+        self._last_signature: object = None
+        self.published = 0
+
+    def handle(self, frame: ProcessedFrame) -> None:
+        now = self._clock()
+        if now < self._next_s:
+            return
+        signature = _map_signature(frame)
+        if signature == self._last_signature:
+            return
+        self._last_signature = signature
+        self._next_s = now + self._period_s
+        self._put(safe_json(map_message(frame.camera, frame.estimate, frame.seq)))
+        self.published += 1
+
+    def close(self) -> None:
+        return None
+
+
+def annotate(frame: ProcessedFrame) -> np.ndarray:
+    """(H, W, 3) BGR drawing of a frame: 3-sigma search ellipses (predicted, red), matched
+    measurements (green) and the tracking state."""
+    image = cv2.cvtColor(frame.gray, cv2.COLOR_GRAY2BGR)
+    for f in frame.estimate.features:
+        if f.uv_predicted is not None and f.S is not None:
+            values, vectors = np.linalg.eigh(np.asarray(f.S, dtype=float))
+            if np.all(np.isfinite(values)) and np.all(values > 0):
+                axes = tuple(int(min(3.0 * np.sqrt(v), 1000)) for v in values)
+                angle = float(np.degrees(np.arctan2(vectors[1, 0], vectors[0, 0])))
+                centre = tuple(round(c) for c in f.uv_predicted)
+                cv2.ellipse(image, centre, (axes[0], axes[1]), angle, 0, 360, (0, 0, 255), 1)
+        if f.matched and f.uv_measured is not None:
+            centre = tuple(round(c) for c in f.uv_measured)
+            cv2.circle(image, centre, 3, (0, 255, 0), 1)
+    cv2.putText(image, f"{frame.estimate.state} {frame.estimate.n_measured}/"
+                f"{frame.estimate.n_features_in_state}", (5, 15), cv2.FONT_HERSHEY_SIMPLEX,
+                0.45, (255, 255, 0), 1)
+    return image
+
+
+class AnnotatedPublisher:
+    """An estimate sink: the annotated frame as JPEG, at most ``rate_hz`` times a second."""
+
+    name = "annotated"
+
+    def __init__(self, put: Put, rate_hz: float, jpeg_quality: int = 80,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self._put = put
+        self._period_s = 1.0 / rate_hz if rate_hz > 0 else float("inf")
+        self._quality = jpeg_quality
+        self._clock = clock
+        self._next_s = 0.0
+
+    def handle(self, frame: ProcessedFrame) -> None:
+        now = self._clock()
+        if now < self._next_s:
+            return
+        self._next_s = now + self._period_s
+        self._put(encode_image(annotate(frame), "jpeg", self._quality))
+
+    def close(self) -> None:
+        return None

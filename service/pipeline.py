@@ -1,0 +1,273 @@
+"""One camera's live pipeline: newest-frame-wins ingestion, decoding, the front end.
+
+Three threads touch it, and none waits for another:
+
+- the zenoh callback thread calls :meth:`CameraPipeline.submit` with the raw sample; it
+  only stores it in a one-item slot (an unconsumed older sample is dropped as ``busy``);
+- the decoder thread takes the newest raw sample, decodes and validates it (header,
+  payload, calibration size, timestamp order) and stores the frame in a second slot;
+- the worker thread takes the newest decoded frame and runs the front end on it, records
+  the pose, calls the result handlers (the pose publisher) and offers the result to the
+  sinks (map, annotated image, backend), each behind its own bounded queue.
+
+So the front end always works on the newest frame, never on a backlog, and the latency of
+a pose is bounded by one decode plus one front-end step.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+from monoslam.filters.camera import CameraModel
+from monoslam.filters.geometry import rotmat_to_quat
+from monoslam.tools.trajectory import Trajectory
+
+from .codecs import DecodeLimits, decode_gray
+from .errors import DropReason, InputError
+from .frames import (
+    SAMPLE_MONOSLAM,
+    SAMPLE_ROS2_COMPRESSED,
+    DecodedFrame,
+    FrontendFactory,
+    FrontendLike,
+    ProcessedFrame,
+    RawSample,
+)
+from .ingest import LatestSlot, SequenceTracker, StreamGate
+from .ros2 import COMPRESSED_IMAGE, IMAGE, Ros2Codec, unpack_rmw_attachment
+from .sinks import QueuedSink
+from .status import StreamStats, ThrottledLog
+from .wire import unpack_header
+
+log = logging.getLogger(__name__)
+
+CalibrationProvider = Callable[[str], CameraModel | None]
+"""camera name -> its calibration, or None when not (yet) known."""
+
+ResultHandler = Callable[[ProcessedFrame], None]
+
+
+class CameraPipeline:
+    """Ingestion, decoding and the front end of one camera (see the module docstring)."""
+
+    def __init__(
+        self,
+        camera: str,
+        frontend_factory: FrontendFactory,
+        *,
+        limits: DecodeLimits,
+        calibration: CameraModel | None = None,
+        calibration_provider: CalibrationProvider | None = None,
+        result_handlers: Sequence[ResultHandler] = (),
+        sinks: Sequence[QueuedSink] = (),
+        latency_window: int = 1000,
+        publisher_timeout_s: float = 2.0,
+        restart_backjump_s: float = 1.0,
+        log_every_s: float = 5.0,
+        calibration_retry_s: float = 2.0,
+        ros2_codec: Ros2Codec | None = None,
+    ) -> None:
+        self.camera = camera
+        self.stats = StreamStats(camera, latency_window)
+        self._factory = frontend_factory
+        self._limits = limits
+        self._calibration = calibration
+        self._calibration_provider = calibration_provider
+        self._calibration_retry_s = calibration_retry_s
+        self._next_calibration_try_s = 0.0
+        self._handlers = list(result_handlers)
+        self.sinks = list(sinks)
+        self._gate = StreamGate(publisher_timeout_s, restart_backjump_s)
+        self._sequence = SequenceTracker()
+        self._local_seq = 0
+        self._ros2 = ros2_codec or Ros2Codec()
+        self._warn = ThrottledLog(log, log_every_s)
+        self._raw: LatestSlot[RawSample] = LatestSlot(self._on_busy)
+        self._decoded: LatestSlot[DecodedFrame] = LatestSlot(self._on_busy)
+        self._reset_requested = threading.Event()
+        self._lock = threading.Lock()
+        self._stamps_s: list[float] = []
+        self._poses: list[np.ndarray] = []  # (7,) position and q_wc wxyz per frame
+        self._latest: ProcessedFrame | None = None
+        self._frontend: FrontendLike | None = None
+        self._frontend_model: CameraModel | None = None
+        self._epoch = 0
+        self._threads = [
+            threading.Thread(target=self._decode_loop, name=f"decode-{camera}", daemon=True),
+            threading.Thread(target=self._work_loop, name=f"frontend-{camera}", daemon=True),
+        ]
+        for t in self._threads:
+            t.start()
+
+    # ------------------------------------------------------------------ inputs
+    def submit(self, sample: RawSample) -> None:
+        """Called from the transport's thread; never blocks."""
+        self.stats.received()
+        self._raw.put(sample)
+
+    def request_reset(self) -> None:
+        """Reset the filter (and the recorded trajectory) before the next frame."""
+        self._reset_requested.set()
+
+    def drop(self, reason: DropReason, detail: str) -> None:
+        """Count a rejected sample and log it without flooding."""
+        self.stats.dropped(reason)
+        self._warn.warning(reason.value, f"camera {self.camera}: dropped a frame: {detail}")
+
+    def _on_busy(self, _item: object) -> None:
+        self.stats.dropped(DropReason.BUSY)
+
+    # ------------------------------------------------------------------ decoding
+    def _camera_model(self) -> CameraModel | None:
+        if self._calibration is None and self._calibration_provider is not None:
+            now = time.monotonic()
+            if now >= self._next_calibration_try_s:
+                self._next_calibration_try_s = now + self._calibration_retry_s
+                self._calibration = self._calibration_provider(self.camera)
+                if self._calibration is not None:
+                    log.info("camera %s: calibration %s", self.camera,
+                             self._calibration.to_mapping())
+        return self._calibration
+
+    def decode(self, sample: RawSample) -> DecodedFrame:
+        """Validate and decode one sample (raises InputError with the drop reason)."""
+        if not sample.payload:
+            raise InputError(DropReason.EMPTY_PAYLOAD, "empty payload")
+        if sample.kind == SAMPLE_MONOSLAM:
+            header = unpack_header(sample.attachment)
+            gray = decode_gray(sample.payload, header.encoding, header.width, header.height,
+                               self._limits)
+            seq, stamp_ns, sent_ns = header.seq, header.stamp_ns, header.sent_ns
+        else:
+            msgtype = COMPRESSED_IMAGE if sample.kind == SAMPLE_ROS2_COMPRESSED else IMAGE
+            frame = self._ros2.decode_image(sample.payload, msgtype, self._limits)
+            gray, stamp_ns = frame.gray, frame.stamp_ns
+            rmw = unpack_rmw_attachment(sample.attachment)
+            seq = rmw[0] if rmw is not None else self._local_seq
+            sent_ns = 0
+        self._local_seq += 1
+        model = self._camera_model()
+        if model is None:
+            raise InputError(DropReason.NO_CALIBRATION, "no calibration for this camera yet")
+        if gray.shape != (model.height, model.width):
+            raise InputError(
+                DropReason.CALIBRATION_MISMATCH,
+                f"image {gray.shape[1]}x{gray.shape[0]} but the calibration is "
+                f"{model.width}x{model.height}",
+            )
+        admission = self._gate.admit(stamp_ns)
+        gap = self._sequence.missing(seq)
+        if gap:
+            self.stats.sequence_gap(gap)
+        if admission.restart:
+            self.stats.restarted()
+            log.info("camera %s: stream restarted (timestamps went back); resetting",
+                     self.camera)
+        if admission.resumed:
+            self.stats.resumed()
+            log.info("camera %s: publisher is back after a silence", self.camera)
+        return DecodedFrame(self.camera, gray, seq, stamp_ns, sent_ns, sample.received_ns,
+                            model, admission.epoch)
+
+    def _decode_loop(self) -> None:
+        while not self._raw.closed:
+            sample = self._raw.take(0.25)
+            if sample is None:
+                continue
+            try:
+                frame = self.decode(sample)
+            except InputError as exc:
+                self.drop(exc.reason, exc.detail)
+                continue
+            except Exception as exc:  # a codec bug must not stop the camera
+                self.drop(DropReason.DECODE_FAILED, f"unexpected {type(exc).__name__}: {exc}")
+                continue
+            self._decoded.put(frame)
+
+    # ------------------------------------------------------------------ front end
+    def _work_loop(self) -> None:
+        while not self._decoded.closed:
+            frame = self._decoded.take(0.25)
+            if frame is None:
+                continue
+            self.process(frame)
+
+    def process(self, frame: DecodedFrame) -> ProcessedFrame | None:
+        """Run the front end on ``frame`` (worker thread), publish and record the result."""
+        if self._frontend is None or self._frontend_model != frame.camera_model:
+            self._frontend = self._factory(frame.camera_model)
+            self._frontend_model = frame.camera_model
+            self._epoch = frame.epoch
+        elif self._reset_requested.is_set() or frame.epoch != self._epoch:
+            self._frontend.reset()
+            self._epoch = frame.epoch
+            self._clear_trajectory()
+        self._reset_requested.clear()
+        start_ns = time.monotonic_ns()
+        try:
+            estimate = self._frontend.process(frame.gray, frame.stamp_ns * 1e-9, frame.seq)
+        except Exception as exc:
+            self.drop(DropReason.FRONTEND_ERROR, f"front end failed: {type(exc).__name__}: {exc}")
+            self._frontend.reset()
+            return None
+        end_ns = time.monotonic_ns()
+        latency = {
+            "receive_to_start": (start_ns - frame.received_ns) * 1e-6,
+            "frontend": (end_ns - start_ns) * 1e-6,
+            "total": (end_ns - frame.received_ns) * 1e-6,
+        }
+        result = ProcessedFrame(self.camera, frame.seq, frame.sent_ns, estimate, frame.gray,
+                                latency)
+        T = np.asarray(estimate.T_w_c, dtype=np.float64)
+        with self._lock:
+            self._stamps_s.append(frame.stamp_ns * 1e-9)
+            self._poses.append(np.concatenate([T[:3, 3], rotmat_to_quat(T[:3, :3])]))
+            self._latest = result
+        for handler in self._handlers:
+            try:
+                handler(result)
+            except Exception as exc:
+                self._warn.warning("handler", f"camera {self.camera}: publishing failed: {exc}")
+        self.stats.processed(frame.seq, latency["total"], latency["frontend"],
+                             str(estimate.state), estimate.n_features_in_state)
+        for sink in self.sinks:
+            sink.offer(result)
+        return result
+
+    # ------------------------------------------------------------------ outputs
+    def _clear_trajectory(self) -> None:
+        with self._lock:
+            self._stamps_s.clear()
+            self._poses.clear()
+            self._latest = None
+
+    def trajectory(self) -> Trajectory:
+        """The poses processed since the start or the last reset."""
+        with self._lock:
+            stamps = np.asarray(self._stamps_s, dtype=np.float64)
+            poses = np.asarray(self._poses, dtype=np.float64).reshape(-1, 7)
+        return Trajectory(stamps, poses[:, :3].copy(), poses[:, 3:].copy())
+
+    def latest(self) -> ProcessedFrame | None:
+        with self._lock:
+            return self._latest
+
+    def status(self) -> dict[str, object]:
+        """The status message of this camera (rates since the previous call)."""
+        message = self.stats.snapshot()
+        if self.sinks:
+            message["sinks"] = {s.sink.name: s.counts() for s in self.sinks}
+        return message
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Stop the threads (the current front-end step finishes) and the sinks."""
+        self._raw.close()
+        self._decoded.close()
+        for t in self._threads:
+            t.join(timeout_s)
+        for sink in self.sinks:
+            sink.close(timeout_s)
