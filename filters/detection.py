@@ -54,7 +54,7 @@ class DetectionConfig:
                                doc="candidate regions: random free boxes or free grid cells")
     box_size_px: int = setting(60, low=8, high=400,
                                doc="side of a random box (random_boxes), px")
-    max_box_tries: int = setting(40, low=1, high=10000,
+    max_box_tries: int = setting(100, low=1, high=10000,
                                  doc="random boxes drawn per call at most (random_boxes)")
     grid_cols: int = setting(8, low=1, high=100, doc="grid columns (grid)")
     grid_rows: int = setting(6, low=1, high=100, doc="grid rows (grid)")

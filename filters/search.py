@@ -16,7 +16,8 @@ an ellipse (chi2 with 2 dof: 5.99 for 95 % as in Civera's code, 9.0 for Davison'
    cv2.matchTemplate TM_CCOEFF_NORMED on the box region), positions outside the ellipse
    masked;
 3. the best peak, accepted when NCC >= ``min_ncc`` (Civera: 0.8);
-4. sub-pixel refinement by a parabola through the peak and its two neighbours in x and in y;
+4. sub-pixel refinement: a parabola through the peak and its two neighbours in x and in y,
+   optionally (the default) followed by a Lucas-Kanade translation refinement;
 5. optionally, rejection of an ambiguous match: another local maximum at least
    ``ambiguity_radius_px`` away scoring within ``ambiguity_margin`` of the best.
 """
@@ -31,6 +32,8 @@ import numpy as np
 
 from .configuration import setting
 
+SUBPIXEL_METHODS = ("none", "parabola", "lk")
+
 
 @dataclass(frozen=True)
 class SearchConfig:
@@ -42,7 +45,10 @@ class SearchConfig:
     max_box_px: float = setting(120.0, low=3.0, high=2000.0,
                                 doc="skip a feature whose gate bounding box side exceeds this, px")
     min_ncc: float = setting(0.8, low=-1.0, high=1.0, doc="NCC acceptance threshold")
-    subpixel: bool = setting(True, doc="parabola-fit sub-pixel refinement of the peak")
+    subpixel: str = setting("lk", choices=SUBPIXEL_METHODS,
+                            doc="sub-pixel refinement of the NCC peak: none, parabola in x "
+                                "and y, or Lucas-Kanade translation with gain and bias")
+    lk_iterations: int = setting(5, low=1, high=50, doc="Gauss-Newton steps of 'lk'")
     reject_ambiguous: bool = setting(False, doc="reject matches with a close second peak")
     ambiguity_margin: float = setting(0.05, low=0.0, high=2.0,
                                       doc="second peak within this NCC of the best is ambiguous")
@@ -177,13 +183,18 @@ def active_search(
             ambiguous[i] = True
             continue
         ox = oy = 0.0
-        if config.subpixel:
+        if config.subpixel != "none":
             if 0 < jx < ncc.shape[1] - 1:
                 ox = _parabola_offset(float(ncc[jy, jx - 1]), best, float(ncc[jy, jx + 1]))
             if 0 < jy < ncc.shape[0] - 1:
                 oy = _parabola_offset(float(ncc[jy - 1, jx]), best, float(ncc[jy + 1, jx]))
+        uv_peak = np.array([ex0 + jx + ox, ey0 + jy + oy])
+        if config.subpixel == "lk":
+            refined = refine_translation_lk(gray, tmpl, uv_peak, config.lk_iterations)
+            if refined is not None:
+                uv_peak = refined
         found[i] = True
-        uv_out[i] = (ex0 + jx + ox, ey0 + jy + oy)
+        uv_out[i] = uv_peak
     return SearchResult(found, uv_out, score, searched, ambiguous)
 
 
@@ -196,3 +207,64 @@ def _is_ambiguous(masked: np.ndarray, jy: int, jx: int, best: float,
     ys, xs = np.nonzero(local_max & (finite >= best - config.ambiguity_margin))
     far = (xs - jx) ** 2 + (ys - jy) ** 2 > config.ambiguity_radius_px**2
     return bool(np.any(far))
+
+
+
+def refine_translation_lk(
+    gray: np.ndarray,
+    template: np.ndarray,
+    uv0_px: np.ndarray,
+    iterations: int = 5,
+    max_shift_px: float = 1.0,
+) -> np.ndarray | None:
+    """Sub-pixel position of ``template`` near ``uv0_px`` by Lucas-Kanade (1981), in the
+    inverse-compositional form (Baker & Matthews 2004) with an affine brightness change.
+
+    The image window W(x) = I(uv + x) is modelled as a T(x + delta) + b, linearised as
+    a T + (a delta_x) T_x + (a delta_y) T_y + b: linear in (a, a delta, b) with a design
+    matrix [T, T_x, T_y, 1] built from the template alone, so its pseudo-inverse is
+    computed once and each step costs one bilinear window sample; the template's centre
+    then sits at uv - delta. Brightness gain and bias give the invariance of the zero-mean
+    NCC that found the integer peak. The NCC surface of a small patch is not a paraboloid
+    (the 3-point parabola vertex is off by 0.1-0.2 px rms on textured patches); this
+    refinement is within a few hundredths of a pixel.
+
+    Args:
+        gray: (H, W) image.
+        template: (s, s) float32 template centred on the feature (s >= 5); the gradients
+            use central differences, so the fit runs over its inner (s-2, s-2) pixels.
+        uv0_px: (2,) start (the NCC peak).
+        iterations: Gauss-Newton steps at most.
+        max_shift_px: give up (None) when the estimate moves farther from ``uv0_px``.
+    Returns:
+        (2,) refined (u, v), or None when it diverged, left the image or was degenerate.
+    """
+    t = np.asarray(template, dtype=np.float64)
+    s_in = t.shape[0] - 2
+    t_in = t[1:-1, 1:-1].ravel()
+    tx = 0.5 * (t[1:-1, 2:] - t[1:-1, :-2]).ravel()
+    ty = 0.5 * (t[2:, 1:-1] - t[:-2, 1:-1]).ravel()
+    M = np.stack([t_in, tx, ty, np.ones_like(t_in)], axis=1)
+    try:
+        pinv = np.linalg.solve(M.T @ M, M.T)  # (4, s_in^2)
+    except np.linalg.LinAlgError:
+        return None  # flat template
+    half = s_in // 2 + 1
+    h_img, w_img = gray.shape[:2]
+    uv0 = np.asarray(uv0_px, dtype=np.float64)
+    uv = uv0.copy()
+    for _ in range(iterations):
+        if not (half <= uv[0] <= w_img - 1 - half and half <= uv[1] <= h_img - 1 - half):
+            return None
+        win = cv2.getRectSubPix(gray, (s_in, s_in), (float(uv[0]), float(uv[1])),
+                                patchType=cv2.CV_32F)
+        a, c_x, c_y, _b = pinv @ win.ravel().astype(np.float64)
+        if not a > 1e-6:  # the window does not look like the template (gain <= 0)
+            return None
+        step = np.array([c_x / a, c_y / a])
+        uv = uv - step
+        if np.hypot(*(uv - uv0)) > max_shift_px:
+            return None
+        if abs(step[0]) + abs(step[1]) < 5e-3:
+            break
+    return uv
