@@ -421,3 +421,14 @@ def test_info_command_text_and_bad_frames(tmp_path: Path,
     out = capsys.readouterr().out
     assert "4 decoded, 1 skipped, 5 listed" in out
     assert "format        tum" in out
+
+
+def test_info_command_fails_when_no_frame_reads(tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    make_tum(tmp_path)
+    save_camera(tmp_path / "wrong.yaml", CameraModel(64, 48, 60.0, 60.0, 31.5, 23.5))
+    args = ["info", str(tmp_path), "--skip-bad", "--camera", str(tmp_path / "wrong.yaml")]
+    assert cli_main(args) == 1
+    captured = capsys.readouterr()
+    assert "0 decoded, 5 skipped" in captured.out
+    assert captured.err.strip().splitlines()[-1].endswith("no frame could be read")

@@ -7,11 +7,12 @@ import json
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from monoslam.tools.datasets import Dataset, open_dataset
+from monoslam.tools.datasets import Dataset, DatasetError, open_dataset
 from tqdm import tqdm
 
 NAME = "info"
 HELP = "detect a dataset's format, summarise it and check that every frame decodes"
+MAX_LISTED_SKIPS = 10
 
 
 @dataclass(frozen=True)
@@ -94,7 +95,10 @@ def format_summary(s: DatasetSummary) -> str:
         )
     else:
         lines.append("ground truth  none")
-    lines.extend(f"skipped       {m}" for m in s.skipped_messages)
+    shown = s.skipped_messages[:MAX_LISTED_SKIPS]
+    lines.extend(f"skipped       {m}" for m in shown)
+    if len(s.skipped_messages) > len(shown):
+        lines.append(f"skipped       ... and {len(s.skipped_messages) - len(shown)} more")
     return "\n".join(lines)
 
 
@@ -118,4 +122,6 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(asdict(summary), indent=2))
     else:
         print(format_summary(summary))
+    if summary.frames_decoded == 0 and (summary.frames_listed or summary.frames_skipped):
+        raise DatasetError(f"{args.dataset}: no frame could be read")
     return 0
