@@ -225,3 +225,16 @@ def test_eval_cli_json_and_plot(tmp_path, rng, capsys):
     assert cli.main(["eval", str(gt_path), str(tmp_path / "missing.txt")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "missing.txt" in err[0]
+
+
+def test_top_plane_follows_the_cameras_down_axis(rng):
+    from monoslam.tools.plots import choose_top_plane
+
+    p = rng.normal(size=(100, 3)) * np.array([1.0, 3.0, 2.0])  # y has the largest extent
+    y_down = np.tile(np.eye(3), (100, 1, 1))  # cameras aligned with the world: y down
+    assert choose_top_plane(p, y_down) == (0, 2)
+    # TUM-style z-up world: the camera's image-down axis points along world -z
+    R_z_up = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+    assert choose_top_plane(p, np.tile(R_z_up, (100, 1, 1))) == (0, 1)
+    # no orientations: drop the axis of smallest extent (x here)
+    assert choose_top_plane(p) == (1, 2)

@@ -21,27 +21,42 @@ AXIS_NAMES = "xyz"
 PLANES = ("auto", "xy", "xz", "yz")
 
 
-def choose_top_plane(positions_w: np.ndarray) -> tuple[int, int]:
-    """The two world axes with the largest extent (the smallest one is taken as "up"):
-    x-y for z-up worlds such as TUM mocap, x-z for camera-style y-down worlds.
+def choose_top_plane(
+    positions_w: np.ndarray, rotations_w_c: np.ndarray | None = None
+) -> tuple[int, int]:
+    """The two world axes of the top view, i.e. all but the "up" axis.
+
+    When orientations are given and the cameras' image-down axis (the y column of R_w_c)
+    lies, on average, within about 45 degrees of one world axis (mean component above
+    0.7), that axis is "up": x-z for camera-style y-down worlds (KITTI, a filter started
+    at the first camera), x-y for z-up mocap worlds (TUM). Otherwise the axis with the
+    smallest extent of the positions is "up".
 
     Args:
         positions_w: (N, 3) positions.
+        rotations_w_c: optional (N, 3, 3) camera-to-world rotations.
     Returns:
         (a, b) axis indices, a < b.
     """
     p = np.asarray(positions_w, dtype=np.float64).reshape(-1, 3)
-    extent = np.ptp(p, axis=0) if len(p) else np.zeros(3)
-    up = int(np.argmin(extent))
+    up = -1
+    if rotations_w_c is not None and len(rotations_w_c):
+        down_w = np.asarray(rotations_w_c, dtype=np.float64)[:, :, 1].mean(axis=0)
+        if np.max(np.abs(down_w)) > 0.7:
+            up = int(np.argmax(np.abs(down_w)))
+    if up < 0:
+        extent = np.ptp(p, axis=0) if len(p) else np.zeros(3)
+        up = int(np.argmin(extent))
     a, b = (i for i in range(3) if i != up)
     return a, b
 
 
-def _plane_axes(plane: str, positions_w: np.ndarray) -> tuple[int, int]:
+def _plane_axes(plane: str, positions_w: np.ndarray, rotations_w_c: np.ndarray | None
+                ) -> tuple[int, int]:
     if plane not in PLANES:
         raise ValueError(f"plane must be one of {list(PLANES)}, got {plane!r}")
     if plane == "auto":
-        return choose_top_plane(positions_w)
+        return choose_top_plane(positions_w, rotations_w_c)
     return AXIS_NAMES.index(plane[0]), AXIS_NAMES.index(plane[1])
 
 
@@ -75,7 +90,8 @@ def plot_trajectories(
         out_png: output path (parent folders are created).
         title: figure title.
         max_dt_s: association tolerance of the error curves.
-        plane: ``auto`` (largest-extent plane, see :func:`choose_top_plane`) or
+        plane: ``auto`` (see :func:`choose_top_plane`, from the ground truth's
+            orientations, or the first estimate's) or
             ``xy``/``xz``/``yz``.
     Returns:
         The written path.
@@ -85,7 +101,8 @@ def plot_trajectories(
     all_p = [t.positions_w for t in ests.values()]
     if gt is not None:
         all_p.insert(0, gt.positions_w)
-    a, b = _plane_axes(plane, gt.positions_w if gt is not None else np.vstack(all_p))
+    reference = gt if gt is not None else next(iter(ests.values()))
+    a, b = _plane_axes(plane, np.vstack(all_p), reference.rotations())
 
     fig = Figure(figsize=(8, 9.5 if gt is not None else 7), dpi=100)
     FigureCanvasAgg(fig)
