@@ -322,6 +322,8 @@ def test_unknown_layout_and_missing_path(tmp_path: Path) -> None:
         open_dataset(tmp_path)
     with pytest.raises(DatasetError, match="no such file or folder"):
         open_dataset(tmp_path / "missing")
+    with pytest.raises(DatasetError, match="give the dataset folder"):
+        open_dataset(tmp_path / "notes.txt")
 
 
 def test_missing_camera_is_a_clear_error(tmp_path: Path) -> None:

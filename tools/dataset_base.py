@@ -31,9 +31,9 @@ class DatasetError(ValueError):
     """A dataset is missing, malformed, or holds a bad frame (the message names the file)."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Frame:
-    """One camera frame.
+    """One camera frame (compared by identity: its arrays have no single truth value).
 
     Attributes:
         index: position of the frame in its source sequence (row of the image list, frame

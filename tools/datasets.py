@@ -31,6 +31,7 @@ __all__ = ["FORMATS", "Dataset", "DatasetError", "Frame", "detect_format", "open
 log = logging.getLogger(__name__)
 
 FORMATS = ("tum", "euroc", "kitti", "images", "video")
+_NOT_VIDEO_SUFFIXES = frozenset({".txt", ".csv", ".yaml", ".yml", ".xml", ".json"})
 
 
 def detect_format(path: str | Path) -> str:
@@ -47,6 +48,9 @@ def detect_format(path: str | Path) -> str:
         if path.suffix.lower() in IMAGE_SUFFIXES:
             raise DatasetError(f"{path}: a single image is not a dataset; "
                                f"give the folder that holds the images")
+        if path.suffix.lower() in _NOT_VIDEO_SUFFIXES:
+            raise DatasetError(f"{path}: a list or calibration file, not a dataset; "
+                               f"give the dataset folder ({path.parent})")
         return "video"
     if euroc_mav0(path) is not None:
         return "euroc"
