@@ -137,6 +137,8 @@ def test_degenerate_inputs_do_not_crash():
     assert img.shape == (H, W + H, 3)
     empty = render_annotated(grey_image(), estimate(()), camera(), np.zeros((0, 3)))
     assert empty.shape == (H, W + H, 3)
+    lost = estimate(bad, t_w=np.array([np.nan, 0.0, 0.0]))
+    assert render_annotated(grey_image(), lost, camera(), history).shape == (H, W + H, 3)
     with pytest.raises(ValueError, match="uint8"):
         render_annotated(np.zeros((H, W)), estimate(()), camera(), np.zeros((0, 3)))
 

@@ -285,7 +285,11 @@ def draw_top_view(
     feats = [f for f in estimate.features if np.all(np.isfinite(f.p_w))]
     feature_ab = (np.array([np.asarray(f.p_w)[ab] for f in feats]) if feats
                   else np.zeros((0, 2)))
-    view = _view_for(np.vstack([history[:, ab], r_w[ab][None]]), feature_ab, (wp, hp), extent)
+    camera_ok = bool(np.all(np.isfinite(T_w_c)))
+    anchors = [history[:, ab]] + ([r_w[ab][None]] if camera_ok else [])
+    if not any(len(x) for x in anchors) and not len(feature_ab):
+        anchors.append(np.zeros((1, 2)))
+    view = _view_for(np.vstack(anchors), feature_ab, (wp, hp), extent)
 
     if feats:
         covs = view.cov_to_px_axes(
@@ -303,22 +307,24 @@ def draw_top_view(
                       cv2.LINE_AA, _SHIFT)
 
     # frustum: rays through the image corners, cut at a depth of 8 % of the view
-    corners_px = np.array([[0.0, 0.0], [camera.width - 1.0, 0.0],
-                           [camera.width - 1.0, camera.height - 1.0],
-                           [0.0, camera.height - 1.0]])
-    rays_c, _ = camera.unproject(corners_px)
-    depth = 0.08 * min(wp, hp) / view.px_per_unit
-    corners_w = (rays_c * depth) @ T_w_c[:3, :3].T + r_w
-    cu, cv = view.to_px(r_w[ab]).tolist()
-    k_px = np.clip(view.to_px(corners_w[:, ab]), -_MAX_PX, _MAX_PX)
-    for ku, kv in k_px.tolist():
-        cv2.line(panel, _fixed(cu, cv), _fixed(ku, kv), CYAN, 1, cv2.LINE_AA, _SHIFT)
-    cv2.polylines(panel, [np.round(k_px * _ONE).astype(np.int32)], True, CYAN, 1,
-                  cv2.LINE_AA, _SHIFT)
-    cov_r = np.asarray(estimate.pose_cov_w, dtype=np.float64)[:3, :3][np.ix_(ab, ab)]
-    _draw_ellipses(panel, np.array([[cu, cv]]), view.cov_to_px_axes(cov_r)[None], n_sigma,
-                   [YELLOW], px_per_unit=view.px_per_unit)
-    cv2.circle(panel, _fixed(cu, cv), round(2.5 * _ONE), CYAN, -1, cv2.LINE_AA, _SHIFT)
+    if camera_ok:
+        corners_px = np.array([[0.0, 0.0], [camera.width - 1.0, 0.0],
+                               [camera.width - 1.0, camera.height - 1.0],
+                               [0.0, camera.height - 1.0]])
+        rays_c, _ = camera.unproject(corners_px)
+        depth = 0.08 * min(wp, hp) / view.px_per_unit
+        corners_w = (rays_c * depth) @ T_w_c[:3, :3].T + r_w
+        cu, cv = view.to_px(r_w[ab]).tolist()
+        k_px = np.clip(view.to_px(corners_w[:, ab]), -_MAX_PX, _MAX_PX)
+        if np.all(np.isfinite(k_px)):  # a fisheye corner ray may not exist
+            for ku, kv in k_px.tolist():
+                cv2.line(panel, _fixed(cu, cv), _fixed(ku, kv), CYAN, 1, cv2.LINE_AA, _SHIFT)
+            cv2.polylines(panel, [np.round(k_px * _ONE).astype(np.int32)], True, CYAN, 1,
+                          cv2.LINE_AA, _SHIFT)
+        cov_r = np.asarray(estimate.pose_cov_w, dtype=np.float64)[:3, :3][np.ix_(ab, ab)]
+        _draw_ellipses(panel, np.array([[cu, cv]]), view.cov_to_px_axes(cov_r)[None], n_sigma,
+                       [YELLOW], px_per_unit=view.px_per_unit)
+        cv2.circle(panel, _fixed(cu, cv), round(2.5 * _ONE), CYAN, -1, cv2.LINE_AA, _SHIFT)
 
     # scale bar, axis names and a legend
     bar = _nice_length(0.25 * min(wp, hp) / view.px_per_unit)
