@@ -1,0 +1,429 @@
+"""Synthetic monocular sequences with exact ground truth: the in-memory generator and the
+writer of a TUM-format folder.
+
+``generate(SynthOptions(...))`` builds a textured room (:mod:`monoslam.tools.synth_scene`)
+and a camera trajectory (:mod:`monoslam.tools.synth_motion`) and returns a
+:class:`SyntheticSequence` whose frames are rendered lazily by exact ray casting, at
+``supersample`` x the resolution and reduced with ``cv2.INTER_AREA`` (antialiasing), then
+optionally motion-blurred (mean of sub-frame renders over half the frame interval),
+exposure-drifted (slow gain and offset) and noised (Gaussian, seeded per frame). The ground
+truth pose of a frame is the camera at its timestamp (the middle of the exposure).
+
+The room is 6 x 5 x 3 m (x in [-3, 3], y in [-2.5, 2.5], z in [0, 3], z up). Every motion
+starts facing the wall y = 2.5 about 3 m (``forward``: 4 m) away; the camera keeps at least
+0.8 m from the walls and 0.5 m from the box objects (checked).
+
+The camera is a pinhole with fx = fy = 500 * width / 640 and the principal point at the
+image centre ((W-1)/2, (H-1)/2 with pixel centres at integers), optionally with any
+distortion model of :class:`CameraModel` applied in rendering (each pixel's ray comes from
+``CameraModel.unproject``).
+
+With ``target``, a chessboard (9 x 6 squares of 0.07 m, a white border one square wide)
+hangs centred on the first view's optical axis, fully visible in frame 0. ``target.yaml``
+lists ``pattern_size`` = (cols, rows) = (8, 5) inner corners and ``inner_corners_w``
+(40 x 3, row-major from the top-left as seen facing the wall: index = row * 8 + col),
+the four outer corners ``corners_w`` (top-left, top-right, bottom-right, bottom-left),
+``size_m``, ``square_m`` and ``pattern: chessboard``. To detect it::
+
+    found, px = cv2.findChessboardCorners(gray, (8, 5), flags=cv2.CALIB_CB_ADAPTIVE_THRESH
+                                          | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    px = cv2.cornerSubPix(gray, px, (5, 5), (-1, -1), criteria)
+
+OpenCV may return the grid in reversed order (starting at the bottom-right); the top-left
+square is black and, with 9 x 6 squares, the bottom-right one white, so the colour of the
+square diagonally outside the first returned corner tells which order it is (or compare
+with the projection of ``inner_corners_w`` under a rough pose).
+
+Files written by :func:`write_sequence`: ``rgb/<t>.png`` (8-bit grey), ``rgb.txt``,
+``groundtruth.txt`` (TUM, camera-to-world), ``camera.yaml`` (``CameraModel.to_mapping()``),
+``synth.yaml`` (the options), and ``target.yaml`` with ``target``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import yaml
+from monoslam.filters.camera import CameraModel
+from monoslam.tools.synth_motion import MOTIONS, CameraMotion, MotionStage
+from monoslam.tools.synth_scene import (
+    Box,
+    ChessboardTarget,
+    RoomScene,
+    build_scene,
+    image_rois,
+)
+from monoslam.tools.trajectory import Trajectory, write_tum
+from tqdm import tqdm
+
+ROOM = Box(np.array([-3.0, -2.5, 0.0]), np.array([3.0, 2.5, 3.0]))
+TARGET_WALL_FACE = 3  # room face y = max (2 * axis 1 + side 1)
+WALL_CLEARANCE_M = 0.8
+OBJECT_CLEARANCE_M = 0.5
+EXPOSURE_FRACTION = 0.5  # of the frame interval, for motion blur
+_OUTPUT_FILES = ("rgb.txt", "groundtruth.txt", "camera.yaml", "target.yaml", "synth.yaml")
+
+
+@dataclass(frozen=True)
+class SynthOptions:
+    """What to generate. Sizes in pixels, ``noise_sigma`` in grey levels."""
+
+    width: int = 640
+    height: int = 480
+    frames: int = 300
+    fps: float = 30.0
+    motion: str = "smooth"
+    seed: int = 0
+    noise_sigma: float = 0.0
+    blur: bool = False
+    exposure_drift: bool = False
+    target: bool = False
+    objects: bool = True
+    supersample: int = 2
+    distortion_model: str = "none"
+    distortion: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        checks = [
+            ("width", self.width >= 16, "an integer >= 16"),
+            ("height", self.height >= 16, "an integer >= 16"),
+            ("frames", self.frames >= 1, ">= 1"),
+            ("fps", np.isfinite(self.fps) and self.fps > 0, "> 0"),
+            ("motion", self.motion in MOTIONS, f"one of {list(MOTIONS)}"),
+            ("noise_sigma", np.isfinite(self.noise_sigma) and self.noise_sigma >= 0, ">= 0"),
+            ("supersample", 1 <= self.supersample <= 4, "1..4"),
+        ]
+        for name, ok, allowed in checks:
+            if not ok:
+                raise ValueError(f"synth.{name}: {getattr(self, name)!r} must be {allowed}")
+
+    def camera(self) -> CameraModel:
+        """The camera of this sequence (see the module docstring)."""
+        f = 500.0 * self.width / 640.0
+        return CameraModel(self.width, self.height, f, f, (self.width - 1) / 2.0,
+                           (self.height - 1) / 2.0, self.distortion_model, self.distortion)
+
+
+def motion_stage(motion: str) -> MotionStage:
+    """Start and fixation point of a motion in :data:`ROOM`."""
+    look_at = np.array([0.0, ROOM.max_w[1], 1.2])
+    if motion == "forward":
+        start = np.array([0.0, -1.5, 1.4])
+        walk = float(ROOM.max_w[1] - 1.1 - start[1])
+        return MotionStage(start, look_at, walk)
+    return MotionStage(np.array([0.0, -0.6, 1.4]), look_at)
+
+
+class SyntheticSequence:
+    """A rendered sequence with exact ground truth; frames are rendered on demand.
+
+    Attributes:
+        options: what was asked for.
+        camera: the camera model of the images.
+        groundtruth: T_w_c at every frame timestamp.
+        scene: the room geometry and textures.
+        target: the chessboard, or None.
+        motion: the continuous-time trajectory.
+    """
+
+    def __init__(self, options: SynthOptions, camera: CameraModel, motion: CameraMotion,
+                 scene: RoomScene, target: ChessboardTarget | None) -> None:
+        self.options = options
+        self.camera = camera
+        self.motion = motion
+        self.scene = scene
+        self.target = target
+        self.stamps_s = np.round(np.arange(options.frames) / options.fps, 6)
+        self._poses = motion.poses(self.stamps_s)
+        self.groundtruth = Trajectory.from_poses(self.stamps_s, self._poses)
+        self._camera_ss = camera.scaled(options.supersample)
+        self._rays_ss = pixel_rays(self._camera_ss)
+        drift_rng = np.random.default_rng([options.seed, 4242])
+        self._drift_phases = drift_rng.uniform(0, 2 * np.pi, 2)
+
+    def __len__(self) -> int:
+        return self.options.frames
+
+    def pose(self, index: int) -> np.ndarray:
+        """(4, 4) T_w_c of frame ``index``."""
+        return np.asarray(self._poses[index].copy())
+
+    # ---------------------------------------------------------------- geometry queries
+    def depth_along_rays(self, T_w_c: np.ndarray, rays_c: np.ndarray) -> np.ndarray:
+        """(N,) distance parameter s of the first surface along (N, 3) camera rays
+        (p_w = r_w + s R_w_c ray_c; for rays (x, y, 1) the camera-frame depth)."""
+        return self.scene.depth_along_rays(T_w_c, rays_c)
+
+    def surface_at(self, T_w_c: np.ndarray, uv_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World points (N, 3) and geometric face ids (N,) seen at (N, 2) pixels of this
+        camera from pose T_w_c (face ids as in :class:`RoomScene`)."""
+        rays, _ = self.camera.unproject(np.asarray(uv_px, dtype=np.float64).reshape(-1, 2))
+        s, face = self.scene.hits(T_w_c, rays)
+        return np.asarray(T_w_c[:3, 3] + (s[:, None] * rays) @ T_w_c[:3, :3].T), face
+
+    def point_on_surface(self, T_w_c: np.ndarray, uv_px: np.ndarray) -> np.ndarray:
+        """(N, 3) world points seen at (N, 2) pixels of this camera from pose T_w_c."""
+        return self.surface_at(T_w_c, uv_px)[0]
+
+    # ---------------------------------------------------------------- rendering
+    def render(self, index: int) -> np.ndarray:
+        """(H, W) uint8 grey image of frame ``index``."""
+        if not 0 <= index < len(self):
+            raise IndexError(f"frame {index} outside 0..{len(self) - 1}")
+        t = float(self.stamps_s[index])
+        times = self._exposure_times(index) if self.options.blur else np.array([t])
+        acc = None
+        for T_w_c in self.motion.poses(times):
+            image = self._render_supersampled(T_w_c)
+            acc = image if acc is None else acc + image
+        assert acc is not None
+        acc /= len(times)
+        size = (self.camera.width, self.camera.height)
+        out = cv2.resize(acc, size, interpolation=cv2.INTER_AREA) if acc.shape[::-1] != size \
+            else acc
+        if self.options.exposure_drift:
+            gain, offset = self.exposure(t)
+            out = out * gain + offset
+        if self.options.noise_sigma > 0:
+            rng = np.random.default_rng([self.options.seed, index, 99])
+            out = out + rng.normal(0.0, self.options.noise_sigma, out.shape).astype(np.float32)
+        return np.asarray(np.clip(np.rint(out), 0, 255).astype(np.uint8))
+
+    def frames(self) -> Iterator[tuple[float, np.ndarray]]:
+        """Yield (timestamp_s, (H, W) uint8) for every frame, rendered lazily."""
+        for i in range(len(self)):
+            yield float(self.stamps_s[i]), self.render(i)
+
+    def exposure(self, t_s: float) -> tuple[float, float]:
+        """Slow exposure drift at time t: (gain, offset in grey levels)."""
+        a, b = self._drift_phases
+        return (1.0 + 0.15 * np.sin(2 * np.pi * t_s / 17.0 + a),
+                10.0 * np.sin(2 * np.pi * t_s / 23.0 + b))
+
+    def _render_supersampled(self, T_w_c: np.ndarray) -> np.ndarray:
+        rays = self._rays_ss
+        h, w = rays.shape[1:]
+        d_w = (T_w_c[:3, :3].astype(np.float32) @ rays.reshape(3, -1)).reshape(3, h, w)
+        origin = T_w_c[:3, 3].astype(np.float32)
+        box_rois = [image_rois(b.corners_w(), T_w_c, self._camera_ss) for b in self.scene.boxes]
+        decal_rois = [image_rois(d.patch.corners_w(), T_w_c, self._camera_ss)
+                      for d in self.scene.decals]
+        s, face = self.scene.cast(origin, d_w, box_rois)
+        return self.scene.shade(origin, d_w, s, face, decal_rois)
+
+    def _exposure_times(self, index: int) -> np.ndarray:
+        """Sub-frame times over the exposure, centred on the frame's stamp; as many as
+        keep consecutive sub-frames within about 0.75 px of image motion."""
+        t = float(self.stamps_s[index])
+        exposure_s = EXPOSURE_FRACTION / self.options.fps
+        T0, T1 = self.motion.poses(np.array([t - exposure_s / 2, t + exposure_s / 2]))
+        grid = np.stack(np.meshgrid(np.linspace(0.1, 0.9, 4) * (self.camera.width - 1),
+                                    np.linspace(0.1, 0.9, 4) * (self.camera.height - 1)),
+                        axis=-1).reshape(-1, 2)
+        p_w = self.point_on_surface(self.pose(index), grid)
+        shift = 0.0
+        uv = []
+        for T in (T0, T1):
+            p_c = (p_w - T[:3, 3]) @ T[:3, :3]
+            uv.append(self.camera.project(p_c)[0])
+        shift = float(np.max(np.linalg.norm(uv[1] - uv[0], axis=1)))
+        n = int(np.clip(np.ceil(shift / 0.75) + 1, 2, 24))
+        return np.asarray(t + exposure_s * ((np.arange(n) + 0.5) / n - 0.5))
+
+
+def pixel_rays(camera: CameraModel) -> np.ndarray:
+    """(3, H, W) float32 camera-frame rays (x, y, 1) of every pixel centre."""
+    u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64),
+                       np.arange(camera.height, dtype=np.float64))
+    rays, _ = camera.unproject(np.stack([u.ravel(), v.ravel()], axis=1))
+    return np.ascontiguousarray(rays.T.reshape(3, camera.height, camera.width),
+                                dtype=np.float32)
+
+
+# -------------------------------------------------------------------- generation
+def generate(options: SynthOptions) -> SyntheticSequence:
+    """Build the scene and trajectory of ``options`` (nothing is rendered yet).
+
+    Raises:
+        ValueError: a motion leaves the room's safe zone, or the target is not fully
+            visible in frame 0.
+    """
+    camera = options.camera()
+    stage = motion_stage(options.motion)
+    motion = CameraMotion(options.motion, stage, options.seed)
+    duration_s = (options.frames - 1) / options.fps
+    horizon = np.arange(0.0, max(30.0, duration_s) + 0.05, 0.05)
+    path_w = motion.poses(horizon)[:, :3, 3]
+    check_clearance(path_w[horizon <= duration_s + 0.05], [])
+
+    rng = np.random.default_rng([options.seed, 1234])
+    T0 = motion.poses(np.array([0.0]))[0]
+    target = place_target(T0) if options.target else None
+    boxes = sample_boxes(rng, path_w, T0, camera, target) if options.objects else []
+    decals = []
+    if target is not None:
+        decals.append((target.decal(), TARGET_WALL_FACE, target.texture()))
+    texels_per_m = float(np.clip(camera.fx * options.supersample / 2.5, 40.0, 800.0))
+    scene = build_scene(rng, ROOM, boxes, decals, texels_per_m)
+    seq = SyntheticSequence(options, camera, motion, scene, target)
+    check_clearance(seq.groundtruth.positions_w, boxes)
+    if target is not None:
+        check_target_visible(seq, target)
+    return seq
+
+
+def check_clearance(positions_w: np.ndarray, boxes: list[Box]) -> None:
+    """Raise ValueError when a (N, 3) camera position is nearer than the clearances to a
+    wall, floor, ceiling or box."""
+    wall = float(ROOM.inner_clearance_w(positions_w).min())
+    if wall < WALL_CLEARANCE_M:
+        raise ValueError(f"synthetic camera comes {wall:.2f} m from a wall "
+                         f"(minimum {WALL_CLEARANCE_M} m)")
+    for box in boxes:
+        gap = float(box.distance_w(positions_w).min())
+        if gap < OBJECT_CLEARANCE_M:
+            raise ValueError(f"synthetic camera comes {gap:.2f} m from an object")
+
+
+def place_target(T_w_c0: np.ndarray) -> ChessboardTarget:
+    """A chessboard on the wall y = max, centred where the optical axis of the first pose
+    meets it, upright (rows along +x, columns down -z)."""
+    r, z_axis = T_w_c0[:3, 3], T_w_c0[:3, 2]
+    s = (ROOM.max_w[1] - r[1]) / z_axis[1]
+    centre = r + s * z_axis
+    right, down = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, -1.0])
+    board = ChessboardTarget(centre, right, down)
+    w, h = board.size_m
+    return dataclasses.replace(board, origin_w=centre - 0.5 * w * right - 0.5 * h * down)
+
+
+def check_target_visible(seq: SyntheticSequence, target: ChessboardTarget,
+                         margin_px: float = 4.0) -> None:
+    """Raise ValueError unless the whole target sheet is unoccluded inside frame 0."""
+    T0 = seq.pose(0)
+    sheet = target.decal()
+    u, v = np.meshgrid(np.linspace(0, sheet.width_m, 9), np.linspace(0, sheet.height_m, 7))
+    p_w = sheet.point_w(u.ravel(), v.ravel())
+    p_c = (p_w - T0[:3, 3]) @ T0[:3, :3]
+    uv, _ = seq.camera.project(p_c)
+    seen = seq.point_on_surface(T0, uv)
+    if (np.any(p_c[:, 2] <= 0) or not np.all(seq.camera.in_image(uv, margin_px))
+            or np.max(np.linalg.norm(seen - p_w, axis=1)) > 1e-4):
+        raise ValueError("the target is not fully visible in frame 0")
+
+
+def sample_boxes(rng: np.random.Generator, path_w: np.ndarray, T_w_c0: np.ndarray,
+                 camera: CameraModel, target: ChessboardTarget | None,
+                 count: int = 3, tries: int = 2000) -> list[Box]:
+    """Up to ``count`` boxes standing on the floor, clear of the camera path (N, 3) by
+    OBJECT_CLEARANCE_M + 0.1 m, apart from each other, never between the first camera and
+    the target, the first of them in view of the first frame (depth variety)."""
+    boxes: list[Box] = []
+    sight_lines = None
+    if target is not None:
+        sheet = target.decal()
+        u, v = np.meshgrid(np.linspace(0, sheet.width_m, 7), np.linspace(0, sheet.height_m, 5))
+        sight_lines = sheet.point_w(u.ravel(), v.ravel())
+    margin = 0.05
+    for _ in range(tries):
+        if len(boxes) == count:
+            break
+        half = np.array([rng.uniform(0.2, 0.45), rng.uniform(0.2, 0.45)])
+        height = rng.uniform(0.4, 1.3)
+        centre = rng.uniform(ROOM.min_w[:2] + half + margin, ROOM.max_w[:2] - half - margin)
+        box = Box(np.array([*(centre - half), 0.0]), np.array([*(centre + half), height]))
+        if box.distance_w(path_w).min() < OBJECT_CLEARANCE_M + 0.1:
+            continue
+        if any(_boxes_overlap(box, other, 0.3) for other in boxes):
+            continue
+        if sight_lines is not None and segments_hit_box(T_w_c0[:3, 3], sight_lines, box):
+            continue
+        if not boxes and not _in_view(box, T_w_c0, camera):
+            continue
+        boxes.append(box)
+    return boxes
+
+
+def _boxes_overlap(a: Box, b: Box, gap_m: float) -> bool:
+    return bool(np.all(a.min_w[:2] - gap_m < b.max_w[:2]) and
+                np.all(b.min_w[:2] - gap_m < a.max_w[:2]))
+
+
+def _in_view(box: Box, T_w_c: np.ndarray, camera: CameraModel) -> bool:
+    """The box's centre projects into the central 70% of the image."""
+    centre = 0.5 * (box.min_w + box.max_w)
+    p_c = (centre - T_w_c[:3, 3]) @ T_w_c[:3, :3]
+    if p_c[2] <= 0.5:
+        return False
+    uv, _ = camera.project(p_c[None])
+    margin = 0.15 * min(camera.width, camera.height)
+    return bool(camera.in_image(uv, margin)[0])
+
+
+def segments_hit_box(origin_w: np.ndarray, ends_w: np.ndarray, box: Box) -> bool:
+    """Whether any segment from (3,) ``origin_w`` to one of (N, 3) ``ends_w`` crosses the
+    box (slab test with the segment parameter in [0, 1])."""
+    d = ends_w - origin_w
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = (box.min_w - origin_w) / d
+        b = (box.max_w - origin_w) / d
+    near = np.nanmax(np.minimum(a, b), axis=1)
+    far = np.nanmin(np.maximum(a, b), axis=1)
+    return bool(np.any((near <= far) & (far >= 0) & (near <= 1)))
+
+
+# -------------------------------------------------------------------- writing
+def write_sequence(seq: SyntheticSequence, out_dir: str | Path, progress: bool = True,
+                   overwrite: bool = False) -> Path:
+    """Render every frame and write the TUM-format folder of the module docstring.
+
+    Args:
+        overwrite: replace a previous ``monoslam synth`` output in ``out_dir``; without it
+            a non-empty ``out_dir`` is an error.
+    Returns:
+        The folder.
+    """
+    out = Path(out_dir)
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise ValueError(f"{out}: folder is not empty (use --force to replace a previous "
+                             "synthetic sequence)")
+        if not (out / "synth.yaml").is_file():
+            raise ValueError(f"{out}: not a monoslam synth folder; refusing to replace it")
+        shutil.rmtree(out / "rgb", ignore_errors=True)
+        for name in _OUTPUT_FILES:
+            (out / name).unlink(missing_ok=True)
+    (out / "rgb").mkdir(parents=True, exist_ok=True)
+    lines = ["# grey images rendered by monoslam synth", "# timestamp filename"]
+    bar = tqdm(seq.frames(), total=len(seq), disable=not progress, unit="frame",
+               desc="synth")
+    for t, gray in bar:
+        name = f"rgb/{t:.6f}.png"
+        if not cv2.imwrite(str(out / name), gray, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+            raise OSError(f"{out / name}: cannot write image")
+        lines.append(f"{t:.6f} {name}")
+    (out / "rgb.txt").write_text("\n".join(lines) + "\n")
+    write_tum(out / "groundtruth.txt", seq.groundtruth)
+    _write_yaml(out / "camera.yaml", seq.camera.to_mapping())
+    _write_yaml(out / "synth.yaml", _options_mapping(seq.options))
+    if seq.target is not None:
+        _write_yaml(out / "target.yaml", seq.target.to_mapping())
+    return out
+
+
+def _options_mapping(options: SynthOptions) -> dict[str, Any]:
+    data = dataclasses.asdict(options)
+    data["distortion"] = list(options.distortion)
+    return data
+
+
+def _write_yaml(path: Path, data: dict[str, Any]) -> None:
+    path.write_text(yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
+

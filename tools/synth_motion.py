@@ -1,0 +1,222 @@
+"""Camera trajectories of the synthetic sequences: smooth (C-infinity) functions of time.
+
+Every motion is a seeded sum of sinusoids (hand-held wobble, walking bob) around a
+:class:`MotionStage` (start position and the fixation point on the wall faced first),
+multiplied by a C2 ramp that starts the camera at rest, so position, velocity and
+acceleration are continuous and the pose at t = 0 is exactly the stage's. Poses are
+``T_w_c`` camera-to-world with the camera frame z forward, x right, y down; rotations are
+built with :mod:`monoslam.filters.geometry` only.
+
+Motions (durations for 30 fps; all are defined for any time):
+
+- ``smooth``: hand-held sideways/forward wobble looking at the wall 2-4 m away, about
+  1.5 m of travel in 10 s, rotations within about 15 degrees.
+- ``fast``: ``smooth`` played twice as fast.
+- ``rotation``: rotation about the camera centre (yaw +-30, pitch +-8, roll +-4 degrees)
+  with centimetre-level translation.
+- ``forward``: walking towards the wall (back and forth, 20 s period) with step bob and
+  sway.
+- ``disturbance``: ``smooth`` plus jolts (Liu et al. 2014): every 2-3 s a 0.12 s
+  out-and-back rotation of 0.045-0.07 rad and a few centimetres (20-40 px of image motion
+  per frame at 640x480, 30 fps).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from monoslam.filters.geometry import quat_to_rotmat, rotvec_to_quat
+from numpy.typing import ArrayLike
+
+MOTIONS = ("smooth", "fast", "rotation", "forward", "disturbance")
+RAMP_S = 1.0  # the camera starts at rest and reaches its full motion after this long
+
+
+@dataclass(frozen=True)
+class MotionStage:
+    """Where a motion happens (world frame, metres).
+
+    Attributes:
+        start_w: (3,) camera position at t = 0.
+        look_at_w: (3,) point the camera looks at at t = 0 (on the wall it faces).
+        walk_m: distance walked towards ``look_at_w`` by ``forward``.
+    """
+
+    start_w: np.ndarray
+    look_at_w: np.ndarray
+    walk_m: float = 2.5
+
+
+def smootherstep(x: np.ndarray) -> np.ndarray:
+    """C2 ramp 0 -> 1 on [0, 1] (6x^5 - 15x^4 + 10x^3), constant outside."""
+    x = np.clip(x, 0.0, 1.0)
+    return np.asarray(x**3 * (x * (6.0 * x - 15.0) + 10.0))
+
+
+def rotations_from_rotvecs(omega: np.ndarray) -> np.ndarray:
+    """(N, 3) rotation vectors -> (N, 3, 3) rotation matrices."""
+    return np.asarray(quat_to_rotmat(rotvec_to_quat(omega)))
+
+
+def look_at_rotation(eye_w: np.ndarray, target_w: np.ndarray,
+                     up_w: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """(N, 3, 3) R_w_c for cameras at (N, 3) ``eye_w`` looking at (N, 3) ``target_w`` with
+    no roll about ``up_w``: columns x right (forward x up), y down, z forward."""
+    z = target_w - eye_w
+    z = z / np.linalg.norm(z, axis=-1, keepdims=True)
+    x = np.cross(z, up_w)
+    x = x / np.linalg.norm(x, axis=-1, keepdims=True)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=-1)
+
+
+@dataclass(frozen=True)
+class SinusoidSum:
+    """Sum of sinusoids per dimension, minus its value at t = 0 (so it starts at 0).
+
+    Attributes:
+        amplitudes, freqs_hz, phases: (K, D) arrays; value(t)_d = sum_k a sin(2 pi f t + p).
+    """
+
+    amplitudes: np.ndarray
+    freqs_hz: np.ndarray
+    phases: np.ndarray
+
+    @classmethod
+    def random(cls, rng: np.random.Generator, amplitudes: ArrayLike,
+               freqs_hz: ArrayLike, jitter: float = 0.2) -> SinusoidSum:
+        """Nominal (K, D) amplitudes and frequencies, each scaled by 1 +- ``jitter``, with
+        uniform random phases."""
+        a = np.asarray(amplitudes, dtype=np.float64)
+        f = np.asarray(freqs_hz, dtype=np.float64)
+        return cls(a * rng.uniform(1 - jitter, 1 + jitter, a.shape),
+                   f * rng.uniform(1 - jitter, 1 + jitter, f.shape),
+                   rng.uniform(0.0, 2 * np.pi, a.shape))
+
+    def __call__(self, t_s: np.ndarray) -> np.ndarray:
+        """(N,) times -> (N, D) values."""
+        t = np.asarray(t_s, dtype=np.float64)[:, None, None]
+        arg = 2 * np.pi * self.freqs_hz[None] * t + self.phases[None]
+        value = (self.amplitudes[None] * np.sin(arg)).sum(axis=1)
+        return np.asarray(value - (self.amplitudes * np.sin(self.phases)).sum(axis=0))
+
+
+@dataclass(frozen=True)
+class Jolts:
+    """Short out-and-back bumps ``A sin^4(pi (t - t0) / D)`` (C3, zero outside [t0, t0+D]).
+
+    Attributes:
+        starts_s: (J,) start times; duration_s: D.
+        rot_c: (J, 3) peak rotation vectors in the camera frame, rad.
+        trans_w: (J, 3) peak translations in the world frame, metres.
+    """
+
+    starts_s: np.ndarray
+    duration_s: float
+    rot_c: np.ndarray
+    trans_w: np.ndarray
+
+    @classmethod
+    def random(cls, rng: np.random.Generator, horizon_s: float = 600.0) -> Jolts:
+        """A jolt every 2-3 s from about 1.5 s on, up to ``horizon_s``."""
+        gaps = rng.uniform(2.0, 3.0, int(horizon_s / 2.0) + 1)
+        starts = 1.5 + rng.uniform(0.0, 0.5) + np.concatenate([[0.0], np.cumsum(gaps)[:-1]])
+        n = len(starts)
+        angle = rng.uniform(0.045, 0.07, n) * rng.choice([-1.0, 1.0], n)
+        direction = rng.uniform(0, 2 * np.pi, n)  # of the rotation axis in the image plane
+        rot = np.stack([np.cos(direction), np.sin(direction), 0.1 * rng.standard_normal(n)],
+                       axis=1) * angle[:, None]
+        trans = rng.normal(0.0, 0.02, (n, 3))
+        return cls(starts, 0.12, rot, trans)
+
+    def weights(self, t_s: np.ndarray) -> np.ndarray:
+        """(N, J) bump values in [0, 1]."""
+        x = (np.asarray(t_s, dtype=np.float64)[:, None] - self.starts_s[None]) / self.duration_s
+        inside = (x > 0) & (x < 1)
+        return np.where(inside, np.sin(np.pi * np.clip(x, 0, 1)) ** 4, 0.0)
+
+
+class CameraMotion:
+    """A seeded camera trajectory: :meth:`poses` gives T_w_c at any times."""
+
+    def __init__(self, kind: str, stage: MotionStage, seed: int) -> None:
+        if kind not in MOTIONS:
+            raise ValueError(f"motion: {kind!r} is not one of {list(MOTIONS)}")
+        self.kind = kind
+        self.stage = stage
+        rng = np.random.default_rng([seed, MOTIONS.index(kind), 7031])
+        # (K, 3) nominal amplitudes/frequencies, world x (sideways), y (towards wall), z
+        self._position = SinusoidSum.random(
+            rng, [[0.25, 0.15, 0.05], [0.06, 0.04, 0.02]], [[0.10, 0.13, 0.17],
+                                                             [0.37, 0.41, 0.53]])
+        self._fixation = SinusoidSum.random(rng, [[0.25, 0.0, 0.12]], [[0.08, 0.1, 0.11]])
+        # camera-frame rotation vector wobble (pitch, yaw, roll), rad: tremor and roll
+        self._wobble = SinusoidSum.random(
+            rng, [[0.026, 0.026, 0.05], [0.009, 0.009, 0.004]],
+            [[0.6, 0.55, 0.09], [1.3, 1.2, 0.7]])
+        # rotation motion: world yaw, camera pitch and roll; tiny translation
+        self._turn = SinusoidSum.random(rng, [[0.52, 0.14, 0.07]], [[0.07, 0.11, 0.05]])
+        self._jitter = SinusoidSum.random(rng, [[0.015, 0.015, 0.01]], [[0.2, 0.33, 0.47]])
+        # walking: sway (x), bob (z), slow drift (x) and head wobble
+        self._walk = SinusoidSum.random(rng, [[0.025, 0.0, 0.02], [0.1, 0.0, 0.0]],
+                                        [[0.9, 1.0, 1.8], [0.06, 1.0, 1.0]], jitter=0.1)
+        self._head = SinusoidSum.random(rng, [[0.05, 0.07, 0.02]], [[0.15, 0.12, 0.2]])
+        self._jolts = Jolts.random(rng)
+
+    def poses(self, t_s: np.ndarray) -> np.ndarray:
+        """(N,) times in seconds -> (N, 4, 4) T_w_c."""
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        if self.kind == "fast":
+            r_w, R_w_c = self._hand_held(2.0 * t)
+        elif self.kind == "rotation":
+            r_w, R_w_c = self._rotation(t)
+        elif self.kind == "forward":
+            r_w, R_w_c = self._forward(t)
+        else:
+            r_w, R_w_c = self._hand_held(t)
+            if self.kind == "disturbance":
+                w = self._jolts.weights(t)
+                r_w = r_w + w @ self._jolts.trans_w
+                R_w_c = R_w_c @ rotations_from_rotvecs(w @ self._jolts.rot_c)
+        T = np.tile(np.eye(4), (len(t), 1, 1))
+        T[:, :3, :3] = R_w_c
+        T[:, :3, 3] = r_w
+        return T
+
+    def _ramp(self, t: np.ndarray) -> np.ndarray:
+        return smootherstep(t / RAMP_S)[:, None]
+
+    def _hand_held(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        env = self._ramp(t)
+        r_w = self.stage.start_w + env * self._position(t)
+        look = self.stage.look_at_w + env * self._fixation(t)
+        R = look_at_rotation(r_w, look)
+        return r_w, R @ rotations_from_rotvecs(env * self._wobble(t))
+
+    def _rotation(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        env = self._ramp(t)
+        r_w = self.stage.start_w + env * self._jitter(t)
+        R0 = look_at_rotation(self.stage.start_w[None], self.stage.look_at_w[None])[0]
+        turn = env * self._turn(t)
+        yaw_w = np.zeros((len(t), 3))
+        yaw_w[:, 2] = turn[:, 0]
+        pitch_roll_c = np.zeros((len(t), 3))
+        pitch_roll_c[:, 0] = turn[:, 1]
+        pitch_roll_c[:, 2] = turn[:, 2]
+        R = rotations_from_rotvecs(yaw_w) @ R0 @ rotations_from_rotvecs(pitch_roll_c)
+        return r_w, R @ rotations_from_rotvecs(0.3 * env * self._wobble(t))
+
+    def _forward(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        env = self._ramp(t)
+        ahead = self.stage.look_at_w - self.stage.start_w
+        ahead[2] = 0.0
+        ahead /= np.linalg.norm(ahead)
+        side = np.cross(ahead, [0.0, 0.0, 1.0])
+        # back and forth, 20 s period: 0 -> walk_m in 10 s (C-infinity, starts at rest)
+        progress = 0.5 * self.stage.walk_m * (1.0 - np.cos(np.pi * t / 10.0))
+        walk = env * self._walk(t)
+        r_w = (self.stage.start_w + progress[:, None] * ahead
+               + walk[:, :1] * side + walk[:, 2:3] * np.array([0.0, 0.0, 1.0]))
+        R = look_at_rotation(r_w, np.broadcast_to(self.stage.look_at_w, r_w.shape))
+        return r_w, R @ rotations_from_rotvecs(env * self._head(t))
