@@ -5,30 +5,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import yaml
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.configuration import ConfigError
+from monoslam.tools.camera_io import load_camera
 
 
 def load_calibration(path: str | Path) -> CameraModel:
-    """A ``camera.yaml`` (monoslam or OpenCV form) as a CameraModel; ConfigError names the
-    file on any problem."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such calibration file")
-    try:
-        text = path.read_text()
-        if text.startswith("%YAML"):  # OpenCV FileStorage header
-            text = text.split("\n", 1)[1]
-        data = yaml.safe_load(text.replace("!!opencv-matrix", ""))
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping of calibration keys")
-    try:
-        return CameraModel.from_mapping(data)
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: {exc}") from exc
+    """A calibration file in any format :func:`monoslam.tools.camera_io.load_camera` reads
+    (ConfigError naming the file on any problem)."""
+    return load_camera(path)
 
 
 def calibration_to_json(camera: CameraModel) -> bytes:

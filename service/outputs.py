@@ -9,6 +9,7 @@ from collections.abc import Callable
 
 import cv2
 import numpy as np
+from monoslam.tools.visualize import draw_image_annotations
 
 from .codecs import encode_image
 from .frames import ProcessedFrame
@@ -86,24 +87,11 @@ class MapPublisher:
 
 
 def annotate(frame: ProcessedFrame) -> np.ndarray:
-    """(H, W, 3) BGR drawing of a frame: 3-sigma search ellipses (predicted, red), matched
-    measurements (green) and the tracking state."""
+    """(H, W, 3) BGR drawing of a frame: the look of ``monoslam run --video``
+    (:func:`monoslam.tools.visualize.draw_image_annotations`, 3-sigma ellipses)."""
     image = cv2.cvtColor(frame.gray, cv2.COLOR_GRAY2BGR)
-    for f in frame.estimate.features:
-        if f.uv_predicted is not None and f.S is not None:
-            values, vectors = np.linalg.eigh(np.asarray(f.S, dtype=float))
-            if np.all(np.isfinite(values)) and np.all(values > 0):
-                axes = tuple(int(min(3.0 * np.sqrt(v), 1000)) for v in values)
-                angle = float(np.degrees(np.arctan2(vectors[1, 0], vectors[0, 0])))
-                centre = tuple(round(c) for c in f.uv_predicted)
-                cv2.ellipse(image, centre, (axes[0], axes[1]), angle, 0, 360, (0, 0, 255), 1)
-        if f.matched and f.uv_measured is not None:
-            centre = tuple(round(c) for c in f.uv_measured)
-            cv2.circle(image, centre, 3, (0, 255, 0), 1)
-    cv2.putText(image, f"{frame.estimate.state} {frame.estimate.n_measured}/"
-                f"{frame.estimate.n_features_in_state}", (5, 15), cv2.FONT_HERSHEY_SIMPLEX,
-                0.45, (255, 255, 0), 1)
-    return image
+    draw_image_annotations(image, frame.estimate)
+    return np.asarray(image)
 
 
 class AnnotatedPublisher:
