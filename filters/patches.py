@@ -22,9 +22,8 @@ the familiar K (R - t n^T / d) K^-1. Only the reference patch is warped (cv2.war
 to a ``size_px`` output), never the whole frame.
 
 With lens distortion the homography holds between *undistorted* pixels only; for a
-:class:`CameraModel` with distortion the warp is the local homography fitted to four plane
-points around the feature projected through the full camera model in both views, which
-includes the local effect of the distortion.
+:class:`CameraModel` with distortion the warp composes it with the first-order (affine)
+expansion of the distortion at the feature in each view, exact at the feature's pixel.
 """
 
 from __future__ import annotations
@@ -154,6 +153,20 @@ def plane_homography(
     return np.asarray(K @ M @ np.linalg.inv(K))
 
 
+def _distortion_affine(camera: CameraModel, m: np.ndarray) -> np.ndarray:
+    """(3, 3) affine map of ideal pixels to distorted pixels, the first-order expansion of
+    the lens distortion around the ideal normalised point ``m`` (2,)."""
+    md, dmd_dm = camera.distort(m[None, :])
+    F = np.diag([camera.fx, camera.fy])
+    J = F @ dmd_dm[0] @ np.linalg.inv(F)  # d uv_distorted / d uv_ideal
+    uv_ideal = F @ m + (camera.cx, camera.cy)
+    uv_dist = F @ md[0] + (camera.cx, camera.cy)
+    A = np.eye(3)
+    A[:2, :2] = J
+    A[:2, 2] = uv_dist - J @ uv_ideal
+    return A
+
+
 def local_plane_homography(
     camera: CameraModel,
     uv_ref_px: np.ndarray,
@@ -161,40 +174,39 @@ def local_plane_homography(
     T_w_c_cur: np.ndarray,
     p_w: np.ndarray,
     n_w: np.ndarray,
-    half_px: float,
 ) -> np.ndarray | None:
     """The plane homography around one feature for a camera with lens distortion.
 
-    The four pixels uv_ref +- half_px (corners of a square) are back-projected through
-    ``camera`` in the reference view, intersected with the plane (p_w, n_w), projected
-    into the current view (with distortion) and the homography fitted to these four
-    correspondences (cv2.getPerspectiveTransform).
+    H = A_cur K (R_cr + t_cr n_r^T / d_r) K^-1 A_ref^-1, where A_ref, A_cur are the
+    first-order (affine) expansions of the distortion at the feature's pixel in each view:
+    exact at the feature itself, first order in the distortion across the small patch.
 
+    Args:
+        camera: the camera (any distortion model).
+        uv_ref_px: (2,) the feature's distorted pixel in the reference view.
+        T_w_c_ref, T_w_c_cur, p_w, n_w: as :func:`plane_homography`.
     Returns:
-        (3, 3) H_cur_ref in distorted pixels, or None when a ray misses the plane or a
-        point falls behind the current camera.
+        (3, 3) H_cur_ref in distorted pixels, or None when the point is behind the current
+        camera or the plane passes through the reference centre.
     """
-    uv_ref = np.asarray(uv_ref_px, dtype=np.float64)
-    offsets = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * half_px
-    src = uv_ref[None, :] + offsets
-    rays_r, _ = camera.unproject(src)
-    R_wr, t_wr = T_w_c_ref[:3, :3], T_w_c_ref[:3, 3]
-    rays_w = rays_r @ R_wr.T
-    n = np.asarray(n_w, dtype=np.float64)
-    denom = rays_w @ n
-    if np.any(np.abs(denom) < 1e-12):
-        return None
-    lam = float(n @ (np.asarray(p_w, dtype=np.float64) - t_wr)) / denom
-    if np.any(lam <= 0):
-        return None
-    X_w = t_wr[None, :] + lam[:, None] * rays_w
+    uv_ref = np.asarray(uv_ref_px, dtype=np.float64).reshape(1, 2)
+    md_ref = (uv_ref - (camera.cx, camera.cy)) / (camera.fx, camera.fy)
+    m_ref, _ = camera.undistort_normalised(md_ref)
     T_c_w = np.linalg.inv(T_w_c_cur)
-    X_c = X_w @ T_c_w[:3, :3].T + T_c_w[:3, 3]
-    if np.any(X_c[:, 2] <= 1e-9):
+    p_c = T_c_w[:3, :3] @ np.asarray(p_w, dtype=np.float64) + T_c_w[:3, 3]
+    if p_c[2] <= 1e-9:
         return None
-    dst, _ = camera.project(X_c)
-    return np.asarray(cv2.getPerspectiveTransform(src.astype(np.float32),
-                                                  dst.astype(np.float32)), dtype=np.float64)
+    try:
+        H_ideal = plane_homography(camera.K, T_w_c_ref, T_w_c_cur, p_w, n_w)
+    except ValueError:
+        return None
+    # the ideal point where H sends the feature (exactly the projection when p_w is on
+    # the plane through itself, which it is by construction)
+    x = H_ideal @ np.array([*(camera.K[:2, :2] @ m_ref[0] + camera.K[:2, 2]), 1.0])
+    m_cur = (x[:2] / x[2] - (camera.cx, camera.cy)) / (camera.fx, camera.fy)
+    A_ref = _distortion_affine(camera, m_ref[0])
+    A_cur = _distortion_affine(camera, m_cur)
+    return np.asarray(A_cur @ H_ideal @ np.linalg.inv(A_ref))
 
 
 def warp_reference_patch(
@@ -335,8 +347,7 @@ def warp_patch(
     """
     H: np.ndarray | None
     if isinstance(camera, CameraModel) and camera.has_distortion and p_w is not None:
-        half = min((reference_patch.shape[0] - 1) / 2.0, 2.0 * size)
-        H = local_plane_homography(camera, uv_ref_px, T_w_c_ref, T_w_c_cur, p_w, n_w, half)
+        H = local_plane_homography(camera, uv_ref_px, T_w_c_ref, T_w_c_cur, p_w, n_w)
     else:
         K = camera.K if isinstance(camera, CameraModel) else np.asarray(camera)
         try:
