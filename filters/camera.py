@@ -137,10 +137,12 @@ class CameraModel:
             raise ConfigError(f"camera.{unknown[0]}: unknown key; allowed {sorted(known)}")
         model = str(d.get("distortion_model", "")).lower()
         coeffs: tuple[float, ...]
-        if "K1" in d or model == "civera":
+        if "K1" in d:
             model = "civera"
             coeffs = (float(d["K1"]), float(d.get("K2", 0.0)),
                       float(d["dx_mm"]), float(d["dy_mm"]))
+        elif model == "civera":
+            coeffs = tuple(float(c) for c in d["distortion"])  # as to_mapping() writes
         else:
             raw = d.get("distortion", ())
             if isinstance(raw, (int, float)):

@@ -89,3 +89,9 @@ def test_from_mapping_shared_formats() -> None:
 def test_bad_camera_is_a_clear_error(bad: dict) -> None:
     with pytest.raises(ConfigError, match="camera"):
         CameraModel.from_mapping(bad)
+
+
+@pytest.mark.parametrize("name", sorted(CAMERAS))
+def test_to_mapping_round_trip(name: str) -> None:
+    cam = CAMERAS[name]
+    assert CameraModel.from_mapping(cam.to_mapping()) == cam
