@@ -11,7 +11,7 @@ import numpy as np
 from monoslam.filters.camera import CameraModel
 
 from .config import BackendConfig
-from .graph import BackendError, GraphBuilder
+from .graph import BackendError, DegenerateError, GraphBuilder
 from .interface import BackendTiming
 
 T = TypeVar("T")
@@ -52,9 +52,9 @@ class GraphBackendBase:
         """Raise a BackendError when the keyframes cannot define a solution."""
         n_kf = self.builder.n_keyframes
         if n_kf == 0:
-            raise BackendError(f"{self.name}: no keyframes to optimise")
+            raise DegenerateError(f"{self.name}: no keyframes to optimise")
         if n_kf < 2 or not self.builder.active:
-            raise BackendError(
+            raise DegenerateError(
                 f"{self.name}: degenerate keyframe set: {n_kf} keyframe(s) and "
                 f"{len(self.builder.active)} landmarks seen from "
                 f"{self.config.min_landmark_observations} keyframes with at least "

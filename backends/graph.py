@@ -48,6 +48,11 @@ class BackendError(RuntimeError):
     optimiser failed); the message says which."""
 
 
+class DegenerateError(BackendError):
+    """The keyframes cannot define a solution yet: none, one, or no landmark seen from two
+    keyframes with enough parallax."""
+
+
 def pose_to_gtsam(T_w_c: np.ndarray) -> gtsam.Pose3:
     T = np.asarray(T_w_c, dtype=np.float64)
     # Re-orthonormalise: gtsam's Rot3 from a slightly non-orthogonal matrix drifts.
@@ -181,7 +186,7 @@ class GraphBuilder:
             else:
                 dist = float(np.linalg.norm(kf.T_w_c[:3, 3] - first_kf.T_w_c[:3, 3]))
             if dist < 1e-9:
-                raise BackendError(
+                raise DegenerateError(
                     "degenerate keyframes: the first two keyframes are at the same position, "
                     "so the scale prior has no baseline")
             inc.graph.add(gtsam.RangeFactorPose3(

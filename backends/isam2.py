@@ -37,6 +37,22 @@ class Isam2Backend(GraphBackendBase):
                              lambda: self.isam.update(inc.graph, inc.values))
             self._estimate = self.isam.calculateEstimate()
 
+    def add_keyframes(self, kfs: list[Keyframe]) -> None:
+        """Several keyframes in one iSAM2 update (a worker catching up merges its backlog
+        this way: one relinearisation and re-elimination instead of one per keyframe)."""
+        if len(kfs) == 1:
+            self.add_keyframe(kfs[0])
+            return
+        with self._timed(self._update_ms):
+            graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+            for kf in kfs:
+                inc = self.builder.add(kf)
+                graph.push_back(inc.graph)
+                values.insert(inc.values)
+            self._call_gtsam(f"update at keyframes {kfs[0].keyframe_id}..{kfs[-1].keyframe_id}",
+                             lambda: self.isam.update(graph, values))
+            self._estimate = self.isam.calculateEstimate()
+
     def optimise(self) -> None:
         self.check_optimisable()
         with self._timed(self._optimise_ms):
