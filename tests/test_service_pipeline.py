@@ -1,0 +1,294 @@
+"""Ingestion, decoding and the worker without a network: newest frame wins, bad input is
+counted and skipped, the stream gate, resets, sinks and the throttled log."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+import pytest
+from monoslam.service.codecs import DecodeLimits, encode_image
+from monoslam.service.errors import DropReason
+from monoslam.service.ingest import LatestSlot, SequenceTracker, StreamGate
+from monoslam.service.outputs import MapPublisher
+from monoslam.service.pipeline import CameraPipeline
+from monoslam.service.sinks import QueuedSink
+from monoslam.service.status import ThrottledLog
+from monoslam.service.wire import FrameHeader, pack_header
+from test_service_doubles import CAMERA, FakeFrontend, frame_image, raw_sample, wait_until
+
+LIMITS = DecodeLimits(max_payload_bytes=1_000_000, max_image_pixels=1_000_000)
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def make_pipeline(delay_s: float = 0.0, **kwargs):  # type: ignore[no-untyped-def]
+    frontends: list[FakeFrontend] = []
+
+    def factory(camera):  # type: ignore[no-untyped-def]
+        fe = FakeFrontend(camera, delay_s)
+        frontends.append(fe)
+        return fe
+
+    kwargs.setdefault("calibration", CAMERA)
+    pipe = CameraPipeline("cam0", factory, limits=LIMITS, **kwargs)
+    return pipe, frontends
+
+
+# ---------------------------------------------------------------------------- slot / gate
+def test_latest_slot_newest_wins() -> None:
+    replaced: list[int] = []
+    slot: LatestSlot[int] = LatestSlot(replaced.append)
+    assert slot.put(1) is False
+    assert slot.put(2) is True and slot.put(3) is True
+    assert replaced == [1, 2]
+    assert slot.take(0.0) == 3
+    assert slot.take(0.01) is None
+    slot.close()
+    assert slot.put(4) is False and slot.take(1.0) is None
+
+
+def test_latest_slot_take_wakes_on_put() -> None:
+    slot: LatestSlot[str] = LatestSlot()
+    threading.Timer(0.05, slot.put, args=("x",)).start()
+    t0 = time.monotonic()
+    assert slot.take(2.0) == "x"
+    assert time.monotonic() - t0 < 1.0
+
+
+def test_stream_gate_order_duplicates_restarts() -> None:
+    clock = Clock()
+    gate = StreamGate(publisher_timeout_s=2.0, restart_backjump_s=1.0, clock=clock)
+    assert gate.admit(1_000).restart is False
+    clock.t = 0.1
+    assert gate.admit(2_000).epoch == 0
+    with pytest.raises(ValueError) as dup:
+        gate.admit(2_000)
+    assert getattr(dup.value, "reason") == DropReason.DUPLICATE_TIMESTAMP  # noqa: B009
+    with pytest.raises(ValueError) as old:
+        gate.admit(1_500)
+    assert getattr(old.value, "reason") == DropReason.OUT_OF_ORDER  # noqa: B009
+    clock.t = 0.2
+    big_jump = gate.admit(2_000 + 5 * 10**9)
+    assert not big_jump.restart
+    back = gate.admit(100)  # 5 s back: the publisher started again
+    assert back.restart and back.epoch == 1
+    clock.t = 10.0  # silence, then later timestamps: resumed, same stream
+    resumed = gate.admit(200)
+    assert resumed.resumed and not resumed.restart and resumed.epoch == 1
+    clock.t = 20.0  # silence, then a small step back: a restart
+    assert gate.admit(150).restart
+
+
+def test_sequence_tracker_counts_gaps() -> None:
+    seq = SequenceTracker()
+    assert [seq.missing(s) for s in (0, 1, 4, 5, 0, 1)] == [0, 0, 2, 0, 0, 0]
+
+
+# ---------------------------------------------------------------------------- pipeline
+def test_good_frames_are_processed_and_recorded() -> None:
+    results = []
+    pipe, _ = make_pipeline(result_handlers=[results.append])
+    try:
+        for i in range(5):
+            pipe.submit(raw_sample(i, 1.0 + i * 0.1))
+            assert wait_until(lambda i=i: pipe.stats.processed_count == i + 1)
+        traj = pipe.trajectory()
+        assert len(traj) == 5
+        assert traj.positions_w[:, 0] == pytest.approx(0.01 * (1.0 + 0.1 * np.arange(5)))
+        assert results[-1].seq == 4 and results[-1].latency_ms["total"] >= 0
+        status = pipe.status()
+        assert status["frames_processed"] == 5 and status["frames_dropped"] == 0
+        assert status["state"] == "tracking" and status["last_seq"] == 4
+    finally:
+        pipe.close()
+
+
+def test_every_bad_input_is_counted_and_skipped() -> None:
+    pipe, fes = make_pipeline()
+    try:
+        img = frame_image(0)
+        jpeg = encode_image(img, "jpeg")
+        bad = {
+            DropReason.DECODE_FAILED: [
+                raw_sample(0, 0.01, encoding="jpeg", payload=np.random.default_rng(1).bytes(900)),
+                raw_sample(1, 0.02, encoding="jpeg", payload=jpeg[: len(jpeg) // 2]),
+            ],
+            DropReason.EMPTY_PAYLOAD: [raw_sample(2, 0.03, payload=b"")],
+            DropReason.SIZE_MISMATCH: [raw_sample(3, 0.04, width=60)],
+            DropReason.BAD_HEADER: [raw_sample(4, 0.05, attachment=b"\x00" * 10)],
+            DropReason.TOO_LARGE: [raw_sample(5, 0.06, width=5000, height=5000)],
+            DropReason.CALIBRATION_MISMATCH: [raw_sample(6, 0.07, image=np.zeros((40, 64),
+                                                                             np.uint8))],
+        }
+        unknown = bytearray(pack_header(FrameHeader(7, 80_000_000, 64, 48, "mono8", "cam0")))
+        unknown[5] = 77
+        bad[DropReason.UNKNOWN_ENCODING] = [raw_sample(7, 0.08, attachment=bytes(unknown))]
+        n = 0
+        for reason, samples in bad.items():
+            for k, s in enumerate(samples):
+                pipe.submit(s)
+                n += 1
+                assert wait_until(lambda r=reason, k=k: pipe.stats.drop_count(r) == k + 1)
+        assert wait_until(lambda: pipe.status()["frames_dropped"] == n)
+        # still alive: a good frame goes through
+        pipe.submit(raw_sample(10, 1.0))
+        assert wait_until(lambda: pipe.stats.processed_count == 1)
+        # duplicate and out-of-order timestamps
+        pipe.submit(raw_sample(11, 1.0))
+        assert wait_until(lambda: pipe.stats.drop_count(DropReason.DUPLICATE_TIMESTAMP) == 1)
+        pipe.submit(raw_sample(12, 0.9))
+        assert wait_until(lambda: pipe.stats.drop_count(DropReason.OUT_OF_ORDER) == 1)
+        # a front-end exception is counted; the filter is reset and the next frame works
+        poisoned = frame_image(13).copy()
+        poisoned[0, 0] = 255
+        pipe.submit(raw_sample(13, 1.1, image=poisoned))
+        assert wait_until(lambda: pipe.stats.drop_count(DropReason.FRONTEND_ERROR) == 1)
+        pipe.submit(raw_sample(14, 1.2))
+        assert wait_until(lambda: pipe.stats.processed_count == 2)
+        assert fes[0].resets == 1
+    finally:
+        pipe.close()
+
+
+def test_publisher_restart_resets_the_filter_and_the_trajectory() -> None:
+    pipe, fes = make_pipeline()
+    try:
+        for i in range(3):
+            pipe.submit(raw_sample(i, 10.0 + i * 0.1))
+            assert wait_until(lambda i=i: pipe.stats.processed_count == i + 1)
+        pipe.submit(raw_sample(0, 0.0))  # the publisher came back from the start
+        assert wait_until(lambda: pipe.stats.processed_count == 4)
+        assert fes[0].resets == 1
+        assert len(pipe.trajectory()) == 1
+        assert pipe.status()["stream_restarts"] == 1
+    finally:
+        pipe.close()
+
+
+def test_reset_request() -> None:
+    pipe, fes = make_pipeline()
+    try:
+        pipe.submit(raw_sample(0, 1.0))
+        assert wait_until(lambda: pipe.stats.processed_count == 1)
+        pipe.request_reset()
+        pipe.submit(raw_sample(1, 1.1))
+        assert wait_until(lambda: pipe.stats.processed_count == 2)
+        assert fes[0].resets == 1 and len(pipe.trajectory()) == 1
+    finally:
+        pipe.close()
+
+
+def test_no_calibration_until_the_provider_knows() -> None:
+    known: dict[str, object] = {}
+    pipe, _ = make_pipeline(calibration=None, calibration_provider=known.get,
+                            calibration_retry_s=0.0)
+    try:
+        pipe.submit(raw_sample(0, 1.0))
+        assert wait_until(lambda: pipe.stats.drop_count(DropReason.NO_CALIBRATION) == 1)
+        known["cam0"] = CAMERA
+        pipe.submit(raw_sample(1, 1.1))
+        assert wait_until(lambda: pipe.stats.processed_count == 1)
+    finally:
+        pipe.close()
+
+
+def test_overload_drops_instead_of_queueing() -> None:
+    delay_s = 0.03
+    results = []
+    pipe, _ = make_pipeline(delay_s=delay_s, result_handlers=[results.append])
+    try:
+        n = 150
+        t0 = time.monotonic()
+        for i in range(n):  # ~500 Hz, 15x faster than the front end
+            pipe.submit(raw_sample(i, i / 500.0))
+            time.sleep(0.002)
+        sent_s = time.monotonic() - t0
+        assert wait_until(lambda: pipe.status()["frames_processed"]
+                          + pipe.stats.drop_count(DropReason.BUSY) == n)
+        processed = pipe.stats.processed_count
+        assert processed < n / 3
+        assert processed >= 0.5 * sent_s / delay_s
+        assert pipe.stats.drop_count(DropReason.BUSY) == n - processed
+        totals = [r.latency_ms["total"] for r in results]
+        # bounded by a front-end step plus a decode, never by a backlog
+        assert max(totals) < 4 * delay_s * 1e3
+        assert results[-1].seq >= n - 3  # the newest frame was the last one processed
+    finally:
+        pipe.close()
+
+
+# ---------------------------------------------------------------------------- sinks, log
+class SlowSink:
+    name = "slow"
+
+    def __init__(self) -> None:
+        self.seen: list[int] = []
+        self.closed = False
+
+    def handle(self, frame) -> None:  # type: ignore[no-untyped-def]
+        time.sleep(0.02)
+        self.seen.append(frame.seq)
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_slow_sink_does_not_slow_the_worker() -> None:
+    sink = SlowSink()
+    queued = QueuedSink(sink, max_frames=2)
+    pipe, _ = make_pipeline(sinks=[queued])
+    try:
+        t0 = time.monotonic()
+        for i in range(20):
+            pipe.submit(raw_sample(i, 1.0 + i * 0.01))
+            assert wait_until(lambda i=i: pipe.stats.processed_count == i + 1)
+        assert time.monotonic() - t0 < 20 * 0.02  # faster than the sink
+    finally:
+        pipe.close()
+    assert sink.closed
+    counts = queued.counts()
+    assert counts["dropped"] > 0 and counts["handled"] + counts["dropped"] == 20
+    assert sink.seen[-1] == 19  # the newest frame is never the one dropped
+
+
+def test_map_publisher_rate_and_change() -> None:
+    from monoslam.service.frames import ProcessedFrame
+    from monoslam.service.messages import from_json
+
+    clock = Clock()
+    sent: list[bytes] = []
+    pub = MapPublisher(sent.append, rate_hz=2.0, clock=clock)
+    fe = FakeFrontend(CAMERA)
+    est = fe.process(frame_image(0), 1.0, 0)
+    frame = ProcessedFrame("cam0", 0, 0, est, frame_image(0))
+    pub.handle(frame)
+    clock.t = 0.1
+    pub.handle(frame)  # too soon
+    clock.t = 1.0
+    pub.handle(frame)  # unchanged map
+    assert len(sent) == 1
+    message = from_json(sent[0])
+    assert message["features"][0]["id"] == 1 and len(message["features"][0]["cov_p_w"]) == 9
+
+
+def test_throttled_log(caplog: pytest.LogCaptureFixture) -> None:
+    clock = Clock()
+    log = ThrottledLog(logging.getLogger("t"), every_s=5.0, clock=clock)
+    with caplog.at_level(logging.WARNING):
+        assert log.warning("a", "first")
+        for _ in range(100):
+            assert not log.warning("a", "again")
+        assert log.warning("b", "other kind")
+        clock.t = 6.0
+        assert log.warning("a", "later")
+    assert len(caplog.records) == 3
+    assert "100 more" in caplog.records[-1].getMessage()
