@@ -1,14 +1,51 @@
-"""Configuration of the EKF front end (the ``frontend:`` section)."""
+"""Configuration of the EKF front end (the ``frontend:`` section of the YAML file).
+
+Each part of the front end owns its sub-section (``frontend.motion``, ``frontend.search``,
+...), defined next to the code that uses it; this module assembles them.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from .configuration import setting
+from .detection import DetectionConfig
+from .health import HealthConfig
+from .inverse_depth import FeatureInitConfig
+from .klt import KltConfig
+from .map_management import MapConfig
+from .motion import MotionConfig
+from .patches import PatchConfig
+from .ransac import RansacConfig
+from .search import SearchConfig
 
 
 @dataclass(frozen=True)
 class FrontendConfig:
-    """Front-end parameters. Units in each name; defaults follow Civera et al. 2010."""
+    """Front-end parameters. Units are in the names; defaults follow Civera et al. 2010
+    where they apply and work on the shared real data and on ``monoslam synth`` output."""
 
-    sigma_pixel: float = setting(1.0, low=0.05, high=20.0, doc="measurement noise, px")
+    sigma_pixel: float = setting(1.0, low=0.05, high=20.0, doc="measurement noise std, px")
+    sigma_v_init_mps: float = setting(0.025, low=0.0, high=100.0,
+                                      doc="initial linear velocity std")
+    sigma_omega_init_radps: float = setting(0.025, low=0.0, high=100.0,
+                                            doc="initial angular velocity std")
+    outlier_rejection: str = setting("ransac", choices=("ransac", "gate"),
+                                     doc="1-point RANSAC, or accept every gated match")
+    klt_recovery: bool = setting(True, doc="Liu et al. 2014 KLT-assisted re-prediction")
+    klt_trigger_ratio: float = setting(
+        0.5, low=0.0, high=1.0, doc="run KLT recovery when fewer of the searched are found"
+    )
+    target_max_tries: int = setting(30, low=1, high=10000,
+                                    doc="frames to look for the start-up target")
+    target_corner_sigma_m: float = setting(1e-3, low=1e-6, high=1.0,
+                                           doc="std of the known target corners")
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    features: FeatureInitConfig = field(default_factory=FeatureInitConfig)
+    detection: DetectionConfig = field(default_factory=DetectionConfig)
+    patches: PatchConfig = field(default_factory=PatchConfig)
+    search: SearchConfig = field(default_factory=SearchConfig)
+    klt: KltConfig = field(default_factory=KltConfig)
+    ransac: RansacConfig = field(default_factory=RansacConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    health: HealthConfig = field(default_factory=HealthConfig)

@@ -15,15 +15,14 @@ from typing import Any
 
 import numpy as np
 import yaml
-from threadpoolctl import threadpool_limits
-from tqdm import tqdm
-
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.config import FrontendConfig
 from monoslam.filters.estimate import Estimate, TrackingState
-from monoslam.filters.frontend import Frontend
+from monoslam.filters.frontend import FrameRejected, Frontend
 from monoslam.filters.target import TargetSpec
 from monoslam.tools.trajectory import Trajectory
+from threadpoolctl import threadpool_limits
+from tqdm import tqdm
 
 log = logging.getLogger(__name__)
 
@@ -108,7 +107,7 @@ def run_frontend(
             t0 = time.perf_counter()
             try:
                 estimate = frontend.process(frame.gray, frame.timestamp_s, frame.index)
-            except ValueError as exc:
+            except FrameRejected as exc:
                 log.warning("frame %d skipped: %s", frame.index, exc)
                 run.skipped_frames.append(frame.index)
                 continue

@@ -1,0 +1,468 @@
+"""The MonoSLAM front end: one EKF over camera and map, driven frame by frame.
+
+Per frame (Davison et al. 2007; Civera et al. 2010; Liu et al. 2014):
+
+1. predict the camera with the constant-velocity model (``motion.predict``);
+2. predict every feature's pixel and innovation covariance S (``measurement``);
+3. active search: NCC of each feature's patch inside its chi2 gate (``search``);
+4. when active search fails under a sudden motion, KLT tracks from the previous frame give
+   a camera-only update whose velocity change becomes the mean of the process noise, and
+   the frame is predicted and searched again (Liu et al. 2014, sec. III);
+5. outlier rejection and update: 1-point RANSAC with rescue of high-innovation inliers
+   (``ransac``), or JCBB, or a plain gated update;
+6. map management: delete features found in fewer than half of their attempts, convert
+   inverse-depth features with a low linearity index to XYZ, add new features in image
+   regions away from the current ones (``map_management``, ``detection``);
+7. tracking health; when lost, re-initialise at the last pose (``health``).
+
+The front end owns the filter state (the only writer through ``FilterState``'s methods)
+and the image-side records (patches) of the features. It does no I/O.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import measurement, motion
+from .camera import CameraModel
+from .config import FrontendConfig
+from .detection import detect_corners
+from .estimate import Estimate, FeatureReport, TrackingState
+from .geometry import pose_matrix, rotmat_to_quat
+from .health import HealthMonitor
+from .inverse_depth import init_inverse_depth, inverse_depth_to_xyz, linearity_index
+from .klt import klt_track
+from .map_management import (
+    FeatureTrack,
+    features_to_delete,
+    features_to_evict,
+    n_features_to_add,
+)
+from .patches import extract_patch
+from .ransac import one_point_ransac
+from .search import SearchResult, active_search
+from .state import CAMERA_DIM, FeatureKind, FilterState
+from .target import TargetSpec, detect_target
+from .update import ekf_update, pose_covariance_w
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class _FrameMatches:
+    """Search outcome of one frame, aligned with the rows of a MeasurementPrediction."""
+
+    pred: measurement.MeasurementPrediction
+    S: np.ndarray  # (N, 2, 2)
+    result: SearchResult
+    accepted: np.ndarray  # (N,) bool, inliers used by the update
+    nis: float | None
+
+
+class FrameRejected(ValueError):
+    """A frame the front end cannot use (wrong size or type, timestamp not increasing);
+    the filter is unchanged."""
+
+
+class Frontend:
+    """EKF MonoSLAM over a stream of grey frames from one calibrated camera.
+
+    Args:
+        camera: the calibrated camera (images must have its size).
+        config: the ``frontend`` configuration section.
+        seed: seed of the random generator (RANSAC hypotheses, detection boxes).
+        target: a known start-up target (metric scale), or None for a targetless start.
+    """
+
+    def __init__(
+        self,
+        camera: CameraModel,
+        config: FrontendConfig,
+        seed: int = 0,
+        target: TargetSpec | None = None,
+    ) -> None:
+        self.camera = camera
+        self.config = config
+        self.target = target
+        self._seed = seed
+        self._rng = np.random.default_rng(seed)
+        self.health = HealthMonitor(config.health)
+        self.state: FilterState | None = None
+        self.tracks: dict[int, FeatureTrack] = {}
+        self._last_t: float | None = None
+        self._prev_gray: np.ndarray | None = None
+        self._last_T_w_c = np.eye(4)
+        self._target_tries = 0
+        self.n_reinitialisations = 0
+
+    # ------------------------------------------------------------------ public API
+    def reset(self) -> None:
+        """Forget the map and the trajectory; the next frame starts a new run."""
+        self.state = None
+        self.tracks = {}
+        self.health.reset()
+        self._last_t = None
+        self._prev_gray = None
+        self._last_T_w_c = np.eye(4)
+        self._target_tries = 0
+        self._rng = np.random.default_rng(self._seed)
+
+    def process(self, gray: np.ndarray, timestamp_s: float, frame_index: int) -> Estimate:
+        """Run one frame.
+
+        Args:
+            gray: (H, W) uint8 image of the camera's size.
+            timestamp_s: capture time, strictly increasing.
+            frame_index: index of the frame (reported in the Estimate).
+        Raises:
+            FrameRejected: wrong image size or type, or a non-increasing timestamp (the
+                frame is rejected and the filter is unchanged).
+        """
+        self._check_frame(gray, timestamp_s)
+        timing: dict[str, float] = {}
+        t0 = time.perf_counter()
+        reinitialised = False
+        matches: _FrameMatches | None = None
+
+        if self.state is None:
+            reinitialised = self._initialise(gray, frame_index, self._last_T_w_c)
+            timing["map"] = (time.perf_counter() - t0) * 1e3
+        else:
+            assert self._last_t is not None
+            dt_s = timestamp_s - self._last_t
+            matches = self._track(gray, dt_s, frame_index, timing)
+            t_map = time.perf_counter()
+            self._manage_map(gray, frame_index, matches)
+            timing["map"] = (time.perf_counter() - t_map) * 1e3
+
+        n_accepted = int(matches.accepted.sum()) if matches is not None else 0
+        health = self.health.update(n_accepted, matches.nis if matches else None)
+        estimate = self._estimate(timestamp_s, frame_index, matches, health, reinitialised,
+                                  timing)
+        timing["total"] = (time.perf_counter() - t0) * 1e3
+        self._last_t = timestamp_s
+        self._prev_gray = gray
+        self._last_T_w_c = estimate.T_w_c
+        if health == TrackingState.LOST:
+            log.warning("frame %d: tracking lost; re-initialising at the last pose",
+                        frame_index)
+            self.n_reinitialisations += 1
+            self.state = None
+            self.tracks = {}
+            self.health.reset()
+        return estimate
+
+    # ------------------------------------------------------------------ frame checks
+    def _check_frame(self, gray: np.ndarray, timestamp_s: float) -> None:
+        if not isinstance(gray, np.ndarray) or gray.dtype != np.uint8 or gray.ndim != 2:
+            raise FrameRejected("frame must be a 2-d uint8 grey image")
+        if gray.shape != (self.camera.height, self.camera.width):
+            raise FrameRejected(
+                f"frame is {gray.shape[1]}x{gray.shape[0]}, the camera is "
+                f"{self.camera.width}x{self.camera.height}"
+            )
+        if not np.isfinite(timestamp_s):
+            raise FrameRejected(f"timestamp {timestamp_s} is not finite")
+        if self._last_t is not None and timestamp_s <= self._last_t:
+            raise FrameRejected(
+                f"timestamp {timestamp_s:.6f} s is not after the previous {self._last_t:.6f} s"
+            )
+
+    # ------------------------------------------------------------------ start-up
+    def _initial_camera(self, T_w_c: np.ndarray, sigma_pose: float) -> FilterState:
+        """A filter with the camera at ``T_w_c``, at rest, with the configured priors."""
+        cfg = self.config
+        x_v = np.zeros(CAMERA_DIM)
+        x_v[0:3] = T_w_c[:3, 3]
+        x_v[3:7] = rotmat_to_quat(T_w_c[:3, :3])
+        P_vv = np.zeros((CAMERA_DIM, CAMERA_DIM))
+        # The first pose fixes the gauge: (near) zero covariance, as in Civera et al. 2010.
+        P_vv[0:7, 0:7] = np.eye(7) * sigma_pose**2
+        P_vv[7:10, 7:10] = np.eye(3) * cfg.sigma_v_init_mps**2
+        P_vv[10:13, 10:13] = np.eye(3) * cfg.sigma_omega_init_radps**2
+        capacity = CAMERA_DIM + 6 * cfg.map.max_features + 16
+        return FilterState(x_v, P_vv, capacity=capacity)
+
+    def _initialise(self, gray: np.ndarray, frame_index: int, T_w_c: np.ndarray) -> bool:
+        """Start (or restart) the filter on this frame. Returns True when started."""
+        if self.target is not None and self._target_tries < self.config.target_max_tries:
+            self._target_tries += 1
+            found = detect_target(gray, self.camera, self.target)
+            if found is None:
+                log.info("frame %d: start-up target not found (try %d)", frame_index,
+                         self._target_tries)
+                if self._target_tries < self.config.target_max_tries:
+                    return False
+                log.warning("start-up target never found; starting without it (no scale)")
+            else:
+                T_w_c_target, corners_px = found
+                self.state = self._initial_camera(T_w_c_target, 1e-9)
+                self._add_known_features(gray, frame_index, corners_px)
+                self._add_features(gray, frame_index, self.config.map.target_measured)
+                return True
+        self.state = self._initial_camera(T_w_c, 1e-9)
+        self._add_features(gray, frame_index, self.config.map.target_measured)
+        return True
+
+    def _add_known_features(
+        self, gray: np.ndarray, frame_index: int, corners_px: np.ndarray
+    ) -> None:
+        """The target's extreme inner corners as XYZ features with a small covariance."""
+        assert self.state is not None and self.target is not None
+        sigma = self.config.target_corner_sigma_m
+        for i in self.target.key_corner_indices():
+            template = extract_patch(gray, corners_px[i], self.config.patches.size_px)
+            if template is None:
+                continue
+            fid = self.state.add_feature(
+                FeatureKind.XYZ, self.target.inner_corners_w[i],
+                np.zeros((3, CAMERA_DIM)), np.eye(3), np.eye(3) * sigma**2,
+            )
+            self.tracks[fid] = FeatureTrack(
+                fid, template, corners_px[i].copy(), self._T_w_c(), frame_index, known=True
+            )
+
+    # ------------------------------------------------------------------ tracking
+    def _predicted_visible(self) -> tuple[measurement.MeasurementPrediction, np.ndarray]:
+        assert self.state is not None
+        pred = measurement.predict_measurements(self.state, self.camera)
+        S = measurement.innovation_covariances(self.state, pred, self.config.sigma_pixel)
+        return pred, S
+
+    def _search(
+        self, gray: np.ndarray, pred: measurement.MeasurementPrediction, S: np.ndarray
+    ) -> SearchResult:
+        templates = [self.tracks[int(fid)].template for fid in pred.feature_ids]
+        visible = pred.visible
+        uv = np.where(visible[:, None], pred.uv_px, -1e6)
+        return active_search(gray, uv, S, templates, self.config.search)
+
+    def _track(
+        self, gray: np.ndarray, dt_s: float, frame_index: int, timing: dict[str, float]
+    ) -> _FrameMatches:
+        assert self.state is not None
+        cfg = self.config
+        t = time.perf_counter()
+        before_predict = self.state.copy() if cfg.klt_recovery else None
+        motion.predict(self.state, dt_s, cfg.motion)
+        timing["predict"] = (time.perf_counter() - t) * 1e3
+
+        t = time.perf_counter()
+        pred, S = self._predicted_visible()
+        result = self._search(gray, pred, S)
+        n_searched = int(result.searched.sum())
+        n_found = int(result.found.sum())
+        if (
+            before_predict is not None
+            and n_searched >= cfg.health.min_measured
+            and n_found < cfg.klt_trigger_ratio * n_searched
+        ):
+            recovered = self._klt_recovery(gray, dt_s, before_predict, frame_index)
+            if recovered is not None:
+                pred, S, result = recovered
+        timing["search"] = (time.perf_counter() - t) * 1e3
+
+        t = time.perf_counter()
+        accepted, nis = self._update(pred, S, result)
+        timing["update"] = (time.perf_counter() - t) * 1e3
+
+        for row, fid in enumerate(pred.feature_ids):
+            track = self.tracks[int(fid)]
+            if result.searched[row]:
+                track.attempts += 1
+            if accepted[row]:
+                track.matches += 1
+                track.last_seen_frame = frame_index
+                track.last_uv_px = result.uv_px[row].copy()
+        return _FrameMatches(pred, S, result, accepted, nis)
+
+    def _klt_recovery(
+        self, gray: np.ndarray, dt_s: float, before_predict: FilterState, frame_index: int
+    ) -> tuple[measurement.MeasurementPrediction, np.ndarray, SearchResult] | None:
+        """Liu et al. 2014: estimate the sudden velocity change from KLT tracks, use it as
+        the mean of the process noise, predict again and search again."""
+        assert self.state is not None and self._prev_gray is not None
+        ids = [fid for fid, tr in self.tracks.items()
+               if tr.last_seen_frame == frame_index - 1 and tr.last_uv_px is not None]
+        if len(ids) < self.config.health.min_measured:
+            return None
+        uv_prev = np.array([self.tracks[f].last_uv_px for f in ids])
+        uv_klt, ok = klt_track(self._prev_gray, gray, uv_prev, None, self.config.klt)
+        if ok.sum() < self.config.health.min_measured:
+            return None
+        # Camera-only update on a copy of the predicted state, from the KLT tracks.
+        probe = self.state.copy()
+        pred = measurement.predict_measurements(probe, self.camera, feature_ids=ids)
+        S = measurement.innovation_covariances(probe, pred, self.config.sigma_pixel)
+        rows = np.flatnonzero(ok & pred.visible)
+        if rows.size < self.config.health.min_measured:
+            return None
+        matched = np.zeros(len(ids), dtype=bool)
+        matched[rows] = True
+        one_point_ransac(probe, self.camera, pred, S, uv_klt, matched,
+                         self.config.sigma_pixel, self._rng, self.config.ransac)
+        v_before = before_predict.x_v[7:13].copy()
+        mean_impulse = probe.x_v[7:13] - v_before
+        log.debug("frame %d: KLT recovery, velocity change %s", frame_index, mean_impulse)
+        self.state = before_predict
+        motion.predict(self.state, dt_s, self.config.motion, mean_impulse=mean_impulse)
+        pred2, S2 = self._predicted_visible()
+        return pred2, S2, self._search(gray, pred2, S2)
+
+    def _update(
+        self, pred: measurement.MeasurementPrediction, S: np.ndarray, result: SearchResult
+    ) -> tuple[np.ndarray, float | None]:
+        """Outlier rejection and the EKF update. Returns (accepted (N,) bool, mean NIS)."""
+        assert self.state is not None
+        cfg = self.config
+        found = result.found & pred.visible
+        accepted = np.zeros(len(found), dtype=bool)
+        if not found.any():
+            return accepted, None
+        innov = result.uv_px - pred.uv_px
+        nis_all = np.einsum("ni,nij,nj->n", innov, np.linalg.inv(S), innov)
+        if cfg.outlier_rejection == "ransac":
+            res = one_point_ransac(self.state, self.camera, pred, S, result.uv_px, found,
+                                   cfg.sigma_pixel, self._rng, cfg.ransac)
+            inliers = np.concatenate([np.asarray(res.low_innovation_inliers, dtype=int),
+                                      np.asarray(res.rescued, dtype=int)])
+            accepted[inliers] = True
+        else:
+            rows = np.flatnonzero(found)
+            ekf_update(self.state, pred, rows, result.uv_px[rows], cfg.sigma_pixel)
+            accepted[rows] = True
+        nis = float(nis_all[accepted].mean()) if accepted.any() else None
+        return accepted, nis
+
+    # ------------------------------------------------------------------ map management
+    def _manage_map(self, gray: np.ndarray, frame_index: int, matches: _FrameMatches) -> None:
+        assert self.state is not None
+        cfg = self.config
+        for fid in features_to_delete(self.tracks, cfg.map):
+            self._remove(fid)
+        self._convert_low_linearity()
+        n_measured = int(matches.accepted.sum())
+        n_add = n_features_to_add(n_measured, len(self.tracks), cfg.map)
+        wanted = cfg.map.target_measured - n_measured
+        if wanted > n_add and len(self.tracks) >= cfg.map.max_features:
+            for fid in features_to_evict(self.tracks, wanted - n_add, frame_index, cfg.map):
+                self._remove(fid)
+            n_add = n_features_to_add(n_measured, len(self.tracks), cfg.map)
+        if n_add > 0:
+            self._add_features(gray, frame_index, n_add, matches.pred)
+
+    def _remove(self, fid: int) -> None:
+        assert self.state is not None
+        self.state.remove_feature(fid)
+        del self.tracks[fid]
+
+    def _convert_low_linearity(self) -> None:
+        """Inverse depth -> XYZ when the linearity index is low (Civera et al. 2008).
+        An inverse-depth feature whose inverse depth went negative (behind the camera that
+        first saw it) is deleted: no consistent point explains it."""
+        assert self.state is not None
+        r_w = self.state.x_v[0:3]
+        to_convert, to_delete = [], []
+        for slot in self.state.slots():
+            if slot.kind != FeatureKind.INVERSE_DEPTH:
+                continue
+            y = self.state.x[slot.sl]
+            if y[5] <= 0.0:
+                to_delete.append(slot.feature_id)
+            elif linearity_index(y, self.state.P[slot.sl, slot.sl], r_w) < (
+                self.config.features.linearity_threshold
+            ):
+                to_convert.append(slot.feature_id)
+        for fid in to_delete:
+            self._remove(fid)
+        for fid in to_convert:  # slots move as features change size: look each one up anew
+            y = self.state.x[self.state.slot(fid).sl]
+            p_w, dp_dy = inverse_depth_to_xyz(y)
+            self.state.reparametrise(fid, FeatureKind.XYZ, p_w, dp_dy)
+
+    def _add_features(
+        self,
+        gray: np.ndarray,
+        frame_index: int,
+        n_wanted: int,
+        pred: measurement.MeasurementPrediction | None = None,
+    ) -> None:
+        assert self.state is not None
+        cfg = self.config
+        if pred is None or len(pred.feature_ids) != len(self.tracks):
+            pred = measurement.predict_measurements(self.state, self.camera,
+                                                    with_jacobians=False)
+        avoid = pred.uv_px[pred.visible] if len(pred.feature_ids) else np.zeros((0, 2))
+        corners = detect_corners(gray, n_wanted, avoid, cfg.detection, self._rng)
+        T_w_c = self._T_w_c()
+        for uv in corners[:n_wanted]:
+            template = extract_patch(gray, uv, cfg.patches.size_px)
+            if template is None:
+                continue
+            y, dy_dxv, dy_dm, R_m = init_inverse_depth(
+                self.state.x_v, uv, self.camera, cfg.features.rho0_inv_m,
+                cfg.features.sigma_rho_inv_m, cfg.sigma_pixel,
+            )
+            fid = self.state.add_feature(FeatureKind.INVERSE_DEPTH, y, dy_dxv, dy_dm, R_m)
+            self.tracks[fid] = FeatureTrack(fid, template, np.asarray(uv, float).copy(),
+                                            T_w_c, frame_index)
+
+    # ------------------------------------------------------------------ output
+    def _T_w_c(self) -> np.ndarray:
+        assert self.state is not None
+        return pose_matrix(self.state.x_v[0:3], self.state.x_v[3:7])
+
+    def _estimate(
+        self,
+        timestamp_s: float,
+        frame_index: int,
+        matches: _FrameMatches | None,
+        health: TrackingState,
+        reinitialised: bool,
+        timing: dict[str, float],
+    ) -> Estimate:
+        if self.state is None:  # still waiting for the target
+            return Estimate(timestamp_s, frame_index, self._last_T_w_c.copy(),
+                            np.eye(6) * 1e6, np.zeros(3), np.zeros(3),
+                            TrackingState.INITIALISING, (), timing, False)
+        x_v = self.state.x_v
+        rows: dict[int, int] = {}
+        if matches is not None:
+            rows = {int(fid): r for r, fid in enumerate(matches.pred.feature_ids)}
+        reports = []
+        for slot in self.state.slots():
+            y = self.state.x[slot.sl]
+            P_yy = self.state.P[slot.sl, slot.sl]
+            if slot.kind == FeatureKind.INVERSE_DEPTH:
+                p_w, J = inverse_depth_to_xyz(y)
+                cov = J @ P_yy @ J.T
+                kind = "inverse_depth"
+            else:
+                p_w, cov, kind = y.copy(), P_yy.copy(), "xyz"
+            r = rows.get(slot.feature_id)
+            if r is not None and matches is not None and matches.pred.visible[r]:
+                res = matches.result
+                reports.append(FeatureReport(
+                    slot.feature_id, p_w, cov, kind,
+                    uv_predicted=matches.pred.uv_px[r].copy(), S=matches.S[r].copy(),
+                    uv_measured=res.uv_px[r].copy() if res.found[r] else None,
+                    matched=bool(matches.accepted[r]),
+                ))
+            else:
+                reports.append(FeatureReport(slot.feature_id, p_w, cov, kind))
+        return Estimate(
+            timestamp=timestamp_s,
+            frame_index=frame_index,
+            T_w_c=pose_matrix(x_v[0:3], x_v[3:7]),
+            pose_cov_w=pose_covariance_w(x_v, self.state.P_vv),
+            v_w=x_v[7:10].copy(),
+            omega_c=x_v[10:13].copy(),
+            state=health,
+            features=tuple(reports),
+            timing_ms=dict(timing),
+            reinitialised=reinitialised,
+        )
