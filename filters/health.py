@@ -65,7 +65,6 @@ class HealthMonitor:
                 self.state = TrackingState.TRACKING
             elif self._bad >= cfg.frames_to_lose:
                 self.state = TrackingState.LOST
-        elif self.state == TrackingState.TRACKING:
-            if self._bad >= cfg.frames_to_lose:
-                self.state = TrackingState.LOST
+        elif self.state == TrackingState.TRACKING and self._bad >= cfg.frames_to_lose:
+            self.state = TrackingState.LOST
         return self.state
