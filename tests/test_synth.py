@@ -1,0 +1,233 @@
+"""Synthetic sequences: the ground truth matches the rendered images, the folder reads back,
+generation is deterministic, the target is where target.yaml says, disturbance jolts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+from monoslam.filters.camera import CameraModel
+from monoslam.tools.cli import main
+from monoslam.tools.synth import ROOM, SyntheticSequence, SynthOptions, generate, write_sequence
+from monoslam.tools.synth_motion import MOTIONS
+from monoslam.tools.trajectory import read_tum
+
+PATCH = 11
+HALF = PATCH // 2
+
+
+def _ncc(a: np.ndarray, b: np.ndarray) -> float:
+    a = a - a.mean()
+    b = b - b.mean()
+    return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum() + 1e-12))
+
+
+def _patch(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    return cv2.getRectSubPix(image.astype(np.float32), (PATCH, PATCH),
+                             (float(uv[0]), float(uv[1])))
+
+
+def _covisible_points(seq: SyntheticSequence, i: int, j: int, rng: np.random.Generator,
+                      n: int = 400) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels of frame i and their projections in frame j for random surface points seen,
+    unoccluded, in both, whose whole patch lies on one face in both frames."""
+    cam = seq.camera
+    margin = HALF + 3
+    uv_i = np.column_stack([rng.uniform(margin, cam.width - 1 - margin, n),
+                            rng.uniform(margin, cam.height - 1 - margin, n)])
+    T_i, T_j = seq.pose(i), seq.pose(j)
+    p_w, face_i = seq.surface_at(T_i, uv_i)
+    p_c = (p_w - T_j[:3, 3]) @ T_j[:3, :3]
+    uv_j, _ = cam.project(p_c)
+    keep = (p_c[:, 2] > 0.1) & cam.in_image(uv_j, margin)
+    seen_j, face_j = seq.surface_at(T_j, uv_j)
+    keep &= np.linalg.norm(seen_j - p_w, axis=1) < 1e-4  # not occluded in frame j
+    keep &= face_i == face_j
+    offsets = np.array([[-HALF, -HALF], [HALF, -HALF], [-HALF, HALF], [HALF, HALF]], float)
+    for off in offsets:  # the patch does not straddle a depth or face edge
+        keep &= seq.surface_at(T_i, uv_i + off)[1] == face_i
+        keep &= seq.surface_at(T_j, uv_j + off)[1] == face_i
+    return uv_i[keep], uv_j[keep]
+
+
+def _ncc_scores(img_i: np.ndarray, img_j: np.ndarray, uv_i: np.ndarray,
+                uv_j: np.ndarray) -> np.ndarray:
+    scores = []
+    for a, b in zip(uv_i, uv_j):
+        pa = _patch(img_i, a)
+        if pa.std() < 4.0:  # no texture: correlation is undefined
+            continue
+        scores.append(_ncc(pa, _patch(img_j, b)))
+    return np.array(scores)
+
+
+@pytest.mark.parametrize(
+    ("motion", "distortion_model", "distortion"),
+    [("smooth", "none", ()), ("forward", "none", ()), ("disturbance", "none", ()),
+     ("smooth", "radtan", (-0.25, 0.06, 0.0, 0.0))],
+)
+def test_ground_truth_points_land_on_matching_image_content(
+        motion: str, distortion_model: str, distortion: tuple[float, ...]) -> None:
+    seq = generate(SynthOptions(width=320, height=240, frames=60, motion=motion, seed=3,
+                                distortion_model=distortion_model, distortion=distortion))
+    rng = np.random.default_rng(7)
+    i, j = 40, 50
+    img_i, img_j = seq.render(i), seq.render(j)
+    uv_i, uv_j = _covisible_points(seq, i, j, rng)
+    assert len(uv_i) > 100
+    scores = _ncc_scores(img_i, img_j, uv_i, uv_j)
+    assert len(scores) > 80
+    assert np.mean(scores > 0.9) > 0.9, np.percentile(scores, [5, 10, 50])
+    # control: the same points put 4 px off in frame j no longer match
+    wrong = _ncc_scores(img_i, img_j, uv_i, uv_j + np.array([4.0, 0.0]))
+    assert np.mean(wrong > 0.9) < 0.5
+
+
+def test_point_on_surface_is_on_a_face_and_projects_back() -> None:
+    seq = generate(SynthOptions(width=160, height=120, frames=10, seed=1))
+    rng = np.random.default_rng(2)
+    uv = np.column_stack([rng.uniform(0, 159, 200), rng.uniform(0, 119, 200)])
+    T = seq.pose(5)
+    p_w = seq.point_on_surface(T, uv)
+    uv_back, _ = seq.camera.project((p_w - T[:3, 3]) @ T[:3, :3])
+    np.testing.assert_allclose(uv_back, uv, atol=1e-6)
+    solids = [ROOM, *seq.scene.boxes]
+    on_a_plane = np.zeros(len(p_w), dtype=bool)
+    for box in solids:
+        inside = np.all((p_w >= box.min_w - 1e-6) & (p_w <= box.max_w + 1e-6), axis=1)
+        near = np.min(np.minimum(np.abs(p_w - box.min_w), np.abs(p_w - box.max_w)), axis=1)
+        on_a_plane |= inside & (near < 1e-6)
+    assert on_a_plane.all()
+
+
+def test_written_folder_reads_back(tmp_path: Path) -> None:
+    seq = generate(SynthOptions(width=96, height=72, frames=6, seed=4, target=True))
+    out = write_sequence(seq, tmp_path / "seq", progress=False)
+    rows = [ln.split() for ln in (out / "rgb.txt").read_text().splitlines()
+            if ln and not ln.startswith("#")]
+    assert len(rows) == 6
+    for k, (stamp, name) in enumerate(rows):
+        assert float(stamp) == pytest.approx(seq.stamps_s[k], abs=1e-6)
+        image = cv2.imread(str(out / name), cv2.IMREAD_UNCHANGED)
+        assert image.dtype == np.uint8 and image.shape == (72, 96)
+        np.testing.assert_array_equal(image, seq.render(k))
+    gt = read_tum(out / "groundtruth.txt")
+    np.testing.assert_allclose(gt.stamps_s, seq.stamps_s, atol=1e-6)
+    np.testing.assert_allclose(gt.poses(), seq.groundtruth.poses(), atol=1e-8)
+    cam = CameraModel.from_mapping(yaml.safe_load((out / "camera.yaml").read_text()))
+    assert cam == seq.camera
+    target = yaml.safe_load((out / "target.yaml").read_text())
+    assert target["pattern"] == "chessboard"
+    assert np.asarray(target["corners_w"]).shape == (4, 3)
+    cols, rows_ = target["pattern_size"]
+    assert np.asarray(target["inner_corners_w"]).shape == (cols * rows_, 3)
+    with pytest.raises(ValueError, match="not empty"):
+        write_sequence(seq, out, progress=False)
+
+
+def test_same_seed_gives_identical_bytes(tmp_path: Path) -> None:
+    def files(folder: str, seed: int) -> dict[str, bytes]:
+        code = main(["synth", str(tmp_path / folder), "--frames", "3", "--size", "80x60",
+                     "--seed", str(seed), "--motion", "disturbance", "--noise", "2",
+                     "--blur", "--exposure-drift", "--quiet"])
+        assert code == 0
+        root = tmp_path / folder
+        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+                if p.is_file()}
+
+    a, b, c = files("a", 5), files("b", 5), files("c", 6)
+    assert a == b
+    assert a.keys() == c.keys()
+    assert a["rgb/0.000000.png"] != c["rgb/0.000000.png"]
+
+
+def test_cli_rejects_a_bad_size(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["synth", str(tmp_path / "x"), "--size", "big"])
+    assert main(["synth", str(tmp_path / "y"), "--size", "8x8", "--quiet"]) == 1
+    assert "synth.width" in capsys.readouterr().err
+
+
+def test_target_corners_are_found_by_a_chessboard_detector() -> None:
+    seq = generate(SynthOptions(width=640, height=480, frames=1, seed=2, target=True))
+    assert seq.target is not None
+    T0 = seq.pose(0)
+    corners_w = seq.target.inner_corners_w()
+    expected, _ = seq.camera.project((corners_w - T0[:3, 3]) @ T0[:3, :3])
+    outer, _ = seq.camera.project((seq.target.outer_corners_w() - T0[:3, 3]) @ T0[:3, :3])
+    assert seq.camera.in_image(outer, 10).all()
+    gray = seq.render(0)
+    found, px = cv2.findChessboardCorners(
+        gray, seq.target.pattern_size,
+        flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    assert found
+    px = cv2.cornerSubPix(gray, px, (5, 5), (-1, -1),
+                          (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.01))
+    px = px.reshape(-1, 2)
+    if np.linalg.norm(px[0] - expected[0]) > np.linalg.norm(px[0] - expected[-1]):
+        px = px[::-1]  # OpenCV may list the grid from the other end
+    err = np.linalg.norm(px - expected, axis=1)
+    assert err.max() < 1.0, err.max()
+    assert err.mean() < 0.3, err.mean()
+
+
+def _image_motion_px(seq: SyntheticSequence) -> np.ndarray:
+    """(N-1,) largest frame-to-frame displacement of a 5x5 grid of surface points."""
+    cam = seq.camera
+    grid = np.stack(np.meshgrid(np.linspace(20, cam.width - 21, 5),
+                                np.linspace(20, cam.height - 21, 5)), -1).reshape(-1, 2)
+    out = []
+    for k in range(len(seq) - 1):
+        p_w = seq.point_on_surface(seq.pose(k), grid)
+        T = seq.pose(k + 1)
+        uv, _ = cam.project((p_w - T[:3, 3]) @ T[:3, :3])
+        out.append(np.linalg.norm(uv - grid, axis=1).max())
+    return np.array(out)
+
+
+def test_disturbance_has_short_strong_jolts() -> None:
+    smooth = _image_motion_px(generate(SynthOptions(frames=300, motion="smooth", seed=1,
+                                                    width=640, height=480)))
+    jolted = _image_motion_px(generate(SynthOptions(frames=300, motion="disturbance", seed=1,
+                                                    width=640, height=480)))
+    assert smooth.max() < 10.0
+    assert jolted.max() > 20.0 and jolted.max() > 3 * smooth.max()
+    strong = jolted > 15.0
+    assert 3 <= strong.sum() <= 20  # a few jolts of a few frames each
+    assert np.median(jolted) < 2 * np.median(smooth)  # smooth between the jolts
+
+
+@pytest.mark.parametrize("motion", MOTIONS)
+def test_motions_start_at_rest_stay_clear_and_have_the_described_extent(motion: str) -> None:
+    seq = generate(SynthOptions(width=64, height=48, frames=300, motion=motion, seed=11))
+    gt = seq.groundtruth
+    P = gt.positions_w
+    assert ROOM.inner_clearance_w(P).min() >= 0.8
+    assert all(b.distance_w(P).min() >= 0.5 for b in seq.scene.boxes)
+    v0 = (P[1] - P[0]) * 30.0
+    assert np.linalg.norm(v0) < 0.01  # starts at rest
+    # C2: the acceleration (central differences, h = 1 ms) barely changes over 10 us (a
+    # step would not shrink with the interval; the jolts reach ~10^4 m/s^3)
+    h, t = 1e-3, np.linspace(0.002, 10.0, 4000)
+
+    def accel(times: np.ndarray) -> np.ndarray:
+        p = [seq.motion.poses(times + k * h)[:, :3, 3] for k in (-1, 0, 1)]
+        return (p[0] - 2 * p[1] + p[2]) / h**2
+
+    assert np.abs(accel(t + 1e-5) - accel(t)).max() < 0.2
+    R = gt.rotations()
+    angles = np.degrees([np.arccos(np.clip((np.trace(R[0].T @ Rk) - 1) / 2, -1, 1))
+                         for Rk in R])
+    length = gt.path_length()
+    if motion == "smooth":
+        assert 1.0 <= length <= 2.2 and 5.0 < angles.max() <= 17.0
+    elif motion == "fast":
+        assert 2.0 <= length <= 4.4
+    elif motion == "rotation":
+        assert length < 0.4 and angles.max() > 25.0
+    elif motion == "forward":
+        assert length > 2.5
+        assert P[-1, 1] - P[0, 1] > 2.5
