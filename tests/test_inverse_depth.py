@@ -35,10 +35,12 @@ def test_init_inverse_depth_jacobians(name: str) -> None:
         y, dy_dxv, dy_dm, R_m = init_inverse_depth(x_v, uv_a, cam, 0.7, 0.5, sigma_px=2.0)
 
         def g(m: np.ndarray) -> np.ndarray:
-            return init_inverse_depth(x_v, m[:2], cam, m[2], 0.5)[0]
+            return init_inverse_depth(x_v, m[:2], cam, float(m[2]), 0.5)[0]
 
-        num_v = central_jacobian(lambda xv: init_inverse_depth(xv, uv_a, cam, 0.7, 0.5)[0],
-                                 x_v)
+        def g_v(xv: np.ndarray, uv_a: np.ndarray = uv_a) -> np.ndarray:
+            return init_inverse_depth(xv, uv_a, cam, 0.7, 0.5)[0]
+
+        num_v = central_jacobian(g_v, x_v)
         num_m = central_jacobian(g, np.r_[uv_a, 0.7], eps=1e-4)
         np.testing.assert_allclose(dy_dxv, num_v, atol=1e-8)
         np.testing.assert_allclose(dy_dm, num_m, atol=1e-8)
@@ -89,7 +91,7 @@ def test_feature_init_config_defaults_and_validation() -> None:
     # the 95% prior interval reaches infinity and 0.5 m
     assert cfg.rho0_inv_m - 2 * cfg.sigma_rho_inv_m <= 0.0
     assert 1 / (cfg.rho0_inv_m + 2 * cfg.sigma_rho_inv_m) == pytest.approx(0.5)
-    with pytest.raises(ConfigError, match="init.method"):
+    with pytest.raises(ConfigError, match=r"init\.method"):
         section_from_mapping(FeatureInitConfig, {"method": "magic"}, prefix="init")
     with pytest.raises(ConfigError, match="particles_depth_min_m"):
         section_from_mapping(FeatureInitConfig, {"particles_depth_min_m": 9.0}, prefix="init")

@@ -101,9 +101,9 @@ def test_rotation_jacobians(rng) -> None:
     for transpose in (False, True):
         J = drotate_dq(q, v, transpose)
         for i in range(5):
-            def f(p: np.ndarray, i: int = i) -> np.ndarray:
+            def f(p: np.ndarray, i: int = i, t: bool = transpose) -> np.ndarray:
                 R = quat_to_rotmat(p)
-                return (R.T if transpose else R) @ v[i]
+                return (R.T if t else R) @ v[i]
             np.testing.assert_allclose(J[i], central_jacobian(f, q), atol=1e-8)
 
 

@@ -128,5 +128,5 @@ def test_mean_impulse_shifts_the_prediction() -> None:
 def test_motion_config_validates_ranges() -> None:
     cfg = section_from_mapping(MotionConfig, {"sigma_a_mps2": 0.5}, prefix="motion")
     assert cfg.sigma_a_mps2 == 0.5
-    with pytest.raises(ConfigError, match="motion.sigma_alpha_radps2"):
+    with pytest.raises(ConfigError, match=r"motion\.sigma_alpha_radps2"):
         section_from_mapping(MotionConfig, {"sigma_alpha_radps2": -1.0}, prefix="motion")
