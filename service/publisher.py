@@ -19,9 +19,11 @@ import zenoh
 
 from .calibration import calibration_to_json
 from .codecs import encode_image
+from .config import ZenohSettings
 from .keys import ROS2_COMPRESSED_TYPE, ROS2_IMAGE_TYPE, camera_key, ros2_key
 from .ros2 import COMPRESSED_IMAGE, IMAGE, Ros2Codec, pack_rmw_attachment
-from .sources import FrameSource, SourceFrame
+from .session import open_session
+from .sources import FrameSource, SourceFrame, open_source
 from .wire import FrameHeader, pack_header
 
 log = logging.getLogger(__name__)
@@ -188,7 +190,47 @@ class CameraPublisher:
         stats.elapsed_s = time.monotonic() - t0
         return stats
 
+    def wait_for_subscriber(self, timeout_s: float, stop: threading.Event) -> bool:
+        """Wait until some subscriber matches the image key (True) or the timeout."""
+        deadline = time.monotonic() + timeout_s
+        while not stop.is_set() and time.monotonic() < deadline:
+            if self._publisher.matching_status:
+                return True
+            stop.wait(0.05)
+        return bool(self._publisher.matching_status)
+
     def close(self) -> None:
         for entity in self._declared:
             entity.undeclare()
         self._declared.clear()
+
+
+def publish(
+    source_spec: str,
+    options: PublishOptions,
+    settings: ZenohSettings,
+    stop: threading.Event,
+    *,
+    calibration: str | None = None,
+    width: int | None = None,
+    height: int | None = None,
+    fps: float | None = None,
+    wait_subscriber_s: float = 0.0,
+) -> PublishStats:
+    """``monoslam publish`` as a function: open the source and a session, publish."""
+    color = options.encoding in ("bgr8", "rgb8")
+    source = open_source(source_spec, camera_path=calibration, fps=fps, width=width,
+                         height=height, color=color)
+    render = getattr(source, "render", None)
+    if callable(render):
+        render()
+    with open_session(settings) as session:
+        publisher = CameraPublisher(session, options, source.camera)
+        try:
+            log.info("publishing %s on %s (%s)", source.name, publisher.key, options.encoding)
+            if wait_subscriber_s > 0 and not publisher.wait_for_subscriber(
+                    wait_subscriber_s, stop):
+                log.warning("no subscriber after %.1f s; publishing anyway", wait_subscriber_s)
+            return publisher.run(source, stop)
+        finally:
+            publisher.close()

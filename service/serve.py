@@ -1,0 +1,88 @@
+"""``monoslam serve`` as a library function: open the session, run a
+:class:`~monoslam.service.node.ServiceNode` until asked to stop, save trajectories."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+from monoslam.filters.camera import CameraModel
+from monoslam.filters.config import FrontendConfig
+from monoslam.tools.trajectory import Trajectory, write_tum
+from threadpoolctl import threadpool_limits
+
+from .config import ServiceConfig, ZenohSettings
+from .frames import FrontendFactory, FrontendLike
+from .node import ServiceNode, SinkFactory
+from .passthrough import PassThroughFrontend
+from .session import open_session
+
+log = logging.getLogger(__name__)
+
+FRONTENDS = ("ekf", "none")
+
+
+def frontend_factory(kind: str, config: FrontendConfig, seed: int = 0) -> FrontendFactory:
+    """``ekf``: monoslam's EKF front end; ``none``: :class:`PassThroughFrontend` (measures
+    the service alone)."""
+    if kind == "none":
+        return PassThroughFrontend
+    if kind != "ekf":
+        raise ValueError(f"--frontend {kind!r}: choose one of {list(FRONTENDS)}")
+    from monoslam.filters.frontend import Frontend
+
+    def make(camera: CameraModel) -> FrontendLike:
+        return Frontend(camera, config, seed=seed)
+
+    return make
+
+
+def trajectory_path(pattern: str, camera: str, n_cameras: int) -> Path:
+    """``pattern`` with ``{camera}`` replaced; with several cameras and no placeholder the
+    camera name is added before the suffix (traj.txt -> traj_cam0.txt)."""
+    if "{camera}" in pattern:
+        return Path(pattern.replace("{camera}", camera))
+    path = Path(pattern)
+    if n_cameras > 1:
+        return path.with_name(f"{path.stem}_{camera}{path.suffix}")
+    return path
+
+
+def serve(
+    config: ServiceConfig,
+    frontend: FrontendFactory,
+    stop: threading.Event,
+    *,
+    session_settings: ZenohSettings | None = None,
+    effective_config: str = "",
+    save_trajectory: str | None = None,
+    sink_factories: Sequence[SinkFactory] = (),
+    calibrations: Mapping[str, CameraModel] | None = None,
+) -> dict[str, Trajectory]:
+    """Serve until ``stop`` is set; returns (and optionally saves) each camera's trajectory.
+
+    BLAS is pinned to one thread for the front ends (see DESIGN.md: 10x faster at EKF sizes).
+    """
+    settings = session_settings or config.zenoh
+    with threadpool_limits(limits=1), open_session(settings) as session:
+        log.info("zenoh session %s: mode %s, listen %s, connect %s, multicast %s",
+                 session.zid(), settings.mode, list(settings.listen), list(settings.connect),
+                 settings.multicast_scouting)
+        node = ServiceNode(session, config, frontend, effective_config=effective_config,
+                           sink_factories=sink_factories, calibrations=calibrations)
+        with node:
+            stop.wait()
+            log.info("stopping")
+        trajectories = {}
+        for camera in node.cameras:
+            pipeline = node.pipeline(camera)
+            if pipeline is not None:
+                trajectories[camera] = pipeline.trajectory()
+    if save_trajectory:
+        for camera, traj in trajectories.items():
+            path = trajectory_path(save_trajectory, camera, len(trajectories))
+            write_tum(path, traj)
+            log.info("camera %s: %d poses saved to %s", camera, len(traj), path)
+    return trajectories

@@ -1,0 +1,80 @@
+"""``monoslam watch`` as a library function: print a live line per status message and
+record the streamed trajectory."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, TextIO
+
+from monoslam.tools.trajectory import Trajectory, write_tum
+
+from .client import PoseWatcher, format_line
+from .config import ZenohSettings
+from .serve import trajectory_path
+from .session import open_session
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class WatchResult:
+    """What a watch saw: poses in total and each camera's streamed trajectory."""
+
+    poses: int = 0
+    trajectories: dict[str, Trajectory] = field(default_factory=dict)
+    last_status: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+
+def watch(settings: ZenohSettings, stop: threading.Event, *, camera: str = "*",
+          key_prefix: str = "monoslam", record: str | None = None,
+          duration_s: float | None = None, max_poses: int | None = None,
+          out: TextIO | None = None) -> WatchResult:
+    """Watch until ``stop``, ``duration_s`` or ``max_poses``; one line per status message
+    (and per second of poses when the service sends no status) is written to ``out``."""
+    result = WatchResult()
+    lock = threading.Lock()
+    count = [0]
+
+    def on_pose(_m: dict[str, Any]) -> None:
+        with lock:
+            count[0] += 1
+            if max_poses is not None and count[0] >= max_poses:
+                stop.set()
+
+    holder: list[PoseWatcher] = []
+
+    def on_status(m: dict[str, Any]) -> None:
+        if holder and out is not None:
+            name = str(m.get("camera"))
+            print(format_line(m, holder[0].last_pose(name)), file=out, flush=True)
+
+    with open_session(settings) as session:
+        watcher = PoseWatcher(session, camera, key_prefix, on_pose=on_pose, on_status=on_status)
+        holder.append(watcher)
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        try:
+            while not stop.is_set():
+                timeout = 0.5 if deadline is None else min(0.5, deadline - time.monotonic())
+                if timeout <= 0:
+                    break
+                stop.wait(timeout)
+        finally:
+            watcher.close()
+        for name in watcher.cameras:
+            result.trajectories[name] = watcher.trajectory(name)
+            status = watcher.status(name)
+            if status is not None:
+                result.last_status[name] = status
+    result.poses = count[0]
+    if record:
+        for name, traj in result.trajectories.items():
+            path = trajectory_path(record, name, len(result.trajectories))
+            write_tum(path, traj)
+            log.info("camera %s: %d streamed poses recorded to %s", name, len(traj), path)
+    if out is not None and not result.poses:
+        print("no poses received", file=out, flush=True)
+    return result
+

@@ -1,0 +1,76 @@
+"""``monoslam serve``: the live SLAM service over zenoh (keys and formats: service/README.md)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import signal
+import threading
+from types import FrameType
+
+from monoslam.service.config import CameraEntry, Ros2Input
+from monoslam.service.serve import FRONTENDS, frontend_factory, serve
+from monoslam.service.session import add_session_arguments, settings_from_args
+from monoslam.tools.config import add_config_arguments, config_from_args, config_to_yaml
+
+NAME = "serve"
+HELP = "run the live SLAM service: frames in over zenoh, poses/map/status out"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_config_arguments(parser)
+    parser.add_argument("--camera", action="append", metavar="NAME[=CALIBRATION]",
+                        help="serve this camera (repeatable; default: any camera), optionally "
+                             "with its calibration file")
+    parser.add_argument("--ros2-topic", action="append", metavar="TOPIC[=CAMERA]",
+                        help="also accept sensor_msgs Image/CompressedImage CDR from this "
+                             "rmw_zenoh topic (default camera: cam0)")
+    parser.add_argument("--frontend", choices=FRONTENDS, default="ekf",
+                        help="ekf (default) or none (identity poses: measures the service)")
+    parser.add_argument("--save-trajectory", metavar="FILE",
+                        help="write the TUM trajectory on exit ({camera} is replaced)")
+    parser.add_argument("--duration", type=float, metavar="S",
+                        help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    add_session_arguments(parser)
+
+
+def _split(value: str, default: str) -> tuple[str, str]:
+    name, sep, rest = value.partition("=")
+    return name, rest if sep else default
+
+
+def run(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
+    if config is None:
+        return 0
+    service = config.service
+    changes: dict[str, object] = {"zenoh": settings_from_args(args, service.zenoh)}
+    if args.camera:
+        changes["cameras"] = tuple(CameraEntry(*_split(c, "")) for c in args.camera)
+    if args.ros2_topic:
+        changes["ros2_inputs"] = tuple(Ros2Input(*_split(t, "cam0")) for t in args.ros2_topic)
+    service = dataclasses.replace(service, **changes)  # type: ignore[arg-type]
+    service.validate()
+    for entry in service.cameras:
+        entry.validate()
+    for ros_input in service.ros2_inputs:
+        ros_input.validate()
+    config = dataclasses.replace(config, service=service)
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    if args.duration is not None:
+        timer = threading.Timer(args.duration, stop.set)
+        timer.daemon = True
+        timer.start()
+    try:
+        serve(service, frontend_factory(args.frontend, config.frontend, service.frontend_seed),
+              stop, effective_config=config_to_yaml(config),
+              save_trajectory=args.save_trajectory)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return 0
