@@ -174,6 +174,7 @@ class BackendWorker:
         self._processed = 0
         self._closed = False
         self._worker_closed = False
+        self._queues_closed = False
         self.mode = config.worker
         args: tuple[Any, ...]
         if self.mode == "process":
@@ -212,6 +213,8 @@ class BackendWorker:
         return True
 
     def _drain(self) -> None:
+        if self._queues_closed:
+            return
         while True:
             try:
                 kind, snap, n = self._outbox.get_nowait()
@@ -285,6 +288,7 @@ class BackendWorker:
         if self.mode == "process":
             self._inbox.close()
             self._outbox.close()
+            self._queues_closed = True
 
     def __enter__(self) -> BackendWorker:
         return self
