@@ -28,6 +28,7 @@ expansion of the distortion at the feature in each view, exact at the feature's 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -90,11 +91,10 @@ def extract_raw_patch(gray: np.ndarray, uv_px: np.ndarray, size: int) -> np.ndar
 def normalise_patch(patch: np.ndarray) -> np.ndarray:
     """Zero-mean, unit-variance copy of a patch (float32); a flat patch becomes zeros."""
     p = np.asarray(patch, dtype=np.float32)
-    p = p - np.float32(p.mean())
-    std = float(p.std())
-    if std < _FLAT_STD:
+    mean, std = cv2.meanStdDev(p)
+    if float(std[0, 0]) < _FLAT_STD:
         return np.zeros_like(p)
-    return np.asarray(p / np.float32(std))
+    return np.asarray((p - np.float32(mean[0, 0])) * np.float32(1.0 / std[0, 0]))
 
 
 def extract_patch(gray: np.ndarray, uv_px: np.ndarray, size: int) -> np.ndarray | None:
@@ -136,21 +136,26 @@ def plane_homography(
     Raises:
         ValueError: when the plane passes through the reference camera centre.
     """
-    T_c_r = np.linalg.inv(T_w_c_cur) @ T_w_c_ref
-    R_cr, t_cr = T_c_r[:3, :3], T_c_r[:3, 3]
+    R_wr, t_wr = T_w_c_ref[:3, :3], T_w_c_ref[:3, 3]
+    R_cw = T_w_c_cur[:3, :3].T
+    R_cr = R_cw @ R_wr
+    t_cr = R_cw @ (t_wr - T_w_c_cur[:3, 3])
     K = np.asarray(K, dtype=np.float64)
     if p_w is None:
         M = R_cr
     else:
-        R_wr, t_wr = T_w_c_ref[:3, :3], T_w_c_ref[:3, 3]
-        n_r = R_wr.T @ (np.asarray(n_w, dtype=np.float64) / np.linalg.norm(n_w))
+        n_r = R_wr.T @ np.asarray(n_w, dtype=np.float64)
         p_r = R_wr.T @ (np.asarray(p_w, dtype=np.float64) - t_wr)
-        d_r = float(n_r @ p_r)
-        if abs(d_r) < 1e-12:
+        d_r = float(n_r @ p_r)  # the normal's length cancels in n_r / d_r
+        if not abs(d_r) > 1e-12 * float(np.linalg.norm(n_r)):
             raise ValueError("plane through the reference camera centre: no homography")
         # X_c = (R_cr + t_cr n_r^T / d_r) X_r for X_r on the plane (module docstring)
-        M = R_cr + np.outer(t_cr, n_r) / d_r
-    return np.asarray(K @ M @ np.linalg.inv(K))
+        M = R_cr + np.outer(t_cr, n_r / d_r)
+    # K^-1 in closed form (upper triangular, no skew assumed beyond K[0, 1])
+    fx, s_k, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    K_inv = np.array([[1.0 / fx, -s_k / (fx * fy), (s_k * cy - cx * fy) / (fx * fy)],
+                      [0.0, 1.0 / fy, -cy / fy], [0.0, 0.0, 1.0]])
+    return np.asarray(K @ M @ K_inv)
 
 
 def _distortion_affine(camera: CameraModel, m: np.ndarray) -> np.ndarray:
@@ -172,7 +177,7 @@ def local_plane_homography(
     uv_ref_px: np.ndarray,
     T_w_c_ref: np.ndarray,
     T_w_c_cur: np.ndarray,
-    p_w: np.ndarray,
+    p_w: np.ndarray | None,
     n_w: np.ndarray,
 ) -> np.ndarray | None:
     """The plane homography around one feature for a camera with lens distortion.
@@ -192,10 +197,10 @@ def local_plane_homography(
     uv_ref = np.asarray(uv_ref_px, dtype=np.float64).reshape(1, 2)
     md_ref = (uv_ref - (camera.cx, camera.cy)) / (camera.fx, camera.fy)
     m_ref, _ = camera.undistort_normalised(md_ref)
-    T_c_w = np.linalg.inv(T_w_c_cur)
-    p_c = T_c_w[:3, :3] @ np.asarray(p_w, dtype=np.float64) + T_c_w[:3, 3]
-    if p_c[2] <= 1e-9:
-        return None
+    if p_w is not None:
+        p_c = T_w_c_cur[:3, :3].T @ (np.asarray(p_w, dtype=np.float64) - T_w_c_cur[:3, 3])
+        if p_c[2] <= 1e-9:
+            return None
     try:
         H_ideal = plane_homography(camera.K, T_w_c_ref, T_w_c_cur, p_w, n_w)
     except ValueError:
@@ -243,22 +248,20 @@ def warp_reference_patch(
     T_cur = np.array([[1.0, 0.0, c_cur - uv_cur[0]], [0.0, 1.0, c_cur - uv_cur[1]],
                       [0.0, 0.0, 1.0]])
     A = T_cur @ H_cur_ref @ T_ref  # reference-patch pixels -> current-template pixels
-    try:
-        A_inv = np.linalg.inv(A)
-    except np.linalg.LinAlgError:
+    A_inv = _inverse_3x3(A)
+    if A_inv is None:
         return None
     # footprint of the template's corners in the reference patch
-    corners = np.array([[0, 0, 1], [size - 1, 0, 1], [size - 1, size - 1, 1],
-                        [0, size - 1, 1]], dtype=np.float64).T
-    back = A_inv @ corners
-    if np.any(back[2] <= 1e-12):
+    e = size - 1.0
+    back = A_inv @ np.array([[0.0, e, e, 0.0], [0.0, 0.0, e, e], [1.0, 1.0, 1.0, 1.0]])
+    if not np.all(back[2] > 1e-12):
         return None
     back = back[:2] / back[2]
     if back.min() < 0.0 or back.max() > S - 1:
         return None
-    # local scale at the centre: sqrt |det| of the affine part of A_inv around c_cur
+    # local scale at the centre: sqrt |det| of the derivative of A^-1 at the centre
     J = _homography_jacobian(A_inv, np.array([c_cur, c_cur]))
-    scale = np.sqrt(abs(np.linalg.det(J)))
+    scale = np.sqrt(abs(J[0, 0] * J[1, 1] - J[0, 1] * J[1, 0]))
     if not (1.0 / max_scale_change <= scale <= max_scale_change):
         return None
     warped = cv2.warpPerspective(
@@ -266,6 +269,19 @@ def warp_reference_patch(
         flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE,
     )
     return normalise_patch(warped), uv_cur
+
+
+def _inverse_3x3(A: np.ndarray) -> np.ndarray | None:
+    """Inverse of a 3x3 matrix by its adjugate (much cheaper than a LAPACK call for one
+    small matrix); None when singular."""
+    (a, b, c), (d, e, f), (g, h, i) = A.tolist()
+    c00, c01, c02 = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * c00 + b * c01 + c * c02
+    if not abs(det) > 1e-12:
+        return None
+    return np.array([[c00, c * h - b * i, b * f - c * e],
+                     [c01, a * i - c * g, c * d - a * f],
+                     [c02, b * g - a * h, a * e - b * d]]) / det
 
 
 def _homography_jacobian(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -282,10 +298,13 @@ class FeatureAppearance:
     Attributes:
         descriptor: (s, s) float32 normalised patch (the unwarped template).
         reference: (S, S) float32 raw grey reference patch for warping.
-        uv_ref_px: (2,) pixel of the feature in the reference image.
+        uv_ref_px: (2,) pixel of the feature in the reference image (distorted, as seen).
         T_w_c_ref: (4, 4) camera-to-world pose of the reference view (the estimate then).
         n_w: (3,) unit plane normal in the world frame, along the initialisation ray
             (from the reference camera towards the feature).
+        n_r: (3,) the same normal in the reference camera frame.
+        ideal_from_distorted_ref: (3, 3) affine map of distorted to ideal (undistorted)
+            pixels around ``uv_ref_px`` (first-order; identity without distortion).
     """
 
     descriptor: np.ndarray
@@ -293,6 +312,8 @@ class FeatureAppearance:
     uv_ref_px: np.ndarray
     T_w_c_ref: np.ndarray
     n_w: np.ndarray
+    n_r: np.ndarray
+    ideal_from_distorted_ref: np.ndarray
 
 
 def make_appearance(
@@ -302,18 +323,34 @@ def make_appearance(
     T_w_c: np.ndarray,
     config: PatchConfig,
 ) -> FeatureAppearance | None:
-    """Store a new feature's descriptor and reference patch (None if either does not
-    fit in the image)."""
+    """Store a new feature's descriptor and reference patch, with what its warps need
+    later (None if either patch does not fit in the image).
+
+    Args:
+        gray: (H, W) image of the reference view.
+        uv_px: (2,) the feature's pixel.
+        camera: the camera of the image.
+        T_w_c: (4, 4) camera-to-world pose estimate of this view.
+        config: patch sizes.
+    """
     uv = np.asarray(uv_px, dtype=np.float64).reshape(2)
     desc = extract_patch(gray, uv, config.size_px)
     ref = extract_raw_patch(gray, uv, config.reference_size_px)
     if desc is None or ref is None:
         return None
+    T = np.array(T_w_c, dtype=np.float64)
     ray_c, _ = camera.unproject(uv[None, :])
-    n_w = np.asarray(T_w_c, dtype=np.float64)[:3, :3] @ ray_c[0]
+    n_r = ray_c[0] / np.linalg.norm(ray_c[0])
+    if camera.has_distortion:
+        A_ref = _distortion_affine(camera, ray_c[0, :2])
+        ideal_from_distorted = _inverse_3x3(A_ref)
+        if ideal_from_distorted is None:
+            return None
+    else:
+        ideal_from_distorted = np.eye(3)
     return FeatureAppearance(
-        descriptor=desc, reference=ref, uv_ref_px=uv.copy(),
-        T_w_c_ref=np.array(T_w_c, dtype=np.float64), n_w=n_w / np.linalg.norm(n_w),
+        descriptor=desc, reference=ref, uv_ref_px=uv.copy(), T_w_c_ref=T,
+        n_w=T[:3, :3] @ n_r, n_r=n_r, ideal_from_distorted_ref=ideal_from_distorted,
     )
 
 
@@ -330,11 +367,14 @@ def warp_patch(
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """Predict a feature's appearance in the current view (Davison 2007 sec. 3.6).
 
+    The explicit single-feature form; :func:`predict_templates` does the same for all the
+    features of a frame at once (faster).
+
     Args:
         reference_patch: (S, S) raw reference patch centred on ``uv_ref_px``.
         uv_ref_px: (2,) the feature's pixel in the reference view.
-        camera: a :class:`CameraModel` (distortion handled by a local fit, see the module
-            docstring) or a (3, 3) K of an undistorted camera.
+        camera: a :class:`CameraModel` (distortion by its first-order expansion at the
+            feature, see the module docstring) or a (3, 3) K of an undistorted camera.
         T_w_c_ref, T_w_c_cur: (4, 4) camera-to-world poses of the reference and current view.
         p_w: (3,) current estimate of the feature's point, world frame; None for a point at
             infinity (inverse depth rho <= 0: the rotation-only homography).
@@ -345,8 +385,12 @@ def warp_patch(
         (template (size, size) float32 normalised, uv_cur_px (2,) where H puts the feature),
         or None when no sensible warp exists (then match the unwarped descriptor or skip).
     """
+    if p_w is not None:
+        z_cur = T_w_c_cur[:3, 2] @ (np.asarray(p_w, dtype=np.float64) - T_w_c_cur[:3, 3])
+        if not z_cur > 1e-9:
+            return None  # behind the current camera
     H: np.ndarray | None
-    if isinstance(camera, CameraModel) and camera.has_distortion and p_w is not None:
+    if isinstance(camera, CameraModel) and camera.has_distortion:
         H = local_plane_homography(camera, uv_ref_px, T_w_c_ref, T_w_c_cur, p_w, n_w)
     else:
         K = camera.K if isinstance(camera, CameraModel) else np.asarray(camera)
@@ -359,19 +403,123 @@ def warp_patch(
     return warp_reference_patch(reference_patch, uv_ref_px, H, size, max_scale_change)
 
 
+def predict_templates(
+    appearances: Sequence[FeatureAppearance],
+    camera: CameraModel,
+    T_w_c_cur: np.ndarray,
+    p_w: np.ndarray,
+    config: PatchConfig,
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """The templates to search for in this frame, all features at once.
+
+    The same warp as :func:`warp_patch` (plane through p_w with normal n_w, distortion to
+    first order at the feature), with the 3x3 algebra batched over the features so that
+    only cv2.warpPerspective of each small reference patch runs per feature.
+
+    Args:
+        appearances: N stored appearances (from :func:`make_appearance` with this camera).
+        camera: the camera.
+        T_w_c_cur: (4, 4) camera-to-world pose of the current view (the prediction).
+        p_w: (N, 3) current point estimates, world frame; a non-finite row means a point at
+            infinity (inverse depth rho <= 0: rotation-only homography).
+        config: ``warp`` off returns the stored descriptors.
+    Returns:
+        templates: N float32 normalised (s, s) templates (the warped descriptor, or the
+        stored one where no sensible warp exists); warped: (N,) bool, which were warped.
+    """
+    n = len(appearances)
+    warped = np.zeros(n, dtype=bool)
+    templates = [a.descriptor for a in appearances]
+    if n == 0 or not config.warp:
+        return templates, warped
+    p_w = np.asarray(p_w, dtype=np.float64).reshape(n, 3)
+    R_wr = np.stack([a.T_w_c_ref[:3, :3] for a in appearances])
+    t_wr = np.stack([a.T_w_c_ref[:3, 3] for a in appearances])
+    n_r = np.stack([a.n_r for a in appearances])
+    uv_ref = np.stack([a.uv_ref_px for a in appearances])
+    G_ref = np.stack([a.ideal_from_distorted_ref for a in appearances])
+    R_cw = T_w_c_cur[:3, :3].T
+    R_cr = np.einsum("ij,njk->nik", R_cw, R_wr)
+    t_cr = (t_wr - T_w_c_cur[:3, 3]) @ R_cw.T
+    finite = np.all(np.isfinite(p_w), axis=1)
+    p_r = np.einsum("nji,nj->ni", R_wr, np.where(finite[:, None], p_w, 0.0) - t_wr)
+    d_r = np.einsum("ni,ni->n", n_r, p_r)
+    plane = finite & (np.abs(d_r) > 1e-12)
+    ok = plane | ~finite  # a finite point on a plane through the centre has no warp
+    z_cur = (np.where(finite[:, None], p_w, 0.0) - T_w_c_cur[:3, 3]) @ R_cw[2]
+    ok &= ~finite | (z_cur > 1e-9)  # behind the current camera: no warp
+    inv_d = np.where(plane, 1.0 / np.where(plane, d_r, 1.0), 0.0)
+    # X_c = (R_cr + t_cr n_r^T / d_r) X_r (module docstring); rho <= 0: R_cr only
+    M = R_cr + t_cr[:, :, None] * (n_r * inv_d[:, None])[:, None, :]
+    K = camera.K
+    K_inv = np.linalg.inv(K)
+    H = K @ M @ K_inv  # ideal pixels, (N, 3, 3)
+    if camera.has_distortion:
+        # where the ideal homography sends the feature, then the distortion there
+        x_ideal = np.einsum("nij,nj->ni", H @ G_ref, np.c_[uv_ref, np.ones(n)])
+        z_ok = np.abs(x_ideal[:, 2]) > 1e-12
+        ok &= z_ok
+        uv_ideal = x_ideal[:, :2] / np.where(z_ok, x_ideal[:, 2], 1.0)[:, None]
+        m_cur = (uv_ideal - K[:2, 2]) / np.array([camera.fx, camera.fy])
+        md, dmd_dm = camera.distort(m_cur)
+        F = np.diag([camera.fx, camera.fy])
+        J = F @ dmd_dm @ np.linalg.inv(F)
+        A_cur = np.tile(np.eye(3), (n, 1, 1))
+        A_cur[:, :2, :2] = J
+        A_cur[:, :2, 2] = md * (camera.fx, camera.fy) + K[:2, 2] - np.einsum(
+            "nij,nj->ni", J, uv_ideal)
+        H = A_cur @ H @ G_ref
+    x = np.einsum("nij,nj->ni", H, np.c_[uv_ref, np.ones(n)])
+    ok &= np.abs(x[:, 2]) > 1e-12
+    uv_cur = x[:, :2] / np.where(ok, x[:, 2], 1.0)[:, None]
+    S_ref = np.array([a.reference.shape[0] for a in appearances], dtype=np.float64)
+    s_cur = np.array([a.descriptor.shape[0] for a in appearances], dtype=np.float64)
+    c_ref, c_cur = (S_ref - 1) / 2.0, (s_cur - 1) / 2.0
+    # reference-patch pixels -> template pixels: translate, H, translate back
+    T_ref = np.tile(np.eye(3), (n, 1, 1))
+    T_ref[:, :2, 2] = uv_ref - c_ref[:, None]
+    T_cur = np.tile(np.eye(3), (n, 1, 1))
+    T_cur[:, :2, 2] = c_cur[:, None] - uv_cur
+    A = T_cur @ H @ T_ref
+    det = np.linalg.det(A)
+    ok &= np.isfinite(det) & (np.abs(det) > 1e-12)
+    A_inv = np.linalg.inv(np.where(ok[:, None, None], A, np.eye(3)))
+    # footprint of each template's corners in its reference patch
+    e = s_cur - 1.0
+    zeros, ones = np.zeros(n), np.ones(n)
+    corners = np.stack([np.stack([zeros, e, e, zeros], axis=1),
+                        np.stack([zeros, zeros, e, e], axis=1),
+                        np.stack([ones, ones, ones, ones], axis=1)], axis=1)  # (N, 3, 4)
+    back = A_inv @ corners
+    w_ok = np.all(back[:, 2] > 1e-12, axis=1)
+    ok &= w_ok
+    bxy = back[:, :2] / np.where(w_ok[:, None], back[:, 2], 1.0)[:, None, :]
+    ok &= (bxy.min(axis=(1, 2)) >= 0.0) & (bxy.max(axis=(1, 2)) <= S_ref - 1)
+    # local scale: sqrt |det| of the derivative of A^-1 at the template centre
+    xc = np.einsum("nij,nj->ni", A_inv, np.stack([c_cur, c_cur, ones], axis=1))
+    w = np.where(np.abs(xc[:, 2]) > 1e-12, xc[:, 2], 1.0)
+    D = (A_inv[:, :2, :2] * w[:, None, None]
+         - xc[:, :2, None] * A_inv[:, 2, None, :2]) / (w**2)[:, None, None]
+    scale = np.sqrt(np.abs(D[:, 0, 0] * D[:, 1, 1] - D[:, 0, 1] * D[:, 1, 0]))
+    ok &= (scale >= 1.0 / config.max_scale_change) & (scale <= config.max_scale_change)
+    for i in np.flatnonzero(ok).tolist():
+        size = appearances[i].descriptor.shape[0]
+        out = cv2.warpPerspective(appearances[i].reference, A[i], (size, size),
+                                  flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        templates[i] = normalise_patch(out)
+        warped[i] = True
+    return templates, warped
+
+
 def predict_template(
     appearance: FeatureAppearance,
-    camera: CameraModel | np.ndarray,
+    camera: CameraModel,
     T_w_c_cur: np.ndarray,
     p_w: np.ndarray | None,
     config: PatchConfig,
 ) -> np.ndarray:
-    """The template to search for this frame: the warped descriptor when ``config.warp``
-    and a warp exists, else the stored descriptor. (size_px, size_px) float32."""
-    if config.warp:
-        out = warp_patch(appearance.reference, appearance.uv_ref_px, camera,
-                         appearance.T_w_c_ref, T_w_c_cur, p_w, appearance.n_w,
-                         appearance.descriptor.shape[0], config.max_scale_change)
-        if out is not None:
-            return out[0]
-    return appearance.descriptor
+    """The template of one feature for this frame (see :func:`predict_templates`);
+    ``p_w`` None for a point at infinity. (s, s) float32."""
+    p = np.full((1, 3), np.nan) if p_w is None else np.asarray(p_w, float).reshape(1, 3)
+    templates, _ = predict_templates([appearance], camera, T_w_c_cur, p, config)
+    return templates[0]

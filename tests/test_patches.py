@@ -18,6 +18,7 @@ from monoslam.filters.patches import (
     ncc,
     plane_homography,
     predict_template,
+    predict_templates,
     warp_patch,
 )
 from monoslam.filters.search import SearchConfig, active_search
@@ -241,7 +242,7 @@ def test_warp_refuses_degenerate_geometry() -> None:
     T_close = pose((0.0, 0.0, 0.0), (0.0, 0.0, 1.5))
     assert warp_patch(app.reference, uv, CAMERA, T_ref, T_close, p_w, app.n_w, 13) is None
     # the descriptor is then used unwarped
-    tmpl = predict_template(app, CAMERA.K, T_close, p_w, PatchConfig())
+    tmpl = predict_template(app, CAMERA, T_close, p_w, PatchConfig())
     assert tmpl is app.descriptor
     # the plane through the reference centre has no homography
     assert warp_patch(app.reference, uv, CAMERA.K, T_ref, T_close,
@@ -250,6 +251,41 @@ def test_warp_refuses_degenerate_geometry() -> None:
     off = predict_template(app, CAMERA, pose((0, 0, 0.3), (0, 0, 0)), p_w,
                            PatchConfig(warp=False))
     assert off is app.descriptor
+
+
+@pytest.mark.parametrize("distortion", [(), (-0.28, 0.09, 0.001, -0.002)])
+def test_batched_templates_equal_the_single_feature_warp(distortion) -> None:
+    cam = CameraModel(width=640, height=480, fx=420.0, fy=420.0, cx=319.5, cy=239.5,
+                      distortion_model="radtan" if distortion else "none",
+                      distortion=distortion)
+    img = wall_image()
+    T_ref = pose((0.02, -0.03, 0.01), (0.1, 0.0, -0.1))
+    T_cur = pose((0.05, 0.12, 0.3), (0.2, -0.05, 0.3))
+    cfg = PatchConfig()
+    uv = np.array([[100.0, 90.0], [320.0, 240.0], [520.0, 400.0], [200.0, 380.0],
+                   [450.0, 120.0]])
+    apps = [make_appearance(img, p, cam, T_ref, cfg) for p in uv]
+    assert all(a is not None for a in apps)
+    apps_ok = [a for a in apps if a is not None]
+    p_w = []
+    for a in apps_ok:
+        ray = cam.unproject(a.uv_ref_px[None])[0][0]
+        p_w.append(T_ref[:3, :3] @ (ray * 2.5) + T_ref[:3, 3])
+    p_arr = np.array(p_w)
+    p_arr[3] = np.nan  # a point at infinity
+    p_arr[4] = T_cur[:3, 3] - 1.0 * T_cur[:3, 2]  # behind the current camera
+    templates, warped = predict_templates(apps_ok, cam, T_cur, p_arr, cfg)
+    assert warped.tolist() == [True, True, True, True, False]
+    for i, a in enumerate(apps_ok):
+        single = warp_patch(a.reference, a.uv_ref_px, cam, a.T_w_c_ref, T_cur,
+                            None if i == 3 else p_arr[i], a.n_w, 13)
+        assert (single is not None) == warped[i]
+        if single is not None:
+            assert np.allclose(templates[i], single[0], atol=1e-4)
+        else:
+            assert templates[i] is a.descriptor
+    off, none_warped = predict_templates(apps_ok, cam, T_cur, p_arr, PatchConfig(warp=False))
+    assert not none_warped.any() and all(t is a.descriptor for t, a in zip(off, apps_ok))
 
 
 def test_patch_config_validation() -> None:
