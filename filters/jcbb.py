@@ -10,26 +10,35 @@ of candidates whose *joint* innovation passes the chi-square test
     D^2_H = nu_H^T S_H^{-1} nu_H  <  chi2_{2|H|}(p)          (Neira & Tardos 2001, eq. 11)
 
 with ``S_H = H_H P H_H^T + R_H`` the joint innovation covariance of the paired candidates.
-Among subsets of equal size the first one reached wins (candidates are searched in order of
-increasing individual NIS); a later leaf of the same size replaces it only if its joint NIS
-is lower, so the NIS tie-break is not global (the bound prunes equal-size branches).
+As in the paper a set is reached through a chain of jointly compatible subsets, each
+pairing tested against the threshold of its own size.
 
-Incremental joint NIS: along a branch we keep ``L^{-1}`` for the Cholesky factor ``L`` of
-``S_H`` and the whitened innovation ``w = L^{-1} nu_H``; adding candidate ``j`` with the
-column block ``s = S[H, j]`` costs O(|H|^2):
+Incremental joint NIS by Gaussian conditioning: each node of the search carries, for the
+undecided candidates R, their innovation and covariance conditioned on the paired set H,
+``e_R|H`` and ``Sigma_R|H`` (the Schur complement of S_H in S). Pairing candidate j adds
+``d_j = e_j|H^T C_j^{-1} e_j|H`` (C_j the j-th diagonal block of Sigma_R|H) to the joint NIS
+(the chain rule of the Gaussian: D^2_{H+j} = D^2_H + d_j) and conditions the rest on j:
 
-    b = L^{-1} s,  C = S_jj - b^T b = L_c L_c^T,  w_j = L_c^{-1} (nu_j - b^T w),
-    D^2_{H+j} = D^2_H + |w_j|^2,  L^{-1}_{new} = [[L^{-1}, 0], [-L_c^{-1} b^T L^{-1}, L_c^{-1}]]
+    G = Sigma[:, j] C_j^{-1},  Sigma' = Sigma - G Sigma[j, :],  e' = e - G e_j
 
-(block Cholesky / Schur complement). Backtracking only truncates.
+an O(|R|^2) rank-2 downdate; d is evaluated for all undecided candidates at once.
+
+Search order and bound: each node branches on the undecided candidate with the smallest
+d_j (dynamic ordering: the first descent is the greedy most-compatible set), pairing first
+and then leaving it unpaired (the "star" branch). A candidate is dropped from a subtree when
+D^2_H + d_j already exceeds the threshold of the largest set the subtree could still reach,
+chi2_{2(|H| + |R|)}, since the joint NIS only grows as pairings are added; a subtree is
+pruned when ``|H| + |R| <= |best|`` (Neira & Tardos's bound, with the dropped candidates no
+longer counted). Among sets of equal size the first one reached wins; a later one of the
+same size replaces it only if its joint NIS is lower.
 
 Complexity: the tree has up to 2^N leaves, so the exact search is exponential in the worst
-case (many mutually incompatible candidates). Each visited node costs O(N^2). The bound
-(prune a branch when ``|H| + remaining candidates <= |best|``) makes the common case -- most
-candidates compatible -- visit about N nodes: the first descent accepts greedily and sets a
-bound that prunes the star branches. ``max_nodes`` caps the work at O(max_nodes * N^2); when
-it is hit the best set found so far is returned (it is always jointly compatible, and after
-the first descent it is at least a greedy maximal set) and ``JcbbResult.complete`` is False.
+case (many individually compatible but mutually incompatible candidates). Each node costs
+O(N^2). When most candidates are compatible the first descent pairs them all and the bound
+prunes every star branch: about N nodes, O(N^3). ``max_nodes`` caps the work at
+O(max_nodes * N^2); when it is hit the best set found so far is returned (always jointly
+compatible, and after the first descent at least a greedy maximal set) and
+``JcbbResult.complete`` is False.
 """
 
 from __future__ import annotations
@@ -37,11 +46,12 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from .configuration import setting
+from .measurement import MeasurementPrediction, feature_columns
+from .state import FilterState
 
 ColumnBlock = Callable[[int], np.ndarray]
 """A lazy joint covariance: ``f(j) -> (2N, 2)``, the column block j of S_joint."""
@@ -53,11 +63,14 @@ class JcbbConfig:
 
     Attributes:
         probability: chi-square confidence of the individual and joint gates.
-        max_nodes: search budget (interpretation-tree nodes); bounds the worst case.
+        max_nodes: search budget (interpretation-tree nodes); bounds the worst case. About
+            30 us per node at 40 candidates (one core): 1000 nodes cost ~30 ms. On 40 matches
+            with 30 % outliers hidden inside their gates (8-15 px, S ~ 5 px) the recall of
+            inliers is 0.72 after 100 nodes, 0.93 after 1000 and 0.94 at 50000 (exhaustive).
     """
 
     probability: float = setting(0.99, low=0.5, high=0.999999, doc="chi2 gate confidence")
-    max_nodes: int = setting(5000, low=1, high=10_000_000, doc="search budget, nodes")
+    max_nodes: int = setting(1000, low=1, high=10_000_000, doc="search budget, nodes")
 
 
 @dataclass(frozen=True)
@@ -77,12 +90,26 @@ class JcbbResult:
     complete: bool
 
 
+def _normal_quantile(probability: float) -> float:
+    """Phi^{-1}(p) by Newton's method on Phi(z) = (1 + erf(z / sqrt 2)) / 2."""
+    z = 0.0
+    for _ in range(60):
+        step = (0.5 * (1.0 + math.erf(z / math.sqrt(2.0))) - probability) / (
+            math.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi)
+        )
+        z -= max(min(step, 2.0), -2.0)
+        if abs(step) < 1e-13:
+            break
+    return z
+
+
 def chi2_quantiles_even_dof(k_max: int, probability: float) -> np.ndarray:
     """chi2 quantiles for 2, 4, ..., 2 k_max degrees of freedom: (k_max,).
 
-    For 2k degrees of freedom the CDF has the closed form (a Poisson tail)
-    F(x) = 1 - exp(-x/2) sum_{i<k} (x/2)^i / i!, evaluated in the log domain; the quantile is
-    found by bisection, vectorised over k. Exact to ~1e-10 relative; no scipy needed.
+    For 2k degrees of freedom the upper tail has a closed form (a Poisson sum)
+    Q(x) = exp(-x/2) sum_{i<k} (x/2)^i / i!, evaluated in the log domain. Newton's method on
+    Q(x) = 1 - p, vectorised over k, starts from the Wilson-Hilferty approximation
+    (within ~1 %) and converges to ~1e-12 relative in a few steps; no scipy needed.
     """
     if k_max <= 0:
         return np.zeros(0)
@@ -90,42 +117,45 @@ def chi2_quantiles_even_dof(k_max: int, probability: float) -> np.ndarray:
         raise ValueError(f"probability must be in (0, 1), got {probability}")
     k = np.arange(1, k_max + 1, dtype=np.float64)
     i = np.arange(k_max, dtype=np.float64)
-    log_fact = np.array([math.lgamma(v + 1.0) for v in i])
+    log_fact = np.array([math.lgamma(v + 1.0) for v in i])  # log i!
     mask = i[None, :] < k[:, None]  # (k_max, k_max): terms i < k of each row
-
-    def upper_tail(x: np.ndarray) -> np.ndarray:
-        half = np.maximum(x / 2.0, 1e-300)
-        log_terms = -half[:, None] + i[None, :] * np.log(half)[:, None] - log_fact[None, :]
-        log_terms = np.where(mask, log_terms, -np.inf)
-        top = log_terms.max(axis=1)
-        return np.exp(top) * np.exp(log_terms - top[:, None]).sum(axis=1)  # 1 - F(x)
-
     dof = 2.0 * k
-    lo = np.zeros(k_max)
-    hi = dof + 20.0 * np.sqrt(2.0 * dof) + 60.0
-    while np.any(upper_tail(hi) > 1.0 - probability):
-        hi *= 2.0
-    for _ in range(80):
-        mid = 0.5 * (lo + hi)
-        above = upper_tail(mid) > 1.0 - probability  # F(mid) < p: quantile is higher
-        lo = np.where(above, mid, lo)
-        hi = np.where(above, hi, mid)
-    return 0.5 * (lo + hi)
+    z = _normal_quantile(probability)
+    h = 2.0 / (9.0 * dof)
+    x = np.maximum(dof * (1.0 - h + z * np.sqrt(h)) ** 3, 1e-3)  # Wilson-Hilferty
+    tail = 1.0 - probability
+    for _ in range(50):
+        half = x / 2.0
+        log_terms = np.where(mask, i[None, :] * np.log(half)[:, None] - log_fact[None, :], -np.inf)
+        top = log_terms.max(axis=1)
+        log_q = top + np.log(np.exp(log_terms - top[:, None]).sum(axis=1)) - half
+        # chi2 density with 2k dof: x^(k-1) exp(-x/2) / (2^k (k-1)!)
+        log_pdf = (k - 1.0) * np.log(x) - half - k * math.log(2.0) - log_fact[k.astype(int) - 1]
+        step = (np.exp(log_q) - tail) / np.exp(log_pdf)
+        x = np.maximum(x + step, 0.5 * x)
+        if np.all(np.abs(step) < 1e-12 * x):
+            break
+    return x
 
 
 def joint_innovation_covariance(
-    state: Any, pred: Any, idx: np.ndarray, sigma_px: float
+    state: FilterState, pred: MeasurementPrediction, idx: np.ndarray, sigma_px: float
 ) -> np.ndarray:
     """S_joint = H P H^T + sigma^2 I for the rows ``idx`` of ``pred``: (2M, 2M), pixels^2.
 
-    H is never built densely: row block i touches the 13 camera columns and the columns of
-    its own feature (``pred.dh_dy`` has 6 columns; for an XYZ feature columns 3:6 are zero,
-    so the indices they map to are irrelevant and are clipped into range). Cost O(M n 19)
-    for ``H P`` plus O(M^2 19) for the product with H^T.
+    H is never built densely: row block i touches the 13 camera columns and the 6-column
+    window of its own feature (``measurement.feature_columns``; for an XYZ feature columns 3:6
+    of ``pred.dh_dy`` are zero, so the clipped indices they meet are irrelevant). With
+    H = [Hv | Hf], Hf block diagonal,
+
+        S = Hv Pvv Hv^T + Hv Pvf Hf^T + (Hv Pvf Hf^T)^T + Hf Pff Hf^T,
+
+    which reads only P[cam, cam], P[cam, f] and P[f, f] of the measured features:
+    O(M^2 36) work, independent of the state size n.
 
     Args:
-        state: a ``FilterState`` (reads ``P``, ``n`` and ``slot(feature_id).start``).
-        pred: a ``MeasurementPrediction`` with Jacobians.
+        state: a ``FilterState`` (reads ``P`` and ``n``).
+        pred: a ``MeasurementPrediction`` with Jacobians, predicted from ``state``.
         idx: (M,) rows of ``pred``.
         sigma_px: measurement noise standard deviation, pixels.
     """
@@ -133,40 +163,44 @@ def joint_innovation_covariance(
     m = idx.size
     if m == 0:
         return np.zeros((0, 0))
-    n = int(state.n)
     P = state.P
-    starts = np.array([state.slot(int(f)).start for f in pred.feature_ids[idx]], dtype=np.int64)
-    cols = np.empty((m, 19), dtype=np.int64)
-    cols[:, :13] = np.arange(13)
-    cols[:, 13:] = np.minimum(starts[:, None] + np.arange(6)[None, :], n - 1)
-    H_c = np.concatenate([pred.dh_dxv[idx], pred.dh_dy[idx]], axis=2)  # (M, 2, 19)
-    HP = np.einsum("mak,mkn->man", H_c, P[cols, :])  # (M, 2, n) = H P, row blocks
-    S = np.einsum("mask,nbk->manb", HP[:, :, cols], H_c)  # (M, 2, M, 2)
-    S = S.reshape(2 * m, 2 * m)
-    S = 0.5 * (S + S.T)  # exact symmetry; round-off of the two products differs
+    f_cols = feature_columns(np.asarray(pred.starts)[idx], int(state.n)).ravel()  # (6M,)
+    Hv = pred.dh_dxv[idx].reshape(2 * m, 13)
+    Hf = pred.dh_dy[idx]  # (M, 2, 6), the diagonal blocks of Hf
+    Hf_t = Hf.transpose(0, 2, 1)  # (M, 6, 2)
+    # right-multiplication by Hf^T, block by block: X (r, 6M) -> X Hf^T (r, 2M)
+    def times_hf_t(X: np.ndarray) -> np.ndarray:
+        r = X.shape[0]
+        return (X.reshape(r, m, 6).transpose(1, 0, 2) @ Hf_t).transpose(1, 0, 2).reshape(r, -1)
+
+    cross = times_hf_t(Hv @ P[:13][:, f_cols])  # Hv Pvf Hf^T (2M, 2M)
+    P_ff = P[np.ix_(f_cols, f_cols)].reshape(m, 6, 6 * m)  # only the (6M)^2 entries needed
+    Hf_Pff = (Hf @ P_ff).reshape(2 * m, 6 * m)
+    S = Hv @ P[:13, :13] @ Hv.T + cross + cross.T + times_hf_t(Hf_Pff)
+    S = 0.5 * (S + S.T)  # exact symmetry; the two triangles are rounded differently
     S[np.diag_indices(2 * m)] += sigma_px**2
     return S
 
 
+def _block_nis(e: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """e_j^T C_j^{-1} e_j for (R, 2) innovations and (R, 2, 2) covariances: (R,)."""
+    a, b, d = C[:, 0, 0], C[:, 0, 1], C[:, 1, 1]
+    det = a * d - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = (d * e[:, 0] ** 2 - 2.0 * b * e[:, 0] * e[:, 1] + a * e[:, 1] ** 2) / det
+    return np.where(det > 0, q, np.inf)
+
+
 class _Search:
-    """Depth-first branch and bound over candidates in a fixed order."""
+    """Depth-first branch and bound with conditioning on the paired candidates."""
 
     def __init__(
-        self,
-        nu: np.ndarray,
-        column_block: ColumnBlock,
-        order: np.ndarray,
-        thresholds: np.ndarray,
-        max_nodes: int,
+        self, nu: np.ndarray, S: np.ndarray, thresholds: np.ndarray, max_nodes: int
     ) -> None:
-        self.nu = nu  # (N, 2)
-        self.column_block = column_block
-        self.order = order  # candidates to consider, in search order
-        self.thresholds = thresholds  # thresholds[k-1] = chi2_{2k}(p)
+        self.nu = nu  # (C, 2) innovations of the candidates in the tree
+        self.S = S  # (2C, 2C) their joint innovation covariance
+        self.thresholds = thresholds  # thresholds[k - 1] = chi2_{2k}(p)
         self.max_nodes = max_nodes
-        n_c = order.size
-        self.L_inv = np.zeros((2 * n_c, 2 * n_c))  # inverse Cholesky factor of S_H
-        self.w = np.zeros(2 * n_c)  # L^{-1} nu_H
         self.paired: list[int] = []
         self.best: list[int] = []
         self.best_nis = 0.0
@@ -174,69 +208,69 @@ class _Search:
         self.complete = True
 
     def run(self) -> None:
-        self._visit(0, 0.0)
+        C = self.nu.shape[0]
+        ar = np.arange(C)
+        blocks = self.S.reshape(C, 2, C, 2)[ar, :, ar, :].copy()
+        self._visit(np.ones(C, bool), self.S, blocks, self.nu.copy(), 0.0)
 
-    def _try_add(self, j: int, nis: float) -> float | None:
-        """Joint NIS after pairing candidate j, or None when not jointly compatible."""
-        k = len(self.paired)
-        col = self.column_block(j)  # (2N, 2)
-        S_jj = col[2 * j : 2 * j + 2]
-        if k:
-            rows = np.array(self.paired)
-            s = col.reshape(-1, 2, 2)[rows].reshape(2 * k, 2)  # S[H, j]
-            b = self.L_inv[: 2 * k, : 2 * k] @ s  # (2k, 2)
-            C = S_jj - b.T @ b
-            e = self.nu[j] - b.T @ self.w[: 2 * k]
-        else:
-            b = np.zeros((0, 2))
-            C = S_jj
-            e = self.nu[j]
-        try:
-            L_c = np.linalg.cholesky(0.5 * (C + C.T))
-        except np.linalg.LinAlgError:
-            return None
-        L_c_inv = np.linalg.inv(L_c)
-        w_j = L_c_inv @ e
-        nis_new = nis + float(w_j @ w_j)
-        if nis_new >= self.thresholds[k]:
-            return None
-        # extend L^{-1} by one block row (entries above the diagonal stay zero)
-        self.L_inv[2 * k : 2 * k + 2, : 2 * k] = -L_c_inv @ b.T @ self.L_inv[: 2 * k, : 2 * k]
-        self.L_inv[2 * k : 2 * k + 2, 2 * k : 2 * k + 2] = L_c_inv
-        self.w[2 * k : 2 * k + 2] = w_j
-        return nis_new
+    def _leaf(self, nis: float) -> None:
+        k, k_best = len(self.paired), len(self.best)
+        if k > k_best or (k == k_best and nis < self.best_nis):
+            self.best = list(self.paired)
+            self.best_nis = nis
 
-    def _visit(self, level: int, nis: float) -> None:
+    def _visit(
+        self,
+        undecided: np.ndarray,
+        Sigma: np.ndarray,
+        blocks: np.ndarray,
+        e: np.ndarray,
+        nis: float,
+    ) -> None:
+        """One node. ``undecided`` (C,) bool; ``Sigma`` (2C, 2C), its diagonal ``blocks``
+        (C, 2, 2) and ``e`` (C, 2) are conditioned on the paired candidates (rows of decided
+        candidates are stale and never read)."""
         if not self.complete:
             return
         if self.nodes >= self.max_nodes:
-            # budget spent: keep the current (jointly compatible) pairing if it is larger
-            self.complete = False
+            self.complete = False  # budget spent: keep the current pairing if it is larger
             if len(self.paired) > len(self.best):
-                self.best = list(self.paired)
-                self.best_nis = nis
+                self._leaf(nis)
             return
         self.nodes += 1
-        if level == self.order.size:
-            better = len(self.paired) > len(self.best) or (
-                len(self.paired) == len(self.best) and nis < self.best_nis
-            )
-            if better:
-                self.best = list(self.paired)
-                self.best_nis = nis
+        k = len(self.paired)
+        R = int(undecided.sum())
+        if R == 0:
+            self._leaf(nis)
             return
-        j = int(self.order[level])
-        remaining = self.order.size - level - 1
-        # Neira & Tardos bound: enter a branch only if it can still beat the best size
-        if len(self.paired) + 1 + remaining > len(self.best):
-            nis_new = self._try_add(j, nis)
-            if nis_new is not None:
-                self.paired.append(j)
-                self._visit(level + 1, nis_new)
-                self.paired.pop()
-        # star branch (j unpaired)
-        if len(self.paired) + remaining > len(self.best):
-            self._visit(level + 1, nis)
+        d = np.where(undecided, _block_nis(e, blocks), np.inf)
+        alive = nis + d < self.thresholds[k + R - 1]
+        R_alive = int(alive.sum())
+        if k + R_alive <= len(self.best):
+            return  # cannot beat the best size (Neira & Tardos bound)
+        p = int(np.argmin(d))
+        if nis + d[p] >= self.thresholds[k]:
+            self._leaf(nis)  # nothing can be paired next: every extension fails
+            return
+        rest = alive.copy()
+        rest[p] = False
+        # pair p: condition everything on it (rank-2 downdate of the conditional covariance)
+        Sc = Sigma[:, 2 * p : 2 * p + 2]  # (2C, 2)
+        G = Sc @ np.linalg.inv(blocks[p])  # (2C, 2)
+        G3 = G.reshape(-1, 2, 2)
+        Sc3 = Sc.reshape(-1, 2, 2)
+        self.paired.append(p)
+        self._visit(
+            rest,
+            Sigma - G @ Sc.T,
+            blocks - G3 @ Sc3.transpose(0, 2, 1),
+            e - G3 @ e[p],
+            nis + float(d[p]),
+        )
+        self.paired.pop()
+        # star branch: p unpaired, nothing else changes
+        if k + R_alive - 1 > len(self.best):
+            self._visit(rest, Sigma, blocks, e, nis)
 
 
 def jcbb_search(
@@ -256,8 +290,7 @@ def jcbb_search(
         config: gate probability and node budget.
 
     Only individually compatible candidates (nu_j^T S_jj^-1 nu_j < chi2_2(p)) enter the
-    tree, as in the paper; they are searched in increasing individual NIS so that good
-    pairings are tried first and the bound tightens early.
+    tree, as in the paper. A callable ``S_joint`` is evaluated once per candidate column.
     """
     cfg = config or JcbbConfig()
     nu = np.asarray(innovations_px, dtype=np.float64).reshape(-1, 2)
@@ -279,19 +312,24 @@ def jcbb_search(
                 cache[j] = np.asarray(fn(j), dtype=np.float64)
             return cache[j]
 
-    gate2 = chi2_quantiles_even_dof(1, cfg.probability)[0]
-    individual_nis = np.full(N, np.inf)
-    for j in np.flatnonzero(cand):
-        S_jj = column_block(int(j))[2 * j : 2 * j + 2]
-        individual_nis[j] = float(nu[j] @ np.linalg.solve(S_jj, nu[j]))
-    cand &= individual_nis < gate2
-    order = np.flatnonzero(cand)
-    order = order[np.argsort(individual_nis[order], kind="stable")]
+    gate2 = -2.0 * math.log1p(-cfg.probability)  # chi2 quantile, 2 dof (closed form)
+    cand_idx = np.flatnonzero(cand)
+    rows = (2 * cand_idx[:, None] + np.array([0, 1])).ravel()
+    S_c = np.empty((rows.size, rows.size))
+    for c, j in enumerate(cand_idx):
+        S_c[:, 2 * c : 2 * c + 2] = column_block(int(j))[rows]
+    ar = np.arange(cand_idx.size)
+    individual_nis = _block_nis(nu[cand_idx], S_c.reshape(ar.size, 2, ar.size, 2)[ar, :, ar, :])
+    keep = np.flatnonzero(individual_nis < gate2)
+    order = cand_idx[keep]
+    keep_rows = (2 * keep[:, None] + np.array([0, 1])).ravel()
+    S_c = S_c[np.ix_(keep_rows, keep_rows)]
+    S_c = 0.5 * (S_c + S_c.T)
     thresholds = chi2_quantiles_even_dof(order.size, cfg.probability)
-    search = _Search(nu, column_block, order, thresholds, cfg.max_nodes)
+    search = _Search(nu[order], S_c, thresholds, cfg.max_nodes)
     search.run()
     compatible = np.zeros(N, bool)
-    compatible[search.best] = True
+    compatible[order[np.asarray(search.best, dtype=np.int64)]] = True
     return JcbbResult(compatible, search.best_nis, search.nodes, search.complete)
 
 

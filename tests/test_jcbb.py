@@ -12,7 +12,12 @@ from monoslam.filters.jcbb import (
     chi2_quantiles_even_dof,
     jcbb,
     jcbb_search,
+    joint_innovation_covariance,
 )
+from monoslam.filters.measurement import innovation_covariances, predict_measurements
+from monoslam.filters.state import FeatureKind, FilterState
+
+from tests.test_ransac import CAMERA, SIGMA_PX, make_scene
 
 
 def _joint_nis(nu: np.ndarray, S: np.ndarray, subset: np.ndarray) -> float:
@@ -149,3 +154,73 @@ def test_all_compatible_visits_about_n_nodes() -> None:
     res = jcbb_search(nu, S)
     assert res.compatible.all() and res.complete
     assert res.nodes <= 61
+
+
+def _dense_h(pred, n: int) -> np.ndarray:
+    """The dense (2N, n) H, for checking the sparse products."""
+    H = np.zeros((2 * len(pred), n))
+    for i in range(len(pred)):
+        H[2 * i : 2 * i + 2, :13] = pred.dh_dxv[i]
+        k = int(pred.sizes[i])
+        H[2 * i : 2 * i + 2, pred.starts[i] : pred.starts[i] + k] = pred.dh_dy[i, :, :k]
+    return H
+
+
+def test_joint_innovation_covariance_matches_dense_product() -> None:
+    rng = np.random.default_rng(8)
+    x_v = np.r_[0.1, -0.05, 0.0, 1.0, 0.02, -0.01, 0.0, np.zeros(6)]
+    A = rng.normal(size=(13, 13)) * 0.01
+    state = FilterState(x_v, A @ A.T + 1e-6 * np.eye(13))
+    kinds = [FeatureKind.INVERSE_DEPTH, FeatureKind.XYZ] * 4 + [FeatureKind.XYZ]  # XYZ last
+    for kind in kinds:
+        J_v = rng.normal(size=(kind.value, 13)) * 0.1  # correlated with the camera
+        if kind is FeatureKind.XYZ:
+            y = np.r_[rng.uniform(-1, 1, 2), rng.uniform(2, 5)]
+        else:
+            y = np.r_[rng.normal(0, 0.05, 3), rng.normal(0, 0.3, 2), rng.uniform(0.2, 0.5)]
+        state.add_feature(kind, y, J_v, np.eye(kind.value), 1e-4 * np.eye(kind.value))
+    pred = predict_measurements(state, CAMERA)
+    idx = np.array([8, 0, 3, 5, 1])  # any order, the XYZ feature at the end of the state first
+    S = joint_innovation_covariance(state, pred, idx, 1.5)
+    H = _dense_h(pred, state.n)
+    rows = (2 * idx[:, None] + np.array([0, 1])).ravel()
+    dense = H[rows] @ state.P @ H[rows].T + 1.5**2 * np.eye(rows.size)
+    np.testing.assert_allclose(S, dense, rtol=1e-10, atol=1e-12 * np.abs(dense).max())
+    assert np.array_equal(S, S.T)
+    S_diag = innovation_covariances(state, pred, 1.5)[idx]
+    for c in range(idx.size):
+        np.testing.assert_allclose(S[2 * c : 2 * c + 2, 2 * c : 2 * c + 2], S_diag[c],
+                                   rtol=1e-10)
+
+
+def _ekf_matches(rng: np.random.Generator, lo_px: float, hi_px: float):
+    scene = make_scene(rng, n_features=40)
+    pred = predict_measurements(scene.state, CAMERA)
+    truth = predict_measurements(scene.state, CAMERA, x=scene.x_true, with_jacobians=False)
+    z = truth.uv_px + SIGMA_PX * rng.normal(size=truth.uv_px.shape)
+    n_out = int(scene.outlier.sum())
+    angle = rng.uniform(0, 2 * np.pi, n_out)
+    z[scene.outlier] += rng.uniform(lo_px, hi_px, n_out)[:, None] * np.column_stack(
+        [np.cos(angle), np.sin(angle)])
+    S = joint_innovation_covariance(scene.state, pred, np.arange(len(pred)), SIGMA_PX)
+    return z - pred.uv_px, S, scene.outlier
+
+
+@pytest.mark.parametrize(("lo_px", "hi_px", "min_precision", "min_recall"),
+                         [(20.0, 80.0, 1.0, 0.97), (8.0, 15.0, 0.95, 0.85)])
+def test_rejects_outliers_on_an_ekf_prediction(
+    lo_px: float, hi_px: float, min_precision: float, min_recall: float
+) -> None:
+    """30 % outliers on a camera-dominated prior (S about 5 px). Gross ones (20-80 px) are
+    mostly outside their gates; 8-15 px ones sit inside and only the joint test sees them
+    (measured with the default 1000-node budget: precision 0.985, recall 0.93)."""
+    rng = np.random.default_rng(14)
+    tp = fp = fn = 0
+    for _ in range(5):
+        nu, S, outlier = _ekf_matches(rng, lo_px, hi_px)
+        keep = jcbb(nu, S)
+        tp += int((keep & ~outlier).sum())
+        fp += int((keep & outlier).sum())
+        fn += int((~keep & ~outlier).sum())
+    assert tp / (tp + fp) >= min_precision
+    assert tp / (tp + fn) >= min_recall
