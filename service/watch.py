@@ -45,11 +45,18 @@ def watch(settings: ZenohSettings, stop: threading.Event, *, camera: str = "*",
                 stop.set()
 
     holder: list[PoseWatcher] = []
+    idle_print_s: dict[str, float] = {}
 
     def on_status(m: dict[str, Any]) -> None:
-        if holder and out is not None:
-            name = str(m.get("camera"))
-            print(format_line(m, holder[0].last_pose(name)), file=out, flush=True)
+        if not holder or out is None:
+            return
+        name = str(m.get("camera"))
+        if not (m.get("fps_in") or m.get("fps_out")):  # idle: a line every 5 s at most
+            now = time.monotonic()
+            if now - idle_print_s.get(name, -1e9) < 5.0:
+                return
+            idle_print_s[name] = now
+        print(format_line(m, holder[0].last_pose(name)), file=out, flush=True)
 
     with open_session(settings) as session:
         watcher = PoseWatcher(session, camera, key_prefix, on_pose=on_pose, on_status=on_status)
