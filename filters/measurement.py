@@ -124,6 +124,53 @@ def feature_columns(starts: np.ndarray, n: int) -> np.ndarray:
     return np.minimum(starts[:, None] + np.arange(6)[None, :], n - 1)
 
 
+def project_features(
+    x_v: np.ndarray,
+    Y: np.ndarray,
+    is_inverse_depth: np.ndarray,
+    camera: CameraModel,
+    with_jacobians: bool = True,
+    margin_px: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The measurement model on plain arrays (no state): features ``Y`` (N, 6) (XYZ rows
+    use columns 0:3) seen from camera ``x_v`` (13,).
+
+    Returns:
+        uv_px (N, 2), visible (N,), p_c (N, 3), dh_dxv (N, 2, 13), dh_dy (N, 2, 6);
+        the Jacobians are empty (0,) arrays when ``with_jacobians`` is False.
+    """
+    r_w = x_v[0:3]
+    q = x_v[3:7]
+    R = quat_to_rotmat(q)
+    N = Y.shape[0]
+    is_id = np.asarray(is_inverse_depth, dtype=bool)
+    rho = np.where(is_id, Y[:, 5], 1.0)
+    d = Y[:, :3] - r_w  # p0 - r or p - r
+    theta, phi = Y[:, 3], Y[:, 4]
+    m = np.where(is_id[:, None], direction_from_angles(theta, phi), 0.0)
+    v_w = rho[:, None] * d + m
+    p_c = v_w @ R  # rows: R^T v
+    uv, duv_dpc = camera.project(p_c)
+    # in front (for inverse depth: the rho-scaled direction, valid for rho -> 0) and in view
+    visible = (p_c[:, 2] > 1e-9 * np.linalg.norm(p_c, axis=1)) & camera.in_image(uv, margin_px)
+    if not with_jacobians:
+        return uv, visible, p_c, _EMPTY, _EMPTY
+    Rt = R.T
+    dpc_dy = np.zeros((N, 3, 6))
+    dpc_dy[:, :, 0:3] = rho[:, None, None] * Rt
+    dm_dth, dm_dph = ddirection_dangles(theta, phi)
+    dpc_dy[:, :, 3] = np.where(is_id[:, None], dm_dth @ R, 0.0)
+    dpc_dy[:, :, 4] = np.where(is_id[:, None], dm_dph @ R, 0.0)
+    dpc_dy[:, :, 5] = np.where(is_id[:, None], d @ R, 0.0)
+    dpc_dxv = np.zeros((N, 3, 7))
+    dpc_dxv[:, :, 0:3] = -dpc_dy[:, :, 0:3]
+    dpc_dxv[:, :, 3:7] = drotate_dq(q, v_w, transpose=True)
+    dh_dxv = np.zeros((N, 2, CAMERA_DIM))
+    dh_dxv[:, :, 0:7] = duv_dpc @ dpc_dxv
+    dh_dy = duv_dpc @ dpc_dy
+    return uv, visible, p_c, dh_dxv, dh_dy
+
+
 def predict_measurements(
     state: FilterState,
     camera: CameraModel,
@@ -140,41 +187,15 @@ def predict_measurements(
     ids = np.asarray(state.feature_ids() if feature_ids is None else feature_ids, dtype=np.intp)
     xs = state.x if x is None else np.asarray(x, dtype=np.float64)
     starts, sizes = state.feature_starts(ids)
-    N = ids.shape[0]
-    if N == 0:
-        z2 = np.zeros((0, 2))
+    if ids.shape[0] == 0:
         return MeasurementPrediction(
-            ids, z2, np.zeros((0, 2, CAMERA_DIM)), np.zeros((0, 2, 6)),
+            ids, np.zeros((0, 2)), np.zeros((0, 2, CAMERA_DIM)), np.zeros((0, 2, 6)),
             np.zeros(0, dtype=bool), np.zeros((0, 3)), starts, sizes,
         )
-    r_w = xs[0:3]
-    q = xs[3:7]
-    R = quat_to_rotmat(q)
     Y = xs[feature_columns(starts, xs.shape[0])]  # (N, 6)
-    is_id = sizes == 6
-    rho = np.where(is_id, Y[:, 5], 1.0)
-    d = Y[:, :3] - r_w  # p0 - r or p - r
-    theta, phi = Y[:, 3], Y[:, 4]
-    m = np.where(is_id[:, None], direction_from_angles(theta, phi), 0.0)
-    v_w = rho[:, None] * d + m
-    p_c = v_w @ R  # rows: R^T v
-    uv, duv_dpc = camera.project(p_c)
-    visible = (p_c[:, 2] > 1e-9 * np.linalg.norm(p_c, axis=1)) & camera.in_image(uv, margin_px)
-    if not with_jacobians:
-        return MeasurementPrediction(ids, uv, _EMPTY, _EMPTY, visible, p_c, starts, sizes)
-    Rt = R.T
-    dpc_dy = np.zeros((N, 3, 6))
-    dpc_dy[:, :, 0:3] = rho[:, None, None] * Rt
-    dm_dth, dm_dph = ddirection_dangles(theta, phi)
-    dpc_dy[:, :, 3] = np.where(is_id[:, None], dm_dth @ R, 0.0)
-    dpc_dy[:, :, 4] = np.where(is_id[:, None], dm_dph @ R, 0.0)
-    dpc_dy[:, :, 5] = np.where(is_id[:, None], d @ R, 0.0)
-    dpc_dxv = np.zeros((N, 3, 7))
-    dpc_dxv[:, :, 0:3] = -dpc_dy[:, :, 0:3]
-    dpc_dxv[:, :, 3:7] = drotate_dq(q, v_w, transpose=True)
-    dh_dxv = np.zeros((N, 2, CAMERA_DIM))
-    dh_dxv[:, :, 0:7] = duv_dpc @ dpc_dxv
-    dh_dy = duv_dpc @ dpc_dy
+    uv, visible, p_c, dh_dxv, dh_dy = project_features(
+        xs[:CAMERA_DIM], Y, sizes == 6, camera, with_jacobians, margin_px
+    )
     return MeasurementPrediction(ids, uv, dh_dxv, dh_dy, visible, p_c, starts, sizes)
 
 
