@@ -24,6 +24,7 @@ an ellipse (chi2 with 2 dof: 5.99 for 95 % as in Civera's code, 9.0 for Davison'
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -241,30 +242,32 @@ def refine_translation_lk(
     """
     t = np.asarray(template, dtype=np.float64)
     s_in = t.shape[0] - 2
-    t_in = t[1:-1, 1:-1].ravel()
-    tx = 0.5 * (t[1:-1, 2:] - t[1:-1, :-2]).ravel()
-    ty = 0.5 * (t[2:, 1:-1] - t[:-2, 1:-1]).ravel()
-    M = np.stack([t_in, tx, ty, np.ones_like(t_in)], axis=1)
-    try:
-        pinv = np.linalg.solve(M.T @ M, M.T)  # (4, s_in^2)
-    except np.linalg.LinAlgError:
+    M = np.empty((s_in, s_in, 4))
+    M[:, :, 0] = t[1:-1, 1:-1]
+    M[:, :, 1] = 0.5 * (t[1:-1, 2:] - t[1:-1, :-2])
+    M[:, :, 2] = 0.5 * (t[2:, 1:-1] - t[:-2, 1:-1])
+    M[:, :, 3] = 1.0
+    M = M.reshape(-1, 4)
+    # cv2.invert on the 4x4 normal matrix: ~1 us, where a LAPACK call costs ~20 us
+    ok, MtM_inv = cv2.invert(M.T @ M, flags=cv2.DECOMP_CHOLESKY)
+    if not ok:
         return None  # flat template
+    pinv = MtM_inv @ M.T  # (4, s_in^2)
     half = s_in // 2 + 1
     h_img, w_img = gray.shape[:2]
-    uv0 = np.asarray(uv0_px, dtype=np.float64)
-    uv = uv0.copy()
+    u0, v0 = float(uv0_px[0]), float(uv0_px[1])
+    u, v = u0, v0
     for _ in range(iterations):
-        if not (half <= uv[0] <= w_img - 1 - half and half <= uv[1] <= h_img - 1 - half):
+        if not (half <= u <= w_img - 1 - half and half <= v <= h_img - 1 - half):
             return None
-        win = cv2.getRectSubPix(gray, (s_in, s_in), (float(uv[0]), float(uv[1])),
-                                patchType=cv2.CV_32F)
-        a, c_x, c_y, _b = pinv @ win.ravel().astype(np.float64)
+        win = cv2.getRectSubPix(gray, (s_in, s_in), (u, v), patchType=cv2.CV_32F)
+        a, c_x, c_y, _b = (pinv @ win.reshape(-1)).tolist()
         if not a > 1e-6:  # the window does not look like the template (gain <= 0)
             return None
-        step = np.array([c_x / a, c_y / a])
-        uv = uv - step
-        if np.hypot(*(uv - uv0)) > max_shift_px:
+        du, dv = c_x / a, c_y / a
+        u, v = u - du, v - dv
+        if math.hypot(u - u0, v - v0) > max_shift_px:
             return None
-        if abs(step[0]) + abs(step[1]) < 5e-3:
+        if abs(du) + abs(dv) < 5e-3:
             break
-    return uv
+    return np.array([u, v])
