@@ -1,0 +1,114 @@
+"""End to end with the real EKF front end, and the command-line programs as processes:
+synthetic frames -> publisher -> service -> client, compared with ground truth and with
+the same front end run offline; clean exit of ``monoslam serve`` on SIGINT/SIGTERM; the
+demo."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from monoslam.service.client import PoseWatcher
+from monoslam.service.config import ServiceConfig
+from monoslam.service.node import ServiceNode
+from monoslam.service.publisher import CameraPublisher, PublishOptions
+from monoslam.service.session import loopback_settings, open_session
+from monoslam.tools.trajectory import Trajectory, read_tum
+from test_service_doubles import frame_image, wait_until
+from test_service_net import free_port
+
+frontend_module = pytest.importorskip("monoslam.filters.frontend")
+
+
+@pytest.mark.timeout(90)
+def test_streamed_trajectory_matches_offline_and_ground_truth() -> None:
+    from monoslam.filters.config import FrontendConfig
+    from monoslam.tools.evaluation import evaluate
+    from monoslam.tools.synth import SynthOptions, generate
+    from threadpoolctl import threadpool_limits
+
+    seq = generate(SynthOptions(width=320, height=240, frames=120, seed=1, supersample=1))
+    frames = list(seq.frames())
+    config = FrontendConfig()
+
+    def factory(camera):  # type: ignore[no-untyped-def]
+        return frontend_module.Frontend(camera, config, seed=0)
+
+    port = free_port()
+    with threadpool_limits(limits=1), \
+            open_session(loopback_settings(port, listen=True)) as service, \
+            open_session(loopback_settings(port, listen=False)) as client:
+        assert wait_until(lambda: len(list(client.info.peers_zid())) > 0, 10.0)
+        with ServiceNode(service, ServiceConfig(), factory):
+            watcher = PoseWatcher(client, "cam0")
+            publisher = CameraPublisher(client, PublishOptions(camera="cam0"), seq.camera)
+            assert publisher.wait_for_subscriber(5.0, threading.Event())
+            for i, (stamp_s, gray) in enumerate(frames):  # lock step: no frame dropped
+                publisher.publish(gray, stamp_s)
+                assert wait_until(lambda i=i: watcher.pose_count("cam0") == i + 1, 5.0)
+            streamed = watcher.trajectory("cam0")
+            publisher.close()
+            watcher.close()
+        # the same front end offline gives the same poses (the service changes nothing)
+        offline = frontend_module.Frontend(seq.camera, config, seed=0)
+        poses = [offline.process(g, t, i).T_w_c for i, (t, g) in enumerate(frames)]
+    reference = Trajectory.from_poses(np.array([t for t, _ in frames]), np.array(poses))
+    assert streamed.stamps_s == pytest.approx(reference.stamps_s)
+    assert np.abs(streamed.positions_w - reference.positions_w).max() < 1e-6
+    result = evaluate(seq.groundtruth, streamed, align="sim3")
+    assert result.ate_rmse < 0.2 * seq.groundtruth.path_length()
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "monoslam.tools.cli", *args]
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(
+    tmp_path: Path, signum: int
+) -> None:
+    from test_service_doubles import CAMERA
+
+    port = free_port()
+    traj = tmp_path / "traj.txt"
+    proc = subprocess.Popen(
+        _cli("serve", "--frontend", "none", "-l", f"tcp/127.0.0.1:{port}", "--no-multicast",
+             "--save-trajectory", str(traj)),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        with open_session(loopback_settings(port, listen=False)) as client:
+            assert wait_until(lambda: len(list(client.info.peers_zid())) > 0, 20.0)
+            watcher = PoseWatcher(client, "cam0")
+            publisher = CameraPublisher(client, PublishOptions(camera="cam0"), CAMERA)
+            assert publisher.wait_for_subscriber(10.0, threading.Event())
+            for i in range(10):
+                publisher.publish(frame_image(i), 1.0 + 0.05 * i)
+                time.sleep(0.05)
+            assert wait_until(lambda: watcher.pose_count("cam0") >= 9, 5.0)
+            publisher.close()
+            watcher.close()
+        proc.send_signal(signum)
+        output, _ = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, output.decode()
+    assert len(read_tum(traj)) >= 9
+
+
+@pytest.mark.timeout(120)
+def test_demo_command(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        _cli("demo", "--frames", "60", "--supersample", "1", "--out", str(tmp_path)),
+        capture_output=True, timeout=110)
+    text = proc.stdout.decode()
+    assert proc.returncode == 0, text + proc.stderr.decode()
+    assert "ATE (Sim(3) aligned)" in text and "frames out (poses)" in text
+    assert len(read_tum(tmp_path / "streamed.txt")) > 30
