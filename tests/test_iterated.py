@@ -6,16 +6,22 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from monoslam.filters.camera import CameraModel
 from monoslam.filters.iterated import iterated_ekf_update
 from monoslam.filters.measurement import predict_measurements
 from monoslam.filters.state import FeatureKind, FilterState
 from monoslam.filters.update import ekf_update
+from threadpoolctl import threadpool_limits
 
-from tests.test_ransac import make_scene
+from tests.test_ransac import CAMERA, make_scene
 
-CAMERA = CameraModel(640, 480, 500.0, 500.0, 320.0, 240.0)
 SIGMA_PX = 0.5
+
+
+@pytest.fixture(autouse=True)
+def _one_blas_thread():
+    """EKF-sized products are ~10x slower with threaded OpenBLAS here (DESIGN.md)."""
+    with threadpool_limits(1):
+        yield
 
 
 def _close_scene(rng: np.random.Generator, r_std_m: float = 0.1, depth_m: tuple = (0.3, 0.6)):

@@ -16,8 +16,16 @@ from monoslam.filters.jcbb import (
 )
 from monoslam.filters.measurement import innovation_covariances, predict_measurements
 from monoslam.filters.state import FeatureKind, FilterState
+from threadpoolctl import threadpool_limits
 
 from tests.test_ransac import CAMERA, SIGMA_PX, make_scene
+
+
+@pytest.fixture(autouse=True)
+def _one_blas_thread():
+    """EKF-sized products are ~10x slower with threaded OpenBLAS here (DESIGN.md)."""
+    with threadpool_limits(1):
+        yield
 
 
 def _joint_nis(nu: np.ndarray, S: np.ndarray, subset: np.ndarray) -> float:

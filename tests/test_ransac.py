@@ -19,6 +19,7 @@ import pytest
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.inverse_depth import angles_from_direction
 from monoslam.filters.measurement import innovation_covariances, predict_measurements
+from monoslam.filters.motion import MotionConfig, predict
 from monoslam.filters.ransac import (
     RansacConfig,
     hypotheses_needed,
@@ -26,9 +27,19 @@ from monoslam.filters.ransac import (
 )
 from monoslam.filters.state import FeatureKind, FilterState
 from monoslam.filters.update import ekf_update
+from threadpoolctl import threadpool_limits
+
+from tests.pointworld import WIDE_CAMERA, observe, points_in_box, pose_error, smooth_trajectory
 
 CAMERA = CameraModel(640, 480, 500.0, 500.0, 320.0, 240.0)
 SIGMA_PX = 1.0
+
+
+@pytest.fixture(autouse=True)
+def _one_blas_thread():
+    """EKF-sized products are ~10x slower with threaded OpenBLAS here (DESIGN.md)."""
+    with threadpool_limits(1):
+        yield
 
 
 @dataclass
@@ -195,6 +206,56 @@ def test_no_matches_leaves_the_state_alone() -> None:
     np.testing.assert_array_equal(state.P, scene.state.P)
 
 
+def _track_sequence(reject: str, seed: int = 11) -> tuple[np.ndarray, int, int, int]:
+    """Run predict + update over a smooth 60-frame point-world sequence with 30 % outliers.
+
+    Returns the (T, 6) pose errors and the counts (true positives, false positives, false
+    negatives) of accepted measurements.
+    """
+    rng = np.random.default_rng(seed)
+    truth = smooth_trajectory(60, 1 / 30)
+    points = points_in_box(rng, 80)
+    state = FilterState(truth.x_v[0], np.diag([1e-8] * 7 + [1e-4] * 6))
+    feature = [state.add_feature_with_covariance(
+        FeatureKind.XYZ, p + 0.01 * rng.normal(size=3), 1e-4 * np.eye(3)) for p in points]
+    motion = MotionConfig(2.0, 2.0)
+    ransac_rng = np.random.default_rng(seed)
+    errors, tp, fp, fn = [], 0, 0, 0
+    for k in range(1, len(truth)):
+        predict(state, truth.dt_s, motion)
+        idx, z = observe(points, truth.x_v[k], WIDE_CAMERA, 0.5, rng)
+        outlier = rng.random(idx.size) < 0.3
+        angle = rng.uniform(0, 2 * np.pi, outlier.sum())
+        z[outlier] += rng.uniform(20, 80, outlier.sum())[:, None] * np.column_stack(
+            [np.cos(angle), np.sin(angle)])
+        pred = predict_measurements(state, WIDE_CAMERA, [feature[i] for i in idx])
+        S = innovation_covariances(state, pred, 1.0)
+        if reject == "ransac":
+            res = one_point_ransac(state, WIDE_CAMERA, pred, S, z, pred.visible, 1.0,
+                                   ransac_rng, RansacConfig())
+            accepted = np.zeros(idx.size, bool)
+            accepted[res.inliers] = True
+        else:  # no outlier rejection at all
+            accepted = pred.visible.copy()
+            ekf_update(state, pred, np.flatnonzero(accepted), z[accepted], 1.0)
+        tp += int((accepted & ~outlier).sum())
+        fp += int((accepted & outlier).sum())
+        fn += int((~accepted & ~outlier & pred.visible).sum())
+        errors.append(pose_error(state.x_v, truth.x_v[k]))
+    return np.array(errors), tp, fp, fn
+
+
+def test_tracks_a_sequence_with_thirty_percent_outliers() -> None:
+    errors, tp, fp, fn = _track_sequence("ransac")
+    assert fp == 0
+    assert tp / (tp + fn) >= 0.95
+    assert np.abs(errors[:, :3]).max() < 0.02  # metres, the map is known to 1 cm
+    assert np.abs(errors[:, 3:]).max() < 0.01  # radians
+    # without rejection the same sequence is badly off: the test data is not easy
+    errors_plain, *_ = _track_sequence("none")
+    assert np.abs(errors_plain[:, :3]).max() > 5 * np.abs(errors[:, :3]).max()
+
+
 def bench(n_state_features: int = 100, n_matches: tuple[int, ...] = (30, 60),
           repeats: int = 200) -> dict[int, tuple[float, float, float]]:
     """Wall time of one_point_ransac per frame: {matches: (median ms, p90 ms, hypotheses)}.
@@ -224,8 +285,6 @@ def bench(n_state_features: int = 100, n_matches: tuple[int, ...] = (30, 60),
 
 
 if __name__ == "__main__":
-    from threadpoolctl import threadpool_limits
-
     with threadpool_limits(limits=1, user_api="blas"):
         for m, (med, p90, h) in bench().items():
             print(f"{m} matches, 100 inverse-depth features (n=613): "
