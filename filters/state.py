@@ -302,6 +302,8 @@ class FilterState:
         ``P <- P - B B^T`` computed in place (the Kalman form P - W S W^T with
         B = W L, S = L L^T), or neither (mean only). P stays exactly symmetric.
         """
+        if P_new is not None and downdate is not None:
+            raise ValueError("give either P_new or downdate, not both")
         n = self._n
         self._x[:n] += np.asarray(dx, dtype=np.float64).reshape(n)
         P = self._P[:n, :n]

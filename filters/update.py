@@ -45,6 +45,9 @@ def _gain_terms(
     """P H^T (n, 2M) and the lower Cholesky factor L of S (2M, 2M)."""
     if pred.dh_dxv.ndim != 3:
         raise ValueError("the prediction was made without Jacobians")
+    starts, _ = state.feature_starts(pred.feature_ids[idx])
+    if not np.array_equal(starts, pred.starts[idx]):
+        raise ValueError("the prediction is stale: features moved in the state since")
     P = state.P
     n = state.n
     Hv, Hy, cols = _stacked_jacobians(pred, idx, n)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from monoslam.filters.geometry import (
     quat_conjugate,
     quat_multiply,
@@ -104,3 +105,12 @@ def test_pose_covariance_w_of_a_sampled_world_rotation(rng) -> None:
     # sanity: the world frame, not the camera frame (R_hat mixes the axes)
     R_hat = quat_to_rotmat(q_hat)
     assert not np.allclose(C[3:, 3:], R_hat.T @ C_theta @ R_hat, rtol=0.05)
+
+
+def test_a_stale_prediction_is_refused(rng) -> None:
+    cam = CAMERAS["pinhole"]
+    state, ids = build_state(cam, rng)
+    pred = predict_measurements(state, cam)
+    state.remove_feature(ids[0])
+    with pytest.raises(ValueError, match="stale"):
+        ekf_update(state, pred, np.array([1, 2]), pred.uv_px[1:3], 1.0)
