@@ -30,9 +30,9 @@ class KeyframePolicyConfig:
     keyframe's features no longer measured), or ``max_frames_between`` frames elapsed.
     """
 
-    min_translation_m: float = setting(0.1, low=0.0, high=100.0,
+    min_translation_m: float = setting(0.05, low=0.0, high=100.0,
                                        doc="camera translation since the last keyframe")
-    min_rotation_deg: float = setting(5.0, low=0.0, high=180.0,
+    min_rotation_deg: float = setting(3.0, low=0.0, high=180.0,
                                       doc="camera rotation since the last keyframe")
     min_parallax_px: float = setting(0.0, low=0.0, high=1000.0,
                                      doc="median pixel displacement of common features")
@@ -40,7 +40,7 @@ class KeyframePolicyConfig:
                                   doc="fraction of last keyframe's features lost")
     min_frames_between: int = setting(3, low=1, high=10000,
                                       doc="keyframes at most every N frames")
-    max_frames_between: int = setting(0, low=0, high=100000,
+    max_frames_between: int = setting(5, low=0, high=100000,
                                       doc="force a keyframe after N frames (0: never)")
     min_observations: int = setting(6, low=1, high=10000,
                                     doc="matched features a keyframe needs")
