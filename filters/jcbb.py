@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -341,3 +341,33 @@ def jcbb(
 ) -> np.ndarray:
     """(N,) bool: the best jointly compatible association (see :func:`jcbb_search`)."""
     return jcbb_search(innovations_px, S_joint, candidates, config).compatible
+
+
+def jcbb_matches(
+    state: FilterState,
+    pred: MeasurementPrediction,
+    z_px: np.ndarray,
+    matched: np.ndarray,
+    sigma_px: float,
+    config: JcbbConfig | None = None,
+) -> JcbbResult:
+    """JCBB over the matched, visible rows of an EKF prediction (Liu et al. 2014).
+
+    Builds the joint innovation covariance of those rows with
+    :func:`joint_innovation_covariance` and searches it. ``compatible`` of the result is
+    (N,) over all rows of ``pred``; the caller updates with those rows (``ekf_update``).
+
+    Args:
+        state: ``FilterState`` that ``pred`` was predicted from.
+        pred: ``MeasurementPrediction`` of N features, with Jacobians.
+        z_px: (N, 2) measured pixels (rows where ``matched`` is False are ignored).
+        matched: (N,) bool.
+        sigma_px: measurement noise standard deviation, pixels.
+    """
+    rows = np.flatnonzero(np.asarray(matched, bool) & np.asarray(pred.visible, bool))
+    z = np.asarray(z_px, dtype=np.float64).reshape(-1, 2)
+    S = joint_innovation_covariance(state, pred, rows, sigma_px)
+    res = jcbb_search(z[rows] - pred.uv_px[rows], S, config=config)
+    compatible = np.zeros(z.shape[0], bool)
+    compatible[rows[res.compatible]] = True
+    return replace(res, compatible=compatible)

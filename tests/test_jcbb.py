@@ -11,6 +11,7 @@ from monoslam.filters.jcbb import (
     JcbbConfig,
     chi2_quantiles_even_dof,
     jcbb,
+    jcbb_matches,
     jcbb_search,
     joint_innovation_covariance,
 )
@@ -199,6 +200,18 @@ def test_joint_innovation_covariance_matches_dense_product() -> None:
     for c in range(idx.size):
         np.testing.assert_allclose(S[2 * c : 2 * c + 2, 2 * c : 2 * c + 2], S_diag[c],
                                    rtol=1e-10)
+
+
+def test_jcbb_matches_maps_back_to_prediction_rows() -> None:
+    rng = np.random.default_rng(21)
+    scene = make_scene(rng, n_features=30)
+    pred = predict_measurements(scene.state, CAMERA)
+    matched = np.ones(30, bool)
+    matched[::4] = False
+    res = jcbb_matches(scene.state, pred, scene.z_px, matched, SIGMA_PX)
+    assert res.compatible.shape == (30,)
+    assert not (res.compatible & ~matched).any()
+    np.testing.assert_array_equal(res.compatible, matched & ~scene.outlier)
 
 
 def _ekf_matches(rng: np.random.Generator, lo_px: float, hi_px: float):
