@@ -77,7 +77,9 @@ def dangles_ddirection(h_w: np.ndarray) -> np.ndarray:
     """(N, 2, 3) Jacobian of (theta, phi) with respect to the world ray h_w."""
     h_w = np.asarray(h_w, dtype=np.float64).reshape(-1, 3)
     x, y, z = h_w[:, 0], h_w[:, 1], h_w[:, 2]
-    s2 = x * x + z * z
+    # the parametrisation is singular for rays along world y (phi = +-90 deg, Civera 2008);
+    # keep the Jacobian finite there rather than NaN
+    s2 = np.maximum(x * x + z * z, 1e-24)
     s = np.sqrt(s2)
     n2 = s2 + y * y
     J = np.zeros((h_w.shape[0], 2, 3))
@@ -146,6 +148,8 @@ def linearity_index(y: np.ndarray, P_yy: np.ndarray, r_w: np.ndarray) -> float:
     """
     y = np.asarray(y, dtype=np.float64).reshape(6)
     rho = y[5]
+    if rho <= 0.0:
+        return float("inf")  # at or beyond infinity: never linear in XYZ
     m = direction_from_angles(np.array([y[3]]), np.array([y[4]]))[0]
     p_w = y[0:3] + m / rho
     d = p_w - np.asarray(r_w, dtype=np.float64)

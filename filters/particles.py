@@ -26,6 +26,21 @@ Departures from the textbook, and why:
   re-drawn uniformly over the depth range so that a set that collapsed on a wrong depth
   can still recover. Without resampling (Davison's fixed grid) the set is a histogram
   whose resolution is the grid spacing; with it, particles concentrate where it matters.
+  The uniform draws enter with a small weight (1e-3 of a resampled particle's): they are
+  a defensive mixture that revives the set when the main cluster is contradicted, not
+  posterior mass that would inflate the spread and delay convergence (the ENSTA failure).
+
+Intended use by the front end (at most one or a few partial features at a time, SceneLib)::
+
+    parts = DepthParticles(state.x_v, state.P_vv, uv, camera, cfg.features, rng, sigma_px)
+    # each later frame, after the EKF update:
+    box = parts.search_box(state.x_v, state.P_vv, camera, sigma_px)   # where to search
+    parts.update(state.x_v, state.P_vv, camera, uv_found_or_None, sigma_px)
+    if parts.converged:
+        fid = state.add_feature(FeatureKind.XYZ,
+                                *parts.to_xyz_feature(state.x_v, uv_found, camera, sigma_px))
+    elif parts.expired:
+        drop it
 """
 
 from __future__ import annotations

@@ -95,3 +95,14 @@ def test_feature_init_config_defaults_and_validation() -> None:
         section_from_mapping(FeatureInitConfig, {"method": "magic"}, prefix="init")
     with pytest.raises(ConfigError, match="particles_depth_min_m"):
         section_from_mapping(FeatureInitConfig, {"particles_depth_min_m": 9.0}, prefix="init")
+
+
+def test_degenerate_inputs_stay_finite() -> None:
+    # rho <= 0: beyond infinity, never converted
+    y = np.array([0.0, 0.0, 0.0, 0.1, 0.2, -0.01])
+    assert linearity_index(y, np.eye(6), np.ones(3)) == float("inf")
+    # a ray straight down the world y axis (phi = -90 deg): finite, if huge, Jacobians
+    x_v = np.r_[np.zeros(3), rotvec_to_quat(np.array([np.pi / 2, 0.0, 0.0])), np.zeros(6)]
+    y, dy_dxv, dy_dm, _ = init_inverse_depth(x_v, np.array([320.0, 240.0]),
+                                             CAMERAS["pinhole"], 1.0, 0.5)
+    assert np.all(np.isfinite(y)) and np.all(np.isfinite(dy_dxv)) and np.all(np.isfinite(dy_dm))
