@@ -141,15 +141,16 @@ def _region_corners(
     """Up to ``n_max`` corners (response, (2,) uv) in the pixel box [x0, x1) x [y0, y1)."""
     x0, y0, x1, y1 = box
     h_img, w_img = gray.shape
-    pad = config.block_px // 2 + 2
+    # NMS radius; the crop is padded by it (and the tensor window) so that a maximum at the
+    # box edge is compared with its true neighbours outside the box
+    r = max(int(np.floor(config.min_spacing_px)), 1)
+    pad = config.block_px // 2 + 2 + r
     px0, py0 = max(x0 - pad, 0), max(y0 - pad, 0)
     px1, py1 = min(x1 + pad, w_img), min(y1 + pad, h_img)
     resp_full = corner_response(gray[py0:py1, px0:px1], config.method, config.block_px,
                                 config.noble_eps)
     resp = resp_full[y0 - py0:y1 - py0, x0 - px0:x1 - px0]
     # Non-maximum suppression: a corner is the maximum of its (2r+1)^2 neighbourhood
-    # (computed on the padded crop so that maxima at the box edge see their neighbours).
-    r = max(int(np.floor(config.min_spacing_px)), 1)
     kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
     dil = cv2.dilate(resp_full, kernel)[y0 - py0:y1 - py0, x0 - px0:x1 - px0]
     ys, xs = np.nonzero((resp >= dil) & (resp > config.min_response))
