@@ -12,9 +12,12 @@ P - B B^T with B = P H^T L^-T, S = L L^T (Cholesky): B B^T equals W S W^T exactl
 exactly symmetric (numpy maps B @ B.T to BLAS syrk), and subtracting it costs one
 n x n x 2M product. P stays exactly symmetric (every writer in FilterState keeps it so, and
 the difference of two exactly symmetric matrices is exactly symmetric, which saves a
-symmetrisation pass as expensive as the product), and positive (semi-)definite to rounding
-because the subtracted term is the Schur complement of a PD S (the Cholesky factorisation
-raises numpy.linalg.LinAlgError if S is not PD, rather than silently corrupting P).
+symmetrisation pass as expensive as the product). In exact arithmetic P - W S W^T is the
+Schur complement of S in the joint covariance of (x, z), hence positive semi-definite;
+rounding can only leave O(eps |P|) negative eigenvalues in directions of (near) zero
+variance (the gauge), which the sigma^2 I in every later S absorbs. S itself is
+factorised by Cholesky, which raises numpy.linalg.LinAlgError if it is not PD rather than
+silently corrupting P.
 The Joseph form (I - WH) P (I - WH)^T + W R W^T would guarantee PD under a sub-optimal gain
 but costs O(n^3) per update; with the optimal gain it is algebraically the same as the
 form used here, so it is not used.
