@@ -7,6 +7,7 @@ import itertools
 
 import numpy as np
 import pytest
+from monoslam.filters.configuration import ConfigError, section_from_mapping
 from monoslam.filters.jcbb import (
     JcbbConfig,
     chi2_quantiles_even_dof,
@@ -83,6 +84,12 @@ def _random_problem(rng: np.random.Generator, N: int) -> tuple[np.ndarray, np.nd
     scale = np.sqrt(np.einsum("nii->n", S.reshape(N, 2, N, 2)[np.arange(N), :, np.arange(N)]))
     nu[bad] += rng.choice([-1.0, 1.0], (bad.sum(), 2)) * 1.6 * scale[bad, None]
     return nu, S
+
+
+def test_config_section_validates_ranges() -> None:
+    assert section_from_mapping(JcbbConfig, {"max_nodes": 200}).max_nodes == 200
+    with pytest.raises(ConfigError, match=r"jcbb\.max_nodes"):
+        section_from_mapping(JcbbConfig, {"max_nodes": 0}, prefix="jcbb")
 
 
 def test_chi2_quantiles_match_tables() -> None:

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 from monoslam.filters.camera import CameraModel
+from monoslam.filters.configuration import ConfigError, section_from_mapping
 from monoslam.filters.inverse_depth import angles_from_direction
 from monoslam.filters.measurement import innovation_covariances, predict_measurements
 from monoslam.filters.motion import MotionConfig, predict
@@ -101,6 +102,15 @@ def run(scene: Scene, seed: int, config: RansacConfig | None = None):
     res = one_point_ransac(state, CAMERA, pred, S, scene.z_px, matched, SIGMA_PX,
                            np.random.default_rng(seed), config or RansacConfig())
     return state, pred, res
+
+
+def test_config_section_validates_ranges() -> None:
+    cfg = section_from_mapping(RansacConfig, {"threshold_px": 1.5, "max_hypotheses": 50})
+    assert cfg.threshold_px == 1.5 and cfg.max_hypotheses == 50
+    with pytest.raises(ConfigError, match=r"ransac\.probability"):
+        section_from_mapping(RansacConfig, {"probability": 1.5}, prefix="ransac")
+    with pytest.raises(ConfigError, match=r"ransac\.threshold"):
+        section_from_mapping(RansacConfig, {"threshold": 2.0}, prefix="ransac")
 
 
 def test_hypotheses_needed_formula() -> None:
@@ -257,15 +267,16 @@ def test_tracks_a_sequence_with_thirty_percent_outliers() -> None:
 
 
 def bench(n_state_features: int = 100, n_matches: tuple[int, ...] = (30, 60),
-          repeats: int = 200) -> dict[int, tuple[float, float, float]]:
-    """Wall time of one_point_ransac per frame: {matches: (median ms, p90 ms, hypotheses)}.
+          repeats: int = 200) -> dict[int, dict[str, float]]:
+    """Time of one_point_ransac per frame (hypotheses, both updates, rescue).
 
-    A state of ``n_state_features`` inverse-depth features (n = 13 + 6 * features), 30 %
-    gross outliers among the first ``matches`` features.
+    A state of ``n_state_features`` inverse-depth features (n = 13 + 6 * features), the
+    first ``matches`` of them matched, 30 % of those gross outliers. Returns per match count
+    the median and p90 wall and CPU milliseconds and the mean number of hypotheses.
     """
     out = {}
     for m in n_matches:
-        times, hyps = [], []
+        wall, cpu, hyps = [], [], []
         for r in range(repeats):
             scene = make_scene(np.random.default_rng(r), n_features=n_state_features)
             state = scene.state.copy()
@@ -274,18 +285,22 @@ def bench(n_state_features: int = 100, n_matches: tuple[int, ...] = (30, 60),
             matched = np.zeros(n_state_features, bool)
             matched[:m] = True
             rng = np.random.default_rng(r)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = one_point_ransac(state, CAMERA, pred, S, scene.z_px, matched, SIGMA_PX,
                                    rng, RansacConfig())
-            times.append(time.perf_counter() - t0)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
             hyps.append(res.hypotheses)
-        t = np.array(times) * 1e3
-        out[m] = (float(np.median(t)), float(np.percentile(t, 90)), float(np.mean(hyps)))
+        w, c = np.array(wall) * 1e3, np.array(cpu) * 1e3
+        out[m] = {"wall_median_ms": float(np.median(w)), "wall_p90_ms": float(np.percentile(w, 90)),
+                  "cpu_median_ms": float(np.median(c)), "hypotheses_mean": float(np.mean(hyps))}
     return out
 
 
 if __name__ == "__main__":
     with threadpool_limits(limits=1, user_api="blas"):
-        for m, (med, p90, h) in bench().items():
+        for m, row in bench().items():
             print(f"{m} matches, 100 inverse-depth features (n=613): "
-                  f"median {med:.2f} ms, p90 {p90:.2f} ms, {h:.1f} hypotheses on average")
+                  f"wall median {row['wall_median_ms']:.2f} ms (p90 {row['wall_p90_ms']:.2f}), "
+                  f"CPU median {row['cpu_median_ms']:.2f} ms, "
+                  f"{row['hypotheses_mean']:.1f} hypotheses on average")
