@@ -225,6 +225,12 @@ def test_inverse_depth_initialisation_converges_with_known_scale() -> None:
     assert abs(float((a * b).sum() / (b * b).sum()) - 1.0) < 0.01
     # the linearity index turned most of the map into XYZ points (Civera 2008)
     assert n_converted > 0.5 * (len(ekf.feature_of_point) - 4)
+    # 240 predictions, updates, additions and conversions later P is still exactly
+    # symmetric and positive semi-definite to rounding
+    P = ekf.state.P
+    assert np.array_equal(P, P.T)
+    eig = np.linalg.eigvalsh(P)
+    assert eig.min() > -1e-12 * eig.max()
 
 
 def test_inverse_depth_without_a_target_converges_up_to_scale() -> None:
