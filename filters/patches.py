@@ -24,6 +24,10 @@ to a ``size_px`` output), never the whole frame.
 With lens distortion the homography holds between *undistorted* pixels only; for a
 :class:`CameraModel` with distortion the warp composes it with the first-order (affine)
 expansion of the distortion at the feature in each view, exact at the feature's pixel.
+
+Use in the frame loop: :func:`make_appearance` when a feature is added, then once per
+frame :func:`predict_templates` for all features to search (batched 3x3 algebra, ~0.02 ms
+per feature); :func:`warp_patch` is the explicit single-feature form of the same warp.
 """
 
 from __future__ import annotations
