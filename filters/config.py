@@ -36,6 +36,9 @@ class FrontendConfig:
     klt_trigger_ratio: float = setting(
         0.5, low=0.0, high=1.0, doc="run KLT recovery when fewer of the searched are found"
     )
+    adaptive_depth_prior: bool = setting(
+        True, doc="centre new features' inverse depth on the mapped XYZ features' depth"
+    )
     target_max_tries: int = setting(30, low=1, high=10000,
                                     doc="frames to look for the start-up target")
     target_corner_sigma_m: float = setting(1e-3, low=1e-6, high=1.0,

@@ -200,13 +200,18 @@ class Frontend:
                 log.warning("start-up target never found; starting without it (no scale)")
             else:
                 T_w_c_target, corners_px = found
-                self.state = self._initial_camera(T_w_c_target, 1e-9)
+                self.state = self._initial_camera(T_w_c_target, 0.02)
                 self._add_known_features(gray, frame_index, corners_px)
-                self._add_features(gray, frame_index, self.config.map.target_measured)
+                self._add_features(gray, frame_index, self._n_initial_features())
                 return True
         self.state = self._initial_camera(T_w_c, 1e-9)
-        self._add_features(gray, frame_index, self.config.map.target_measured)
+        self._add_features(gray, frame_index, self._n_initial_features())
         return True
+
+    def _n_initial_features(self) -> int:
+        """Features to start a map with: the measured target, within the state bound."""
+        cfg = self.config.map
+        return max(0, min(cfg.target_measured, cfg.max_features - len(self.tracks)))
 
     def _add_known_features(
         self, gray: np.ndarray, frame_index: int, corners_px: np.ndarray
@@ -399,17 +404,45 @@ class Frontend:
         avoid = pred.uv_px[pred.visible] if len(pred.feature_ids) else np.zeros((0, 2))
         corners = detect_corners(gray, n_wanted, avoid, cfg.detection, self._rng)
         T_w_c = self._T_w_c()
+        rho0, sigma_rho = self._inverse_depth_prior(pred)
         for uv in corners[:n_wanted]:
             template = extract_patch(gray, uv, cfg.patches.size_px)
             if template is None:
                 continue
             y, dy_dxv, dy_dm, R_m = init_inverse_depth(
-                self.state.x_v, uv, self.camera, cfg.features.rho0_inv_m,
-                cfg.features.sigma_rho_inv_m, cfg.sigma_pixel,
+                self.state.x_v, uv, self.camera, rho0, sigma_rho, cfg.sigma_pixel,
             )
             fid = self.state.add_feature(FeatureKind.INVERSE_DEPTH, y, dy_dxv, dy_dm, R_m)
             self.tracks[fid] = FeatureTrack(fid, template, np.asarray(uv, float).copy(),
                                             T_w_c, frame_index)
+
+    def _inverse_depth_prior(
+        self, pred: measurement.MeasurementPrediction
+    ) -> tuple[float, float]:
+        """Prior (rho0, sigma_rho) of a new inverse-depth feature, 1/m.
+
+        Departure from Civera et al. 2008, who use one fixed prior: a new feature most
+        likely lies at the depth of the scene already mapped, so rho0 is the inverse of the
+        median depth of the visible XYZ features (the start-up target, converted
+        features), with the configured relative spread. A prior far from the scene's
+        depth biases every new feature the same way, and the filter then explains their
+        image motion with a wrongly scaled translation (seen with a metric target start:
+        translation underestimated threefold). Without XYZ features the configured prior
+        holds (its value then sets the map's arbitrary scale).
+        """
+        cfg = self.config.features
+        assert self.state is not None
+        if not self.config.adaptive_depth_prior:
+            return cfg.rho0_inv_m, cfg.sigma_rho_inv_m
+        depths = [
+            float(pred.p_c[row, 2])
+            for row, fid in enumerate(pred.feature_ids)
+            if pred.visible[row] and self.state.slot(int(fid)).kind == FeatureKind.XYZ
+        ]
+        if len(depths) < 3:
+            return cfg.rho0_inv_m, cfg.sigma_rho_inv_m
+        rho0 = 1.0 / max(float(np.median(depths)), 1e-6)
+        return rho0, rho0 * cfg.sigma_rho_inv_m / cfg.rho0_inv_m
 
     # ------------------------------------------------------------------ output
     def _T_w_c(self) -> np.ndarray:

@@ -80,10 +80,13 @@ def detect_target(
     )
     corners_px = corners.reshape(-1, 2).astype(np.float64)
     # Undistort to ideal pixels ourselves so that every distortion model works with PnP.
+    # (Ideal pixels, not normalised coordinates: solvePnP's convergence tests are in
+    # pixel-sized units and stop far too early on normalised ones.)
     rays, _ = camera.unproject(corners_px)
+    ideal_px = rays @ camera.K.T
     ok, rvec, tvec = cv2.solvePnP(
-        target.inner_corners_w.astype(np.float64), rays[:, :2].astype(np.float64),
-        np.eye(3), None, flags=cv2.SOLVEPNP_ITERATIVE,
+        target.inner_corners_w.astype(np.float64), ideal_px[:, :2].astype(np.float64),
+        camera.K, None, flags=cv2.SOLVEPNP_ITERATIVE,
     )
     if not ok:
         return None
