@@ -172,3 +172,19 @@ def test_video_writer_rejects_unknown_suffix(tmp_path):
         AnnotatedVideoWriter(tmp_path / "x.gif", fps=10)
     with pytest.raises(ValueError, match="fps"):
         AnnotatedVideoWriter(tmp_path / "x.mp4", fps=0)
+
+
+def test_auto_scale_ignores_unconverged_far_features():
+    good = feature(1, (200.0, 100.0), np.eye(2) * 4.0, measured=(200.0, 100.0), matched=True,
+                   p_w=(1.0, 0.0, 2.0))
+    far = FeatureReport(2, np.array([50.0, 0.0, 80.0]), np.diag([400.0, 1.0, 900.0]),
+                        "inverse_depth")
+
+    def green_centroid(features: tuple[FeatureReport, ...]) -> np.ndarray:
+        panel = render_annotated(grey_image(), estimate(features), camera(),
+                                 np.zeros((0, 3)))[:, W:]
+        green = (panel[..., 1] > 150) & (panel[..., 0] < 80) & (panel[..., 2] < 80)
+        ys, xs = np.nonzero(green[:140])  # above the legend, whose "matched" is green
+        return np.array([xs.mean(), ys.mean()])
+
+    np.testing.assert_allclose(green_centroid((good, far)), green_centroid((good,)), atol=1.0)

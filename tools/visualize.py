@@ -238,14 +238,20 @@ def _nice_length(target: float) -> float:
 
 
 def _view_for(
-    positions_ab: np.ndarray, feature_ab: np.ndarray, size_px: tuple[int, int],
-    extent: float | None,
+    anchors_ab: np.ndarray, feature_ab: np.ndarray, feature_sigma: np.ndarray,
+    size_px: tuple[int, int], extent: float | None,
 ) -> _TopView:
-    """Auto-scale: the trajectory and camera fully, features robustly (2-98 percentiles,
-    so a far inverse-depth point does not shrink the map), 10 % margin."""
-    pts = [positions_ab]
+    """Auto-scale: the trajectory and camera (``anchors_ab`` (K, 2)) fully; of the
+    features (``feature_ab`` (N, 2), largest in-plane standard deviation
+    ``feature_sigma`` (N,)) only the well-localised ones, whose 3-sigma extent is below
+    half their distance from the camera (all of them when none is), and of those the 2-98
+    percentiles, so unconverged or far points do not shrink the map; 10 % margin."""
+    pts = [anchors_ab]
     if len(feature_ab) >= 1:
-        lo, hi = np.percentile(feature_ab, [2, 98], axis=0)
+        dist = np.linalg.norm(feature_ab - anchors_ab[-1], axis=1)
+        good = 3.0 * feature_sigma < 0.5 * dist
+        chosen = feature_ab[good] if np.any(good) else feature_ab
+        lo, hi = np.percentile(chosen, [2, 98], axis=0)
         pts.append(np.stack([lo, hi]))
     allp = np.vstack(pts)
     lo, hi = allp.min(axis=0), allp.max(axis=0)
@@ -285,15 +291,17 @@ def draw_top_view(
     feats = [f for f in estimate.features if np.all(np.isfinite(f.p_w))]
     feature_ab = (np.array([np.asarray(f.p_w)[ab] for f in feats]) if feats
                   else np.zeros((0, 2)))
+    covs_ab = (np.array([f.cov_p_w for f in feats], dtype=np.float64)[:, ab][:, :, ab]
+               if feats else np.zeros((0, 2, 2)))
     camera_ok = bool(np.all(np.isfinite(T_w_c)))
     anchors = [history[:, ab]] + ([r_w[ab][None]] if camera_ok else [])
-    if not any(len(x) for x in anchors) and not len(feature_ab):
+    if not any(len(x) for x in anchors):
         anchors.append(np.zeros((1, 2)))
-    view = _view_for(np.vstack(anchors), feature_ab, (wp, hp), extent)
+    feature_sigma = ellipse_axes(covs_ab, 1.0)[0]
+    view = _view_for(np.vstack(anchors), feature_ab, feature_sigma, (wp, hp), extent)
 
     if feats:
-        covs = view.cov_to_px_axes(
-            np.array([f.cov_p_w for f in feats], dtype=np.float64)[:, ab][:, :, ab])
+        covs = view.cov_to_px_axes(covs_ab)
         centres = view.to_px(feature_ab)
         colours = [status_colour(feature_status(f)) for f in feats]
         _draw_ellipses(panel, centres, covs, n_sigma, colours, px_per_unit=view.px_per_unit)
@@ -336,8 +344,11 @@ def draw_top_view(
                 WHITE, 1, cv2.LINE_AA)
     legend = (("matched", GREEN), ("searched, missed", RED), ("not searched", BLUE),
               ("not in view", GREY), ("o inv-depth  [] xyz", WHITE))
+    widths = [cv2.getTextSize(label, FONT, 0.35, 1)[0][0] for label, _ in legend]
+    cv2.rectangle(panel, (wp - 12 - max(widths), hp - 18 - 13 * len(legend)), (wp - 1, hp - 1),
+                  PANEL_BG, -1)
     for i, (label, colour) in enumerate(reversed(legend)):  # bottom right, upwards
-        (text_w, _), _ = cv2.getTextSize(label, FONT, 0.35, 1)
+        text_w = widths[len(legend) - 1 - i]
         cv2.putText(panel, label, (wp - 6 - text_w, hp - 8 - 13 * i), FONT, 0.35, colour, 1,
                     cv2.LINE_AA)
 
