@@ -19,6 +19,7 @@ from monoslam.filters.inverse_depth import (
 )
 from monoslam.filters.measurement import predict_measurements
 from monoslam.filters.motion import MotionConfig, predict
+from monoslam.filters.particles import DepthParticles
 from monoslam.filters.state import FeatureKind, FilterState
 from monoslam.filters.update import ekf_update, pose_covariance_w
 from threadpoolctl import threadpool_limits
@@ -246,6 +247,55 @@ def test_inverse_depth_without_a_target_converges_up_to_scale() -> None:
     assert np.median(rel) < 0.02
     cam = (ekf.state.x_v[0:3] - truth.r_w[0]) / s
     assert np.linalg.norm(cam - (truth.r_w[-1] - truth.r_w[0])) < 0.02
+
+
+def test_delayed_initialisation_by_depth_particles_builds_the_map() -> None:
+    """Davison's delayed initialisation in the loop: new points wait as depth particles
+    (not in the state) until their depth spread is small, then enter as XYZ features; a
+    known target (four features) carries the camera meanwhile."""
+    rng = np.random.default_rng(11)
+    cfg = FeatureInitConfig(method="particles", particles_converged_std_ratio=0.1)
+    truth = smooth_trajectory(150, 1 / 30, amplitude_m=0.5, yaw_amplitude_rad=0.1)
+    points = points_in_view(rng, 40, truth.x_v[0], WIDE_CAMERA, 0.5, 5.0)
+    sigma_px = 1.0
+    x_v0 = truth.x_v[0].copy()
+    x_v0[7:13] = 0.0
+    P_vv0 = np.diag([1e-10] * 7 + [0.5**2] * 6)
+    ekf = PointWorldFilter(x_v0, P_vv0, WIDE_CAMERA, MotionConfig(2.0, 2.0), sigma_px)
+    idx0, _ = observe(points, truth.x_v[0], WIDE_CAMERA, sigma_px, rng)
+    for i in idx0[:4]:
+        ekf.add_xyz(int(i), points[i], 1e-6 * np.eye(3))
+    partial: dict[int, DepthParticles] = {}
+    dropped: set[int] = set()
+    for k in range(len(truth)):
+        idx, z = observe(points, truth.x_v[k], WIDE_CAMERA, sigma_px, rng)
+        if k > 0:
+            ekf.step(truth.dt_s, idx, z)
+        state = ekf.state
+        seen = dict(zip(idx.tolist(), z))
+        for i, parts in list(partial.items()):
+            parts.update(state.x_v, state.P_vv, WIDE_CAMERA, seen.get(i), sigma_px)
+            if parts.converged and i in seen:
+                ekf.feature_of_point[i] = state.add_feature(
+                    FeatureKind.XYZ, *parts.to_xyz_feature(state.x_v, seen[i], WIDE_CAMERA,
+                                                           sigma_px))
+                del partial[i]
+            elif parts.expired:
+                dropped.add(i)
+                del partial[i]
+        for i, uv in seen.items():
+            if i not in ekf.feature_of_point and i not in partial and i not in dropped:
+                partial[i] = DepthParticles(state.x_v, state.P_vv, uv, WIDE_CAMERA, cfg, rng,
+                                            sigma_px)
+    promoted = [i for i in ekf.feature_of_point if i not in idx0[:4]]
+    assert len(promoted) >= 0.8 * (len(points) - 4), (len(promoted), len(dropped))
+    est = np.array([ekf.point_estimate(i) for i in promoted])
+    rel = np.linalg.norm(est - points[promoted], axis=1) / np.linalg.norm(
+        points[promoted] - truth.r_w[-1], axis=1)
+    # seeds 11-15 measured: median 0.10-0.15 %, p90 <= 0.32 %, camera <= 2 mm, 2.5 mrad
+    assert np.median(rel) < 0.005 and np.percentile(rel, 90) < 0.01
+    e = pose_error(ekf.state.x_v, truth.x_v[-1])
+    assert np.linalg.norm(e[:3]) < 0.005 and np.linalg.norm(e[3:]) < 0.005
 
 
 def test_trajectory_helpers_are_consistent() -> None:
