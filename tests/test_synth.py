@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import yaml
 from monoslam.filters.camera import CameraModel
+from monoslam.filters.target import TargetSpec, detect_target
 from monoslam.tools.cli import main
 from monoslam.tools.synth import ROOM, SyntheticSequence, SynthOptions, generate, write_sequence
 from monoslam.tools.synth_motion import MOTIONS
@@ -81,8 +82,8 @@ def test_ground_truth_points_land_on_matching_image_content(
     scores = _ncc_scores(img_i, img_j, uv_i, uv_j)
     assert len(scores) > 80
     assert np.mean(scores > 0.9) > 0.9, np.percentile(scores, [5, 10, 50])
-    # control: the same points put 4 px off in frame j no longer match
-    wrong = _ncc_scores(img_i, img_j, uv_i, uv_j + np.array([4.0, 0.0]))
+    # control: the ground truth is sub-pixel right: 1 px off, most patches no longer match
+    wrong = _ncc_scores(img_i, img_j, uv_i, uv_j + np.array([1.0, 0.0]))
     assert np.mean(wrong > 0.9) < 0.5
 
 
@@ -151,8 +152,10 @@ def test_cli_rejects_a_bad_size(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert "synth.width" in capsys.readouterr().err
 
 
-def test_target_corners_are_found_by_a_chessboard_detector() -> None:
-    seq = generate(SynthOptions(width=640, height=480, frames=1, seed=2, target=True))
+@pytest.mark.parametrize(("motion", "width"), [("smooth", 640), ("forward", 320)])
+def test_target_corners_are_found_by_a_chessboard_detector(motion: str, width: int) -> None:
+    seq = generate(SynthOptions(width=width, height=width * 3 // 4, frames=1, seed=2,
+                                motion=motion, target=True))
     assert seq.target is not None
     T0 = seq.pose(0)
     corners_w = seq.target.inner_corners_w()
@@ -170,8 +173,20 @@ def test_target_corners_are_found_by_a_chessboard_detector() -> None:
     if np.linalg.norm(px[0] - expected[0]) > np.linalg.norm(px[0] - expected[-1]):
         px = px[::-1]  # OpenCV may list the grid from the other end
     err = np.linalg.norm(px - expected, axis=1)
-    assert err.max() < 1.0, err.max()
-    assert err.mean() < 0.3, err.mean()
+    assert err.max() < 0.2, err.max()
+    assert err.mean() < 0.1, err.mean()
+    # the front end's start-up reads target.yaml and recovers the metric pose by PnP
+    spec = TargetSpec.from_mapping(seq.target.to_mapping())
+    result = detect_target(gray, seq.camera, spec)
+    assert result is not None
+    T_w_c, _ = result
+    centre = seq.target.outer_corners_w().mean(axis=0)
+    distance_ratio = np.linalg.norm(T_w_c[:3, 3] - centre) / np.linalg.norm(T0[:3, 3] - centre)
+    assert distance_ratio == pytest.approx(1.0, abs=0.005)  # metric scale
+    # planar PnP at 3-4 m trades position across the view against rotation: cm, not mm
+    assert np.linalg.norm(T_w_c[:3, 3] - T0[:3, 3]) < 0.03
+    cos_angle = (np.trace(T_w_c[:3, :3].T @ T0[:3, :3]) - 1) / 2
+    assert np.degrees(np.arccos(min(1.0, cos_angle))) < 0.5
 
 
 def _image_motion_px(seq: SyntheticSequence) -> np.ndarray:

@@ -4,10 +4,13 @@ writer of a TUM-format folder.
 ``generate(SynthOptions(...))`` builds a textured room (:mod:`monoslam.tools.synth_scene`)
 and a camera trajectory (:mod:`monoslam.tools.synth_motion`) and returns a
 :class:`SyntheticSequence` whose frames are rendered lazily by exact ray casting, at
-``supersample`` x the resolution and reduced with ``cv2.INTER_AREA`` (antialiasing), then
-optionally motion-blurred (mean of sub-frame renders over half the frame interval),
-exposure-drifted (slow gain and offset) and noised (Gaussian, seeded per frame). The ground
-truth pose of a frame is the camera at its timestamp (the middle of the exposure).
+``supersample`` x the resolution, blurred by a Gaussian optical point-spread function
+(``psf_sigma_px``, output pixels; real lenses have one, and without it corner detectors
+lock onto pixel centres by up to 0.1 px) and reduced with ``cv2.INTER_AREA``
+(antialiasing), then optionally motion-blurred (mean of sub-frame renders over half the
+frame interval), exposure-drifted (slow gain and offset) and noised (Gaussian, seeded per
+frame). The ground truth pose of a frame is the camera at its timestamp (the middle of
+the exposure).
 
 The room is 6 x 5 x 3 m (x in [-3, 3], y in [-2.5, 2.5], z in [0, 3], z up). Every motion
 starts facing the wall y = 2.5 about 3 m (``forward``: 4 m) away; the camera keeps at least
@@ -18,8 +21,10 @@ image centre ((W-1)/2, (H-1)/2 with pixel centres at integers), optionally with 
 distortion model of :class:`CameraModel` applied in rendering (each pixel's ray comes from
 ``CameraModel.unproject``).
 
-With ``target``, a chessboard (9 x 6 squares of 0.07 m, a white border one square wide)
-hangs centred on the first view's optical axis, fully visible in frame 0. ``target.yaml``
+With ``target``, a chessboard (9 x 6 squares, a white border one square wide) hangs
+centred on the first view's optical axis, fully visible in frame 0; its squares are at
+least 0.07 m and at least 16 px wide in frame 0 (0.10 m at 640x480, 0.13 m for
+``forward``; larger for smaller images), see ``square_m`` in ``target.yaml``. ``target.yaml``
 lists ``pattern_size`` = (cols, rows) = (8, 5) inner corners and ``inner_corners_w``
 (40 x 3, row-major from the top-left as seen facing the wall: index = row * 8 + col),
 the four outer corners ``corners_w`` (top-left, top-right, bottom-right, bottom-left),
@@ -87,6 +92,7 @@ class SynthOptions:
     target: bool = False
     objects: bool = True
     supersample: int = 2
+    psf_sigma_px: float = 0.5
     distortion_model: str = "none"
     distortion: tuple[float, ...] = ()
 
@@ -99,6 +105,7 @@ class SynthOptions:
             ("motion", self.motion in MOTIONS, f"one of {list(MOTIONS)}"),
             ("noise_sigma", np.isfinite(self.noise_sigma) and self.noise_sigma >= 0, ">= 0"),
             ("supersample", 1 <= self.supersample <= 4, "1..4"),
+            ("psf_sigma_px", 0 <= self.psf_sigma_px <= 5, "0..5"),
         ]
         for name, ok, allowed in checks:
             if not ok:
@@ -216,7 +223,11 @@ class SyntheticSequence:
         decal_rois = [image_rois(d.patch.corners_w(), T_w_c, self._camera_ss)
                       for d in self.scene.decals]
         s, face = self.scene.cast(origin, d_w, box_rois)
-        return self.scene.shade(origin, d_w, s, face, decal_rois)
+        image = self.scene.shade(origin, d_w, s, face, decal_rois)
+        if self.options.psf_sigma_px > 0:
+            sigma = self.options.psf_sigma_px * self.options.supersample
+            image = cv2.GaussianBlur(image, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+        return np.asarray(image)
 
     def _exposure_times(self, index: int) -> np.ndarray:
         """Sub-frame times over the exposure, centred on the frame's stamp; as many as
@@ -265,7 +276,7 @@ def generate(options: SynthOptions) -> SyntheticSequence:
 
     rng = np.random.default_rng([options.seed, 1234])
     T0 = motion.poses(np.array([0.0]))[0]
-    target = place_target(T0) if options.target else None
+    target = place_target(T0, camera) if options.target else None
     boxes = sample_boxes(rng, path_w, T0, camera, target) if options.objects else []
     decals = []
     if target is not None:
@@ -292,16 +303,24 @@ def check_clearance(positions_w: np.ndarray, boxes: list[Box]) -> None:
             raise ValueError(f"synthetic camera comes {gap:.2f} m from an object")
 
 
-def place_target(T_w_c0: np.ndarray) -> ChessboardTarget:
+def place_target(T_w_c0: np.ndarray, camera: CameraModel,
+                 square_px: float = 16.0) -> ChessboardTarget:
     """A chessboard on the wall y = max, centred where the optical axis of the first pose
-    meets it, upright (rows along +x, columns down -z)."""
+    meets it, upright (rows along +x, columns down -z), with squares of at least 0.07 m
+    and ``square_px`` pixels in the first frame (rounded up to whole cm), at most 0.25 m
+    (tiny images get a target too small to detect, rather than none)."""
     r, z_axis = T_w_c0[:3, 3], T_w_c0[:3, 2]
     s = (ROOM.max_w[1] - r[1]) / z_axis[1]
     centre = r + s * z_axis
+    square_m = float(np.clip(np.ceil(100.0 * square_px * s / camera.fx) / 100.0, 0.07, 0.25))
     right, down = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, -1.0])
-    board = ChessboardTarget(centre, right, down)
+    board = ChessboardTarget(centre, right, down, square_m=square_m)
     w, h = board.size_m
-    return dataclasses.replace(board, origin_w=centre - 0.5 * w * right - 0.5 * h * down)
+    board = dataclasses.replace(board, origin_w=centre - 0.5 * w * right - 0.5 * h * down)
+    sheet = board.decal().corners_w()
+    if np.any(sheet < ROOM.min_w) or np.any(sheet > ROOM.max_w):
+        raise ValueError(f"a {w:.2f} x {h:.2f} m target does not fit on the wall")
+    return board
 
 
 def check_target_visible(seq: SyntheticSequence, target: ChessboardTarget,
