@@ -53,7 +53,7 @@ class IteratedResult:
     """What the iterated update did.
 
     Attributes:
-        iterations: linearisations used (1 = plain EKF).
+        iterations: linearisations used (1 = plain EKF; 0 when there was no measurement).
         step_norms: (iterations - 1,) |x_{i+1} - x_i| of the Gauss-Newton steps taken.
         stopped_early: True when the step tolerance or a point going behind the camera
             ended the iteration before ``iterations`` linearisations.
@@ -113,7 +113,7 @@ def iterated_ekf_update(
         if not np.all(p_next.p_c[:, 2] > 0.0):
             # a point went behind the camera at the iterate: the projection and its
             # linearisation are meaningless there, keep the previous one. (Leaving the image
-            # is harmless: the projection stays smooth outside it.)
+            # is not checked: the projection stays smooth just outside it.)
             stopped_early = True
             break
         steps.append(float(np.linalg.norm(x_next - x_i)))
