@@ -73,6 +73,7 @@ TARGET_WALL_FACE = 3  # room face y = max (2 * axis 1 + side 1)
 WALL_CLEARANCE_M = 0.8
 OBJECT_CLEARANCE_M = 0.5
 EXPOSURE_FRACTION = 0.5  # of the frame interval, for motion blur
+_STRIP_ROWS = 48  # rows of the supersampled image cast and shaded at once
 _OUTPUT_FILES = ("rgb.txt", "groundtruth.txt", "camera.yaml", "target.yaml", "synth.yaml")
 
 
@@ -215,6 +216,8 @@ class SyntheticSequence:
                 10.0 * np.sin(2 * np.pi * t_s / 23.0 + b))
 
     def _render_supersampled(self, T_w_c: np.ndarray) -> np.ndarray:
+        """(H_ss, W_ss) float32 image at the supersampled resolution, cast and shaded in
+        strips of rows so that the per-pixel temporaries stay in the CPU cache."""
         rays = self._rays_ss
         h, w = rays.shape[1:]
         d_w = (T_w_c[:3, :3].astype(np.float32) @ rays.reshape(3, -1)).reshape(3, h, w)
@@ -222,8 +225,13 @@ class SyntheticSequence:
         box_rois = [image_rois(b.corners_w(), T_w_c, self._camera_ss) for b in self.scene.boxes]
         decal_rois = [image_rois(d.patch.corners_w(), T_w_c, self._camera_ss)
                       for d in self.scene.decals]
-        s, face = self.scene.cast(origin, d_w, box_rois)
-        image = self.scene.shade(origin, d_w, s, face, decal_rois)
+        image: np.ndarray = np.empty((h, w), dtype=np.float32)
+        for r0 in range(0, h, _STRIP_ROWS):
+            r1 = min(h, r0 + _STRIP_ROWS)
+            strip = d_w[:, r0:r1]
+            s, face = self.scene.cast(origin, strip, [_strip_roi(r, r0, r1) for r in box_rois])
+            image[r0:r1] = self.scene.shade(origin, strip, s, face,
+                                            [_strip_roi(r, r0, r1) for r in decal_rois])
         if self.options.psf_sigma_px > 0:
             sigma = self.options.psf_sigma_px * self.options.supersample
             image = cv2.GaussianBlur(image, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
@@ -247,6 +255,12 @@ class SyntheticSequence:
         shift = float(np.max(np.linalg.norm(uv[1] - uv[0], axis=1)))
         n = int(np.clip(np.ceil(shift / 0.75) + 1, 2, 24))
         return np.asarray(t + exposure_s * ((np.arange(n) + 0.5) / n - 0.5))
+
+
+def _strip_roi(roi: tuple[slice, slice], r0: int, r1: int) -> tuple[slice, slice]:
+    """A full-image (rows, cols) region restricted to rows r0..r1, relative to the strip."""
+    start, stop, _ = roi[0].indices(r1)
+    return (slice(max(start, r0) - r0, max(min(stop, r1) - r0, 0)), roi[1])
 
 
 def pixel_rays(camera: CameraModel) -> np.ndarray:
@@ -274,15 +288,16 @@ def generate(options: SynthOptions) -> SyntheticSequence:
     path_w = motion.poses(horizon)[:, :3, 3]
     check_clearance(path_w[horizon <= duration_s + 0.05], [])
 
-    rng = np.random.default_rng([options.seed, 1234])
     T0 = motion.poses(np.array([0.0]))[0]
     target = place_target(T0, camera) if options.target else None
-    boxes = sample_boxes(rng, path_w, T0, camera, target) if options.objects else []
+    boxes_rng = np.random.default_rng([options.seed, 1234])
+    boxes = sample_boxes(boxes_rng, path_w, T0, camera, target) if options.objects else []
     decals = []
     if target is not None:
         decals.append((target.decal(), TARGET_WALL_FACE, target.texture()))
     texels_per_m = float(np.clip(camera.fx * options.supersample / 2.5, 40.0, 800.0))
-    scene = build_scene(rng, ROOM, boxes, decals, texels_per_m)
+    texture_rng = np.random.default_rng([options.seed, 5678])  # same walls with or without
+    scene = build_scene(texture_rng, ROOM, boxes, decals, texels_per_m)
     seq = SyntheticSequence(options, camera, motion, scene, target)
     check_clearance(seq.groundtruth.positions_w, boxes)
     if target is not None:

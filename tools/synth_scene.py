@@ -358,9 +358,10 @@ class RoomScene:
         hi = self.room.max_w.astype(o.dtype)
         s_axis = [np.maximum((lo[k] - o[k]) * inv[k], (hi[k] - o[k]) * inv[k]) for k in range(3)]
         s = np.minimum(np.minimum(s_axis[0], s_axis[1]), s_axis[2])
-        axis = np.where(s == s_axis[0], 0, np.where(s == s_axis[1], 1, 2)).astype(np.int16)
-        side = (np.take_along_axis(inv, axis[None].astype(np.intp), 0)[0] > 0).astype(np.int16)
-        return s, (2 * axis + side).astype(np.int16)
+        # exit through the max plane of the axis where the direction is positive
+        face = np.where(s == s_axis[0], (inv[0] > 0).astype(np.int16),
+                        np.where(s == s_axis[1], 2 + (inv[1] > 0), 4 + (inv[2] > 0)))
+        return s, face.astype(np.int16, copy=False)
 
     @staticmethod
     def _box_entry(o: np.ndarray, inv: np.ndarray, box: Box, face_base: int,
@@ -381,11 +382,12 @@ class RoomScene:
         hit = (s_near <= far) & (s_near > _NEAR_M) & (s_near < s)
         if not hit.any():
             return
-        axis = np.where(s_near == near[0], 0, np.where(s_near == near[1], 1, 2))
-        inv_axis = np.take_along_axis(inv, axis[None], 0)[0]
-        side = (inv_axis < 0).astype(np.int16)  # entering through the max plane if d < 0
+        # enter through the max plane of the entry axis where the direction is negative
+        entry = np.where(s_near == near[0], face_base + (inv[0] < 0),
+                         np.where(s_near == near[1], face_base + 2 + (inv[1] < 0),
+                                  face_base + 4 + (inv[2] < 0)))
         s[hit] = s_near[hit]
-        face[hit] = (face_base + 2 * axis + side)[hit]
+        face[hit] = entry[hit]
 
     # ---------------------------------------------------------------- shading
     def shade(self, origin_w: np.ndarray, d_w: np.ndarray, s: np.ndarray, face: np.ndarray,
