@@ -42,7 +42,7 @@ from .map_management import (
     features_to_evict,
     n_features_to_add,
 )
-from .patches import extract_patch
+from .patches import FeatureAppearance, make_appearance, predict_templates
 from .ransac import one_point_ransac
 from .search import SearchResult, active_search
 from .state import CAMERA_DIM, FeatureKind, FilterState
@@ -220,16 +220,19 @@ class Frontend:
         assert self.state is not None and self.target is not None
         sigma = self.config.target_corner_sigma_m
         for i in self.target.key_corner_indices():
-            template = extract_patch(gray, corners_px[i], self.config.patches.size_px)
-            if template is None:
+            appearance = self._appearance(gray, corners_px[i])
+            if appearance is None:
                 continue
             fid = self.state.add_feature(
                 FeatureKind.XYZ, self.target.inner_corners_w[i],
                 np.zeros((3, CAMERA_DIM)), np.eye(3), np.eye(3) * sigma**2,
             )
             self.tracks[fid] = FeatureTrack(
-                fid, template, corners_px[i].copy(), self._T_w_c(), frame_index, known=True
+                fid, appearance, corners_px[i].copy(), frame_index, known=True
             )
+
+    def _appearance(self, gray: np.ndarray, uv_px: np.ndarray) -> FeatureAppearance | None:
+        return make_appearance(gray, uv_px, self.camera, self._T_w_c(), self.config.patches)
 
     # ------------------------------------------------------------------ tracking
     def _predicted_visible(self) -> tuple[measurement.MeasurementPrediction, np.ndarray]:
@@ -241,7 +244,11 @@ class Frontend:
     def _search(
         self, gray: np.ndarray, pred: measurement.MeasurementPrediction, S: np.ndarray
     ) -> SearchResult:
-        templates = [self.tracks[int(fid)].template for fid in pred.feature_ids]
+        assert self.state is not None
+        appearances = [self.tracks[int(fid)].appearance for fid in pred.feature_ids]
+        templates, _ = predict_templates(appearances, self.camera, self._T_w_c(),
+                                         self._points_w(pred.feature_ids),
+                                         self.config.patches)
         visible = pred.visible
         uv = np.where(visible[:, None], pred.uv_px, -1e6)
         return active_search(gray, uv, S, templates, self.config.search)
@@ -296,7 +303,10 @@ class Frontend:
         if len(ids) < self.config.health.min_measured:
             return None
         uv_prev = np.array([self.tracks[f].last_uv_px for f in ids])
-        uv_klt, ok = klt_track(self._prev_gray, gray, uv_prev, None, self.config.klt)
+        guess = measurement.predict_measurements(self.state, self.camera, feature_ids=ids,
+                                               with_jacobians=False)
+        uv_guess = np.where(guess.visible[:, None], guess.uv_px, uv_prev)
+        uv_klt, ok = klt_track(self._prev_gray, gray, uv_prev, uv_guess, self.config.klt)
         if ok.sum() < self.config.health.min_measured:
             return None
         # Camera-only update on a copy of the predicted state, from the KLT tracks.
@@ -403,18 +413,33 @@ class Frontend:
                                                     with_jacobians=False)
         avoid = pred.uv_px[pred.visible] if len(pred.feature_ids) else np.zeros((0, 2))
         corners = detect_corners(gray, n_wanted, avoid, cfg.detection, self._rng)
-        T_w_c = self._T_w_c()
         rho0, sigma_rho = self._inverse_depth_prior(pred)
         for uv in corners[:n_wanted]:
-            template = extract_patch(gray, uv, cfg.patches.size_px)
-            if template is None:
+            appearance = self._appearance(gray, uv)
+            if appearance is None:
                 continue
             y, dy_dxv, dy_dm, R_m = init_inverse_depth(
                 self.state.x_v, uv, self.camera, rho0, sigma_rho, cfg.sigma_pixel,
             )
             fid = self.state.add_feature(FeatureKind.INVERSE_DEPTH, y, dy_dxv, dy_dm, R_m)
-            self.tracks[fid] = FeatureTrack(fid, template, np.asarray(uv, float).copy(),
-                                            T_w_c, frame_index)
+            self.tracks[fid] = FeatureTrack(fid, appearance, np.asarray(uv, float).copy(),
+                                            frame_index)
+
+    def _points_w(self, feature_ids: np.ndarray) -> np.ndarray:
+        """(N, 3) current world points of the features; NaN rows for inverse-depth
+        features with rho <= 0 (points at or beyond infinity)."""
+        assert self.state is not None
+        out = np.empty((len(feature_ids), 3))
+        for row, fid in enumerate(feature_ids):
+            slot = self.state.slot(int(fid))
+            y = self.state.x[slot.sl]
+            if slot.kind == FeatureKind.XYZ:
+                out[row] = y
+            elif y[5] > 0:
+                out[row] = y[0:3] + measurement.direction_from_angles(y[3], y[4]) / y[5]
+            else:
+                out[row] = np.nan
+        return out
 
     def _inverse_depth_prior(
         self, pred: measurement.MeasurementPrediction

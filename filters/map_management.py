@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .configuration import setting
+from .patches import FeatureAppearance
 
 
 @dataclass(frozen=True)
@@ -45,10 +46,9 @@ class FeatureTrack:
 
     Attributes:
         feature_id: id of the feature's slice in the filter state.
-        template: (s, s) float32 patch cut around the first observation.
+        appearance: its patches at the first observation and the pose then (for warping
+            the patch to the predicted view, Davison 2007 sec. 3.6).
         uv_init_px: (2,) pixel of the first observation.
-        T_w_c_init: (4, 4) camera pose estimate when the feature was initialised (for
-            patch warping, Davison 2007 sec. 3.6).
         frame_init: frame index of the first observation.
         attempts: frames in which the feature was predicted in view and searched.
         matches: frames in which it was matched and accepted as an inlier.
@@ -58,9 +58,8 @@ class FeatureTrack:
     """
 
     feature_id: int
-    template: np.ndarray
+    appearance: FeatureAppearance
     uv_init_px: np.ndarray
-    T_w_c_init: np.ndarray
     frame_init: int
     attempts: int = 0
     matches: int = 0
