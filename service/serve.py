@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 from collections.abc import Mapping, Sequence
@@ -39,6 +40,14 @@ def frontend_factory(kind: str, config: FrontendConfig, seed: int = 0) -> Fronte
     return make
 
 
+def freeze_startup_objects() -> None:
+    """Move every object alive after start-up out of the cyclic garbage collector's reach
+    (``gc.freeze``): the libraries loaded here hold ~35,000 objects and a full collection
+    over them takes ~20 ms, which otherwise lands as a latency spike in the live loop."""
+    gc.collect()
+    gc.freeze()
+
+
 def trajectory_path(pattern: str, camera: str, n_cameras: int) -> Path:
     """``pattern`` with ``{camera}`` replaced; with several cameras and no placeholder the
     camera name is added before the suffix (traj.txt -> traj_cam0.txt)."""
@@ -73,6 +82,7 @@ def serve(
         node = ServiceNode(session, config, frontend, effective_config=effective_config,
                            sink_factories=sink_factories, calibrations=calibrations)
         with node:
+            freeze_startup_objects()
             stop.wait()
             log.info("stopping")
         trajectories = {}

@@ -1,0 +1,258 @@
+"""``monoslam bench-service``: the live service measured from outside, over loopback zenoh.
+
+The service runs as a child process (``monoslam serve``); this process publishes
+pre-rendered synthetic frames and receives the poses. Three measurements:
+
+1. latency at a fixed rate (30 Hz): publish wall clock (frame header) to pose received,
+   median and p99, next to the front end's own per-frame time reported in the status;
+2. the highest sustained frame rate: rates doubled from 30 Hz while at least 99 % of the
+   frames sent come back as poses; and the pose rate when publishing as fast as possible;
+3. resident memory (VmRSS) of the service after its first frames and after N frames
+   received (10,000 by default).
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .client import PoseWatcher
+from .publisher import CameraPublisher, PublishOptions
+from .session import loopback_settings, open_session
+from .sources import SourceFrame, SyntheticSource
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BenchOptions:
+    """What to measure (see the module docstring)."""
+
+    frontend: str = "ekf"
+    width: int = 320
+    height: int = 240
+    latency_rate_hz: float = 30.0
+    latency_frames: int = 300
+    step_s: float = 2.0
+    max_rate_hz: float = 4000.0
+    memory_frames: int = 10_000
+    encoding: str = "mono8"
+
+
+@dataclass
+class BenchResult:
+    """Measured numbers (milliseconds, frames per second, MiB)."""
+
+    options: dict[str, Any]
+    latency_ms_median: float = float("nan")
+    latency_ms_p99: float = float("nan")
+    frontend_ms_median: float = float("nan")
+    latency_poses: int = 0
+    sustained_fps: float = 0.0
+    steps: list[dict[str, float]] = field(default_factory=list)
+    max_rate_sent_fps: float = 0.0
+    max_rate_pose_fps: float = 0.0
+    rss_start_mib: float = float("nan")
+    rss_end_mib: float = float("nan")
+    memory_frames_received: int = 0
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def rss_mib(pid: int) -> float:
+    """Resident set size of a process (Linux /proc), MiB."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+class _Looper:
+    """Endless frames from a finite list, timestamps always increasing."""
+
+    def __init__(self, frames: list[SourceFrame], fps: float) -> None:
+        self._frames = frames
+        self._period_s = 1.0 / fps
+        self._i = 0
+
+    def next(self) -> tuple[np.ndarray, float]:
+        frame = self._frames[self._i % len(self._frames)]
+        stamp = self._i * self._period_s
+        self._i += 1
+        return frame.image, stamp
+
+
+def _received(watcher: PoseWatcher, camera: str) -> tuple[int, int]:
+    status = watcher.status(camera) or {}
+    return int(status.get("frames_received", 0)), int(status.get("frames_processed", 0))
+
+
+def _send(publisher: CameraPublisher, looper: _Looper, n: int, rate_hz: float | None) -> float:
+    """Publish ``n`` frames at ``rate_hz`` (None: at once); returns the elapsed seconds."""
+    t0 = time.monotonic()
+    for i in range(n):
+        if rate_hz is not None:
+            due = t0 + i / rate_hz
+            delay = due - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        image, stamp = looper.next()
+        publisher.publish(image, stamp)
+    return time.monotonic() - t0
+
+
+def _settle(watcher: PoseWatcher, camera: str, quiet_s: float = 0.6,
+            timeout_s: float = 20.0) -> None:
+    """Wait until no new pose arrived for ``quiet_s`` and a status came after that."""
+    deadline = time.monotonic() + timeout_s
+    last, since = -1, time.monotonic()
+    while time.monotonic() < deadline:
+        n = watcher.pose_count(camera)
+        if n != last:
+            last, since = n, time.monotonic()
+        elif time.monotonic() - since > quiet_s:
+            break
+        time.sleep(0.05)
+    time.sleep(0.3)  # one status period (0.2 s) more
+
+
+def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
+    result = BenchResult(options=asdict(options))
+    source = SyntheticSource(frames_total=300, width=options.width, height=options.height,
+                             supersample=1)
+    source.render()
+    frames = list(source.frames())
+    port = _free_port()
+    camera = "bench"
+    workdir = Path(tempfile.mkdtemp(prefix="monoslam-bench-"))
+    config = workdir / "service.yaml"
+    config.write_text("service:\n  status_period_s: 0.2\n  map_rate_hz: 0.0\n")
+    service_log = (workdir / "serve.log").open("wb")
+    log.info("service log: %s", workdir / "serve.log")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "monoslam.tools.cli", "serve", "--config", str(config),
+         "--frontend", options.frontend, "-l", f"tcp/127.0.0.1:{port}", "--no-multicast",
+         "--camera", camera],
+        stdout=service_log, stderr=subprocess.STDOUT)
+    looper = _Looper(frames, source.fps)
+
+    def say(text: str) -> None:
+        if progress:
+            print(text, file=sys.stderr, flush=True)
+
+    try:
+        with open_session(loopback_settings(port, listen=False)) as session:
+            watcher = PoseWatcher(session, camera)
+            publisher = CameraPublisher(session, PublishOptions(camera=camera,
+                                                                encoding=options.encoding),
+                                        source.camera)
+            if not publisher.wait_for_subscriber(30.0, threading.Event()):
+                raise RuntimeError("the service did not come up")
+            # warm-up: first frames, calibration query, front end construction
+            _send(publisher, looper, 30, options.latency_rate_hz)
+            _settle(watcher, camera)
+            result.rss_start_mib = rss_mib(proc.pid)
+
+            say(f"latency: {options.latency_frames} frames at {options.latency_rate_hz:g} Hz")
+            watcher.clear_latencies()
+            _send(publisher, looper, options.latency_frames, options.latency_rate_hz)
+            _settle(watcher, camera)
+            lat = watcher.latencies_ms(camera)
+            result.latency_poses = int(lat.size)
+            if lat.size:
+                result.latency_ms_median = float(np.median(lat))
+                result.latency_ms_p99 = float(np.percentile(lat, 99))
+            status = watcher.status(camera) or {}
+            fe = (status.get("latency_ms") or {}).get("frontend_median")
+            result.frontend_ms_median = float(fe) if fe is not None else float("nan")
+
+            rate = options.latency_rate_hz
+            while rate <= options.max_rate_hz:
+                n = max(30, int(rate * options.step_s))
+                received0, processed0 = _received(watcher, camera)
+                elapsed = _send(publisher, looper, n, rate)
+                _settle(watcher, camera)
+                received1, processed1 = _received(watcher, camera)
+                kept = (processed1 - processed0) / n
+                step = {"rate_hz": rate, "sent_fps": n / elapsed, "sent": n,
+                        "received": received1 - received0, "poses": processed1 - processed0,
+                        "kept_fraction": kept}
+                result.steps.append(step)
+                say(f"rate {rate:g} Hz: {step['poses']}/{n} frames became poses")
+                if kept < 0.99:
+                    break
+                result.sustained_fps = n / elapsed
+                rate *= 2
+
+            say("as fast as possible")
+            received0, processed0 = _received(watcher, camera)
+            n = 2000
+            elapsed = _send(publisher, looper, n, None)
+            _settle(watcher, camera)
+            received1, processed1 = _received(watcher, camera)
+            result.max_rate_sent_fps = n / elapsed
+            result.max_rate_pose_fps = (processed1 - processed0) / elapsed
+
+            say(f"memory: until {options.memory_frames} frames received")
+            target = options.memory_frames
+            start_received, _ = _received(watcher, camera)
+            deadline = time.monotonic() + 600
+            while (_received(watcher, camera)[0] - start_received < target
+                   and time.monotonic() < deadline):
+                _send(publisher, looper, 200, 1000.0)
+                time.sleep(0.25)
+            _settle(watcher, camera)
+            result.memory_frames_received = _received(watcher, camera)[0] - start_received
+            result.rss_end_mib = rss_mib(proc.pid)
+            publisher.close()
+            watcher.close()
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        service_log.close()
+    return result
+
+
+def format_bench(r: BenchResult) -> str:
+    o = r.options
+    lines = [
+        f"monoslam bench-service: front end {o['frontend']}, {o['width']}x{o['height']} "
+        f"{o['encoding']} frames, loopback tcp",
+        f"  latency at {o['latency_rate_hz']:g} Hz (publish -> pose received): median "
+        f"{r.latency_ms_median:.2f} ms, p99 {r.latency_ms_p99:.2f} ms over {r.latency_poses} "
+        f"poses; front end alone: median {r.frontend_ms_median:.2f} ms",
+        f"  overhead over the front end (median): "
+        f"{r.latency_ms_median - r.frontend_ms_median:.2f} ms (target <= 3 ms)",
+        f"  highest sustained rate (>= 99 % of frames become poses): {r.sustained_fps:.0f} fps",
+    ]
+    for s in r.steps:
+        lines.append(f"    {s['rate_hz']:7.0f} Hz asked, {s['sent_fps']:7.1f} sent, "
+                     f"{int(s['poses'])}/{int(s['sent'])} poses ({100 * s['kept_fraction']:.1f} %)")
+    lines += [
+        f"  as fast as possible: sent {r.max_rate_sent_fps:.0f} fps, poses "
+        f"{r.max_rate_pose_fps:.0f} fps (the rest dropped, newest frame wins)",
+        f"  service RSS: {r.rss_start_mib:.1f} MiB at start, {r.rss_end_mib:.1f} MiB after "
+        f"{r.memory_frames_received} more frames received "
+        f"({r.rss_end_mib - r.rss_start_mib:+.1f} MiB)",
+    ]
+    return "\n".join(lines)

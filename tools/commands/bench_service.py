@@ -1,0 +1,42 @@
+"""``monoslam bench-service``: end-to-end latency, highest sustained rate and memory of the
+live service over loopback zenoh (see monoslam.service.bench)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import asdict
+
+from monoslam.service.bench import BenchOptions, format_bench, run_bench
+from monoslam.service.serve import FRONTENDS
+
+NAME = "bench-service"
+HELP = "benchmark the live service: latency at 30 Hz, highest sustained rate, memory"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    d = BenchOptions()
+    parser.add_argument("--frontend", choices=FRONTENDS, default=d.frontend,
+                        help="ekf (default) or none (the service alone)")
+    parser.add_argument("--width", type=int, default=d.width, help=f"default {d.width}")
+    parser.add_argument("--height", type=int, default=d.height, help=f"default {d.height}")
+    parser.add_argument("--encoding", default=d.encoding, choices=("mono8", "jpeg"),
+                        help="frame encoding (default mono8)")
+    parser.add_argument("--latency-frames", type=int, default=d.latency_frames,
+                        help=f"frames of the 30 Hz latency run (default {d.latency_frames})")
+    parser.add_argument("--memory-frames", type=int, default=d.memory_frames,
+                        help=f"frames received before the second RSS reading "
+                             f"(default {d.memory_frames})")
+    parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    result = run_bench(BenchOptions(
+        frontend=args.frontend, width=args.width, height=args.height, encoding=args.encoding,
+        latency_frames=args.latency_frames, memory_frames=args.memory_frames,
+    ))
+    print(format_bench(result))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(asdict(result), f, indent=2)
+    return 0
