@@ -191,19 +191,23 @@ class ChessboardTarget:
         return np.pad(board, n, constant_values=235)
 
     def to_mapping(self) -> dict[str, Any]:
-        """The ``target.yaml`` content (all coordinates world frame, metres)."""
+        """The ``target.yaml`` content (world frame, metres; ``normal_w`` points out of
+        the wall, towards the camera)."""
+        def nm(values: Any) -> Any:  # rounded to the nanometre: readable, still exact
+            return np.round(np.asarray(values, dtype=np.float64), 9).tolist()
+
         return {
             "pattern": "chessboard",
             "pattern_size": list(self.pattern_size),
             "squares": list(self.squares),
             "square_m": self.square_m,
-            "size_m": list(self.size_m),
-            "corners_w": self.outer_corners_w().tolist(),
+            "size_m": nm(self.size_m),
+            "corners_w": nm(self.outer_corners_w()),
             "corners_order": "top-left, top-right, bottom-right, bottom-left (facing the wall)",
-            "inner_corners_w": self.inner_corners_w().tolist(),
+            "inner_corners_w": nm(self.inner_corners_w()),
             "inner_corners_order": "row-major from the top-left: index = row * cols + col",
             "first_square": "black",
-            "normal_w": np.cross(self.down_w, self.right_w).tolist(),
+            "normal_w": nm(np.cross(self.down_w, self.right_w)),
         }
 
 
