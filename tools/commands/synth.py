@@ -22,6 +22,18 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def parse_distortion(text: str) -> tuple[str, tuple[float, ...]]:
+    """``MODEL[:c1,c2,...]`` -> (model, coefficients), e.g. ``radtan:-0.28,0.07,0,0``."""
+    model, _, coeffs = text.partition(":")
+    try:
+        values = tuple(float(c) for c in coeffs.split(",")) if coeffs else ()
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(
+            f"distortion {text!r}: expected MODEL:c1,c2,... e.g. radtan:-0.28,0.07,0,0"
+        ) from exc
+    return model.lower(), values
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out", metavar="OUT", help="output folder (created)")
     parser.add_argument("--motion", choices=MOTIONS, default="smooth", help="camera motion")
@@ -41,6 +53,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-objects", action="store_true", help="an empty room, no boxes")
     parser.add_argument("--supersample", type=int, default=2,
                         help="render at this multiple of the size, then reduce (2)")
+    parser.add_argument("--distortion", type=parse_distortion, default=("none", ()),
+                        metavar="MODEL:C1,C2,...",
+                        help="render through a lens model of CameraModel (radtan, "
+                             "equidistant, davison, civera), e.g. radtan:-0.28,0.07,0,0")
     parser.add_argument("--force", action="store_true",
                         help="replace a previous synthetic sequence in OUT")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -53,6 +69,7 @@ def options_from_args(args: argparse.Namespace) -> SynthOptions:
         seed=args.seed, noise_sigma=args.noise, blur=args.blur,
         exposure_drift=args.exposure_drift, target=args.target,
         objects=not args.no_objects, supersample=args.supersample,
+        distortion_model=args.distortion[0], distortion=args.distortion[1],
     )
 
 
