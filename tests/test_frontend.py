@@ -1,0 +1,127 @@
+"""The whole front end on rendered synthetic sequences with exact ground truth.
+
+Sequences are rendered at 320x240 (4x fewer pixels than the default, same field of view)
+to keep the suite fast; each is rendered once per module.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from monoslam.filters.config import FrontendConfig
+from monoslam.filters.estimate import TrackingState
+from monoslam.filters.frontend import FrameRejected, Frontend
+from monoslam.filters.target import TargetSpec
+from monoslam.tools.bench_frontend import InMemorySequence
+from monoslam.tools.dataset_base import Frame
+from monoslam.tools.evaluation import evaluate
+from monoslam.tools.offline import run_frontend, summarise
+from monoslam.tools.synth import SynthOptions, SyntheticSequence, generate
+
+
+def _render(options: SynthOptions) -> tuple[InMemorySequence, SyntheticSequence]:
+    seq = generate(options)
+    frames = [Frame(i, float(t), g, None, f"synth:{i}") for i, (t, g) in enumerate(seq.frames())]
+    return InMemorySequence(seq.camera, seq.groundtruth, frames), seq
+
+
+@pytest.fixture(scope="module")
+def smooth() -> InMemorySequence:
+    return _render(SynthOptions(width=320, height=240, frames=300, motion="smooth", seed=3))[0]
+
+
+@pytest.fixture(scope="module")
+def with_target() -> tuple[InMemorySequence, TargetSpec]:
+    data, seq = _render(SynthOptions(width=320, height=240, frames=150, motion="smooth",
+                                     seed=3, target=True))
+    assert seq.target is not None
+    return data, TargetSpec.from_mapping(seq.target.to_mapping())
+
+
+def test_smooth_sequence_within_one_percent_of_path(smooth: InMemorySequence) -> None:
+    run = run_frontend(smooth, FrontendConfig(), progress=False)
+    summary = summarise(run, smooth.groundtruth)
+    assert summary["frames"] == 300
+    assert summary["lost_frames"] == 0 and summary["reinitialisations"] == 0
+    # Only the start-up frames (before the health monitor has seen enough matches) are
+    # not 'tracking'.
+    assert summary["tracked_fraction"] >= 0.98
+    assert summary["ate_percent_of_path"] <= 1.0
+    assert summary["features_measured_mean"] >= 15
+
+
+def test_noise_free_run_converges_to_truth(smooth: InMemorySequence) -> None:
+    """The images are noise-free: once the map has converged (last third of the run) the
+    Sim(3)-aligned camera is within 0.5% of the path length of the truth."""
+    run = run_frontend(smooth, FrontendConfig(), progress=False)
+    result = evaluate(smooth.groundtruth, run.trajectory, align="sim3")
+    late = result.stamps_s >= result.stamps_s[0] + (2 / 3) * (
+        result.stamps_s[-1] - result.stamps_s[0]
+    )
+    late_rmse = float(np.sqrt(np.mean(result.ate_errors_m[late] ** 2)))
+    assert late_rmse <= 0.005 * result.gt_path_length_m
+
+
+def test_target_start_gives_metric_scale(
+    with_target: tuple[InMemorySequence, TargetSpec],
+) -> None:
+    data, target = with_target
+    run = run_frontend(data, FrontendConfig(), target=target, progress=False)
+    assert run.estimates[0].n_features_in_state > 0, "target not found in the first frame"
+    sim3 = evaluate(data.groundtruth, run.trajectory, align="sim3")
+    se3 = evaluate(data.groundtruth, run.trajectory, align="se3")
+    assert abs(sim3.scale - 1.0) <= 0.03
+    assert se3.ate_rmse <= 0.02 * se3.gt_path_length_m
+    # The first pose comes from PnP on the target: it is metric from frame 0.
+    first_error = np.linalg.norm(run.estimates[0].T_w_c[:3, 3] - data.groundtruth.positions_w[0])
+    assert first_error < 0.03
+
+
+def test_bad_frames_are_rejected_and_change_nothing(smooth: InMemorySequence) -> None:
+    fe = Frontend(smooth.camera, FrontendConfig())
+    frames = smooth.frames
+    for f in frames[:5]:
+        fe.process(f.gray, f.timestamp_s, f.index)
+    assert fe.state is not None
+    x_before = fe.state.x.copy()
+    with pytest.raises(FrameRejected, match="camera is 320x240"):
+        fe.process(np.zeros((10, 10), np.uint8), frames[5].timestamp_s, 5)
+    with pytest.raises(FrameRejected, match="uint8"):
+        fe.process(frames[5].gray.astype(np.float32), frames[5].timestamp_s, 5)
+    with pytest.raises(FrameRejected, match="not after"):
+        fe.process(frames[5].gray, frames[4].timestamp_s, 5)
+    np.testing.assert_array_equal(fe.state.x, x_before)
+    # and the run continues normally afterwards
+    e = fe.process(frames[5].gray, frames[5].timestamp_s, 5)
+    assert e.n_measured > 10
+
+
+def test_blank_frames_report_lost_and_reinitialise(smooth: InMemorySequence) -> None:
+    """The ENSTA failure: with nothing to see the filter must not drift silently."""
+    config = FrontendConfig()
+    fe = Frontend(smooth.camera, config)
+    frames = smooth.frames
+    for f in frames[:20]:
+        fe.process(f.gray, f.timestamp_s, f.index)
+    blank = np.full_like(frames[0].gray, 128)
+    states = []
+    t = frames[19].timestamp_s
+    for i in range(config.health.frames_to_lose + 5):
+        t += 1 / 30
+        states.append(fe.process(blank, t, 20 + i).state)
+    assert TrackingState.LOST in states
+    assert fe.n_reinitialisations >= 1
+    # Real images again: it starts over and tracks.
+    tail = [fe.process(f.gray, t + (k + 1) / 30, 100 + k).state
+            for k, f in enumerate(frames[40:60])]
+    assert tail[-1] == TrackingState.TRACKING
+
+
+def test_gated_update_option_also_tracks(smooth: InMemorySequence) -> None:
+    short = InMemorySequence(smooth.camera, smooth.groundtruth, smooth.frames[:120])
+    config = dataclasses.replace(FrontendConfig(), outlier_rejection="gate")
+    run = run_frontend(short, config, progress=False)
+    assert summarise(run, short.groundtruth)["lost_frames"] == 0
