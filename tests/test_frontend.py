@@ -10,7 +10,6 @@ import dataclasses
 
 import numpy as np
 import pytest
-
 from monoslam.filters.config import FrontendConfig
 from monoslam.filters.estimate import TrackingState
 from monoslam.filters.frontend import FrameRejected, Frontend
@@ -19,7 +18,7 @@ from monoslam.tools.bench_frontend import InMemorySequence
 from monoslam.tools.dataset_base import Frame
 from monoslam.tools.evaluation import evaluate
 from monoslam.tools.offline import run_frontend, summarise
-from monoslam.tools.synth import SynthOptions, SyntheticSequence, generate
+from monoslam.tools.synth import SyntheticSequence, SynthOptions, generate
 
 
 def _render(options: SynthOptions) -> tuple[InMemorySequence, SyntheticSequence]:
