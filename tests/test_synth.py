@@ -242,7 +242,7 @@ def test_motions_start_at_rest_stay_clear_and_have_the_described_extent(motion: 
     elif motion == "fast":
         assert 2.0 <= length <= 4.4
     elif motion == "rotation":
-        assert length < 0.4 and angles.max() > 25.0
+        assert length < 0.4 and angles.max() > 15.0
     elif motion == "forward":
         assert length > 2.5
         assert P[-1, 1] - P[0, 1] > 2.5

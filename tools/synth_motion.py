@@ -7,18 +7,20 @@ acceleration are continuous and the pose at t = 0 is exactly the stage's. Poses 
 ``T_w_c`` camera-to-world with the camera frame z forward, x right, y down; rotations are
 built with :mod:`monoslam.filters.geometry` only.
 
-Motions (durations for 30 fps; all are defined for any time):
+Motions (300 frames at 30 fps; ranges measured over seeds 0-7; all are defined for any
+time). Offsets are sums of sinusoids minus their value at t = 0, so an offset can reach
+twice a sinusoid's amplitude:
 
-- ``smooth``: hand-held sideways/forward wobble looking at the wall 2-4 m away, about
-  1.5 m of travel in 10 s, rotations within about 15 degrees.
-- ``fast``: ``smooth`` played twice as fast.
-- ``rotation``: rotation about the camera centre (yaw +-30, pitch +-8, roll +-4 degrees)
-  with centimetre-level translation.
-- ``forward``: walking towards the wall (back and forth, 20 s period) with step bob and
-  sway.
-- ``disturbance``: ``smooth`` plus jolts (Liu et al. 2014): every 2-3 s a 0.12 s
-  out-and-back rotation of 0.045-0.07 rad and a few centimetres (20-40 px of image motion
-  per frame at 640x480, 30 fps).
+- ``smooth``: hand-held sideways/forward wobble while fixating the wall 3 m ahead:
+  1.7-1.9 m of travel, rotations up to 7-16 degrees from the start.
+- ``fast``: ``smooth`` played twice as fast (3.3-4.0 m, 11-19 degrees).
+- ``rotation``: rotation about the camera centre, mostly yaw (up to about 45 degrees
+  from the start) with pitch and roll, translation of a few centimetres (0.3 m path).
+- ``forward``: walking 2.9 m towards the wall (back and forth, 20 s period) with step
+  bob (1.8 Hz) and sway while fixating the wall.
+- ``disturbance``: ``smooth`` plus jolts (Liu et al. 2014): every 2-3 s from 1.5 s on, a
+  0.12 s out-and-back rotation of 0.045-0.07 rad and a few centimetres, 20-40 px of image
+  motion per frame at 640x480 and 30 fps for 2-3 frames.
 """
 
 from __future__ import annotations
@@ -156,7 +158,7 @@ class CameraMotion:
             rng, [[0.026, 0.026, 0.05], [0.009, 0.009, 0.004]],
             [[0.6, 0.55, 0.09], [1.3, 1.2, 0.7]])
         # rotation motion: world yaw, camera pitch and roll; tiny translation
-        self._turn = SinusoidSum.random(rng, [[0.52, 0.14, 0.07]], [[0.07, 0.11, 0.05]])
+        self._turn = SinusoidSum.random(rng, [[0.35, 0.1, 0.05]], [[0.07, 0.11, 0.05]])
         self._jitter = SinusoidSum.random(rng, [[0.015, 0.015, 0.01]], [[0.2, 0.33, 0.47]])
         # walking: sway (x), bob (z), slow drift (x) and head wobble
         self._walk = SinusoidSum.random(rng, [[0.025, 0.0, 0.02], [0.1, 0.0, 0.0]],
