@@ -192,8 +192,9 @@ def test_target_corners_are_found_by_a_chessboard_detector(motion: str, width: i
 def _image_motion_px(seq: SyntheticSequence) -> np.ndarray:
     """(N-1,) largest frame-to-frame displacement of a 5x5 grid of surface points."""
     cam = seq.camera
-    grid = np.stack(np.meshgrid(np.linspace(20, cam.width - 21, 5),
-                                np.linspace(20, cam.height - 21, 5)), -1).reshape(-1, 2)
+    grid = np.stack(np.meshgrid(np.linspace(0.05, 0.95, 5) * (cam.width - 1),
+                                np.linspace(0.05, 0.95, 5) * (cam.height - 1)),
+                    -1).reshape(-1, 2)
     out = []
     for k in range(len(seq) - 1):
         p_w = seq.point_on_surface(seq.pose(k), grid)
@@ -204,10 +205,10 @@ def _image_motion_px(seq: SyntheticSequence) -> np.ndarray:
 
 
 def test_disturbance_has_short_strong_jolts() -> None:
-    smooth = _image_motion_px(generate(SynthOptions(frames=300, motion="smooth", seed=1,
-                                                    width=640, height=480)))
-    jolted = _image_motion_px(generate(SynthOptions(frames=300, motion="disturbance", seed=1,
-                                                    width=640, height=480)))
+    # image motion in pixels of a 640x480 image (it scales with the focal length)
+    small = {"frames": 300, "seed": 1, "width": 160, "height": 120}
+    smooth = 4.0 * _image_motion_px(generate(SynthOptions(motion="smooth", **small)))
+    jolted = 4.0 * _image_motion_px(generate(SynthOptions(motion="disturbance", **small)))
     assert smooth.max() < 10.0
     assert jolted.max() > 20.0 and jolted.max() > 3 * smooth.max()
     strong = jolted > 15.0
