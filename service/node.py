@@ -55,6 +55,13 @@ def _attachment_bytes(sample: zenoh.Sample) -> bytes | None:
     return attachment.to_bytes() if attachment is not None else None
 
 
+def _matching_of(publisher: zenoh.Publisher) -> Callable[[], bool]:
+    def matching() -> bool:
+        return bool(publisher.matching_status)
+
+    return matching
+
+
 class ServiceNode:
     """Serves every configured camera (or any camera seen on ``<prefix>/*/image``).
 
@@ -212,7 +219,8 @@ class ServiceNode:
                 camera, self._factory, limits=self._limits,
                 calibration=self._calibrations.get(camera),
                 calibration_provider=self._query_calibration,
-                result_handlers=[PosePublisher(pose_pub.put, ros2_put, self._ros2)],
+                result_handlers=[PosePublisher(pose_pub.put, ros2_put, self._ros2,
+                                               matching=_matching_of(pose_pub))],
                 sinks=[QueuedSink(s, cfg.sink_queue_frames) for s in all_sinks],
                 latency_window=cfg.latency_window,
                 publisher_timeout_s=cfg.publisher_timeout_s,
