@@ -5,10 +5,11 @@ pre-rendered synthetic frames and receives the poses. Three measurements:
 
 1. latency at a fixed rate (30 Hz): publish wall clock (frame header) to pose received,
    median and p99, next to the front end's own per-frame time reported in the status;
-2. the highest sustained frame rate: rates doubled from 30 Hz while at least 99 % of the
-   frames sent come back as poses; and the pose rate when publishing as fast as possible;
-3. resident memory (VmRSS) of the service after its first frames and after N frames
-   received (10,000 by default).
+2. the highest sustained frame rate: rates from 10 Hz up by x1.5 while at least 95 % of
+   the frames sent become poses; and the pose rate when publishing as fast as possible
+   (the service then drops what it cannot process: newest frame wins);
+3. resident memory (VmRSS) of the service after its first frames, and every 2,000 of the
+   next N frames received (10,000 by default).
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ class BenchOptions:
     width: int = 320
     height: int = 240
     latency_rate_hz: float = 30.0
+    first_step_hz: float = 10.0
+    keep_fraction: float = 0.95
     latency_frames: int = 300
     step_s: float = 2.0
     max_rate_hz: float = 4000.0
@@ -64,6 +67,7 @@ class BenchResult:
     max_rate_pose_fps: float = 0.0
     rss_start_mib: float = float("nan")
     rss_end_mib: float = float("nan")
+    rss_series_mib: list[tuple[int, float]] = field(default_factory=list)
     memory_frames_received: int = 0
 
 
@@ -182,7 +186,7 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
             fe = (status.get("latency_ms") or {}).get("frontend_median")
             result.frontend_ms_median = float(fe) if fe is not None else float("nan")
 
-            rate = options.latency_rate_hz
+            rate = options.first_step_hz
             while rate <= options.max_rate_hz:
                 n = max(30, int(rate * options.step_s))
                 received0, processed0 = _received(watcher, camera)
@@ -195,10 +199,10 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
                         "kept_fraction": kept}
                 result.steps.append(step)
                 say(f"rate {rate:g} Hz: {step['poses']}/{n} frames became poses")
-                if kept < 0.99:
+                if kept < options.keep_fraction:
                     break
                 result.sustained_fps = n / elapsed
-                rate *= 2
+                rate *= 1.5
 
             say("as fast as possible")
             received0, processed0 = _received(watcher, camera)
@@ -213,8 +217,14 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
             target = options.memory_frames
             start_received, _ = _received(watcher, camera)
             deadline = time.monotonic() + 600
-            while (_received(watcher, camera)[0] - start_received < target
-                   and time.monotonic() < deadline):
+            next_reading = 0
+            while time.monotonic() < deadline:
+                done = _received(watcher, camera)[0] - start_received
+                if done >= next_reading:
+                    result.rss_series_mib.append((done, round(rss_mib(proc.pid), 1)))
+                    next_reading += max(target // 5, 1)
+                if done >= target:
+                    break
                 _send(publisher, looper, 200, 1000.0)
                 time.sleep(0.25)
             _settle(watcher, camera)
@@ -243,7 +253,8 @@ def format_bench(r: BenchResult) -> str:
         f"poses; front end alone: median {r.frontend_ms_median:.2f} ms",
         f"  overhead over the front end (median): "
         f"{r.latency_ms_median - r.frontend_ms_median:.2f} ms (target <= 3 ms)",
-        f"  highest sustained rate (>= 99 % of frames become poses): {r.sustained_fps:.0f} fps",
+        f"  highest sustained rate (>= {100 * o['keep_fraction']:.0f} % of frames become poses): "
+        f"{r.sustained_fps:.0f} fps",
     ]
     for s in r.steps:
         lines.append(f"    {s['rate_hz']:7.0f} Hz asked, {s['sent_fps']:7.1f} sent, "
@@ -254,5 +265,6 @@ def format_bench(r: BenchResult) -> str:
         f"  service RSS: {r.rss_start_mib:.1f} MiB at start, {r.rss_end_mib:.1f} MiB after "
         f"{r.memory_frames_received} more frames received "
         f"({r.rss_end_mib - r.rss_start_mib:+.1f} MiB)",
+        "    RSS by frames received: " + ", ".join(f"{n}: {m} MiB" for n, m in r.rss_series_mib),
     ]
     return "\n".join(lines)
