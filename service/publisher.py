@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import zenoh
+from monoslam.filters.camera import CameraModel
 
 from .calibration import calibration_to_json
 from .codecs import encode_image
@@ -127,7 +128,7 @@ class CameraPublisher:
     """Publishes frames of one camera on a zenoh session (the caller owns the session)."""
 
     def __init__(self, session: zenoh.Session, options: PublishOptions,
-                 camera_model: object | None = None) -> None:
+                 camera_model: CameraModel | None = None) -> None:
         self._session = session
         self.options = options
         self._seq = 0
@@ -146,7 +147,7 @@ class CameraPublisher:
             self.key, congestion_control=zenoh.CongestionControl.DROP, express=True)
         self._declared.append(self._publisher)
         if camera_model is not None:
-            reply = calibration_to_json(camera_model)  # type: ignore[arg-type]
+            reply = calibration_to_json(camera_model)
             calib_key = camera_key(options.key_prefix, options.camera, "calibration")
 
             def on_query(query: zenoh.Query) -> None:

@@ -75,6 +75,8 @@ def serve(
     BLAS is pinned to one thread for the front ends (see DESIGN.md: 10x faster at EKF sizes).
     """
     settings = session_settings or config.zenoh
+    if effective_config:
+        log.info("effective configuration:\n%s", effective_config.rstrip())
     with threadpool_limits(limits=1), open_session(settings) as session:
         log.info("zenoh session %s: mode %s, listen %s, connect %s, multicast %s",
                  session.zid(), settings.mode, list(settings.listen), list(settings.connect),

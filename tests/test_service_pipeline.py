@@ -9,8 +9,16 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from monoslam.service.codecs import DecodeLimits, encode_image
-from monoslam.service.errors import DropReason
+from monoslam.service.errors import DropReason, InputError
+from monoslam.service.frames import (
+    SAMPLE_MONOSLAM,
+    SAMPLE_ROS2_COMPRESSED,
+    SAMPLE_ROS2_IMAGE,
+    RawSample,
+)
 from monoslam.service.ingest import LatestSlot, SequenceTracker, StreamGate
 from monoslam.service.outputs import MapPublisher
 from monoslam.service.pipeline import CameraPipeline
@@ -292,3 +300,36 @@ def test_throttled_log(caplog: pytest.LogCaptureFixture) -> None:
         assert log.warning("a", "later")
     assert len(caplog.records) == 3
     assert "100 more" in caplog.records[-1].getMessage()
+
+
+# ---------------------------------------------------------------------------- fuzz
+_FUZZ_PIPE: list[CameraPipeline] = []
+
+
+def _fuzz_pipeline() -> CameraPipeline:
+    if not _FUZZ_PIPE:
+        pipe, _ = make_pipeline()
+        pipe.close()  # only decode() is used: no threads needed
+        _FUZZ_PIPE.append(pipe)
+    return _FUZZ_PIPE[0]
+
+
+@settings(max_examples=300, deadline=None)
+@given(payload=st.binary(max_size=4000),
+       attachment=st.one_of(st.none(), st.binary(max_size=64), st.builds(
+           lambda seq, t, w, h, enc, name: pack_header(FrameHeader(seq, t, w, h, enc, name)),
+           st.integers(0, 2**32), st.integers(-(2**40), 2**40), st.integers(0, 5000),
+           st.integers(0, 5000), st.sampled_from(["mono8", "bgr8", "rgb8", "jpeg", "png"]),
+           st.text(max_size=20))),
+       kind=st.sampled_from([SAMPLE_MONOSLAM, SAMPLE_ROS2_IMAGE, SAMPLE_ROS2_COMPRESSED]))
+def test_any_sample_is_decoded_or_rejected_with_a_reason(
+    payload: bytes, attachment: bytes | None, kind: str
+) -> None:
+    pipe = _fuzz_pipeline()
+    sample = RawSample("cam0", kind, payload, attachment, time.monotonic_ns())
+    try:
+        frame = pipe.decode(sample)
+    except InputError as exc:
+        assert isinstance(exc.reason, DropReason)
+    else:
+        assert frame.gray.shape == (CAMERA.height, CAMERA.width)
