@@ -1,0 +1,87 @@
+"""The publisher's pacing and sources, and the CLI's one-line errors (no network)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from monoslam.service.publisher import PublishOptions, paced_frames
+from monoslam.service.sources import SourceError, SourceFrame, open_source, parse_synthetic_spec
+
+
+class Frames:
+    live = False
+    name = "frames"
+    camera = None
+
+    def __init__(self, stamps: list[float]) -> None:
+        self.stamps = stamps
+
+    def frames(self) -> Iterator[SourceFrame]:
+        for t in self.stamps:
+            yield SourceFrame(t, np.zeros((2, 2), np.uint8))
+
+
+def stamps(options: PublishOptions, source: Frames) -> list[float]:
+    return [f.stamp_s for f in paced_frames(source, options, threading.Event())]
+
+
+def test_loop_keeps_timestamps_increasing() -> None:
+    out = stamps(PublishOptions(max_rate=True, loop=True, max_frames=7), Frames([5.0, 5.1, 5.2]))
+    assert out == pytest.approx([5.0, 5.1, 5.2, 5.3, 5.4, 5.5, 5.6])
+
+
+def test_pacing_by_timestamps_and_by_rate() -> None:
+    t0 = time.monotonic()
+    assert len(stamps(PublishOptions(), Frames([0.0, 0.05, 0.1, 0.15]))) == 4
+    assert 0.13 < time.monotonic() - t0 < 0.5
+    t0 = time.monotonic()
+    out = stamps(PublishOptions(rate_hz=50.0), Frames([0.0, 10.0, 20.0, 30.0, 40.0]))
+    assert out == [0.0, 10.0, 20.0, 30.0, 40.0]  # the rate does not change the stamps
+    assert 0.07 < time.monotonic() - t0 < 0.5
+
+
+def test_stop_ends_the_stream() -> None:
+    stop = threading.Event()
+    stop.set()
+    assert list(paced_frames(Frames([0.0, 1.0]), PublishOptions(), stop)) == []
+
+
+def test_options_are_validated() -> None:
+    for bad in ({"encoding": "yuv"}, {"jpeg_quality": 0}, {"rate_hz": -1.0},
+                {"max_frames": -2}):
+        with pytest.raises(ValueError):
+            PublishOptions(**bad)  # type: ignore[arg-type]
+
+
+def test_source_specs() -> None:
+    assert parse_synthetic_spec("synthetic") == {}
+    assert parse_synthetic_spec("synth:frames=5,width=64") == {"frames": "5", "width": "64"}
+    assert parse_synthetic_spec("/data/tum") is None
+    with pytest.raises(SourceError):
+        open_source("synthetic:colour=red")
+    with pytest.raises(SourceError):
+        open_source("synthetic:frames")
+    with pytest.raises(SourceError):
+        open_source("/no/such/folder")
+    source = open_source("synthetic:frames=3,width=64,height=48,supersample=1")
+    frames = list(source.frames())
+    assert len(frames) == 3 and frames[0].image.shape == (48, 64)
+    assert source.camera is not None and source.camera.width == 64
+
+
+def test_cli_user_errors_are_one_line() -> None:
+    for argv in (["publish", "/no/such/folder", "--no-multicast"],
+                 ["serve", "--camera", "bad/name", "--duration", "0"],
+                 ["serve", "--config", "/no/such.yaml"]):
+        proc = subprocess.run([sys.executable, "-m", "monoslam.tools.cli", *argv],
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 1, argv
+        lines = [ln for ln in proc.stderr.splitlines() if "error:" in ln]
+        assert len(lines) == 1 and lines[0].startswith(f"monoslam {argv[0]}: error:"), \
+            proc.stderr
