@@ -34,7 +34,12 @@ from .detection import detect_corners
 from .estimate import Estimate, FeatureReport, TrackingState
 from .geometry import pose_matrix, rotmat_to_quat
 from .health import HealthMonitor
-from .inverse_depth import init_inverse_depth, inverse_depth_to_xyz, linearity_index
+from .inverse_depth import (
+    init_inverse_depth,
+    inverse_depth_to_xyz,
+    inverse_depths_to_xyz,
+    linearity_indices,
+)
 from .klt import klt_track
 from .map_management import (
     FeatureTrack,
@@ -141,8 +146,11 @@ class Frontend:
 
         n_accepted = int(matches.accepted.sum()) if matches is not None else 0
         health = self.health.update(n_accepted, matches.nis if matches else None)
+        t_out = time.perf_counter()
         estimate = self._estimate(timestamp_s, frame_index, matches, health, reinitialised,
                                   timing)
+        # the Estimate holds this very dict: the last two entries land in it too
+        timing["output"] = (time.perf_counter() - t_out) * 1e3
         timing["total"] = (time.perf_counter() - t0) * 1e3
         self._last_t = timestamp_s
         self._prev_gray = gray
@@ -249,9 +257,30 @@ class Frontend:
         templates, _ = predict_templates(appearances, self.camera, self._T_w_c(),
                                          self._points_w(pred.feature_ids),
                                          self.config.patches)
-        visible = pred.visible
-        uv = np.where(visible[:, None], pred.uv_px, -1e6)
+        chosen = self._select_for_search(pred, S)
+        uv = np.where(chosen[:, None], pred.uv_px, -1e6)  # off-image: not searched
         return active_search(gray, uv, S, templates, self.config.search)
+
+    def _select_for_search(
+        self, pred: measurement.MeasurementPrediction, S: np.ndarray
+    ) -> np.ndarray:
+        """(N,) bool: the visible features to search this frame, at most
+        ``max_searched_per_frame``. When there are more, the most uncertain predictions
+        (largest trace of S, whose measurement carries the most information; Davison et
+        al. 2007 sec. 3.7) among those whose gate fits the search box limit are chosen."""
+        chosen = pred.visible.copy()
+        limit = self.config.max_searched_per_frame
+        if chosen.sum() <= limit:
+            return chosen
+        trace = np.trace(S, axis1=1, axis2=2)
+        half_box = np.sqrt(np.maximum(trace, 0.0) * self.config.search.gate_chi2)
+        fits = half_box * 2.0 <= self.config.search.max_box_px
+        score = np.where(chosen & fits, trace, -np.inf)
+        score = np.where(chosen & ~fits, -1e300, score)  # too large: last resort only
+        order = np.argsort(-score, kind="stable")
+        chosen[:] = False
+        chosen[order[:limit]] = np.isfinite(score[order[:limit]])
+        return chosen
 
     def _track(
         self, gray: np.ndarray, dt_s: float, frame_index: int, timing: dict[str, float]
@@ -259,7 +288,7 @@ class Frontend:
         assert self.state is not None
         cfg = self.config
         t = time.perf_counter()
-        before_predict = self.state.copy() if cfg.klt_recovery else None
+        before_predict = self.state.camera_rows() if cfg.klt_recovery else None
         motion.predict(self.state, dt_s, cfg.motion)
         timing["predict"] = (time.perf_counter() - t) * 1e3
 
@@ -293,7 +322,11 @@ class Frontend:
         return _FrameMatches(pred, S, result, accepted, nis)
 
     def _klt_recovery(
-        self, gray: np.ndarray, dt_s: float, before_predict: FilterState, frame_index: int
+        self,
+        gray: np.ndarray,
+        dt_s: float,
+        before_predict: tuple[np.ndarray, np.ndarray],
+        frame_index: int,
     ) -> tuple[measurement.MeasurementPrediction, np.ndarray, SearchResult] | None:
         """Liu et al. 2014: estimate the sudden velocity change from KLT tracks, use it as
         the mean of the process noise, predict again and search again."""
@@ -320,10 +353,10 @@ class Frontend:
         matched[rows] = True
         one_point_ransac(probe, self.camera, pred, S, uv_klt, matched,
                          self.config.sigma_pixel, self._rng, self.config.ransac)
-        v_before = before_predict.x_v[7:13].copy()
+        v_before = before_predict[0][7:13]
         mean_impulse = probe.x_v[7:13] - v_before
         log.debug("frame %d: KLT recovery, velocity change %s", frame_index, mean_impulse)
-        self.state = before_predict
+        self.state.restore_camera_rows(*before_predict)
         motion.predict(self.state, dt_s, self.config.motion, mean_impulse=mean_impulse)
         pred2, S2 = self._predicted_visible()
         return pred2, S2, self._search(gray, pred2, S2)
@@ -380,21 +413,19 @@ class Frontend:
         An inverse-depth feature whose inverse depth went negative (behind the camera that
         first saw it) is deleted: no consistent point explains it."""
         assert self.state is not None
-        r_w = self.state.x_v[0:3]
-        to_convert, to_delete = [], []
-        for slot in self.state.slots():
-            if slot.kind != FeatureKind.INVERSE_DEPTH:
-                continue
-            y = self.state.x[slot.sl]
-            if y[5] <= 0.0:
-                to_delete.append(slot.feature_id)
-            elif linearity_index(y, self.state.P[slot.sl, slot.sl], r_w) < (
-                self.config.features.linearity_threshold
-            ):
-                to_convert.append(slot.feature_id)
-        for fid in to_delete:
+        slots = [sl for sl in self.state.slots() if sl.kind == FeatureKind.INVERSE_DEPTH]
+        if not slots:
+            return
+        starts = np.array([sl.start for sl in slots])
+        Y = self.state.x[starts[:, None] + np.arange(6)]
+        var_rho = self.state.P[starts + 5, starts + 5]
+        L = linearity_indices(Y, var_rho, self.state.x_v[0:3])
+        for fid in [sl.feature_id for sl, y in zip(slots, Y) if y[5] <= 0.0]:
             self._remove(fid)
-        for fid in to_convert:  # slots move as features change size: look each one up anew
+        threshold = self.config.features.linearity_threshold
+        # slots move as features change size: look each one up anew
+        for fid in [sl.feature_id for sl, y, li in zip(slots, Y, L)
+                    if y[5] > 0.0 and li < threshold]:
             y = self.state.x[self.state.slot(fid).sl]
             p_w, dp_dy = inverse_depth_to_xyz(y)
             self.state.reparametrise(fid, FeatureKind.XYZ, p_w, dp_dy)
@@ -440,6 +471,33 @@ class Frontend:
             else:
                 out[row] = np.nan
         return out
+
+    def _map_points(self) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """World points (N, 3) and covariances (N, 3, 3) of all features in state order,
+        with their parametrisation names; inverse depth through its first-order Jacobian
+        (rho is clipped at 1e-6 so a point at infinity stays finite)."""
+        assert self.state is not None
+        slots = self.state.slots()
+        n = len(slots)
+        p_w = np.zeros((n, 3))
+        cov = np.zeros((n, 3, 3))
+        is_id = np.array([sl.kind == FeatureKind.INVERSE_DEPTH for sl in slots], dtype=bool)
+        starts = np.array([sl.start for sl in slots], dtype=int)
+        x, P = self.state.x, self.state.P
+        if is_id.any():
+            idx = starts[is_id][:, None] + np.arange(6)
+            Y = x[idx].copy()
+            Y[:, 5] = np.maximum(Y[:, 5], 1e-6)
+            p, J = inverse_depths_to_xyz(Y)
+            P_yy = P[idx[:, :, None], idx[:, None, :]]
+            p_w[is_id] = p
+            cov[is_id] = J @ P_yy @ np.swapaxes(J, 1, 2)
+        if (~is_id).any():
+            idx = starts[~is_id][:, None] + np.arange(3)
+            p_w[~is_id] = x[idx]
+            cov[~is_id] = P[idx[:, :, None], idx[:, None, :]]
+        kinds = ["inverse_depth" if k else "xyz" for k in is_id]
+        return p_w, cov, kinds
 
     def _inverse_depth_prior(
         self, pred: measurement.MeasurementPrediction
@@ -491,16 +549,9 @@ class Frontend:
         rows: dict[int, int] = {}
         if matches is not None:
             rows = {int(fid): r for r, fid in enumerate(matches.pred.feature_ids)}
+        points_w, covs_w, kinds = self._map_points()
         reports = []
-        for slot in self.state.slots():
-            y = self.state.x[slot.sl]
-            P_yy = self.state.P[slot.sl, slot.sl]
-            if slot.kind == FeatureKind.INVERSE_DEPTH:
-                p_w, J = inverse_depth_to_xyz(y)
-                cov = J @ P_yy @ J.T
-                kind = "inverse_depth"
-            else:
-                p_w, cov, kind = y.copy(), P_yy.copy(), "xyz"
+        for slot, p_w, cov, kind in zip(self.state.slots(), points_w, covs_w, kinds):
             r = rows.get(slot.feature_id)
             if r is not None and matches is not None and matches.pred.visible[r]:
                 res = matches.result
@@ -521,6 +572,6 @@ class Frontend:
             omega_c=x_v[10:13].copy(),
             state=health,
             features=tuple(reports),
-            timing_ms=dict(timing),
+            timing_ms=timing,
             reinitialised=reinitialised,
         )

@@ -125,18 +125,41 @@ def init_inverse_depth(
     return y, dy_dxv, dy_dm, R_m
 
 
+def inverse_depths_to_xyz(Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised :func:`inverse_depth_to_xyz`: Y (N, 6) -> p_w (N, 3), dp_dy (N, 3, 6)."""
+    Y = np.asarray(Y, dtype=np.float64).reshape(-1, 6)
+    theta, phi, rho = Y[:, 3], Y[:, 4], Y[:, 5]
+    m = direction_from_angles(theta, phi)
+    dm_dth, dm_dph = ddirection_dangles(theta, phi)
+    inv_rho = 1.0 / rho
+    J = np.zeros((Y.shape[0], 3, 6))
+    J[:, 0, 0] = J[:, 1, 1] = J[:, 2, 2] = 1.0
+    J[:, :, 3] = dm_dth * inv_rho[:, None]
+    J[:, :, 4] = dm_dph * inv_rho[:, None]
+    J[:, :, 5] = -m * (inv_rho**2)[:, None]
+    return Y[:, 0:3] + m * inv_rho[:, None], J
+
+
 def inverse_depth_to_xyz(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """p_w = p0 + m(theta, phi) / rho (3,) and dp_dy (3, 6) (Civera 2008 sec. II)."""
-    y = np.asarray(y, dtype=np.float64).reshape(6)
-    theta, phi, rho = y[3], y[4], y[5]
-    m = direction_from_angles(np.array([theta]), np.array([phi]))[0]
-    dm_dth, dm_dph = ddirection_dangles(np.array([theta]), np.array([phi]))
-    J = np.zeros((3, 6))
-    J[:, 0:3] = np.eye(3)
-    J[:, 3] = dm_dth[0] / rho
-    J[:, 4] = dm_dph[0] / rho
-    J[:, 5] = -m / rho**2
-    return y[0:3] + m / rho, J
+    p_w, J = inverse_depths_to_xyz(np.asarray(y, dtype=np.float64).reshape(1, 6))
+    return p_w[0], J[0]
+
+
+def linearity_indices(Y: np.ndarray, var_rho: np.ndarray, r_w: np.ndarray) -> np.ndarray:
+    """Vectorised :func:`linearity_index`: Y (N, 6), var_rho (N,) = P_yy[5, 5] -> (N,)."""
+    Y = np.asarray(Y, dtype=np.float64).reshape(-1, 6)
+    rho = Y[:, 5]
+    positive = rho > 0.0
+    safe_rho = np.where(positive, rho, 1.0)
+    m = direction_from_angles(Y[:, 3], Y[:, 4])
+    d = Y[:, 0:3] + m / safe_rho[:, None] - np.asarray(r_w, dtype=np.float64)
+    d1 = np.linalg.norm(d, axis=1)
+    sigma_d = np.sqrt(np.maximum(np.asarray(var_rho, dtype=np.float64), 0.0)) / safe_rho**2
+    cos_alpha = np.einsum("ni,ni->n", m, d) / d1
+    L = 4.0 * sigma_d / d1 * np.abs(cos_alpha)
+    # at or beyond infinity: never linear in XYZ
+    return np.where(positive, L, np.inf)
 
 
 def linearity_index(y: np.ndarray, P_yy: np.ndarray, r_w: np.ndarray) -> float:
@@ -146,15 +169,5 @@ def linearity_index(y: np.ndarray, P_yy: np.ndarray, r_w: np.ndarray) -> float:
     camera, alpha the angle between the feature's ray m and the current viewing ray.
     Below ~0.1 the XYZ parametrisation is linear enough to switch to (Civera 2008).
     """
-    y = np.asarray(y, dtype=np.float64).reshape(6)
-    rho = y[5]
-    if rho <= 0.0:
-        return float("inf")  # at or beyond infinity: never linear in XYZ
-    m = direction_from_angles(np.array([y[3]]), np.array([y[4]]))[0]
-    p_w = y[0:3] + m / rho
-    d = p_w - np.asarray(r_w, dtype=np.float64)
-    d1 = float(np.linalg.norm(d))
-    sigma_rho = float(np.sqrt(max(float(P_yy[5, 5]), 0.0)))
-    sigma_d = sigma_rho / rho**2
-    cos_alpha = float(m @ d) / d1
-    return float(4.0 * sigma_d / d1 * abs(cos_alpha))
+    y = np.asarray(y, dtype=np.float64).reshape(1, 6)
+    return float(linearity_indices(y, np.array([P_yy[5, 5]]), r_w)[0])

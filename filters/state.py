@@ -143,6 +143,21 @@ class FilterState:
         other._next_id = self._next_id
         return other
 
+    def camera_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of x_v (13,) and the camera rows of P (13, n): everything a prediction
+        changes (it touches only camera rows and columns), for :meth:`restore_camera_rows`.
+        Far cheaper than :meth:`copy` for undoing a prediction (Liu et al. 2014 re-predict)."""
+        return self._x[:CAMERA_DIM].copy(), self._P[:CAMERA_DIM, : self._n].copy()
+
+    def restore_camera_rows(self, x_v: np.ndarray, P_v_rows: np.ndarray) -> None:
+        """Undo predictions: put back what :meth:`camera_rows` returned. The layout must
+        not have changed since."""
+        if P_v_rows.shape != (CAMERA_DIM, self._n):
+            raise ValueError("the state layout changed since camera_rows() was taken")
+        self._x[:CAMERA_DIM] = x_v
+        self._P[:CAMERA_DIM, : self._n] = P_v_rows
+        self._P[: self._n, :CAMERA_DIM] = P_v_rows.T
+
     # ------------------------------------------------------------------ storage
     def _reserve(self, n_needed: int) -> None:
         cap = self.capacity

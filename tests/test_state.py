@@ -109,3 +109,21 @@ def test_views_are_read_only_and_updates_symmetrise(rng) -> None:
     np.testing.assert_array_equal(state.x, np.ones(13))
     with pytest.raises(KeyError):
         state.slot(99)
+
+
+def test_restore_camera_rows_undoes_a_prediction() -> None:
+    from monoslam.filters.motion import MotionConfig, predict
+
+    rng = np.random.default_rng(4)
+    x_v = np.r_[rng.normal(size=3), 1.0, 0.0, 0.0, 0.0, rng.normal(size=6) * 0.1]
+    state = FilterState(x_v, np.eye(13) * 0.01)
+    A = rng.normal(size=(6, 6))
+    state.add_feature_with_covariance(FeatureKind.INVERSE_DEPTH, rng.normal(size=6),
+                                      A @ A.T + np.eye(6))
+    x0, P0 = state.x.copy(), state.P.copy()
+    saved = state.camera_rows()
+    predict(state, 1 / 30, MotionConfig())
+    assert not np.allclose(state.P, P0)
+    state.restore_camera_rows(*saved)
+    np.testing.assert_array_equal(state.x, x0)
+    np.testing.assert_array_equal(state.P, P0)

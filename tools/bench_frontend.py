@@ -12,12 +12,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
 from monoslam.filters.config import FrontendConfig
 from monoslam.tools.dataset_base import Frame
 from monoslam.tools.offline import OfflineRun, run_frontend
 
-STAGES = ("predict", "search", "update", "map", "total")
+STAGES = ("predict", "search", "update", "map", "output", "total")
 
 
 @dataclass
@@ -51,7 +50,9 @@ def rendered_sequence(
 
 
 def with_feature_budget(config: FrontendConfig, n_features: int) -> FrontendConfig:
-    """The config with ``n_features`` in the state and as many kept measured as possible."""
+    """The config with the state filled to ``n_features`` features (new ones are added
+    while fewer than that are measured, so the state fills up); how many are measured
+    per frame stays bounded by ``max_searched_per_frame``."""
     map_cfg = dataclasses.replace(config.map, max_features=n_features,
                                   target_measured=n_features,
                                   max_new_per_frame=max(config.map.max_new_per_frame,
