@@ -9,7 +9,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 from monoslam.tools.config import add_config_arguments, config_from_args
 from monoslam.tools.trajectory import write_tum
 
@@ -31,6 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the random choices")
     parser.add_argument("--out", metavar="TRAJ.txt", help="write the trajectory (TUM)")
     parser.add_argument("--video", metavar="OUT.mp4", help="write an annotated video")
+    parser.add_argument("--video-fps", type=float, default=30.0, help="frame rate of --video")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -87,8 +87,7 @@ def run(args: argparse.Namespace) -> int:
     if args.video:
         from monoslam.tools.visualize import AnnotatedVideoWriter, render_annotated
 
-        fps = 30.0
-        writer = AnnotatedVideoWriter(args.video, fps)
+        writer = AnnotatedVideoWriter(args.video, args.video_fps)
         history: list[np.ndarray] = []
 
         def on_estimate(estimate: Any, gray: np.ndarray) -> None:
