@@ -12,6 +12,7 @@ from .configuration import setting
 from .detection import DetectionConfig
 from .health import HealthConfig
 from .inverse_depth import FeatureInitConfig
+from .jcbb import JcbbConfig
 from .klt import KltConfig
 from .map_management import MapConfig
 from .motion import MotionConfig
@@ -33,8 +34,13 @@ class FrontendConfig:
     max_searched_per_frame: int = setting(
         40, low=1, high=1000, doc="features searched per frame at most (largest S first)"
     )
-    outlier_rejection: str = setting("ransac", choices=("ransac", "gate"),
-                                     doc="1-point RANSAC, or accept every gated match")
+    outlier_rejection: str = setting(
+        "ransac", choices=("ransac", "jcbb", "gate"),
+        doc="1-point RANSAC (Civera 2010), JCBB (Neira & Tardos 2001), or every gated match",
+    )
+    update_iterations: int = setting(
+        1, low=1, high=10, doc="iterated EKF steps for the jcbb/gate update (1: plain EKF)"
+    )
     klt_recovery: bool = setting(True, doc="Liu et al. 2014 KLT-assisted re-prediction")
     klt_trigger_ratio: float = setting(
         0.5, low=0.0, high=1.0, doc="run KLT recovery when fewer of the searched are found"
@@ -53,5 +59,6 @@ class FrontendConfig:
     search: SearchConfig = field(default_factory=SearchConfig)
     klt: KltConfig = field(default_factory=KltConfig)
     ransac: RansacConfig = field(default_factory=RansacConfig)
+    jcbb: JcbbConfig = field(default_factory=JcbbConfig)
     map: MapConfig = field(default_factory=MapConfig)
     health: HealthConfig = field(default_factory=HealthConfig)

@@ -40,6 +40,8 @@ from .inverse_depth import (
     inverse_depths_to_xyz,
     linearity_indices,
 )
+from .iterated import iterated_ekf_update
+from .jcbb import jcbb_matches
 from .klt import klt_track
 from .map_management import (
     FeatureTrack,
@@ -376,12 +378,19 @@ class Frontend:
         if cfg.outlier_rejection == "ransac":
             res = one_point_ransac(self.state, self.camera, pred, S, result.uv_px, found,
                                    cfg.sigma_pixel, self._rng, cfg.ransac)
-            inliers = np.concatenate([np.asarray(res.low_innovation_inliers, dtype=int),
-                                      np.asarray(res.rescued, dtype=int)])
-            accepted[inliers] = True
+            accepted[np.asarray(res.inliers, dtype=int)] = True
         else:
+            if cfg.outlier_rejection == "jcbb":  # Liu et al. 2014; Neira & Tardos 2001
+                found &= jcbb_matches(self.state, pred, result.uv_px, found,
+                                      cfg.sigma_pixel, cfg.jcbb).compatible
             rows = np.flatnonzero(found)
-            ekf_update(self.state, pred, rows, result.uv_px[rows], cfg.sigma_pixel)
+            if rows.size:
+                if cfg.update_iterations > 1:  # iterated EKF (Liu et al. 2014)
+                    iterated_ekf_update(self.state, self.camera, pred, rows,
+                                        result.uv_px[rows], cfg.sigma_pixel,
+                                        iterations=cfg.update_iterations)
+                else:
+                    ekf_update(self.state, pred, rows, result.uv_px[rows], cfg.sigma_pixel)
             accepted[rows] = True
         nis = float(nis_all[accepted].mean()) if accepted.any() else None
         return accepted, nis

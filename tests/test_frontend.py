@@ -119,8 +119,14 @@ def test_blank_frames_report_lost_and_reinitialise(smooth: InMemorySequence) -> 
     assert tail[-1] == TrackingState.TRACKING
 
 
-def test_gated_update_option_also_tracks(smooth: InMemorySequence) -> None:
+@pytest.mark.parametrize("changes", [
+    {"outlier_rejection": "gate"},
+    {"outlier_rejection": "jcbb"},
+    {"outlier_rejection": "jcbb", "update_iterations": 2},
+])
+def test_other_update_options_also_track(smooth: InMemorySequence, changes: dict) -> None:
     short = InMemorySequence(smooth.camera, smooth.groundtruth, smooth.frames[:120])
-    config = dataclasses.replace(FrontendConfig(), outlier_rejection="gate")
-    run = run_frontend(short, config, progress=False)
-    assert summarise(run, short.groundtruth)["lost_frames"] == 0
+    config = dataclasses.replace(FrontendConfig(), **changes)
+    summary = summarise(run_frontend(short, config, progress=False), short.groundtruth)
+    assert summary["lost_frames"] == 0
+    assert summary["ate_percent_of_path"] <= 2.0
