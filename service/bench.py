@@ -260,7 +260,7 @@ def format_bench(r: BenchResult) -> str:
         lines.append(f"    {s['rate_hz']:7.0f} Hz asked, {s['sent_fps']:7.1f} sent, "
                      f"{int(s['poses'])}/{int(s['sent'])} poses ({100 * s['kept_fraction']:.1f} %)")
     lines += [
-        f"  as fast as possible: sent {r.max_rate_sent_fps:.0f} fps, poses "
+        f"  as fast as possible: {r.max_rate_sent_fps:.0f} puts/s, poses "
         f"{r.max_rate_pose_fps:.0f} fps (the rest dropped, newest frame wins)",
         f"  service RSS: {r.rss_start_mib:.1f} MiB at start, {r.rss_end_mib:.1f} MiB after "
         f"{r.memory_frames_received} more frames received "
