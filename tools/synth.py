@@ -104,6 +104,7 @@ class SynthOptions:
             ("frames", self.frames >= 1, ">= 1"),
             ("fps", np.isfinite(self.fps) and self.fps > 0, "> 0"),
             ("motion", self.motion in MOTIONS, f"one of {list(MOTIONS)}"),
+            ("seed", self.seed >= 0, ">= 0"),
             ("noise_sigma", np.isfinite(self.noise_sigma) and self.noise_sigma >= 0, ">= 0"),
             ("supersample", 1 <= self.supersample <= 4, "1..4"),
             ("psf_sigma_px", 0 <= self.psf_sigma_px <= 5, "0..5"),
@@ -247,7 +248,6 @@ class SyntheticSequence:
                                     np.linspace(0.1, 0.9, 4) * (self.camera.height - 1)),
                         axis=-1).reshape(-1, 2)
         p_w = self.point_on_surface(self.pose(index), grid)
-        shift = 0.0
         uv = []
         for T in (T0, T1):
             p_c = (p_w - T[:3, 3]) @ T[:3, :3]
