@@ -48,6 +48,11 @@ class FrontendConfig:
     adaptive_depth_prior: bool = setting(
         True, doc="centre new features' inverse depth on the mapped XYZ features' depth"
     )
+    max_partial_features: int = setting(
+        8, low=1, high=200,
+        doc="features in delayed (particle) initialisation at once (features.method: "
+            "particles; the first map is undelayed inverse depth unless a target starts it)",
+    )
     target_max_tries: int = setting(30, low=1, high=10000,
                                     doc="frames to look for the start-up target")
     target_corner_sigma_m: float = setting(1e-3, low=1e-6, high=1.0,

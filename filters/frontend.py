@@ -30,6 +30,7 @@ import numpy as np
 from . import measurement, motion
 from .camera import CameraModel
 from .config import FrontendConfig
+from .delayed_init import DelayedInitialiser
 from .detection import detect_corners
 from .estimate import Estimate, FeatureReport, TrackingState
 from .geometry import pose_matrix, rotmat_to_quat
@@ -100,6 +101,7 @@ class Frontend:
         self.health = HealthMonitor(config.health)
         self.state: FilterState | None = None
         self.tracks: dict[int, FeatureTrack] = {}
+        self.delayed = self._new_delayed()
         self._last_t: float | None = None
         self._prev_gray: np.ndarray | None = None
         self._last_T_w_c = np.eye(4)
@@ -111,6 +113,7 @@ class Frontend:
         """Forget the map and the trajectory; the next frame starts a new run."""
         self.state = None
         self.tracks = {}
+        self.delayed = self._new_delayed()
         self.health.reset()
         self._last_t = None
         self._prev_gray = None
@@ -163,8 +166,16 @@ class Frontend:
             self.n_reinitialisations += 1
             self.state = None
             self.tracks = {}
+            self.delayed = self._new_delayed()
             self.health.reset()
         return estimate
+
+    def _new_delayed(self) -> DelayedInitialiser | None:
+        cfg = self.config
+        if cfg.features.method != "particles":
+            return None
+        return DelayedInitialiser(self.camera, cfg.features, cfg.search, cfg.sigma_pixel,
+                                  self._rng)
 
     # ------------------------------------------------------------------ frame checks
     def _check_frame(self, gray: np.ndarray, timestamp_s: float) -> None:
@@ -409,8 +420,22 @@ class Frontend:
             for fid in features_to_evict(self.tracks, wanted - n_add, frame_index, cfg.map):
                 self._remove(fid)
             n_add = n_features_to_add(n_measured, len(self.tracks), cfg.map)
+        if self.delayed is not None:
+            n_add -= self._promote_delayed(gray, frame_index)
         if n_add > 0:
-            self._add_features(gray, frame_index, n_add, matches.pred)
+            self._add_features(gray, frame_index, n_add, matches.pred,
+                               delayed=self.delayed is not None)
+
+    def _promote_delayed(self, gray: np.ndarray, frame_index: int) -> int:
+        """Davison's delayed initialisation: step the partial features, add the converged
+        ones as XYZ features. Returns how many were added."""
+        assert self.state is not None and self.delayed is not None
+        promoted = self.delayed.step(gray, self.state.x_v, self.state.P_vv)
+        room = self.config.map.max_features - len(self.tracks)
+        for p in promoted[:max(room, 0)]:
+            fid = self.state.add_feature(FeatureKind.XYZ, p.y, p.dy_dxv, p.dy_dm, p.R_m)
+            self.tracks[fid] = FeatureTrack(fid, p.appearance, p.uv_px, frame_index)
+        return min(len(promoted), max(room, 0))
 
     def _remove(self, fid: int) -> None:
         assert self.state is not None
@@ -445,18 +470,31 @@ class Frontend:
         frame_index: int,
         n_wanted: int,
         pred: measurement.MeasurementPrediction | None = None,
+        delayed: bool = False,
     ) -> None:
+        """Detect up to ``n_wanted`` corners away from the current features and start
+        them: undelayed inverse-depth features, or (``delayed``) particle sets."""
         assert self.state is not None
         cfg = self.config
         if pred is None or len(pred.feature_ids) != len(self.tracks):
             pred = measurement.predict_measurements(self.state, self.camera,
                                                     with_jacobians=False)
         avoid = pred.uv_px[pred.visible] if len(pred.feature_ids) else np.zeros((0, 2))
+        if self.delayed is not None:
+            avoid = np.concatenate([avoid, self.delayed.pixels()])
+            if delayed:
+                n_wanted = min(n_wanted, cfg.max_partial_features - len(self.delayed.partials))
+                if n_wanted <= 0:
+                    return
         corners = detect_corners(gray, n_wanted, avoid, cfg.detection, self._rng)
         rho0, sigma_rho = self._inverse_depth_prior(pred)
         for uv in corners[:n_wanted]:
             appearance = self._appearance(gray, uv)
             if appearance is None:
+                continue
+            if delayed:
+                assert self.delayed is not None
+                self.delayed.start(self.state.x_v, self.state.P_vv, uv, appearance)
                 continue
             y, dy_dxv, dy_dm, R_m = init_inverse_depth(
                 self.state.x_v, uv, self.camera, rho0, sigma_rho, cfg.sigma_pixel,

@@ -13,6 +13,7 @@ import pytest
 from monoslam.filters.config import FrontendConfig
 from monoslam.filters.estimate import TrackingState
 from monoslam.filters.frontend import FrameRejected, Frontend
+from monoslam.filters.inverse_depth import FeatureInitConfig
 from monoslam.filters.target import TargetSpec
 from monoslam.tools.bench_frontend import InMemorySequence
 from monoslam.tools.dataset_base import Frame
@@ -123,6 +124,7 @@ def test_blank_frames_report_lost_and_reinitialise(smooth: InMemorySequence) -> 
     {"outlier_rejection": "gate"},
     {"outlier_rejection": "jcbb"},
     {"outlier_rejection": "jcbb", "update_iterations": 2},
+    {"features": FeatureInitConfig(method="particles")},
 ])
 def test_other_update_options_also_track(smooth: InMemorySequence, changes: dict) -> None:
     short = InMemorySequence(smooth.camera, smooth.groundtruth, smooth.frames[:120])
