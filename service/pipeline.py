@@ -51,6 +51,34 @@ CalibrationProvider = Callable[[str], CameraModel | None]
 ResultHandler = Callable[[ProcessedFrame], None]
 
 
+class PoseTrack:
+    """The processed poses, 64 bytes each in one growing (N, 8) array: stamp (s), position
+    (3), q_wc (w, x, y, z). Not thread-safe; the pipeline holds its lock."""
+
+    def __init__(self, capacity: int = 1024) -> None:
+        self._rows = np.empty((capacity, 8))
+        self._n = 0
+
+    def append(self, stamp_s: float, position_w: np.ndarray, q_wc_wxyz: np.ndarray) -> None:
+        if self._n == len(self._rows):
+            self._rows = np.concatenate([self._rows, np.empty_like(self._rows)])
+        row = self._rows[self._n]
+        row[0] = stamp_s
+        row[1:4] = position_w
+        row[4:8] = q_wc_wxyz
+        self._n += 1
+
+    def clear(self) -> None:
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def trajectory(self) -> Trajectory:
+        rows = self._rows[: self._n]
+        return Trajectory(rows[:, 0].copy(), rows[:, 1:4].copy(), rows[:, 4:8].copy())
+
+
 class CameraPipeline:
     """Ingestion, decoding and the front end of one camera (see the module docstring)."""
 
@@ -90,8 +118,7 @@ class CameraPipeline:
         self._decoded: LatestSlot[DecodedFrame] = LatestSlot(self._on_busy)
         self._reset_requested = threading.Event()
         self._lock = threading.Lock()
-        self._stamps_s: list[float] = []
-        self._poses: list[np.ndarray] = []  # (7,) position and q_wc wxyz per frame
+        self._track = PoseTrack()
         self._latest: ProcessedFrame | None = None
         self._frontend: FrontendLike | None = None
         self._frontend_model: CameraModel | None = None
@@ -224,8 +251,7 @@ class CameraPipeline:
                                 latency)
         T = np.asarray(estimate.T_w_c, dtype=np.float64)
         with self._lock:
-            self._stamps_s.append(frame.stamp_ns * 1e-9)
-            self._poses.append(np.concatenate([T[:3, 3], rotmat_to_quat(T[:3, :3])]))
+            self._track.append(frame.stamp_ns * 1e-9, T[:3, 3], rotmat_to_quat(T[:3, :3]))
             self._latest = result
         for handler in self._handlers:
             try:
@@ -241,16 +267,13 @@ class CameraPipeline:
     # ------------------------------------------------------------------ outputs
     def _clear_trajectory(self) -> None:
         with self._lock:
-            self._stamps_s.clear()
-            self._poses.clear()
+            self._track.clear()
             self._latest = None
 
     def trajectory(self) -> Trajectory:
         """The poses processed since the start or the last reset."""
         with self._lock:
-            stamps = np.asarray(self._stamps_s, dtype=np.float64)
-            poses = np.asarray(self._poses, dtype=np.float64).reshape(-1, 7)
-        return Trajectory(stamps, poses[:, :3].copy(), poses[:, 3:].copy())
+            return self._track.trajectory()
 
     def latest(self) -> ProcessedFrame | None:
         with self._lock:
