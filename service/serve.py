@@ -14,6 +14,7 @@ from monoslam.filters.config import FrontendConfig
 from monoslam.tools.trajectory import Trajectory, write_tum
 from threadpoolctl import threadpool_limits
 
+from .calibration import load_calibration
 from .config import ServiceConfig, ZenohSettings
 from .frames import FrontendFactory, FrontendLike
 from .node import ServiceNode, SinkFactory
@@ -75,6 +76,10 @@ def serve(
     BLAS is pinned to one thread for the front ends (see DESIGN.md: 10x faster at EKF sizes).
     """
     settings = session_settings or config.zenoh
+    preloaded = {c.name: load_calibration(c.calibration) for c in config.cameras
+                 if c.calibration}  # a bad file fails before the session opens
+    preloaded.update(calibrations or {})
+    calibrations = preloaded
     if effective_config:
         log.info("effective configuration:\n%s", effective_config.rstrip())
     with threadpool_limits(limits=1), open_session(settings) as session:
