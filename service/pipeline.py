@@ -41,7 +41,7 @@ from .ingest import LatestSlot, SequenceTracker, StreamGate
 from .ros2 import COMPRESSED_IMAGE, IMAGE, Ros2Codec, unpack_rmw_attachment
 from .sinks import QueuedSink
 from .status import StreamStats, ThrottledLog
-from .wire import unpack_header
+from .wire import HEADER_FIXED_BYTES, MAGIC, unpack_header
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +49,18 @@ CalibrationProvider = Callable[[str], CameraModel | None]
 """camera name -> its calibration, or None when not (yet) known."""
 
 ResultHandler = Callable[[ProcessedFrame], None]
+
+
+def sequence_number(sample: RawSample) -> int | None:
+    """The publisher's sequence number of a raw sample without decoding it (monoslam
+    header or rmw_zenoh attachment), or None."""
+    if sample.kind == SAMPLE_MONOSLAM:
+        a = sample.attachment
+        if a is None or len(a) < HEADER_FIXED_BYTES or a[:4] != MAGIC:
+            return None
+        return int.from_bytes(a[8:16], "little")
+    rmw = unpack_rmw_attachment(sample.attachment)
+    return rmw[0] if rmw is not None else None
 
 
 class PoseTrack:
@@ -132,8 +144,15 @@ class CameraPipeline:
 
     # ------------------------------------------------------------------ inputs
     def submit(self, sample: RawSample) -> None:
-        """Called from the transport's thread; never blocks."""
+        """Called from the transport's thread; never blocks. Sequence numbers are looked
+        at here, before any frame can be superseded, so that ``sequence_gaps`` counts only
+        frames that never reached the service."""
         self.stats.received()
+        seq = sequence_number(sample)
+        if seq is not None:
+            gap = self._sequence.missing(seq)
+            if gap:
+                self.stats.sequence_gap(gap)
         self._raw.put(sample)
 
     def request_reset(self) -> None:
@@ -187,9 +206,6 @@ class CameraPipeline:
                 f"{model.width}x{model.height}",
             )
         admission = self._gate.admit(stamp_ns)
-        gap = self._sequence.missing(seq)
-        if gap:
-            self.stats.sequence_gap(gap)
         if admission.restart:
             self.stats.restarted()
             log.info("camera %s: stream restarted (timestamps went back); resetting",

@@ -60,7 +60,7 @@ class StreamStats:
             self._resumes += 1
 
     def sequence_gap(self, n_missing: int) -> None:
-        """Frames lost before they reached the service (sequence numbers skipped)."""
+        """Frames that never reached the service (sequence numbers skipped on arrival)."""
         with self._lock:
             self._seq_gaps += n_missing
 

@@ -116,6 +116,10 @@ def test_good_frames_are_processed_and_recorded() -> None:
         status = pipe.status()
         assert status["frames_processed"] == 5 and status["frames_dropped"] == 0
         assert status["state"] == "tracking" and status["last_seq"] == 4
+        assert status["sequence_gaps"] == 0
+        pipe.submit(raw_sample(7, 2.0))  # 5 and 6 never arrived
+        assert wait_until(lambda: pipe.stats.processed_count == 6)
+        assert pipe.status()["sequence_gaps"] == 2
     finally:
         pipe.close()
 
@@ -226,6 +230,7 @@ def test_overload_drops_instead_of_queueing() -> None:
         assert processed < n / 3
         assert processed >= 0.5 * sent_s / delay_s
         assert pipe.stats.drop_count(DropReason.BUSY) == n - processed
+        assert pipe.status()["sequence_gaps"] == 0  # superseded is not lost
         totals = [r.latency_ms["total"] for r in results]
         # bounded by a front-end step plus a decode, never by a backlog
         assert max(totals) < 4 * delay_s * 1e3
