@@ -60,6 +60,7 @@ class BenchResult:
     latency_ms_median: float = float("nan")
     latency_ms_p99: float = float("nan")
     frontend_ms_median: float = float("nan")
+    frontend_ms_p99: float = float("nan")
     latency_poses: int = 0
     sustained_fps: float = 0.0
     steps: list[dict[str, float]] = field(default_factory=list)
@@ -183,8 +184,11 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
                 result.latency_ms_median = float(np.median(lat))
                 result.latency_ms_p99 = float(np.percentile(lat, 99))
             status = watcher.status(camera) or {}
-            fe = (status.get("latency_ms") or {}).get("frontend_median")
+            lat_status = status.get("latency_ms") or {}
+            fe = lat_status.get("frontend_median")
+            fe99 = lat_status.get("frontend_p99")
             result.frontend_ms_median = float(fe) if fe is not None else float("nan")
+            result.frontend_ms_p99 = float(fe99) if fe99 is not None else float("nan")
 
             rate = options.first_step_hz
             while rate <= options.max_rate_hz:
@@ -250,7 +254,8 @@ def format_bench(r: BenchResult) -> str:
         f"{o['encoding']} frames, loopback tcp",
         f"  latency at {o['latency_rate_hz']:g} Hz (publish -> pose received): median "
         f"{r.latency_ms_median:.2f} ms, p99 {r.latency_ms_p99:.2f} ms over {r.latency_poses} "
-        f"poses; front end alone: median {r.frontend_ms_median:.2f} ms",
+        f"poses; front end alone: median {r.frontend_ms_median:.2f} ms, p99 "
+        f"{r.frontend_ms_p99:.2f} ms (last {o['latency_frames']} frames or fewer)",
         f"  overhead over the front end (median): "
         f"{r.latency_ms_median - r.frontend_ms_median:.2f} ms (target <= 3 ms)",
         f"  highest sustained rate (>= {100 * o['keep_fraction']:.0f} % of frames become poses): "

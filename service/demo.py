@@ -183,7 +183,8 @@ def format_summary(r: DemoResult) -> str:
         f"  frames dropped            {s.get('frames_dropped', 0)} {s.get('dropped', {})}",
         f"  poses streamed to client  {r.poses_streamed}",
         f"  service latency           median {lat.get('median')} ms, p99 {lat.get('p99')} ms "
-        f"(front end median {lat.get('frontend_median')} ms)",
+        f"(front end alone: median {lat.get('frontend_median')} ms, p99 "
+        f"{lat.get('frontend_p99')} ms)",
         f"  end-to-end latency        median {pct(e2e, 50)} ms, p99 {pct(e2e, 99)} ms "
         "(publish -> pose received)",
         f"  tracking state at end     {s.get('state')}, {s.get('n_features')} features",
