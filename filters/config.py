@@ -53,6 +53,10 @@ class FrontendConfig:
         doc="features in delayed (particle) initialisation at once (features.method: "
             "particles; the first map is undelayed inverse depth unless a target starts it)",
     )
+    klt_noise_scale: float = setting(
+        10.0, low=1.0, high=1000.0,
+        doc="process noise multiplier of the KLT camera-only update (a jolt must fit its gates)",
+    )
     target_max_tries: int = setting(30, low=1, high=10000,
                                     doc="frames to look for the start-up target")
     target_corner_sigma_m: float = setting(1e-3, low=1e-6, high=1.0,

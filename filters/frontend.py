@@ -21,6 +21,7 @@ and the image-side records (patches) of the features. It does no I/O.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -355,21 +356,30 @@ class Frontend:
         uv_klt, ok = klt_track(self._prev_gray, gray, uv_prev, uv_guess, self.config.klt)
         if ok.sum() < self.config.health.min_measured:
             return None
-        # Camera-only update on a copy of the predicted state, from the KLT tracks.
+        # Camera-only estimate of this frame's motion from the KLT tracks: on a copy of
+        # the state before prediction, predicted with inflated process noise so that the
+        # jolt fits inside the gates, updated by the tracks with 1-point RANSAC.
+        self.state.restore_camera_rows(*before_predict)
         probe = self.state.copy()
+        scale = self.config.klt_noise_scale
+        loose = dataclasses.replace(
+            self.config.motion,
+            sigma_a_mps2=self.config.motion.sigma_a_mps2 * scale,
+            sigma_alpha_radps2=self.config.motion.sigma_alpha_radps2 * scale,
+        )
+        motion.predict(probe, dt_s, loose)
         pred = measurement.predict_measurements(probe, self.camera, feature_ids=ids)
         S = measurement.innovation_covariances(probe, pred, self.config.sigma_pixel)
         rows = np.flatnonzero(ok & pred.visible)
         if rows.size < self.config.health.min_measured:
+            motion.predict(self.state, dt_s, self.config.motion)
             return None
         matched = np.zeros(len(ids), dtype=bool)
         matched[rows] = True
         one_point_ransac(probe, self.camera, pred, S, uv_klt, matched,
                          self.config.sigma_pixel, self._rng, self.config.ransac)
-        v_before = before_predict[0][7:13]
-        mean_impulse = probe.x_v[7:13] - v_before
-        log.debug("frame %d: KLT recovery, velocity change %s", frame_index, mean_impulse)
-        self.state.restore_camera_rows(*before_predict)
+        mean_impulse = motion.impulse_between(self.state.x_v, probe.x_v, dt_s)
+        log.debug("frame %d: KLT recovery, mean impulse %s", frame_index, mean_impulse)
         motion.predict(self.state, dt_s, self.config.motion, mean_impulse=mean_impulse)
         pred2, S2 = self._predicted_visible()
         return pred2, S2, self._search(gray, pred2, S2)

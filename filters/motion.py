@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .configuration import setting
-from .geometry import quat_multiply, rotvec_to_quat
+from .geometry import quat_conjugate, quat_multiply, quat_to_rotvec, rotvec_to_quat
 from .state import CAMERA_DIM, FilterState
 
 R_, Q_, V_, W_ = slice(0, 3), slice(3, 7), slice(7, 10), slice(10, 13)
@@ -128,6 +128,21 @@ def df_dn(x_v: np.ndarray, dt: float, n: np.ndarray | None = None) -> np.ndarray
     G[V_, 0:3] = np.eye(3)
     G[W_, 3:6] = np.eye(3)
     return G
+
+
+def impulse_between(x_v: np.ndarray, x_v_after: np.ndarray, dt: float) -> np.ndarray:
+    """The impulse n = (V_w, Omega_c) (6,) for which f_cv(x_v, dt, n) has the pose of
+    ``x_v_after``: V = (r' - r)/dt - v and Omega = rotvec(q^-1 q')/dt - omega. Used to turn
+    the camera motion measured from KLT tracks into the mean of the process noise (Liu et
+    al. 2014)."""
+    if dt <= 0:
+        raise ValueError(f"dt must be > 0, got {dt}")
+    x_v = np.asarray(x_v, dtype=np.float64)
+    x_v_after = np.asarray(x_v_after, dtype=np.float64)
+    V = (x_v_after[R_] - x_v[R_]) / dt - x_v[V_]
+    dq = quat_multiply(quat_conjugate(x_v[Q_]), x_v_after[Q_])
+    Om = quat_to_rotvec(dq) / dt - x_v[W_]
+    return np.concatenate([V, Om])
 
 
 def impulse_covariance(dt: float, config: MotionConfig) -> np.ndarray:
