@@ -132,3 +132,33 @@ def test_other_update_options_also_track(smooth: InMemorySequence, changes: dict
     summary = summarise(run_frontend(short, config, progress=False), short.groundtruth)
     assert summary["lost_frames"] == 0
     assert summary["ate_percent_of_path"] <= 2.0
+
+
+def test_klt_recovery_keeps_track_through_jolts() -> None:
+    """Liu et al. 2014: short strong jolts (up to ~40 px per frame) break the constant
+    velocity prediction; the KLT-assisted re-prediction keeps the estimate on track."""
+    data, _ = _render(SynthOptions(width=320, height=240, frames=200, motion="disturbance",
+                                   seed=3))
+    with_klt = summarise(run_frontend(data, FrontendConfig(), progress=False),
+                         data.groundtruth)
+    without = summarise(
+        run_frontend(data, dataclasses.replace(FrontendConfig(), klt_recovery=False),
+                     progress=False),
+        data.groundtruth,
+    )
+    assert with_klt["lost_frames"] == 0
+    assert with_klt["ate_percent_of_path"] <= 1.0
+    assert with_klt["ate_percent_of_path"] < without["ate_percent_of_path"]
+
+
+def test_motion_impulse_between_reproduces_the_pose() -> None:
+    from monoslam.filters.motion import f_cv, impulse_between
+
+    rng = np.random.default_rng(2)
+    x_v = np.r_[rng.normal(size=3), 0.9, 0.1, -0.3, 0.2, rng.normal(size=6) * 0.3]
+    x_v[3:7] /= np.linalg.norm(x_v[3:7])
+    target = f_cv(x_v, 1 / 30, rng.normal(size=6) * 0.5)
+    n = impulse_between(x_v, target, 1 / 30)
+    reached = f_cv(x_v, 1 / 30, n)
+    np.testing.assert_allclose(reached[0:3], target[0:3], atol=1e-12)
+    np.testing.assert_allclose(abs(reached[3:7] @ target[3:7]), 1.0, atol=1e-12)
