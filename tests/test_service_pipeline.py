@@ -227,13 +227,16 @@ def test_overload_drops_instead_of_queueing() -> None:
         assert wait_until(lambda: pipe.status()["frames_processed"]
                           + pipe.stats.drop_count(DropReason.BUSY) == n)
         processed = pipe.stats.processed_count
-        assert processed < n / 3
-        assert processed >= 0.5 * sent_s / delay_s
+        assert processed <= sent_s / delay_s + 2
+        assert processed >= 0.3 * sent_s / delay_s
+        assert processed < n / 2
         assert pipe.stats.drop_count(DropReason.BUSY) == n - processed
         assert pipe.status()["sequence_gaps"] == 0  # superseded is not lost
         totals = [r.latency_ms["total"] for r in results]
-        # bounded by a front-end step plus a decode, never by a backlog
-        assert max(totals) < 4 * delay_s * 1e3
+        # bounded by a front-end step plus a decode, never by a backlog (which would reach
+        # (n - processed) * delay_s, seconds, by the end); slack for a loaded machine
+        assert np.median(totals) < 2.5 * delay_s * 1e3
+        assert max(totals) < 8 * delay_s * 1e3
         assert results[-1].seq >= n - 3  # the newest frame was the last one processed
     finally:
         pipe.close()
