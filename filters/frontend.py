@@ -266,14 +266,24 @@ class Frontend:
     def _search(
         self, gray: np.ndarray, pred: measurement.MeasurementPrediction, S: np.ndarray
     ) -> SearchResult:
+        """Active search of the chosen features (rows of ``pred``); the result has a row
+        per row of ``pred`` (not searched where not chosen)."""
         assert self.state is not None
-        appearances = [self.tracks[int(fid)].appearance for fid in pred.feature_ids]
+        rows = np.flatnonzero(self._select_for_search(pred, S))
+        ids = pred.feature_ids[rows]
+        appearances = [self.tracks[int(fid)].appearance for fid in ids]
         templates, _ = predict_templates(appearances, self.camera, self._T_w_c(),
-                                         self._points_w(pred.feature_ids),
-                                         self.config.patches)
-        chosen = self._select_for_search(pred, S)
-        uv = np.where(chosen[:, None], pred.uv_px, -1e6)  # off-image: not searched
-        return active_search(gray, uv, S, templates, self.config.search)
+                                         self._points_w(ids), self.config.patches)
+        sub = active_search(gray, pred.uv_px[rows], S[rows], templates, self.config.search)
+        n = len(pred.feature_ids)
+        full = SearchResult(
+            found=np.zeros(n, dtype=bool), uv_px=np.full((n, 2), np.nan),
+            score=np.full(n, np.nan), searched=np.zeros(n, dtype=bool),
+            ambiguous=np.zeros(n, dtype=bool),
+        )
+        for name in ("found", "uv_px", "score", "searched", "ambiguous"):
+            getattr(full, name)[rows] = getattr(sub, name)
+        return full
 
     def _select_for_search(
         self, pred: measurement.MeasurementPrediction, S: np.ndarray
@@ -517,16 +527,19 @@ class Frontend:
         """(N, 3) current world points of the features; NaN rows for inverse-depth
         features with rho <= 0 (points at or beyond infinity)."""
         assert self.state is not None
-        out = np.empty((len(feature_ids), 3))
-        for row, fid in enumerate(feature_ids):
-            slot = self.state.slot(int(fid))
-            y = self.state.x[slot.sl]
-            if slot.kind == FeatureKind.XYZ:
-                out[row] = y
-            elif y[5] > 0:
-                out[row] = y[0:3] + measurement.direction_from_angles(y[3], y[4]) / y[5]
-            else:
-                out[row] = np.nan
+        starts, sizes = self.state.feature_starts(np.asarray(feature_ids))
+        out = np.full((len(starts), 3), np.nan)
+        x = self.state.x
+        xyz = sizes == 3
+        out[xyz] = x[starts[xyz][:, None] + np.arange(3)]
+        inv = ~xyz
+        if inv.any():
+            Y = x[starts[inv][:, None] + np.arange(6)]
+            ahead = Y[:, 5] > 0
+            p_w, _ = inverse_depths_to_xyz(Y[ahead])
+            block = out[inv]
+            block[ahead] = p_w
+            out[inv] = block
         return out
 
     def _map_points(self) -> tuple[np.ndarray, np.ndarray, list[str]]:
