@@ -1,1 +1,17 @@
-"""monoslam.service"""
+"""monoslam.service: the live node over zenoh (the only package that imports zenoh).
+
+Modules, one job each:
+
+- ``config``: the ``service:`` configuration section (ServiceConfig, ZenohSettings).
+- ``keys``: every key expression; ``wire``: the binary frame header; ``codecs``: image
+  payloads; ``ros2``: CDR messages and the rmw_zenoh attachment; ``messages``: JSON pose,
+  map and status; ``calibration``: camera models from files or publisher replies.
+- ``ingest``: newest-frame-wins slot and the stream gate; ``pipeline``: one camera's
+  decoder and front-end threads; ``sinks``: EstimateSink (the backend's place) behind a
+  bounded queue; ``outputs``: pose, map and annotated publishers; ``status``: counters.
+- ``session``: zenoh sessions and flags; ``node``: ServiceNode (subscriptions, publishers,
+  queryables); ``serve``: ``monoslam serve``; ``sources`` / ``publisher``: ``monoslam
+  publish``; ``client`` / ``watch``: ``monoslam watch``; ``demo``; ``bench``.
+
+Keys and wire formats: service/README.md.
+"""
