@@ -85,3 +85,32 @@ def test_cli_user_errors_are_one_line() -> None:
         lines = [ln for ln in proc.stderr.splitlines() if "error:" in ln]
         assert len(lines) == 1 and lines[0].startswith(f"monoslam {argv[0]}: error:"), \
             proc.stderr
+
+
+def test_session_settings_and_flags(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import argparse
+    import json
+
+    from monoslam.filters.configuration import ConfigError
+    from monoslam.service.config import ZenohSettings
+    from monoslam.service.session import add_session_arguments, settings_from_args, zenoh_config
+
+    conf = zenoh_config(ZenohSettings(mode="client", connect=("tcp/127.0.0.1:7447",),
+                                      multicast_scouting=False))
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    with pytest.raises(ConfigError):
+        zenoh_config(ZenohSettings(config_file=str(tmp_path / "missing.json5")))
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    with pytest.raises(ConfigError):
+        zenoh_config(ZenohSettings(config_file=str(bad)))
+    parser = argparse.ArgumentParser()
+    add_session_arguments(parser)
+    args = parser.parse_args(["--mode", "router", "-l", "tcp/127.0.0.1:1", "-l",
+                              "tcp/127.0.0.1:2", "--no-multicast"])
+    base = ZenohSettings(connect=("tcp/10.0.0.1:7447",))
+    s = settings_from_args(args, base)
+    assert s.mode == "router" and s.listen == ("tcp/127.0.0.1:1", "tcp/127.0.0.1:2")
+    assert s.connect == ("tcp/10.0.0.1:7447",) and s.multicast_scouting is False
