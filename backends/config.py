@@ -59,6 +59,9 @@ class BackendConfig:
                                                  "before it enters the graph")
     min_landmark_parallax_deg: float = setting(1.0, low=0.0, high=90.0,
                                                doc="ray angle a landmark needs to enter")
+    landmark_prior_depth_rel: float = setting(1.0, low=0.0, high=1e6,
+                                              doc="weak prior on a new landmark: sigma "
+                                                  "is this times its depth (0: none)")
     min_factors_per_keyframe: int = setting(6, low=0, high=1000,
                                             doc="below this a keyframe also gets a weak "
                                                 "prior from the EKF pose covariance")

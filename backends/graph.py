@@ -13,6 +13,12 @@ pixel noise:
   the exact model: the pixel noise is stretched by the local undistortion Jacobian, a few
   percent near the border for these lenses).
 
+A landmark entering the graph also gets a very weak isotropic prior at its EKF position,
+sigma = ``landmark_prior_depth_rel`` times its distance from the camera (scale-free; 1.0 by
+default, so its pull is negligible next to two pixel-accurate rays): it keeps iSAM2's
+Cholesky away from "Indeterminate linear system" when the parallax is smaller than it
+looked through the EKF's pose errors.
+
 Landmarks are held back until ``min_landmark_observations`` keyframes have measured them
 with at least ``min_landmark_parallax_deg`` between their world rays: iSAM2 fails with
 "Indeterminate linear system" on a point seen once (DESIGN.md) and a point seen twice
@@ -142,6 +148,7 @@ class GraphBuilder:
             self.pixel_noise = pixel
         self.keyframes: dict[int, Keyframe] = {}
         self.active: set[int] = set()
+        self.rejected: set[int] = set()
         self._pending: dict[int, list[tuple[int, np.ndarray]]] = {}
         self._bearings: dict[int, list[np.ndarray]] = {}
         self.landmark_guess: dict[int, np.ndarray] = {}
@@ -155,6 +162,13 @@ class GraphBuilder:
     def _projection_factor(self, uv: np.ndarray, kf_id: int, lid: int) -> Any:
         return self.projection.factor_type(uv, self.pixel_noise, X(kf_id), L(lid),
                                            self.projection.calibration)
+
+    def reject_landmark(self, lid: int) -> None:
+        """Keep ``lid`` out of the graph from now on (an optimiser found it degenerate)."""
+        self.rejected.add(lid)
+        self.active.discard(lid)
+        self._pending.pop(lid, None)
+        self._bearings.pop(lid, None)
 
     def _parallax_ok(self, lid: int) -> bool:
         need = self.config.min_landmark_parallax_deg
@@ -204,7 +218,7 @@ class GraphBuilder:
             if lid in kf.p_w_guess and np.all(np.isfinite(kf.p_w_guess[lid])):
                 self.landmark_guess[lid] = kf.p_w_guess[lid]
             z = uv[n]
-            if not np.all(np.isfinite(z)):
+            if lid in self.rejected or not np.all(np.isfinite(z)):
                 continue
             if lid in self.active:
                 inc.graph.add(self._projection_factor(z, kf.keyframe_id, lid))
@@ -221,7 +235,13 @@ class GraphBuilder:
                 del self._bearings[lid]
                 self.active.add(lid)
                 inc.new_landmarks.append(lid)
-                inc.values.insert(L(lid), np.asarray(self.landmark_guess[lid]))
+                guess = np.asarray(self.landmark_guess[lid])
+                inc.values.insert(L(lid), guess)
+                if cfg.landmark_prior_depth_rel > 0:
+                    depth = float(np.linalg.norm(guess - kf.T_w_c[:3, 3]))
+                    sigma = max(cfg.landmark_prior_depth_rel * depth, 1e-6)
+                    inc.graph.add(gtsam.PriorFactorPoint3(
+                        L(lid), guess, gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
 
         if not first and inc.n_projection_factors < cfg.min_factors_per_keyframe:
             cov = pose_cov_w_to_gtsam(kf.pose_cov_w, kf.T_w_c[:3, :3]) * cfg.ekf_prior_inflation

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import gtsam
 import numpy as np
 import pytest
@@ -59,7 +61,8 @@ def aligned_errors(problem: SyntheticProblem, backend: Backend) -> tuple[float, 
     return float(pos_err), float(lm_err), float(rot_err)
 
 
-EXACT = BackendConfig(huber_k=0.0, isam2_relinearize_threshold=0.0, isam2_extra_updates=3)
+EXACT = BackendConfig(huber_k=0.0, isam2_relinearize_threshold=0.0, isam2_extra_updates=3,
+                      landmark_prior_depth_rel=0.0)
 
 
 @pytest.mark.parametrize("camera", list(CAMERAS))
@@ -72,6 +75,41 @@ def test_recovers_truth_from_perturbed_values_noise_free(kind: str, camera: str)
     assert pos < 1e-6 and lm < 1e-5 and rot < 1e-7
     assert backend.timing().n_keyframes == 8
     assert backend.timing().n_landmarks == len(backend.landmarks()) > 80
+
+
+@pytest.mark.parametrize("kind", ["isam2", "batch"])
+def test_weak_landmark_prior_barely_biases(kind: str) -> None:
+    problem = make_problem(8, 100, seed=3, pose_noise_m=0.03, pose_noise_rad=0.02,
+                           point_noise_m=0.2)
+    pos, lm, _ = aligned_errors(problem, run(problem, dataclasses.replace(
+        EXACT, landmark_prior_depth_rel=1.0), kind))
+    assert pos < 1e-4 and lm < 1e-3  # 0.2 m guess errors pulled by sigma = depth (3-7 m)
+
+
+def test_small_baseline_isam2_prior_and_recovery() -> None:
+    """Keyframes 2-5 cm apart looking 3-7 m away, rotations perturbed by 0.6 deg: some
+    landmarks pass the parallax check without real parallax. The weak landmark prior keeps
+    iSAM2 solvable; without it iSAM2 rejects the landmark it names and rebuilds, or, when
+    too many are degenerate, says so with a BackendError (never a crash)."""
+    cfg = dataclasses.replace(BackendConfig(), landmark_prior_depth_rel=0.0)
+    hard = make_problem(5, 150, pixel_sigma=1.0, step_m=0.02, seed=0)
+    with_prior = make_backend(hard.camera, BackendConfig(), "isam2")
+    for kf in hard.keyframes:
+        with_prior.add_keyframe(kf)
+    assert with_prior.timing().extra["recoveries"] == 0
+    without = make_backend(hard.camera, cfg, "isam2")
+    with pytest.raises(BackendError, match="Indeterminate"):
+        for kf in hard.keyframes:
+            without.add_keyframe(kf)
+    mild = make_problem(3, 300, pixel_sigma=1.0, step_m=0.05, seed=0)
+    rescued = make_backend(mild.camera, cfg, "isam2")
+    for kf in mild.keyframes:
+        rescued.add_keyframe(kf)
+    rescued.optimise()
+    assert rescued.timing().extra["recoveries"] >= 1
+    assert len(rescued.landmarks()) > 200
+    reference = run(mild, BackendConfig(), "isam2")
+    assert aligned_errors(mild, rescued)[0] < 1.5 * aligned_errors(mild, reference)[0] + 1e-3
 
 
 def test_factor_choice_by_distortion() -> None:
