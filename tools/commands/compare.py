@@ -241,7 +241,8 @@ def format_table(result: dict[str, Any]) -> str:
             f"{r['ms_per_frame']:.2f} | {r['features_mean']:.1f} | {r['keyframes']} |"
         )
         if r.get("error"):
-            lines.append(f"|  | failed: {r['error']} |||||||||||")
+            first = " ".join(str(r["error"]).split())[:160]
+            lines.append(f"|  | {method} failed: {first} |||||||||||")
     if result.get("sweep"):
         lines += ["", "| budget | keyframe every N | method | ATE RMSE [m] | total [ms/frame] "
                   "| keyframes |", "|---|---|---|---|---|---|"]
@@ -304,11 +305,15 @@ def plot_compare(result: dict[str, Any], out_png: str | Path, title: str = "") -
             for x in rows:
                 ax_c.annotate(f"{x['budget']}f/{x['interval']}", (x["ms_per_frame"],
                               x["ate_rmse_m"]), fontsize=6, alpha=0.7)
+    if not ax_c.lines:
+        ax_c.text(0.5, 0.5, "no ground truth: no accuracy to plot", ha="center",
+                  transform=ax_c.transAxes)
     ax_c.set_xlabel("computation [ms per frame]: front end + backend")
     ax_c.set_ylabel("ATE RMSE, Sim(3) [m]")
-    ax_c.set_yscale("log")
+    if ax_c.lines:
+        ax_c.set_yscale("log")
+        ax_c.legend(fontsize=8)
     ax_c.grid(True, alpha=0.3, which="both")
-    ax_c.legend(fontsize=8)
     ax_c.set_title("accuracy against computation")
     if title:
         fig.suptitle(title)
