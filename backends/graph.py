@@ -170,6 +170,21 @@ class GraphBuilder:
         self._pending.pop(lid, None)
         self._bearings.pop(lid, None)
 
+    def forget_keyframes(self, kf_ids: set[int]) -> None:
+        """Drop pending observations made from ``kf_ids`` (marginalised keyframes: a
+        factor on them can no longer be added)."""
+        for lid in list(self._pending):
+            keep = [(i, (k, z)) for i, (k, z) in enumerate(self._pending[lid])
+                    if k not in kf_ids]
+            if len(keep) == len(self._pending[lid]):
+                continue
+            bearings = self._bearings[lid]
+            self._pending[lid] = [kz for _, kz in keep]
+            self._bearings[lid] = [bearings[i] for i, _ in keep]
+            if not keep:
+                del self._pending[lid]
+                del self._bearings[lid]
+
     def _parallax_ok(self, lid: int) -> bool:
         need = self.config.min_landmark_parallax_deg
         if need <= 0:

@@ -280,3 +280,24 @@ def test_config_section_validates_nested_keys() -> None:
         section_from_mapping(BackendConfig, {"kind": "ceres"}, "backend")
     with pytest.raises(ValueError, match="does not name an optimiser"):
         make_backend(default_camera(), BackendConfig())
+
+
+def test_fixed_lag_smoother_marginalises_and_matches_isam2_with_a_long_lag() -> None:
+    problem = make_problem(40, 100, pixel_sigma=1.0, step_m=0.15, seed=0)  # 0.1 s apart
+    full = run(problem, BackendConfig(), "isam2")
+    long_lag = run(problem, BackendConfig(fixed_lag_s=100.0), "fixed_lag")
+    short_lag = make_backend(problem.camera, BackendConfig(fixed_lag_s=1.0), "fixed_lag")
+    for kf in problem.keyframes:
+        short_lag.add_keyframe(kf)
+    short_lag.optimise()
+    pf, pl = full.keyframe_poses(), long_lag.keyframe_poses()
+    assert max(np.linalg.norm(pf[k][:3, 3] - pl[k][:3, 3]) for k in pf) < 1e-6
+    live = short_lag.smoother.timestamps()  # type: ignore[attr-defined]
+    assert len(live) < 40 + len(short_lag.landmarks())  # old variables were marginalised
+    assert len(short_lag.keyframe_poses()) == 40  # marginalised keyframes keep their pose
+    init = np.stack([kf.T_w_c[:3, 3] for kf in problem.keyframes])
+    est = np.stack([short_lag.keyframe_poses()[kf.frame_index][:3, 3]
+                    for kf in problem.keyframes])
+    rmse = lambda p: float(np.sqrt(np.mean(np.sum(  # noqa: E731
+        (p - problem.T_w_c_true[:, :3, 3]) ** 2, axis=1))))
+    assert rmse(est) < 0.9 * rmse(init)

@@ -27,8 +27,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keyframes", type=int, default=100,
                         help="keyframes of the synthetic problem (100: a 300-frame "
                              "sequence at one keyframe per 3 frames)")
-    parser.add_argument("--points", type=int, default=1500, help="synthetic points")
-    parser.add_argument("--step", type=float, default=0.05, help="metres between keyframes")
+    parser.add_argument("--points", type=int, default=100,
+                        help="synthetic points (100: about 34 observed per keyframe)")
+    parser.add_argument("--step", type=float, default=0.15, help="metres between keyframes")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-batch", action="store_true", help="skip the batch LM timing")
     parser.add_argument("--live", metavar="DATASET",
