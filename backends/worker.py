@@ -86,6 +86,7 @@ def _serve(camera: CameraModel, config: BackendConfig, inbox: Any, outbox: Any,
     from .graph import BackendError, DegenerateError
 
     backend = make_backend(camera, config)
+    outbox.put(("ready", None, 0))
     n_done = 0
     stamps: dict[int, float] = {}
     error: str | None = None
@@ -175,6 +176,7 @@ class BackendWorker:
         self._closed = False
         self._worker_closed = False
         self._queues_closed = False
+        self._ready = False
         self.mode = config.worker
         args: tuple[Any, ...]
         if self.mode == "process":
@@ -225,6 +227,8 @@ class BackendWorker:
                 self._processed += n
                 if n > 1:
                     self._merged += n - 1
+            elif kind == "ready":
+                self._ready = True
             elif kind == "closed":
                 self._worker_closed = True
 
@@ -232,6 +236,20 @@ class BackendWorker:
         """The newest optimised keyframe trajectory and map (never blocks)."""
         self._drain()
         return self._latest
+
+    def wait_ready(self, timeout_s: float = 30.0) -> bool:
+        """Block until the worker has imported gtsam and built its backend (a spawned
+        process needs about a second; a service calls this once at start-up so that the
+        start-up cost does not land on the first frames)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self._drain()
+            if self._ready:
+                return True
+            if not self._runner.is_alive():
+                return False
+            time.sleep(0.005)
+        return False
 
     def wait_idle(self, timeout_s: float = 30.0) -> bool:
         """Block until every queued keyframe is processed (tests, offline use)."""
@@ -260,6 +278,7 @@ class BackendWorker:
             "processed": self._processed,
             "backlog": self.policy.n_accepted - self._processed,
             "alive": bool(self._runner.is_alive()),
+            "ready": self._ready,
             "last_update_ms": snap.last_update_ms,
             "timing": dict(snap.timing),
             "error": snap.error,

@@ -30,6 +30,7 @@ def test_worker_processes_queued_keyframes(mode: str) -> None:
     problem = make_problem(8, 100, seed=1)
     cfg = BackendConfig(kind="isam2", worker=mode, queue_size=16, keyframes=EVERY_FRAME)
     with BackendWorker(problem.camera, cfg) as worker:
+        assert worker.wait_ready(60.0) and worker.stats()["ready"]
         accepted = [worker.submit(as_estimate(kf)) for kf in problem.keyframes]
         assert all(accepted)
         assert worker.wait_idle(60.0)

@@ -101,6 +101,8 @@ def bench_live(config: Config, dataset_path: str, max_frames: int | None) -> dic
                        progress=progress)
     ds = open_dataset(dataset_path, max_frames=max_frames)
     worker = BackendWorker(ds.camera, backend_cfg)
+    if not worker.wait_ready(60.0):
+        raise RuntimeError("the backend worker did not start")
     submit_ms: list[float] = []
 
     def on_estimate(estimate: Any, _gray: np.ndarray) -> None:
