@@ -157,14 +157,17 @@ class BackendWorker:
         camera: the camera of the observations.
         config: ``backend`` section (``kind`` must name an optimiser; ``queue_size``,
             ``worker`` and ``keyframes`` are used here).
-        optimise_every: call ``optimise()`` after every N keyframes (0: never; iSAM2's
-            update already yields an estimate).
+        optimise_every: call ``optimise()`` after every N keyframes (0: never). Default:
+            0 for iSAM2 and the fixed-lag smoother (their update already yields an
+            estimate), 10 for batch LM (which only optimises when asked).
     """
 
     def __init__(self, camera: CameraModel, config: BackendConfig,
-                 optimise_every: int = 0) -> None:
+                 optimise_every: int | None = None) -> None:
         if config.kind == "none":
             raise ValueError("backend.kind is none: there is no backend to run")
+        if optimise_every is None:
+            optimise_every = 10 if config.kind == "batch" else 0
         self.config = config
         self.policy = KeyframePolicy(config.keyframes)
         self._latest = BackendSnapshot.empty()
