@@ -31,6 +31,7 @@ class TargetSpec:
 
     pattern_size: tuple[int, int]
     inner_corners_w: np.ndarray
+    first_square_black: bool = True
 
     def __post_init__(self) -> None:
         cols, rows = self.pattern_size
@@ -50,7 +51,10 @@ class TargetSpec:
             raise ConfigError(f"target: cannot read pattern_size/inner_corners_w: {exc}") from exc
         if len(size) != 2:
             raise ConfigError("target.pattern_size: expected [cols, rows]")
-        return cls((size[0], size[1]), corners)
+        first = str(data.get("first_square", "black")).lower()
+        if first not in ("black", "white"):
+            raise ConfigError(f"target.first_square: {first!r} is not black or white")
+        return cls((size[0], size[1]), corners, first == "black")
 
     def key_corner_indices(self) -> list[int]:
         """Indices of the four extreme inner corners (the known features)."""
@@ -79,6 +83,11 @@ def detect_target(
         (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.01),
     )
     corners_px = corners.reshape(-1, 2).astype(np.float64)
+    if _first_square_is_black(gray, corners_px, target.pattern_size) != (
+        target.first_square_black
+    ):
+        # OpenCV may return the grid rotated by 180 degrees: the square colours tell.
+        corners_px = corners_px[::-1].copy()
     # Undistort to ideal pixels ourselves so that every distortion model works with PnP.
     # (Ideal pixels, not normalised coordinates: solvePnP's convergence tests are in
     # pixel-sized units and stop far too early on normalised ones.)
@@ -95,3 +104,22 @@ def detect_target(
     T_c_w[:3, :3] = R_c_w
     T_c_w[:3, 3] = tvec.ravel()
     return invert_pose(T_c_w), corners_px
+
+
+def _first_square_is_black(
+    gray: np.ndarray, corners_px: np.ndarray, pattern_size: tuple[int, int]
+) -> bool:
+    """Is the board square diagonally outside inner corner 0 darker than its neighbour
+    along the first row (the two always differ in colour)?"""
+    cols = pattern_size[0]
+    c0, c1, c_down = corners_px[0], corners_px[1], corners_px[cols]
+    outside = c0 + 0.5 * (c0 - c1) + 0.5 * (c0 - c_down)  # diagonal square: the first one
+    beside = c0 + 0.5 * (c1 - c0) + 0.5 * (c0 - c_down)  # next square in the outer row
+    h, w = gray.shape
+
+    def grey(p: np.ndarray) -> float:
+        u = int(np.clip(round(p[0]), 0, w - 1))
+        v = int(np.clip(round(p[1]), 0, h - 1))
+        return float(gray[v, u])
+
+    return grey(outside) < grey(beside)
