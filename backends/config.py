@@ -63,8 +63,9 @@ class BackendConfig:
                                               doc="weak prior on a new landmark: sigma "
                                                   "is this times its depth (0: none)")
     min_factors_per_keyframe: int = setting(6, low=0, high=1000,
-                                            doc="below this a keyframe also gets a weak "
-                                                "prior from the EKF pose covariance")
+                                            doc="factors to known landmarks below which a "
+                                                "keyframe also gets a weak prior from the "
+                                                "EKF pose covariance")
     ekf_prior_inflation: float = setting(100.0, low=1.0, high=1e12,
                                          doc="covariance scale of those weak priors")
     first_pose_sigma_m: float = setting(1e-4, low=1e-9, high=10.0,

@@ -24,9 +24,11 @@ with at least ``min_landmark_parallax_deg`` between their world rays: iSAM2 fail
 "Indeterminate linear system" on a point seen once (DESIGN.md) and a point seen twice
 along the same ray has no depth. Gauge and scale (monocular: 7 dof) are fixed by a tight
 prior on the first keyframe pose and a range prior on the distance between the first two
-keyframes. A keyframe with fewer than ``min_factors_per_keyframe`` projection factors also
-gets a weak prior from the EKF covariance (inflated), so it never leaves the system
-singular.
+keyframes. A keyframe with fewer than ``min_factors_per_keyframe`` projection factors to
+landmarks that were already in the graph also gets a weak prior from the EKF covariance
+(inflated): a keyframe that sees nothing known, or the first keyframes after the EKF
+re-initialised its map (all landmarks new), would otherwise leave a free gauge and scale
+for the new segment.
 
 Tangent order: GTSAM's Pose3 tangent is (rotation, translation), both in the body frame
 (right perturbation T = T_hat Exp(xi)); the EKF's ``pose_cov_w`` is (position, rotation) in
@@ -127,6 +129,7 @@ class GraphIncrement:
     values: gtsam.Values = field(default_factory=gtsam.Values)
     new_landmarks: list[int] = field(default_factory=list)
     n_projection_factors: int = 0
+    n_connected_factors: int = 0
     weak_prior: bool = False
 
 
@@ -238,6 +241,7 @@ class GraphBuilder:
             if lid in self.active:
                 inc.graph.add(self._projection_factor(z, kf.keyframe_id, lid))
                 inc.n_projection_factors += 1
+                inc.n_connected_factors += 1
                 continue
             self._pending.setdefault(lid, []).append((kf.keyframe_id, z))
             self._bearings.setdefault(lid, []).append(bearings_w[n])
@@ -258,7 +262,7 @@ class GraphBuilder:
                     inc.graph.add(gtsam.PriorFactorPoint3(
                         L(lid), guess, gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
 
-        if not first and inc.n_projection_factors < cfg.min_factors_per_keyframe:
+        if not first and inc.n_connected_factors < cfg.min_factors_per_keyframe:
             cov = pose_cov_w_to_gtsam(kf.pose_cov_w, kf.T_w_c[:3, :3]) * cfg.ekf_prior_inflation
             cov += np.eye(6) * 1e-10
             inc.graph.add(gtsam.PriorFactorPose3(

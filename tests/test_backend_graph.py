@@ -62,7 +62,7 @@ def aligned_errors(problem: SyntheticProblem, backend: Backend) -> tuple[float, 
 
 
 EXACT = BackendConfig(huber_k=0.0, isam2_relinearize_threshold=0.0, isam2_extra_updates=3,
-                      landmark_prior_depth_rel=0.0)
+                      landmark_prior_depth_rel=0.0, min_factors_per_keyframe=0)
 
 
 @pytest.mark.parametrize("camera", list(CAMERAS))
@@ -259,8 +259,9 @@ def test_keyframe_without_observations_gets_weak_prior() -> None:
     blind = kfs[3]
     kfs[3] = Keyframe(blind.keyframe_id, blind.frame_index, blind.timestamp, blind.T_w_c,
                       blind.pose_cov_w, {}, {})
+    cfg = dataclasses.replace(EXACT, min_factors_per_keyframe=6)
     for kind in ("isam2", "batch"):
-        backend = make_backend(problem.camera, EXACT, kind)
+        backend = make_backend(problem.camera, cfg, kind)
         for kf in kfs:
             backend.add_keyframe(kf)
         backend.optimise()
@@ -268,6 +269,28 @@ def test_keyframe_without_observations_gets_weak_prior() -> None:
         poses = backend.keyframe_poses()
         assert len(poses) == 5
         assert np.linalg.norm(poses[blind.frame_index][:3, 3] - blind.T_w_c[:3, 3]) < 1e-6
+
+
+@pytest.mark.parametrize("kind", ["isam2", "batch"])
+def test_map_reinitialisation_keeps_the_graph_solvable(kind: str) -> None:
+    """After an EKF re-initialisation every feature id is new: the next keyframes see no
+    known landmark, so they get weak EKF priors instead of a free gauge and scale."""
+    problem = make_problem(10, 120, pixel_sigma=0.5, seed=8)
+    kfs = []
+    for kf in problem.keyframes:
+        shift = 10_000 if kf.keyframe_id >= 5 else 0
+        kfs.append(Keyframe(kf.keyframe_id, kf.frame_index, kf.timestamp, kf.T_w_c,
+                            kf.pose_cov_w, {j + shift: z for j, z in kf.observations.items()},
+                            {j + shift: p for j, p in kf.p_w_guess.items()}))
+    backend = make_backend(problem.camera, BackendConfig(), kind)
+    for kf in kfs:
+        backend.add_keyframe(kf)
+    backend.optimise()
+    assert backend.timing().n_weak_priors >= 2  # keyframes 1 (all new) and 5, 6 (renamed)
+    poses = backend.keyframe_poses()
+    err = max(np.linalg.norm(poses[kf.frame_index][:3, 3] - problem.T_w_c_true[i, :3, 3])
+              for i, kf in enumerate(kfs))
+    assert err < 0.06  # measured 4.3 cm: the renamed segment is only weakly tied (see report)
 
 
 def test_config_section_validates_nested_keys() -> None:
