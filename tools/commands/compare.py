@@ -255,8 +255,8 @@ def format_table(result: dict[str, Any]) -> str:
 
 def plot_compare(result: dict[str, Any], out_png: str | Path, title: str = "") -> Path:
     """Left: top view of the Sim(3)-aligned trajectories over the ground truth. Right: ATE
-    against computation per frame, one point per method (and a line per method over the
-    sweep's settings)."""
+    against computation per frame, one point per method, and with a sweep each setting
+    (labelled budget f / keyframe interval) with each method's Pareto front."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from monoslam.tools.evaluation import EvaluationError, evaluate
@@ -286,7 +286,8 @@ def plot_compare(result: dict[str, Any], out_png: str | Path, title: str = "") -
         ax_t.set_ylabel(f"{'xyz'[b]} [m]")
         ax_t.set_aspect("equal", adjustable="datalim")
     ax_t.grid(True, alpha=0.3)
-    ax_t.legend(fontsize=8)
+    if ax_t.lines:
+        ax_t.legend(fontsize=8)
     ax_t.set_title("trajectories, Sim(3)-aligned (top view)")
     colours = {"ekf": "C0", "isam2": "C1", "batch": "C2", "fixed_lag": "C3"}
     for method in METHODS:
@@ -300,8 +301,15 @@ def plot_compare(result: dict[str, Any], out_png: str | Path, title: str = "") -
         if rows:
             rows.sort(key=lambda x: x["ms_per_frame"])
             ax_c.plot([x["ms_per_frame"] for x in rows], [x["ate_rmse_m"] for x in rows],
-                      "s-", ms=4, lw=0.8, alpha=0.7, color=colours.get(method),
+                      "s", ms=4, alpha=0.6, color=colours.get(method),
                       label=f"{method} (sweep)")
+            front, best = [], float("inf")  # Pareto front: best accuracy per time spent
+            for x in rows:
+                if x["ate_rmse_m"] < best:
+                    best = x["ate_rmse_m"]
+                    front.append(x)
+            ax_c.plot([x["ms_per_frame"] for x in front], [x["ate_rmse_m"] for x in front],
+                      "-", lw=1.0, color=colours.get(method))
             for x in rows:
                 ax_c.annotate(f"{x['budget']}f/{x['interval']}", (x["ms_per_frame"],
                               x["ate_rmse_m"]), fontsize=6, alpha=0.7)
