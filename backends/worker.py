@@ -123,6 +123,9 @@ def _serve(camera: CameraModel, config: BackendConfig, inbox: Any, outbox: Any,
         except BackendError as exc:
             error = str(exc)
             log.warning("backend: %s", exc)
+        except Exception as exc:  # a bug must not kill the worker silently
+            error = f"{type(exc).__name__}: {exc}"
+            log.exception("backend worker")
         dt = (time.perf_counter() - t0) * 1e3
         poses = backend.keyframe_poses()
         lms = backend.landmarks()

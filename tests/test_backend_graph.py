@@ -324,3 +324,15 @@ def test_fixed_lag_smoother_marginalises_and_matches_isam2_with_a_long_lag() -> 
     rmse = lambda p: float(np.sqrt(np.mean(np.sum(  # noqa: E731
         (p - problem.T_w_c_true[:, :3, 3]) ** 2, axis=1))))
     assert rmse(est) < 0.9 * rmse(init)
+
+
+def test_backend_section_round_trips_through_yaml() -> None:
+    import yaml
+    from monoslam.tools.config import Config, config_from_mapping, config_to_yaml
+
+    cfg = config_from_mapping({"backend": {"kind": "fixed_lag", "known_baseline_m": 0.5,
+                                           "keyframes": {"max_frames_between": 7}}})
+    again = config_from_mapping(yaml.safe_load(config_to_yaml(cfg)))
+    assert again.backend == cfg.backend and isinstance(again, Config)
+    with pytest.raises(ConfigError, match="known_baseline_m"):
+        config_from_mapping({"backend": {"known_baseline_m": 0.0}})

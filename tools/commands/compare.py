@@ -223,7 +223,8 @@ def format_table(result: dict[str, Any]) -> str:
     lines = [
         "| method | ATE RMSE [m] | ATE [% path] | ATE keyframes [m] | RPE [m/frame] "
         "| RPE [deg/frame] | front end [ms/frame] | backend total [ms] "
-        "| iSAM2-style update median / p99 [ms] | total [ms/frame] | features | keyframes |",
+        "| backend update per keyframe median / p99 [ms] | total [ms/frame] "
+        "| features | keyframes |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for method in (m for m in result if not m.startswith("_") and isinstance(result[m], dict)):
