@@ -37,6 +37,7 @@ NAME = "compare"
 HELP = "EKF alone vs EKF + iSAM2 vs EKF + batch BA on one dataset: ATE, RPE, time"
 
 METHODS = ("ekf", "isam2", "batch")
+ALL_METHODS = ("ekf", "isam2", "batch", "fixed_lag")
 log = logging.getLogger(__name__)
 
 
@@ -55,6 +56,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="trajectories over the ground truth, accuracy vs computation")
     parser.add_argument("--sweep", action="store_true",
                         help="repeat over feature budgets and keyframe intervals")
+    parser.add_argument("--methods", default="ekf,isam2,batch",
+                        help="comma-separated subset of ekf,isam2,batch,fixed_lag")
     parser.add_argument("--budgets", default="15,25,40",
                         help="feature budgets of --sweep (frontend.map.target_measured)")
     parser.add_argument("--intervals", default="5,10,20",
@@ -159,7 +162,8 @@ def compare_dataset(path: str, config: Config, *, camera_path: str | None = None
                     max_frames: int | None = None, target_path: Path | None = None,
                     seed: int = 0, sweep: bool = False,
                     budgets: Sequence[int] = (15, 25, 40),
-                    intervals: Sequence[int] = (5, 10, 20)) -> dict[str, Any]:
+                    intervals: Sequence[int] = (5, 10, 20),
+                    methods: Sequence[str] = METHODS) -> dict[str, Any]:
     """Run the front end on ``path`` and compare the methods (see the module docstring).
 
     Returns a JSON-ready mapping: ``ekf``, ``isam2``, ``batch`` (each with at least
@@ -177,7 +181,7 @@ def compare_dataset(path: str, config: Config, *, camera_path: str | None = None
     if not run.estimates:
         raise ValueError("no frame was processed")
     gt = dataset.groundtruth
-    out = compare_run(run, gt, config.backend)
+    out = compare_run(run, gt, config.backend, methods)
     out["dataset"] = str(path)
     out["started_from_target"] = target is not None
     out["_groundtruth"] = gt
@@ -197,11 +201,11 @@ def compare_dataset(path: str, config: Config, *, camera_path: str | None = None
                     min_observations=config.backend.keyframes.min_observations)
                 be = dataclasses.replace(config.backend, keyframes=policy)
                 try:
-                    res = compare_run(run_b, gt, be)
+                    res = compare_run(run_b, gt, be, methods)
                 except ValueError as exc:
                     log.warning("sweep budget %s interval %s: %s", budget, interval, exc)
                     continue
-                for method in METHODS:
+                for method in methods:
                     if method == "ekf" and interval != intervals[0]:
                         continue  # the EKF does not depend on the keyframe interval
                     m = res[method]
@@ -291,12 +295,13 @@ def plot_compare(result: dict[str, Any], out_png: str | Path, title: str = "") -
         ax_t.legend(fontsize=8)
     ax_t.set_title("trajectories, Sim(3)-aligned (top view)")
     colours = {"ekf": "C0", "isam2": "C1", "batch": "C2", "fixed_lag": "C3"}
-    for method in METHODS:
+    shown_methods = [m for m in ALL_METHODS if isinstance(result.get(m), dict)]
+    for method in shown_methods:
         r = result.get(method)
         if isinstance(r, dict) and r.get("ate_rmse_m") is not None:
             ax_c.plot(r["ms_per_frame"], r["ate_rmse_m"], "o", ms=9,
                       color=colours.get(method), label=f"{method} (default run)")
-    for method in METHODS:
+    for method in shown_methods:
         rows = [x for x in result.get("sweep", []) if x["method"] == method
                 and x["ate_rmse_m"] is not None]
         if rows:
@@ -362,11 +367,15 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     if config is None:
         return 0
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    unknown = sorted(set(methods) - set(ALL_METHODS))
+    if unknown or not methods:
+        raise ValueError(f"--methods: {unknown or args.methods!r} not in {list(ALL_METHODS)}")
     result = compare_dataset(
         args.dataset, config, camera_path=args.camera, max_frames=args.max_frames,
         target_path=_target_path(args), seed=args.seed, sweep=args.sweep,
-        budgets=_ints(args.budgets, "--budgets"), intervals=_ints(args.intervals,
-                                                                   "--intervals"))
+        budgets=_ints(args.budgets, "--budgets"),
+        intervals=_ints(args.intervals, "--intervals"), methods=methods)
     if args.plot:
         plot_compare(result, args.plot, title=f"monoslam compare {args.dataset}")
     if args.json:
