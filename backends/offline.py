@@ -17,6 +17,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.estimate import Estimate
+from monoslam.filters.geometry import (
+    quat_to_rotmat,
+    quat_to_rotvec,
+    rotmat_to_quat,
+    rotvec_to_quat,
+)
 
 from .config import BackendConfig
 from .graph import BackendError
@@ -86,17 +92,47 @@ def smooth_estimates(estimates: Sequence[Estimate], camera: CameraModel,
     return smooth_keyframes(keyframes, camera, config, kind)
 
 
-def corrected_poses(estimates: Sequence[Estimate], run: SmoothingRun) -> np.ndarray:
-    """(N, 4, 4) per-frame poses corrected by the optimised keyframes (module docstring).
-    Frames before the first keyframe, and every frame when the run failed, keep the EKF
-    pose."""
+def _interpolate_pose(A: np.ndarray, B: np.ndarray, alpha: float) -> np.ndarray:
+    """Pose between A (alpha 0) and B (alpha 1): rotation along the geodesic, translation
+    linear."""
+    dq = rotmat_to_quat(A[:3, :3].T @ B[:3, :3])
+    T = np.eye(4)
+    T[:3, :3] = A[:3, :3] @ quat_to_rotmat(rotvec_to_quat(alpha * quat_to_rotvec(dq)))
+    T[:3, 3] = (1.0 - alpha) * A[:3, 3] + alpha * B[:3, 3]
+    return T
+
+
+def corrected_poses(estimates: Sequence[Estimate], run: SmoothingRun,
+                    mode: str = "causal") -> np.ndarray:
+    """(N, 4, 4) per-frame poses corrected by the optimised keyframes.
+
+    ``causal`` (what a live system can do): the correction of the last keyframe at or
+    before the frame (module docstring). ``interpolated`` (offline only): the correction
+    interpolated in time between the keyframes before and after the frame, which removes
+    the step at each keyframe. Frames before the first keyframe, and every frame when the
+    run failed, keep the EKF pose; frames after the last keyframe keep its correction.
+    """
+    if mode not in ("causal", "interpolated"):
+        raise ValueError(f"mode must be causal or interpolated, got {mode!r}")
     T_ekf = {kf.frame_index: kf.T_w_c for kf in run.keyframes}
+    stamp = {kf.frame_index: kf.timestamp for kf in run.keyframes}
     opt = dict(zip(run.frame_indices.tolist(), run.T_w_c))
+    keys = [k for k in sorted(opt) if k in T_ekf]
+    corrections = {k: opt[k] @ np.linalg.inv(T_ekf[k]) for k in keys}
     out = np.empty((len(estimates), 4, 4))
     correction = np.eye(4)
+    nxt = 0
     for n, est in enumerate(estimates):
         k = int(est.frame_index)
-        if k in opt and k in T_ekf:
-            correction = opt[k] @ np.linalg.inv(T_ekf[k])
-        out[n] = correction @ np.asarray(est.T_w_c)
+        while nxt < len(keys) and keys[nxt] <= k:
+            correction = corrections[keys[nxt]]
+            nxt += 1
+        C = correction
+        if mode == "interpolated" and 0 < nxt < len(keys) and keys[nxt - 1] != k:
+            a, b = keys[nxt - 1], keys[nxt]
+            span = stamp[b] - stamp[a]
+            alpha = (est.timestamp - stamp[a]) / span if span > 0 else 0.0
+            C = _interpolate_pose(corrections[a], corrections[b],
+                                  float(np.clip(alpha, 0.0, 1.0)))
+        out[n] = C @ np.asarray(est.T_w_c)
     return out

@@ -9,6 +9,8 @@ Each method is scored twice against the ground truth, Sim(3)-aligned:
 - ``ate_rmse_m``: every frame. The EKF's own poses; for a backend, each frame's EKF pose
   corrected by the last optimised keyframe (``monoslam.backends.offline.corrected_poses``).
 - ``ate_kf_rmse_m``: the keyframes only, the same stamps for all three methods.
+- ``ate_interp_rmse_m`` / ``rpe_interp_trans_rmse_m`` (backends): every frame, with the
+  keyframe corrections interpolated in time (offline only: it uses the next keyframe).
 
 Time: ``frontend_ms_per_frame`` is the EKF's wall time per frame; ``backend_ms_total`` the
 backend's (graph building, updates, optimisation); ``ms_per_frame`` their sum per frame,
@@ -132,8 +134,12 @@ def compare_run(run: Any, groundtruth: Trajectory | None, backend: BackendConfig
         entry.update(_evaluate(groundtruth, _trajectory(
             stamps, corrected_poses(estimates, smoothed))))
         kf = _evaluate(groundtruth, _trajectory(smoothed.stamps_s, smoothed.T_w_c))
+        interp = _evaluate(groundtruth, _trajectory(
+            stamps, corrected_poses(estimates, smoothed, "interpolated")))
         entry.update(
             ate_kf_rmse_m=kf["ate_rmse_m"],
+            ate_interp_rmse_m=interp["ate_rmse_m"],
+            rpe_interp_trans_rmse_m=interp["rpe_trans_rmse_m"],
             keyframes=len(smoothed.keyframes),
             landmarks=int(timing["n_landmarks"]),
             backend_ms_total=timing["total_ms"],
@@ -225,11 +231,12 @@ def _fmt(v: Any, spec: str) -> str:
 def format_table(result: dict[str, Any]) -> str:
     """The markdown table of one comparison (and of the sweep, when present)."""
     lines = [
-        "| method | ATE RMSE [m] | ATE [% path] | ATE keyframes [m] | RPE [m/frame] "
+        "| method | ATE RMSE [m] | ATE [% path] | ATE keyframes [m] | ATE interp. [m] "
+        "| RPE [m/frame] | RPE interp. [m/frame] "
         "| RPE [deg/frame] | front end [ms/frame] | backend total [ms] "
         "| backend update per keyframe median / p99 [ms] | total [ms/frame] "
         "| features | keyframes |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for method in (m for m in result if not m.startswith("_") and isinstance(result[m], dict)):
         r = result[method]
@@ -241,13 +248,15 @@ def format_table(result: dict[str, Any]) -> str:
         lines.append(
             f"| {method} | {_fmt(r['ate_rmse_m'], '.4f')} | "
             f"{_fmt(r['ate_percent_of_path'], '.2f')} | {_fmt(r.get('ate_kf_rmse_m'), '.4f')} | "
-            f"{_fmt(r['rpe_trans_rmse_m'], '.4f')} | {_fmt(r['rpe_rot_rmse_deg'], '.3f')} | "
+            f"{_fmt(r.get('ate_interp_rmse_m'), '.4f')} | {_fmt(r['rpe_trans_rmse_m'], '.4f')} | "
+            f"{_fmt(r.get('rpe_interp_trans_rmse_m'), '.4f')} | "
+            f"{_fmt(r['rpe_rot_rmse_deg'], '.3f')} | "
             f"{r['frontend_ms_per_frame']:.2f} | {r['backend_ms_total']:.0f} | {upd} | "
             f"{r['ms_per_frame']:.2f} | {r['features_mean']:.1f} | {r['keyframes']} |"
         )
         if r.get("error"):
             first = " ".join(str(r["error"]).split())[:160]
-            lines.append(f"|  | {method} failed: {first} |||||||||||")
+            lines.append(f"|  | {method} failed: {first} |||||||||||||")
     if result.get("sweep"):
         lines += ["", "| budget | keyframe every N | method | ATE RMSE [m] | total [ms/frame] "
                   "| keyframes |", "|---|---|---|---|---|---|"]
