@@ -21,7 +21,6 @@ and the image-side records (patches) of the features. It does no I/O.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -39,7 +38,6 @@ from .health import HealthMonitor
 from .inverse_depth import (
     init_inverse_depth,
     inverse_depth_to_xyz,
-    inverse_depths_to_xyz,
     linearity_indices,
 )
 from .iterated import iterated_ekf_update
@@ -51,8 +49,10 @@ from .map_management import (
     features_to_evict,
     n_features_to_add,
 )
+from .map_points import map_points, points_w
 from .patches import FeatureAppearance, make_appearance, predict_templates
 from .ransac import one_point_ransac
+from .recovery import klt_motion_impulse
 from .search import SearchResult, active_search
 from .state import CAMERA_DIM, FeatureKind, FilterState
 from .target import TargetSpec, detect_target
@@ -273,7 +273,7 @@ class Frontend:
         ids = pred.feature_ids[rows]
         appearances = [self.tracks[int(fid)].appearance for fid in ids]
         templates, _ = predict_templates(appearances, self.camera, self._T_w_c(),
-                                         self._points_w(ids), self.config.patches)
+                                         points_w(self.state, ids), self.config.patches)
         sub = active_search(gray, pred.uv_px[rows], S[rows], templates, self.config.search)
         n = len(pred.feature_ids)
         full = SearchResult(
@@ -366,29 +366,12 @@ class Frontend:
         uv_klt, ok = klt_track(self._prev_gray, gray, uv_prev, uv_guess, self.config.klt)
         if ok.sum() < self.config.health.min_measured:
             return None
-        # Camera-only estimate of this frame's motion from the KLT tracks: on a copy of
-        # the state before prediction, predicted with inflated process noise so that the
-        # jolt fits inside the gates, updated by the tracks with 1-point RANSAC.
         self.state.restore_camera_rows(*before_predict)
-        probe = self.state.copy()
-        scale = self.config.klt_noise_scale
-        loose = dataclasses.replace(
-            self.config.motion,
-            sigma_a_mps2=self.config.motion.sigma_a_mps2 * scale,
-            sigma_alpha_radps2=self.config.motion.sigma_alpha_radps2 * scale,
-        )
-        motion.predict(probe, dt_s, loose)
-        pred = measurement.predict_measurements(probe, self.camera, feature_ids=ids)
-        S = measurement.innovation_covariances(probe, pred, self.config.sigma_pixel)
-        rows = np.flatnonzero(ok & pred.visible)
-        if rows.size < self.config.health.min_measured:
+        mean_impulse = klt_motion_impulse(self.state, self.camera, ids, uv_klt, ok, dt_s,
+                                          self.config, self._rng)
+        if mean_impulse is None:
             motion.predict(self.state, dt_s, self.config.motion)
             return None
-        matched = np.zeros(len(ids), dtype=bool)
-        matched[rows] = True
-        one_point_ransac(probe, self.camera, pred, S, uv_klt, matched,
-                         self.config.sigma_pixel, self._rng, self.config.ransac)
-        mean_impulse = motion.impulse_between(self.state.x_v, probe.x_v, dt_s)
         log.debug("frame %d: KLT recovery, mean impulse %s", frame_index, mean_impulse)
         motion.predict(self.state, dt_s, self.config.motion, mean_impulse=mean_impulse)
         pred2, S2 = self._predicted_visible()
@@ -523,52 +506,6 @@ class Frontend:
             self.tracks[fid] = FeatureTrack(fid, appearance, np.asarray(uv, float).copy(),
                                             frame_index)
 
-    def _points_w(self, feature_ids: np.ndarray) -> np.ndarray:
-        """(N, 3) current world points of the features; NaN rows for inverse-depth
-        features with rho <= 0 (points at or beyond infinity)."""
-        assert self.state is not None
-        starts, sizes = self.state.feature_starts(np.asarray(feature_ids))
-        out = np.full((len(starts), 3), np.nan)
-        x = self.state.x
-        xyz = sizes == 3
-        out[xyz] = x[starts[xyz][:, None] + np.arange(3)]
-        inv = ~xyz
-        if inv.any():
-            Y = x[starts[inv][:, None] + np.arange(6)]
-            ahead = Y[:, 5] > 0
-            p_w, _ = inverse_depths_to_xyz(Y[ahead])
-            block = out[inv]
-            block[ahead] = p_w
-            out[inv] = block
-        return out
-
-    def _map_points(self) -> tuple[np.ndarray, np.ndarray, list[str]]:
-        """World points (N, 3) and covariances (N, 3, 3) of all features in state order,
-        with their parametrisation names; inverse depth through its first-order Jacobian
-        (rho is clipped at 1e-6 so a point at infinity stays finite)."""
-        assert self.state is not None
-        slots = self.state.slots()
-        n = len(slots)
-        p_w = np.zeros((n, 3))
-        cov = np.zeros((n, 3, 3))
-        is_id = np.array([sl.kind == FeatureKind.INVERSE_DEPTH for sl in slots], dtype=bool)
-        starts = np.array([sl.start for sl in slots], dtype=int)
-        x, P = self.state.x, self.state.P
-        if is_id.any():
-            idx = starts[is_id][:, None] + np.arange(6)
-            Y = x[idx].copy()
-            Y[:, 5] = np.maximum(Y[:, 5], 1e-6)
-            p, J = inverse_depths_to_xyz(Y)
-            P_yy = P[idx[:, :, None], idx[:, None, :]]
-            p_w[is_id] = p
-            cov[is_id] = J @ P_yy @ np.swapaxes(J, 1, 2)
-        if (~is_id).any():
-            idx = starts[~is_id][:, None] + np.arange(3)
-            p_w[~is_id] = x[idx]
-            cov[~is_id] = P[idx[:, :, None], idx[:, None, :]]
-        kinds = ["inverse_depth" if k else "xyz" for k in is_id]
-        return p_w, cov, kinds
-
     def _inverse_depth_prior(
         self, pred: measurement.MeasurementPrediction
     ) -> tuple[float, float]:
@@ -619,9 +556,9 @@ class Frontend:
         rows: dict[int, int] = {}
         if matches is not None:
             rows = {int(fid): r for r, fid in enumerate(matches.pred.feature_ids)}
-        points_w, covs_w, kinds = self._map_points()
+        points, covs_w, kinds = map_points(self.state)
         reports = []
-        for slot, p_w, cov, kind in zip(self.state.slots(), points_w, covs_w, kinds):
+        for slot, p_w, cov, kind in zip(self.state.slots(), points, covs_w, kinds):
             r = rows.get(slot.feature_id)
             if r is not None and matches is not None and matches.pred.visible[r]:
                 res = matches.result
