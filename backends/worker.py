@@ -66,6 +66,21 @@ class BackendSnapshot:
     last_update_ms: float = 0.0
     error: str | None = None
 
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready data (lists) for a publisher: poses as 4x4 row-major
+        camera-to-world matrices, landmark positions in the world frame."""
+        return {
+            "frame_indices": self.frame_indices.astype(int).tolist(),
+            "stamps_s": self.stamps_s.tolist(),
+            "T_w_c": self.T_w_c.tolist(),
+            "landmark_ids": self.landmark_ids.astype(int).tolist(),
+            "p_w": self.p_w.tolist(),
+            "n_processed": self.n_processed,
+            "timing": dict(self.timing),
+            "last_update_ms": self.last_update_ms,
+            "error": self.error,
+        }
+
     @classmethod
     def empty(cls) -> BackendSnapshot:
         return cls(np.zeros(0, dtype=int), np.zeros(0), np.zeros((0, 4, 4)),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 
 import numpy as np
@@ -43,6 +44,8 @@ def test_worker_processes_queued_keyframes(mode: str) -> None:
     assert err < 0.005  # the perturbed initial poses were off by ~2 cm
     assert snap.p_w.shape == (len(snap.landmark_ids), 3) and len(snap.landmark_ids) > 50
     assert stats["timing"]["n_keyframes"] == 8
+    plain = json.loads(json.dumps(snap.to_dict()))
+    assert len(plain["T_w_c"]) == 8 and plain["frame_indices"] == list(snap.frame_indices)
 
 
 def test_full_queue_drops_counts_and_never_blocks() -> None:
