@@ -36,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also run the front end on DATASET with the backend worker off, "
                              "then on, and compare its ms per frame")
     parser.add_argument("--max-frames", type=int, help="frames of --live")
+    parser.add_argument("--gil", action="store_true",
+                        help="also measure a Python/numpy loop while batch LM runs in a "
+                             "thread and in a process (does gtsam hold the GIL?)")
     parser.add_argument("--json", action="store_true", help="print JSON")
 
 
@@ -129,6 +132,65 @@ def bench_live(config: Config, dataset_path: str, max_frames: int | None) -> dic
     }
 
 
+def _lm_load(stop: Any) -> None:
+    """Batch LM on a dense synthetic problem, over and over until ``stop`` is set."""
+    from monoslam.backends.batch import BatchBackend
+    from monoslam.backends.config import BackendConfig
+    from monoslam.backends.synthetic import make_problem
+
+    problem = make_problem(40, 300, pixel_sigma=1.0, step_m=0.15, seed=0)
+    while not stop.is_set():
+        lm = BatchBackend(problem.camera, BackendConfig())
+        for kf in problem.keyframes:
+            lm.add_keyframe(kf)
+        lm.optimise()
+
+
+def _python_loop(n_steps: int) -> np.ndarray:
+    """A stand-in for a front end: small numpy products and Python work, ms per step."""
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(200, 200))
+    out = []
+    for _ in range(n_steps):
+        t0 = time.perf_counter()
+        for _ in range(10):
+            B = A @ A[:, :30]
+            _ = sum(float(x) for x in B[:50, 0])
+        out.append((time.perf_counter() - t0) * 1e3)
+    return np.asarray(out)
+
+
+def bench_gil(n_steps: int = 300) -> dict[str, Any]:
+    """Step times of :func:`_python_loop` alone, with batch LM looping in a thread (a tenth
+    of the steps: each one waits for the GIL), and with it looping in a spawned process."""
+    import multiprocessing as mp
+    import threading
+
+    from threadpoolctl import threadpool_limits
+
+    out: dict[str, Any] = {}
+    with threadpool_limits(limits=1):
+        out["alone"] = _stats(_python_loop(n_steps))
+        stop_t = threading.Event()
+        worker = threading.Thread(target=_lm_load, args=(stop_t,), daemon=True)
+        worker.start()
+        time.sleep(0.2)
+        out["lm_in_thread"] = _stats(_python_loop(max(n_steps // 10, 5)))
+        stop_t.set()
+        worker.join()
+        ctx = mp.get_context("spawn")
+        stop_p = ctx.Event()
+        proc = ctx.Process(target=_lm_load, args=(stop_p,), daemon=True)
+        proc.start()
+        time.sleep(3.0)  # let it import gtsam and start optimising
+        out["lm_in_process"] = _stats(_python_loop(n_steps))
+        stop_p.set()
+        proc.join(timeout=30)
+        if proc.is_alive():
+            proc.terminate()
+    return out
+
+
 def format_bench(result: dict[str, Any]) -> str:
     g = result["graph"]
     u = g["isam2_update_ms"]
@@ -148,6 +210,14 @@ def format_bench(result: dict[str, Any]) -> str:
     if "batch_lm_ms" in g:
         lines += ["", f"batch LM over all keyframes: {g['batch_lm_ms']:.0f} ms "
                       f"({g['batch_iterations']} iterations)"]
+    gil = result.get("gil")
+    if gil:
+        lines += ["", "Python/numpy loop step [ms] beside batch LM (does gtsam hold the GIL?):",
+                  "| LM runs | median | mean | p99 | max |", "|---|---|---|---|---|"]
+        for name in ("alone", "lm_in_thread", "lm_in_process"):
+            g = gil[name]
+            lines.append(f"| {name} | {g['median']:.2f} | {g['mean']:.2f} | {g['p99']:.2f} | "
+                         f"{g['max']:.1f} |")
     live = result.get("live")
     if live:
         off, on = live["frontend_ms_off"], live["frontend_ms_on"]
@@ -179,6 +249,8 @@ def run(args: argparse.Namespace) -> int:
     result: dict[str, Any] = {"graph": bench_graph(config, args.keyframes, args.points,
                                                    args.step, args.seed,
                                                    batch=not args.no_batch)}
+    if args.gil:
+        result["gil"] = bench_gil()
     if args.live:
         result["live"] = bench_live(config, args.live, args.max_frames)
     print(json.dumps(result, indent=2) if args.json else format_bench(result))
