@@ -91,3 +91,23 @@ def test_backlog_is_merged_into_one_update() -> None:
 def test_worker_rejects_kind_none() -> None:
     with pytest.raises(ValueError, match="kind is none"):
         BackendWorker(make_problem(2, 10).camera, BackendConfig())
+
+
+def test_backend_sink_publishes_snapshots() -> None:
+    from types import SimpleNamespace
+
+    from monoslam.backends.sink import BackendSink
+
+    problem = make_problem(6, 80, seed=4)
+    cfg = BackendConfig(kind="isam2", worker="thread", keyframes=EVERY_FRAME)
+    seen: list[int] = []
+    sink = BackendSink(problem.camera, cfg, on_snapshot=lambda s: seen.append(s.n_processed))
+    try:
+        for kf in problem.keyframes:
+            sink.handle(SimpleNamespace(estimate=as_estimate(kf)))
+        assert sink.worker.wait_ready(10.0) and sink.worker.wait_idle(30.0)
+        sink.handle(SimpleNamespace(estimate=as_estimate(problem.keyframes[-1])))
+        assert seen and seen == sorted(seen) and seen[-1] == 6
+        assert sink.status()["processed"] == 6 and len(sink.latest().frame_indices) == 6
+    finally:
+        sink.close()
