@@ -47,6 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dataset", help="dataset folder (TUM, EuRoC, KITTI, monoslam synth)")
     add_config_arguments(parser)
     parser.add_argument("--camera", metavar="FILE", help="camera file (default: beside data)")
+    parser.add_argument("--fps", type=float, help="frame rate of an image folder")
     parser.add_argument("--max-frames", type=int, help="stop after this many frames")
     parser.add_argument("--target", metavar="FILE",
                         help="start from this known target (default: target.yaml beside "
@@ -165,7 +166,7 @@ def compare_run(run: Any, groundtruth: Trajectory | None, backend: BackendConfig
 
 
 def compare_dataset(path: str, config: Config, *, camera_path: str | None = None,
-                    max_frames: int | None = None, target_path: Path | None = None,
+                    max_frames: int | None = None, fps: float | None = None, target_path: Path | None = None,
                     seed: int = 0, sweep: bool = False,
                     budgets: Sequence[int] = (15, 25, 40),
                     intervals: Sequence[int] = (5, 10, 20),
@@ -180,7 +181,7 @@ def compare_dataset(path: str, config: Config, *, camera_path: str | None = None
     from monoslam.tools.datasets import open_dataset
     from monoslam.tools.offline import load_target, run_frontend
 
-    dataset = open_dataset(path, camera_path=camera_path, max_frames=max_frames)
+    dataset = open_dataset(path, camera_path=camera_path, max_frames=max_frames, fps=fps)
     target = load_target(target_path) if target_path else None
     progress = sys.stderr.isatty()
     run = run_frontend(dataset, config.frontend, target=target, seed=seed, progress=progress)
@@ -197,7 +198,7 @@ def compare_dataset(path: str, config: Config, *, camera_path: str | None = None
             fe = dataclasses.replace(config.frontend, map=dataclasses.replace(
                 config.frontend.map, target_measured=int(budget)))
             run_b = run_frontend(open_dataset(path, camera_path=camera_path,
-                                              max_frames=max_frames),
+                                              max_frames=max_frames, fps=fps),
                                  fe, target=target, seed=seed, progress=progress)
             for interval in intervals:
                 policy = KeyframePolicyConfig(
@@ -382,6 +383,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--methods: {unknown or args.methods!r} not in {list(ALL_METHODS)}")
     result = compare_dataset(
         args.dataset, config, camera_path=args.camera, max_frames=args.max_frames,
+        fps=args.fps,
         target_path=_target_path(args), seed=args.seed, sweep=args.sweep,
         budgets=_ints(args.budgets, "--budgets"),
         intervals=_ints(args.intervals, "--intervals"), methods=methods)
