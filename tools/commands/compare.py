@@ -166,7 +166,8 @@ def compare_run(run: Any, groundtruth: Trajectory | None, backend: BackendConfig
 
 
 def compare_dataset(path: str, config: Config, *, camera_path: str | None = None,
-                    max_frames: int | None = None, fps: float | None = None, target_path: Path | None = None,
+                    max_frames: int | None = None, fps: float | None = None,
+                    target_path: Path | None = None,
                     seed: int = 0, sweep: bool = False,
                     budgets: Sequence[int] = (15, 25, 40),
                     intervals: Sequence[int] = (5, 10, 20),
