@@ -33,8 +33,8 @@ class DemoOptions:
     """The synthetic run: frames, size, rate, motion and seed of the sequence."""
 
     frames: int = 240
-    width: int = 320
-    height: int = 240
+    width: int = 640
+    height: int = 480
     fps: float = 30.0
     motion: str = "smooth"
     seed: int = 1

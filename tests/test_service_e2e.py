@@ -106,7 +106,8 @@ def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(
 @pytest.mark.timeout(120)
 def test_demo_command(tmp_path: Path) -> None:
     proc = subprocess.run(
-        _cli("demo", "--frames", "60", "--supersample", "1", "--out", str(tmp_path)),
+        _cli("demo", "--frames", "60", "--width", "320", "--height", "240", "--supersample", "1",
+             "--out", str(tmp_path)),
         capture_output=True, timeout=110)
     text = proc.stdout.decode()
     assert proc.returncode == 0, text + proc.stderr.decode()
