@@ -85,6 +85,7 @@ class ProcessedFrame:
     Attributes:
         latency_ms: ``receive_to_start`` (sample received to front end start),
             ``frontend`` (its ``process`` call), ``total`` (received to result), ms.
+        camera_model: the calibration the frame was processed with.
     """
 
     camera: str
@@ -93,3 +94,4 @@ class ProcessedFrame:
     estimate: Estimate
     gray: np.ndarray
     latency_ms: dict[str, float] = field(default_factory=dict)
+    camera_model: CameraModel | None = None

@@ -22,7 +22,7 @@ ROS 2 (rmw_zenoh) data keys are ``<domain>/<topic without leading '/'>/<type>/<h
 from __future__ import annotations
 
 TOPICS = ("image", "calibration", "pose", "map", "status", "annotated", "trajectory",
-          "config", "reset")
+          "config", "reset", "backend/trajectory")
 
 ROS2_IMAGE_TYPE = "sensor_msgs::msg::dds_::Image_"
 ROS2_COMPRESSED_TYPE = "sensor_msgs::msg::dds_::CompressedImage_"

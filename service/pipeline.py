@@ -264,7 +264,7 @@ class CameraPipeline:
             "total": (end_ns - frame.received_ns) * 1e-6,
         }
         result = ProcessedFrame(self.camera, frame.seq, frame.sent_ns, estimate, frame.gray,
-                                latency)
+                                latency, self._calibration)
         T = np.asarray(estimate.T_w_c, dtype=np.float64)
         with self._lock:
             self._track.append(frame.stamp_ns * 1e-9, T[:3, 3], rotmat_to_quat(T[:3, :3]))

@@ -8,15 +8,19 @@ import logging
 import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
+from monoslam.backends.config import BackendConfig
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.config import FrontendConfig
 from monoslam.tools.trajectory import Trajectory, write_tum
 from threadpoolctl import threadpool_limits
 
+from .backend_link import BackendLink
 from .calibration import load_calibration
 from .config import ServiceConfig, ZenohSettings
 from .frames import FrontendFactory, FrontendLike
+from .keys import camera_key
 from .node import ServiceNode, SinkFactory
 from .passthrough import PassThroughFrontend
 from .session import open_session
@@ -70,6 +74,7 @@ def serve(
     save_trajectory: str | None = None,
     sink_factories: Sequence[SinkFactory] = (),
     calibrations: Mapping[str, CameraModel] | None = None,
+    backend: BackendConfig | None = None,
 ) -> dict[str, Trajectory]:
     """Serve until ``stop`` is set; returns (and optionally saves) each camera's trajectory.
 
@@ -86,8 +91,11 @@ def serve(
         log.info("zenoh session %s: mode %s, listen %s, connect %s, multicast %s",
                  session.zid(), settings.mode, list(settings.listen), list(settings.connect),
                  settings.multicast_scouting)
+        factories = list(sink_factories)
+        if backend is not None and backend.kind != "none":
+            factories.append(_backend_factory(session, config.key_prefix, backend))
         node = ServiceNode(session, config, frontend, effective_config=effective_config,
-                           sink_factories=sink_factories, calibrations=calibrations)
+                           sink_factories=factories, calibrations=calibrations)
         with node:
             freeze_startup_objects()
             stop.wait()
@@ -103,3 +111,14 @@ def serve(
             write_tum(path, traj)
             log.info("camera %s: %d poses saved to %s", camera, len(traj), path)
     return trajectories
+
+
+def _backend_factory(session: Any, prefix: str, backend: BackendConfig) -> SinkFactory:
+    """camera -> a BackendLink publishing on ``<prefix>/<camera>/backend/trajectory``."""
+
+    def make(camera: str) -> BackendLink:
+        pub = session.declare_publisher(camera_key(prefix, camera, "backend/trajectory"),
+                                        encoding="application/json")
+        return BackendLink(camera, backend, pub.put)
+
+    return make

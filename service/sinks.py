@@ -97,6 +97,16 @@ class QueuedSink:
             return
         self._thread.join(timeout_s)
 
-    def counts(self) -> dict[str, int]:
+    def counts(self) -> dict[str, object]:
+        """Frames handled / dropped / failed, plus the sink's own ``status()`` if it has
+        one (the backend's queue, timing and errors)."""
         with self._lock:
-            return {"handled": self.handled, "dropped": self.dropped, "errors": self.errors}
+            counts: dict[str, object] = {"handled": self.handled, "dropped": self.dropped,
+                                         "errors": self.errors}
+        own = getattr(self.sink, "status", None)
+        if callable(own):
+            try:
+                counts["status"] = own()
+            except Exception as exc:  # a status must never take the service down
+                counts["status"] = {"error": f"{type(exc).__name__}: {exc}"}
+        return counts

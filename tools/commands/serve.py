@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         serve(service, frontend_factory(args.frontend, config.frontend, service.frontend_seed),
               stop, effective_config=config_to_yaml(config),
-              save_trajectory=args.save_trajectory)
+              save_trajectory=args.save_trajectory, backend=config.backend)
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)

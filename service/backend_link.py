@@ -1,0 +1,65 @@
+"""The factor-graph backend as one more estimate sink of a camera's pipeline.
+
+With ``backend.kind`` other than ``none`` every camera gets a :class:`BackendLink`: on its
+first frame it starts a :class:`monoslam.backends.sink.BackendSink` (the optimiser runs in
+its own process: gtsam holds the GIL, see backends/README.md) with that frame's
+calibration, feeds it every processed frame from the sink thread (never from the front
+end's), publishes each new optimised snapshot as JSON on
+``monoslam/<camera>/backend/trajectory`` and reports the worker's counters in the status.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Callable
+from typing import Any
+
+from monoslam.backends.config import BackendConfig
+from monoslam.backends.sink import BackendSink
+from monoslam.backends.worker import BackendSnapshot
+
+from .frames import ProcessedFrame
+
+log = logging.getLogger(__name__)
+
+
+class BackendLink:
+    """EstimateSink starting the backend lazily, once the camera's calibration is known.
+
+    Args:
+        camera: the camera name (for logs and the published message).
+        config: the ``backend`` configuration section.
+        publish: puts one JSON payload on the camera's backend trajectory key.
+    """
+
+    name = "backend"
+
+    def __init__(self, camera: str, config: BackendConfig,
+                 publish: Callable[[bytes], None]) -> None:
+        self.camera = camera
+        self.config = config
+        self._publish = publish
+        self._sink: BackendSink | None = None
+
+    def handle(self, frame: ProcessedFrame) -> None:
+        if self._sink is None:
+            if frame.camera_model is None:
+                return
+            log.info("camera %s: starting the %s backend", self.camera, self.config.kind)
+            self._sink = BackendSink(frame.camera_model, self.config,
+                                     on_snapshot=self._on_snapshot)
+        self._sink.handle(frame)
+
+    def _on_snapshot(self, snapshot: BackendSnapshot) -> None:
+        message = {"camera": self.camera, "kind": self.config.kind, **snapshot.to_dict()}
+        self._publish(json.dumps(message).encode())
+
+    def status(self) -> dict[str, Any]:
+        if self._sink is None:
+            return {"kind": self.config.kind, "started": False}
+        return {"kind": self.config.kind, "started": True, **self._sink.status()}
+
+    def close(self) -> None:
+        if self._sink is not None:
+            self._sink.close()

@@ -1,0 +1,71 @@
+"""The GTSAM backend live in the service: keyframes leave the front end's pipeline through a
+sink, the optimised keyframe trajectory comes back on ``monoslam/<camera>/backend/trajectory``
+and the worker's counters appear in the status."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import numpy as np
+import pytest
+from monoslam.backends.config import BackendConfig
+from monoslam.service.client import PoseWatcher
+from monoslam.service.config import ServiceConfig
+from monoslam.service.node import ServiceNode
+from monoslam.service.publisher import CameraPublisher, PublishOptions
+from monoslam.service.serve import _backend_factory
+from monoslam.service.session import loopback_settings, open_session
+from test_service_doubles import wait_until
+from test_service_net import free_port
+
+
+@pytest.mark.timeout(120)
+def test_backend_trajectory_is_streamed_beside_the_poses() -> None:
+    from monoslam.filters.config import FrontendConfig
+    from monoslam.filters.frontend import Frontend
+    from monoslam.tools.synth import SynthOptions, generate
+    from threadpoolctl import threadpool_limits
+
+    seq = generate(SynthOptions(width=320, height=240, frames=90, seed=2, supersample=1))
+    frames = list(seq.frames())
+
+    def factory(camera):  # type: ignore[no-untyped-def]
+        return Frontend(camera, FrontendConfig(), seed=0)
+
+    messages: list[dict] = []
+    port = free_port()
+    backend = BackendConfig(kind="isam2")
+    with threadpool_limits(limits=1), \
+            open_session(loopback_settings(port, listen=True)) as service, \
+            open_session(loopback_settings(port, listen=False)) as client:
+        assert wait_until(lambda: len(list(client.info.peers_zid())) > 0, 10.0)
+        sub = client.declare_subscriber(
+            "monoslam/cam0/backend/trajectory",
+            lambda sample: messages.append(json.loads(sample.payload.to_bytes())))
+        node = ServiceNode(service, ServiceConfig(), factory,
+                           sink_factories=[_backend_factory(service, "monoslam", backend)])
+        with node:
+            watcher = PoseWatcher(client, "cam0")
+            publisher = CameraPublisher(client, PublishOptions(camera="cam0"), seq.camera)
+            assert publisher.wait_for_subscriber(5.0, threading.Event())
+            for i, (stamp_s, gray) in enumerate(frames):  # lock step
+                publisher.publish(gray, stamp_s)
+                assert wait_until(lambda i=i: watcher.pose_count("cam0") == i + 1, 10.0)
+            assert wait_until(lambda: bool(messages) and len(messages[-1]["T_w_c"]) >= 5,
+                              30.0)
+            pipeline = node.pipeline("cam0")
+            assert pipeline is not None
+            status = pipeline.status()
+            publisher.close()
+            watcher.close()
+        sub.undeclare()
+    last = messages[-1]
+    assert last["camera"] == "cam0" and last["kind"] == "isam2" and last["error"] is None
+    T = np.array(last["T_w_c"])
+    assert T.shape[1:] == (4, 4) and np.isfinite(T).all()
+    # keyframe poses are the EKF's frames: their stamps are frame stamps
+    stamps = {round(t, 6) for t, _ in frames}
+    assert all(round(t, 6) in stamps for t in last["stamps_s"])
+    backend_status = status["sinks"]["backend"]["status"]
+    assert backend_status["started"] and backend_status["kind"] == "isam2"
