@@ -50,6 +50,8 @@ class BenchOptions:
     max_rate_hz: float = 4000.0
     memory_frames: int = 10_000
     encoding: str = "mono8"
+    backend: str = "none"
+    latency_only: bool = False
 
 
 @dataclass
@@ -147,7 +149,8 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
     camera = "bench"
     workdir = Path(tempfile.mkdtemp(prefix="monoslam-bench-"))
     config = workdir / "service.yaml"
-    config.write_text("service:\n  status_period_s: 0.2\n  map_rate_hz: 0.0\n")
+    config.write_text("service:\n  status_period_s: 0.2\n  map_rate_hz: 0.0\n"
+                      f"backend:\n  kind: {options.backend}\n")
     service_log = (workdir / "serve.log").open("wb")
     log.info("service log: %s", workdir / "serve.log")
     proc = subprocess.Popen(
@@ -191,6 +194,10 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
             result.frontend_ms_p99 = float(fe99) if fe99 is not None else float("nan")
 
             rate = options.first_step_hz
+            if options.latency_only:
+                publisher.close()
+                watcher.close()
+                return result
             while rate <= options.max_rate_hz:
                 n = max(30, int(rate * options.step_s))
                 received0, processed0 = _received(watcher, camera)

@@ -27,10 +27,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--memory-frames", type=int, default=d.memory_frames,
                         help=f"frames received before the second RSS reading "
                              f"(default {d.memory_frames})")
+    parser.add_argument("--backend", choices=("isam2", "batch", "fixed_lag"),
+                        help="instead: front-end time at 30 Hz with this backend off, then on "
+                             "(latency phase only, same frames, one invocation)")
     parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.backend:
+        return _backend_on_off(args)
     result = run_bench(BenchOptions(
         frontend=args.frontend, width=args.width, height=args.height, encoding=args.encoding,
         latency_frames=args.latency_frames, memory_frames=args.memory_frames,
@@ -39,4 +44,26 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(asdict(result), f, indent=2)
+    return 0
+
+
+def _backend_on_off(args: argparse.Namespace) -> int:
+    """The issue-5 check: the live backend must not slow the front end (within 10%)."""
+    runs = {}
+    for kind in ("none", args.backend):
+        runs[kind] = run_bench(BenchOptions(
+            frontend=args.frontend, width=args.width, height=args.height,
+            encoding=args.encoding, latency_frames=args.latency_frames, backend=kind,
+            latency_only=True,
+        ))
+    off, on = runs["none"], runs[args.backend]
+    print(f"front end at 30 Hz, {args.latency_frames} frames {args.width}x{args.height}")
+    for kind, r in runs.items():
+        print(f"  backend {kind:9s} front end median {r.frontend_ms_median:.2f} ms, "
+              f"p99 {r.frontend_ms_p99:.2f} ms; end-to-end median {r.latency_ms_median:.2f} ms")
+    print(f"  ratio on/off (median front-end time): "
+          f"{on.frontend_ms_median / off.frontend_ms_median:.3f}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({k: asdict(v) for k, v in runs.items()}, f, indent=2)
     return 0
