@@ -32,7 +32,8 @@ from typing import Any
 
 import numpy as np
 from monoslam.backends.config import BackendConfig, KeyframePolicyConfig
-from monoslam.tools.config import Config, add_config_arguments, config_from_args
+from monoslam.tools.config import Config, config_from_args
+from monoslam.tools.dataset_args import add_dataset_arguments, find_target_file
 from monoslam.tools.trajectory import Trajectory
 
 NAME = "compare"
@@ -44,16 +45,7 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("dataset", help="dataset folder (TUM, EuRoC, KITTI, monoslam synth)")
-    add_config_arguments(parser)
-    parser.add_argument("--camera", metavar="FILE", help="camera file (default: beside data)")
-    parser.add_argument("--fps", type=float, help="frame rate of an image folder")
-    parser.add_argument("--max-frames", type=int, help="stop after this many frames")
-    parser.add_argument("--target", metavar="FILE",
-                        help="start from this known target (default: target.yaml beside "
-                             "the data, if present)")
-    parser.add_argument("--no-target", action="store_true", help="ignore target.yaml")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the front end")
+    add_dataset_arguments(parser)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--plot", metavar="OUT.png",
                         help="trajectories over the ground truth, accuracy vs computation")
@@ -355,15 +347,6 @@ def public(result: dict[str, Any]) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------- command
-def _target_path(args: argparse.Namespace) -> Path | None:
-    if args.no_target:
-        return None
-    if args.target:
-        return Path(args.target)
-    beside = Path(args.dataset) / "target.yaml"
-    return beside if beside.is_file() else None
-
-
 def _ints(text: str, flag: str) -> tuple[int, ...]:
     try:
         values = tuple(int(v) for v in text.split(",") if v.strip())
@@ -385,7 +368,7 @@ def run(args: argparse.Namespace) -> int:
     result = compare_dataset(
         args.dataset, config, camera_path=args.camera, max_frames=args.max_frames,
         fps=args.fps,
-        target_path=_target_path(args), seed=args.seed, sweep=args.sweep,
+        target_path=find_target_file(args), seed=args.seed, sweep=args.sweep,
         budgets=_ints(args.budgets, "--budgets"),
         intervals=_ints(args.intervals, "--intervals"), methods=methods)
     if args.plot:

@@ -5,11 +5,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 from typing import Any
 
 import numpy as np
-from monoslam.tools.config import add_config_arguments, config_from_args
+from monoslam.tools.config import config_from_args
+from monoslam.tools.dataset_args import add_dataset_arguments, find_target_file
 from monoslam.tools.trajectory import write_tum
 
 NAME = "run"
@@ -17,30 +17,12 @@ HELP = "run the EKF MonoSLAM front end over a dataset and summarise (ATE where G
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("dataset", help="dataset folder or video (TUM, EuRoC, KITTI, images)")
-    add_config_arguments(parser)
-    parser.add_argument("--camera", metavar="FILE", help="camera file (default: beside data)")
-    parser.add_argument("--fps", type=float, help="frame rate of an image folder")
+    add_dataset_arguments(parser)
     parser.add_argument("--skip-bad", action="store_true", help="skip unreadable frames")
-    parser.add_argument("--max-frames", type=int, help="stop after this many frames")
-    parser.add_argument("--target", metavar="FILE",
-                        help="start from this known target (default: target.yaml beside "
-                             "the data, if present)")
-    parser.add_argument("--no-target", action="store_true", help="ignore target.yaml")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random choices")
     parser.add_argument("--out", metavar="TRAJ.txt", help="write the trajectory (TUM)")
     parser.add_argument("--video", metavar="OUT.mp4", help="write an annotated video")
     parser.add_argument("--video-fps", type=float, default=30.0, help="frame rate of --video")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
-
-
-def _find_target(args: argparse.Namespace) -> Path | None:
-    if args.no_target:
-        return None
-    if args.target:
-        return Path(args.target)
-    beside = Path(args.dataset) / "target.yaml"
-    return beside if beside.is_file() else None
 
 
 def format_summary(summary: dict[str, Any]) -> str:
@@ -80,8 +62,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     dataset = open_dataset(args.dataset, camera_path=args.camera, fps=args.fps,
                            skip_bad=args.skip_bad, max_frames=args.max_frames)
-    target_path = _find_target(args)
-    target = load_target(target_path) if target_path else None
+    found = find_target_file(args)
+    target = load_target(found) if found else None
     writer = None
     on_estimate = None
     if args.video:

@@ -1,0 +1,37 @@
+"""Command-line arguments shared by the commands that run the front end over a dataset
+(``monoslam run``, ``monoslam compare``): the dataset, its camera and frame rate, and the
+start-up target."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from monoslam.tools.config import add_config_arguments
+
+
+def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
+    """DATASET, --config/--print-config, --camera, --fps, --max-frames, --target,
+    --no-target, --seed."""
+    parser.add_argument("dataset", help="dataset folder or video (TUM, EuRoC, KITTI, images, "
+                                        "monoslam synth)")
+    add_config_arguments(parser)
+    parser.add_argument("--camera", metavar="FILE", help="camera file (default: beside data)")
+    parser.add_argument("--fps", type=float, help="frame rate of an image folder")
+    parser.add_argument("--max-frames", type=int, help="stop after this many frames")
+    parser.add_argument("--target", metavar="FILE",
+                        help="start from this known target (default: target.yaml beside "
+                             "the data, if present)")
+    parser.add_argument("--no-target", action="store_true", help="ignore target.yaml")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the front end")
+
+
+def find_target_file(args: argparse.Namespace) -> Path | None:
+    """The target file to start from: --target, else target.yaml beside the data, unless
+    --no-target."""
+    if args.no_target:
+        return None
+    if args.target:
+        return Path(args.target)
+    beside = Path(args.dataset) / "target.yaml"
+    return beside if beside.is_file() else None
