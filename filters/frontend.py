@@ -479,7 +479,8 @@ class Frontend:
         them: undelayed inverse-depth features, or (``delayed``) particle sets."""
         assert self.state is not None
         cfg = self.config
-        if pred is None or len(pred.feature_ids) != len(self.tracks):
+        if pred is None or list(pred.feature_ids) != self.state.feature_ids():
+            # features were deleted, converted or promoted since: predict the current map
             pred = measurement.predict_measurements(self.state, self.camera,
                                                     with_jacobians=False)
         avoid = pred.uv_px[pred.visible] if len(pred.feature_ids) else np.zeros((0, 2))

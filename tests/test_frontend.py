@@ -162,3 +162,12 @@ def test_motion_impulse_between_reproduces_the_pose() -> None:
     reached = f_cv(x_v, 1 / 30, n)
     np.testing.assert_allclose(reached[0:3], target[0:3], atol=1e-12)
     np.testing.assert_allclose(abs(reached[3:7] @ target[3:7]), 1.0, atol=1e-12)
+
+
+def test_delayed_initialisation_survives_a_changing_map() -> None:
+    """Regression: with particles, promotions and deletions in one frame once left the
+    prediction used to place new corners stale (KeyError on a deleted feature)."""
+    data, _ = _render(SynthOptions(frames=80, motion="fast", seed=1))  # 640x480: failed at 71
+    config = dataclasses.replace(FrontendConfig(), features=FeatureInitConfig(method="particles"))
+    summary = summarise(run_frontend(data, config, progress=False), data.groundtruth)
+    assert summary["frames"] == 80 and summary["lost_frames"] == 0
