@@ -279,9 +279,11 @@ def test_ros2_cdr_path(net: Net) -> None:
             assert wait_until(lambda i=i: watcher.pose_count("rcam") == i + 1
                               and watcher.pose_count("ccam") == i + 1)
         assert watcher.trajectory("rcam").stamps_s == pytest.approx(1.0 + 0.1 * np.arange(5))
-        assert wait_until(lambda: len(ros_poses) >= 4)  # its own publisher, declared lazily
+        # its own publisher, declared lazily (the first pose may be missed); wait for the
+        # last frame's pose rather than a count: the poses may still be in flight
+        assert wait_until(lambda: len(ros_poses) >= 4 and codec.decode_pose_stamped(
+            ros_poses[-1]).pose.position.x == pytest.approx(0.014))
         msg = codec.decode_pose_stamped(ros_poses[-1])
-        assert msg.pose.position.x == pytest.approx(0.014)
         assert msg.header.stamp.sec == 1 and msg.pose.orientation.w == pytest.approx(1.0)
         # garbage on the ROS 2 key is counted, not fatal
         rcam = node.pipeline("rcam")
