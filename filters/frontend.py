@@ -98,29 +98,26 @@ class Frontend:
         self.config = config
         self.target = target
         self._seed = seed
-        self._rng = np.random.default_rng(seed)
         self.health = HealthMonitor(config.health)
-        self.state: FilterState | None = None
-        self.tracks: dict[int, FeatureTrack] = {}
-        self.delayed = self._new_delayed()
-        self._last_t: float | None = None
-        self._prev_gray: np.ndarray | None = None
-        self._last_T_w_c = np.eye(4)
-        self._target_tries = 0
         self.n_reinitialisations = 0
+        self.reset()
 
     # ------------------------------------------------------------------ public API
     def reset(self) -> None:
         """Forget the map and the trajectory; the next frame starts a new run."""
-        self.state = None
-        self.tracks = {}
-        self.delayed = self._new_delayed()
-        self.health.reset()
-        self._last_t = None
-        self._prev_gray = None
+        self._rng = np.random.default_rng(self._seed)
+        self._drop_map()
+        self._last_t: float | None = None
+        self._prev_gray: np.ndarray | None = None
         self._last_T_w_c = np.eye(4)
         self._target_tries = 0
-        self._rng = np.random.default_rng(self._seed)
+
+    def _drop_map(self) -> None:
+        """No filter until the next frame initialises one (reset, or tracking lost)."""
+        self.state: FilterState | None = None
+        self.tracks: dict[int, FeatureTrack] = {}
+        self.delayed = self._new_delayed()
+        self.health.reset()
 
     def process(self, gray: np.ndarray, timestamp_s: float, frame_index: int) -> Estimate:
         """Run one frame.
@@ -165,10 +162,7 @@ class Frontend:
             log.warning("frame %d: tracking lost; re-initialising at the last pose",
                         frame_index)
             self.n_reinitialisations += 1
-            self.state = None
-            self.tracks = {}
-            self.delayed = self._new_delayed()
-            self.health.reset()
+            self._drop_map()
         return estimate
 
     def _new_delayed(self) -> DelayedInitialiser | None:
