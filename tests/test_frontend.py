@@ -171,3 +171,27 @@ def test_delayed_initialisation_survives_a_changing_map() -> None:
     config = dataclasses.replace(FrontendConfig(), features=FeatureInitConfig(method="particles"))
     summary = summarise(run_frontend(data, config, progress=False), data.groundtruth)
     assert summary["frames"] == 80 and summary["lost_frames"] == 0
+
+
+@pytest.mark.parametrize("changes", [{}, {"features": FeatureInitConfig(method="particles")}])
+def test_chaotic_input_never_raises_and_stays_finite(smooth: InMemorySequence,
+                                                     changes: dict) -> None:
+    """Noise, blank frames, teleports between views and irregular time steps: the front
+    end reports lost and restarts as needed, but never raises and never outputs NaN."""
+    rng = np.random.default_rng(0)
+    frames = smooth.frames
+    fe = Frontend(smooth.camera, dataclasses.replace(FrontendConfig(), **changes), seed=1)
+    t = 0.0
+    for k in range(80):
+        kind = int(rng.integers(0, 5))
+        if kind == 0:
+            img = rng.integers(0, 256, frames[0].gray.shape, dtype=np.uint8)
+        elif kind == 1:
+            img = np.full_like(frames[0].gray, int(rng.integers(0, 256)))
+        elif kind == 2:
+            img = frames[int(rng.integers(0, len(frames)))].gray
+        else:
+            img = frames[k].gray
+        t += float(rng.choice([1 / 30, 1e-6, 0.5, 3.0]))
+        estimate = fe.process(img, t, k)
+        assert np.isfinite(estimate.T_w_c).all() and np.isfinite(estimate.pose_cov_w).all()
