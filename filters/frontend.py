@@ -407,15 +407,13 @@ class Frontend:
     def _manage_map(self, gray: np.ndarray, frame_index: int, matches: _FrameMatches) -> None:
         assert self.state is not None
         cfg = self.config
-        for fid in features_to_delete(self.tracks, cfg.map):
-            self._remove(fid)
+        self._remove(features_to_delete(self.tracks, cfg.map))
         self._convert_low_linearity()
         n_measured = int(matches.accepted.sum())
         n_add = n_features_to_add(n_measured, len(self.tracks), cfg.map)
         wanted = cfg.map.target_measured - n_measured
         if wanted > n_add and len(self.tracks) >= cfg.map.max_features:
-            for fid in features_to_evict(self.tracks, wanted - n_add, frame_index, cfg.map):
-                self._remove(fid)
+            self._remove(features_to_evict(self.tracks, wanted - n_add, frame_index, cfg.map))
             n_add = n_features_to_add(n_measured, len(self.tracks), cfg.map)
         if self.delayed is not None:
             n_add -= self._promote_delayed(gray, frame_index)
@@ -434,10 +432,12 @@ class Frontend:
             self.tracks[fid] = FeatureTrack(fid, p.appearance, p.uv_px, frame_index)
         return min(len(promoted), max(room, 0))
 
-    def _remove(self, fid: int) -> None:
+    def _remove(self, feature_ids: list[int]) -> None:
+        """Delete features from the state (one compaction) and their image records."""
         assert self.state is not None
-        self.state.remove_feature(fid)
-        del self.tracks[fid]
+        self.state.remove_features(feature_ids)
+        for fid in feature_ids:
+            del self.tracks[fid]
 
     def _convert_low_linearity(self) -> None:
         """Inverse depth -> XYZ when the linearity index is low (Civera et al. 2008).
@@ -451,8 +451,7 @@ class Frontend:
         Y = self.state.x[starts[:, None] + np.arange(6)]
         var_rho = self.state.P[starts + 5, starts + 5]
         L = linearity_indices(Y, var_rho, self.state.x_v[0:3])
-        for fid in [sl.feature_id for sl, y in zip(slots, Y) if y[5] <= 0.0]:
-            self._remove(fid)
+        self._remove([sl.feature_id for sl, y in zip(slots, Y) if y[5] <= 0.0])
         threshold = self.config.features.linearity_threshold
         # slots move as features change size: look each one up anew
         for fid in [sl.feature_id for sl, y, li in zip(slots, Y, L)

@@ -259,6 +259,36 @@ class FilterState:
         self._slots = [s for s in self._slots if s.feature_id != feature_id]
         del self._by_id[feature_id]
 
+    def remove_features(self, feature_ids: list[int]) -> None:
+        """Delete several features at once: one compaction of x and P instead of one
+        shift of everything behind each removed block (O(n^2) memory traffic each)."""
+        gone = {int(f) for f in feature_ids}
+        if not gone:
+            return
+        for fid in gone:
+            self.slot(fid)  # KeyError names an unknown id before anything changes
+        n = self._n
+        keep_slots = [s for s in self._slots if s.feature_id not in gone]
+        keep = np.concatenate(
+            [np.arange(CAMERA_DIM)] + [np.arange(s.start, s.start + s.size) for s in keep_slots]
+        )
+        m = keep.size
+        self._x[:m] = self._x[keep]
+        self._P[:m, :m] = self._P[np.ix_(keep, keep)]
+        self._x[m:n] = 0.0
+        self._P[m:n, :n] = 0.0
+        self._P[:n, m:n] = 0.0
+        self._n = m
+        self._slots = []
+        start = CAMERA_DIM
+        for s in keep_slots:
+            moved = FeatureSlot(s.feature_id, s.kind, start)
+            self._slots.append(moved)
+            self._by_id[s.feature_id] = moved
+            start += s.size
+        for fid in gone:
+            del self._by_id[fid]
+
     def reparametrise(
         self, feature_id: int, kind: FeatureKind, y_new: np.ndarray, dynew_dy: np.ndarray
     ) -> None:

@@ -127,3 +127,25 @@ def test_restore_camera_rows_undoes_a_prediction() -> None:
     state.restore_camera_rows(*saved)
     np.testing.assert_array_equal(state.x, x0)
     np.testing.assert_array_equal(state.P, P0)
+
+
+def test_remove_features_equals_one_by_one_removal() -> None:
+    rng = np.random.default_rng(7)
+    state = FilterState(np.r_[np.zeros(3), 1.0, np.zeros(9)], np.eye(13) * 0.1)
+    ids = []
+    for k in range(8):
+        kind = FeatureKind.XYZ if k % 3 == 0 else FeatureKind.INVERSE_DEPTH
+        size = kind.value
+        ids.append(state.add_feature(kind, rng.normal(size=size),
+                                     rng.normal(size=(size, CAMERA_DIM)) * 0.1,
+                                     np.eye(size), np.eye(size) * 0.5))
+    one_by_one = state.copy()
+    for fid in (ids[1], ids[4], ids[6]):
+        one_by_one.remove_feature(fid)
+    state.remove_features([ids[6], ids[1], ids[4]])
+    assert state.feature_ids() == one_by_one.feature_ids()
+    assert [s.start for s in state.slots()] == [s.start for s in one_by_one.slots()]
+    np.testing.assert_array_equal(state.x, one_by_one.x)
+    np.testing.assert_array_equal(state.P, one_by_one.P)
+    with pytest.raises(KeyError):
+        state.remove_features([ids[1]])

@@ -8,6 +8,7 @@ machines are noisy.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,15 +50,24 @@ def rendered_sequence(
     return InMemorySequence(seq.camera, seq.groundtruth, rendered)
 
 
-def with_feature_budget(config: FrontendConfig, n_features: int) -> FrontendConfig:
+def with_feature_budget(
+    config: FrontendConfig, n_features: int, image_area_px: int = 640 * 480
+) -> FrontendConfig:
     """The config with the state filled to ``n_features`` features (new ones are added
     while fewer than that are measured, so the state fills up); how many are measured
-    per frame stays bounded by ``max_searched_per_frame``."""
+    per frame stays bounded by ``max_searched_per_frame``. Detection boxes shrink so that
+    the image holds twice that many free boxes (with 60 px boxes a 640x480 image runs out
+    of feature-free boxes near 160 features)."""
     map_cfg = dataclasses.replace(config.map, max_features=n_features,
                                   target_measured=n_features,
                                   max_new_per_frame=max(config.map.max_new_per_frame,
                                                         n_features // 4))
-    return dataclasses.replace(config, map=map_cfg)
+    box = int(min(config.detection.box_size_px,
+                  max(16.0, math.sqrt(image_area_px / (2.0 * n_features)))))
+    detection = dataclasses.replace(config.detection, box_size_px=box,
+                                    min_distance_px=min(config.detection.min_distance_px,
+                                                        box / 2))
+    return dataclasses.replace(config, map=map_cfg, detection=detection)
 
 
 def run_stats(run: OfflineRun) -> dict[str, float]:
@@ -89,7 +99,8 @@ def bench_frontend(
     result: dict[str, Any] = {"frames": frames, "size": f"{width}x{height}"}
     result["default"] = run_stats(run_frontend(seq, config, progress=progress))
     result["budgets"] = {
-        n: run_stats(run_frontend(seq, with_feature_budget(config, n), progress=progress))
+        n: run_stats(run_frontend(seq, with_feature_budget(config, n, width * height),
+                                  progress=progress))
         for n in budgets
     }
     return result
