@@ -98,6 +98,8 @@ class Frontend:
         self.config = config
         self.target = target
         self._seed = seed
+        self._next_feature_id = 0
+        self.state: FilterState | None = None
         self.health = HealthMonitor(config.health)
         self.n_reinitialisations = 0
         self.reset()
@@ -114,7 +116,9 @@ class Frontend:
 
     def _drop_map(self) -> None:
         """No filter until the next frame initialises one (reset, or tracking lost)."""
-        self.state: FilterState | None = None
+        if self.state is not None:
+            self._next_feature_id = self.state.next_feature_id
+        self.state = None
         self.tracks: dict[int, FeatureTrack] = {}
         self.delayed = self._new_delayed()
         self.health.reset()
@@ -147,8 +151,11 @@ class Frontend:
             self._manage_map(gray, frame_index, matches)
             timing["map"] = (time.perf_counter() - t_map) * 1e3
 
-        n_accepted = int(matches.accepted.sum()) if matches is not None else 0
-        health = self.health.update(n_accepted, matches.nis if matches else None)
+        if self.state is None:  # still looking for the start-up target: nothing to lose
+            health = TrackingState.INITIALISING
+        else:
+            n_accepted = int(matches.accepted.sum()) if matches is not None else 0
+            health = self.health.update(n_accepted, matches.nis if matches else None)
         t_out = time.perf_counter()
         estimate = self._estimate(timestamp_s, frame_index, matches, health, reinitialised,
                                   timing)
@@ -201,7 +208,8 @@ class Frontend:
         P_vv[7:10, 7:10] = np.eye(3) * cfg.sigma_v_init_mps**2
         P_vv[10:13, 10:13] = np.eye(3) * cfg.sigma_omega_init_radps**2
         capacity = CAMERA_DIM + 6 * cfg.map.max_features + 16
-        return FilterState(x_v, P_vv, capacity=capacity)
+        # Ids continue across restarts: the backend keys landmarks by feature id.
+        return FilterState(x_v, P_vv, capacity=capacity, first_feature_id=self._next_feature_id)
 
     def _initialise(self, gray: np.ndarray, frame_index: int, T_w_c: np.ndarray) -> bool:
         """Start (or restart) the filter on this frame. Returns True when started."""

@@ -60,9 +60,12 @@ class FilterState:
         x_v: (13,) initial camera state.
         P_vv: (13, 13) its covariance.
         capacity: initial storage rows (grows by doubling when exceeded).
+        first_feature_id: id of the first feature added; a filter restarted within one
+            run continues the ids so that an id names one landmark for the whole run.
     """
 
-    def __init__(self, x_v: np.ndarray, P_vv: np.ndarray, capacity: int = 1213) -> None:
+    def __init__(self, x_v: np.ndarray, P_vv: np.ndarray, capacity: int = 1213,
+                 first_feature_id: int = 0) -> None:
         x_v = np.asarray(x_v, dtype=np.float64).reshape(CAMERA_DIM)
         P_vv = np.asarray(P_vv, dtype=np.float64).reshape(CAMERA_DIM, CAMERA_DIM)
         capacity = max(int(capacity), CAMERA_DIM)
@@ -73,7 +76,7 @@ class FilterState:
         self._P[:CAMERA_DIM, :CAMERA_DIM] = 0.5 * (P_vv + P_vv.T)
         self._slots: list[FeatureSlot] = []
         self._by_id: dict[int, FeatureSlot] = {}
-        self._next_id = 0
+        self._next_id = int(first_feature_id)
 
     # ------------------------------------------------------------------ read access
     @property
@@ -131,6 +134,11 @@ class FilterState:
         starts = np.fromiter((s.start for s in slots), dtype=np.intp, count=len(slots))
         sizes = np.fromiter((s.size for s in slots), dtype=np.intp, count=len(slots))
         return starts, sizes
+
+    @property
+    def next_feature_id(self) -> int:
+        """The id the next added feature will get."""
+        return self._next_id
 
     def copy(self) -> FilterState:
         """A deep copy (for tests and what-if evaluation)."""

@@ -106,6 +106,8 @@ def test_blank_frames_report_lost_and_reinitialise(smooth: InMemorySequence) -> 
     frames = smooth.frames
     for f in frames[:20]:
         fe.process(f.gray, f.timestamp_s, f.index)
+    assert fe.state is not None
+    ids_before = set(fe.state.feature_ids())
     blank = np.full_like(frames[0].gray, 128)
     states = []
     t = frames[19].timestamp_s
@@ -118,6 +120,8 @@ def test_blank_frames_report_lost_and_reinitialise(smooth: InMemorySequence) -> 
     tail = [fe.process(f.gray, t + (k + 1) / 30, 100 + k).state
             for k, f in enumerate(frames[40:60])]
     assert tail[-1] == TrackingState.TRACKING
+    # the restarted map's ids are new: the backend keys landmarks by feature id
+    assert fe.state is not None and not ids_before & set(fe.state.feature_ids())
 
 
 @pytest.mark.parametrize("changes", [
@@ -195,3 +199,17 @@ def test_chaotic_input_never_raises_and_stays_finite(smooth: InMemorySequence,
         t += float(rng.choice([1 / 30, 1e-6, 0.5, 3.0]))
         estimate = fe.process(img, t, k)
         assert np.isfinite(estimate.T_w_c).all() and np.isfinite(estimate.pose_cov_w).all()
+
+
+def test_searching_for_the_target_is_not_being_lost(
+    with_target: tuple[InMemorySequence, TargetSpec],
+) -> None:
+    """Frames without the target before start-up are 'initialising', never 'lost'."""
+    data, target = with_target
+    fe = Frontend(data.camera, FrontendConfig(), target=target)
+    blank = np.full_like(data.frames[0].gray, 90)
+    states = [fe.process(blank, 0.1 * k + 1e-3, k).state for k in range(15)]
+    assert set(states) == {TrackingState.INITIALISING}
+    assert fe.n_reinitialisations == 0
+    first = data.frames[0]
+    assert fe.process(first.gray, 2.0, 15).n_features_in_state > 0  # the target starts it
