@@ -204,14 +204,10 @@ class GraphBuilder:
         cfg = self.config
         inc = GraphIncrement()
         first = not self.keyframes
-        self.keyframes[kf.keyframe_id] = kf
-        pose = pose_to_gtsam(kf.T_w_c)
-        inc.values.insert(X(kf.keyframe_id), pose)
-        if first:
-            sig = np.r_[[cfg.first_pose_sigma_rad] * 3, [cfg.first_pose_sigma_m] * 3]
-            inc.graph.add(gtsam.PriorFactorPose3(
-                X(kf.keyframe_id), pose, gtsam.noiseModel.Diagonal.Sigmas(sig)))
-        elif len(self.keyframes) == 2 and cfg.scale_prior == "first_baseline":
+        second = len(self.keyframes) == 1
+        if second and cfg.scale_prior == "first_baseline":
+            # checked before the keyframe is recorded: a rejected second keyframe must
+            # leave the builder waiting for a usable one (else no scale prior, ever)
             first_kf = next(iter(self.keyframes.values()))
             if cfg.known_baseline_m is not None:
                 dist = cfg.known_baseline_m
@@ -221,6 +217,14 @@ class GraphBuilder:
                 raise DegenerateError(
                     "degenerate keyframes: the first two keyframes are at the same position, "
                     "so the scale prior has no baseline")
+        self.keyframes[kf.keyframe_id] = kf
+        pose = pose_to_gtsam(kf.T_w_c)
+        inc.values.insert(X(kf.keyframe_id), pose)
+        if first:
+            sig = np.r_[[cfg.first_pose_sigma_rad] * 3, [cfg.first_pose_sigma_m] * 3]
+            inc.graph.add(gtsam.PriorFactorPose3(
+                X(kf.keyframe_id), pose, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        elif second and cfg.scale_prior == "first_baseline":
             inc.graph.add(gtsam.RangeFactorPose3(
                 X(first_kf.keyframe_id), X(kf.keyframe_id), dist,
                 gtsam.noiseModel.Isotropic.Sigma(1, cfg.scale_sigma_rel * dist)))

@@ -189,6 +189,7 @@ class BackendWorker:
         self.config = config
         self.policy = KeyframePolicy(config.keyframes)
         self._latest = BackendSnapshot.empty()
+        self._drain_lock = threading.Lock()
         self._submitted = 0
         self._keyframes = 0
         self._dropped = 0
@@ -236,22 +237,25 @@ class BackendWorker:
         return True
 
     def _drain(self) -> None:
-        if self._queues_closed:
-            return
-        while True:
-            try:
-                kind, snap, n = self._outbox.get_nowait()
-            except queue.Empty:
+        # Called from the sink thread (submit/latest) and the status thread (stats): the
+        # lock keeps the counters from losing updates.
+        with self._drain_lock:
+            if self._queues_closed:
                 return
-            if kind == "snapshot":
-                self._latest = snap
-                self._processed += n
-                if n > 1:
-                    self._merged += n - 1
-            elif kind == "ready":
-                self._ready = True
-            elif kind == "closed":
-                self._worker_closed = True
+            while True:
+                try:
+                    kind, snap, n = self._outbox.get_nowait()
+                except queue.Empty:
+                    return
+                if kind == "snapshot":
+                    self._latest = snap
+                    self._processed += n
+                    if n > 1:
+                        self._merged += n - 1
+                elif kind == "ready":
+                    self._ready = True
+                elif kind == "closed":
+                    self._worker_closed = True
 
     def latest(self) -> BackendSnapshot:
         """The newest optimised keyframe trajectory and map (never blocks)."""

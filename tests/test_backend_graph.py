@@ -336,3 +336,20 @@ def test_backend_section_round_trips_through_yaml() -> None:
     assert again.backend == cfg.backend and isinstance(again, Config)
     with pytest.raises(ConfigError, match="known_baseline_m"):
         config_from_mapping({"backend": {"known_baseline_m": 0.0}})
+
+
+def test_rejected_second_keyframe_leaves_the_scale_prior_to_the_next() -> None:
+    """A second keyframe at the first one's position is refused; the next usable one must
+    still bring the scale (range) prior, or the monocular scale is left free for good."""
+    from monoslam.backends.graph import GraphBuilder
+
+    problem = make_problem(3, 60, seed=4)
+    builder = GraphBuilder(problem.camera, EXACT)
+    kf0 = problem.keyframes[0]
+    builder.add(kf0)
+    twin = Keyframe(1, 1, 0.1, kf0.T_w_c, kf0.pose_cov_w, kf0.observations, kf0.p_w_guess)
+    with pytest.raises(DegenerateError, match="same position"):
+        builder.add(twin)
+    inc = builder.add(problem.keyframes[1])
+    kinds = {type(inc.graph.at(i)).__name__ for i in range(inc.graph.size())}
+    assert "RangeFactorPose3" in kinds
