@@ -36,13 +36,30 @@ class BackendLink:
     name = "backend"
 
     def __init__(self, camera: str, config: BackendConfig,
-                 publish: Callable[[bytes], None]) -> None:
+                 publish: Callable[[bytes], None],
+                 release: Callable[[], None] | None = None) -> None:
         self.camera = camera
         self.config = config
         self._publish = publish
+        self._release = release
         self._sink: BackendSink | None = None
+        self._last_seq: int | None = None
+        self._run = 0
+        self.restarts = 0
 
     def handle(self, frame: ProcessedFrame) -> None:
+        if self._sink is not None and (frame.run != self._run or (
+            self._last_seq is not None and frame.seq <= self._last_seq
+        )):
+            # The front end started over (reset, restarted stream: a new world frame) or
+            # the frame numbers went back: the graph starts over too.
+            log.info("camera %s: front end run %d, frame %d: restarting the backend",
+                     self.camera, frame.run, frame.seq)
+            self._sink.close()
+            self._sink = None
+            self.restarts += 1
+        self._run = frame.run
+        self._last_seq = frame.seq
         if self._sink is None:
             if frame.camera_model is None:
                 return
@@ -57,9 +74,12 @@ class BackendLink:
 
     def status(self) -> dict[str, Any]:
         if self._sink is None:
-            return {"kind": self.config.kind, "started": False}
-        return {"kind": self.config.kind, "started": True, **self._sink.status()}
+            return {"kind": self.config.kind, "started": False, "restarts": self.restarts}
+        return {"kind": self.config.kind, "started": True, "restarts": self.restarts,
+                **self._sink.status()}
 
     def close(self) -> None:
         if self._sink is not None:
             self._sink.close()
+        if self._release is not None:
+            self._release()

@@ -86,6 +86,9 @@ class ProcessedFrame:
         latency_ms: ``receive_to_start`` (sample received to front end start),
             ``frontend`` (its ``process`` call), ``total`` (received to result), ms.
         camera_model: the calibration the frame was processed with.
+        run: which front-end run it belongs to: the number changes when the front end
+            starts over (created, reset, restarted stream, after an error), i.e. when the
+            map and the world frame are new.
     """
 
     camera: str
@@ -95,3 +98,4 @@ class ProcessedFrame:
     gray: np.ndarray
     latency_ms: dict[str, float] = field(default_factory=dict)
     camera_model: CameraModel | None = None
+    run: int = 0

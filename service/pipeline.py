@@ -129,6 +129,7 @@ class CameraPipeline:
         self._raw: LatestSlot[RawSample] = LatestSlot(self._on_busy)
         self._decoded: LatestSlot[DecodedFrame] = LatestSlot(self._on_busy)
         self._reset_requested = threading.Event()
+        self._run = 0  # bumped whenever the front end starts over (new map and world frame)
         self._lock = threading.Lock()
         self._track = PoseTrack()
         self._latest: ProcessedFrame | None = None
@@ -245,10 +246,12 @@ class CameraPipeline:
             self._frontend = self._factory(frame.camera_model)
             self._frontend_model = frame.camera_model
             self._epoch = frame.epoch
+            self._run += 1
         elif self._reset_requested.is_set() or frame.epoch != self._epoch:
             self._frontend.reset()
             self._epoch = frame.epoch
             self._clear_trajectory()
+            self._run += 1
         self._reset_requested.clear()
         start_ns = time.monotonic_ns()
         try:
@@ -256,6 +259,7 @@ class CameraPipeline:
         except Exception as exc:
             self.drop(DropReason.FRONTEND_ERROR, f"front end failed: {type(exc).__name__}: {exc}")
             self._frontend.reset()
+            self._run += 1
             return None
         end_ns = time.monotonic_ns()
         latency = {
@@ -264,7 +268,7 @@ class CameraPipeline:
             "total": (end_ns - frame.received_ns) * 1e-6,
         }
         result = ProcessedFrame(self.camera, frame.seq, frame.sent_ns, estimate, frame.gray,
-                                latency, self._calibration)
+                                latency, self._calibration, self._run)
         T = np.asarray(estimate.T_w_c, dtype=np.float64)
         with self._lock:
             self._track.append(frame.stamp_ns * 1e-9, T[:3, 3], rotmat_to_quat(T[:3, :3]))

@@ -119,6 +119,6 @@ def _backend_factory(session: Any, prefix: str, backend: BackendConfig) -> SinkF
     def make(camera: str) -> BackendLink:
         pub = session.declare_publisher(camera_key(prefix, camera, "backend/trajectory"),
                                         encoding="application/json")
-        return BackendLink(camera, backend, pub.put)
+        return BackendLink(camera, backend, pub.put, release=pub.undeclare)
 
     return make

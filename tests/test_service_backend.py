@@ -69,3 +69,34 @@ def test_backend_trajectory_is_streamed_beside_the_poses() -> None:
     assert all(round(t, 6) in stamps for t in last["stamps_s"])
     backend_status = status["sinks"]["backend"]["status"]
     assert backend_status["started"] and backend_status["kind"] == "isam2"
+
+
+def test_backend_restarts_with_the_front_end() -> None:
+    """A reset or restarted stream gives the front end a new world frame: the backend
+    link starts a new graph instead of mixing the two runs."""
+    from monoslam.filters.camera import CameraModel
+    from monoslam.filters.estimate import Estimate, TrackingState
+    from monoslam.service.backend_link import BackendLink
+    from monoslam.service.frames import ProcessedFrame
+
+    camera = CameraModel(64, 48, 50.0, 50.0, 31.5, 23.5)
+    link = BackendLink("cam0", BackendConfig(kind="isam2", worker="thread"), lambda b: None)
+
+    def frame(seq: int, run: int) -> ProcessedFrame:
+        est = Estimate(0.1 * seq + run, seq, np.eye(4), np.eye(6) * 1e-4, np.zeros(3),
+                       np.zeros(3), TrackingState.TRACKING)
+        return ProcessedFrame("cam0", seq, 0, est, np.zeros((48, 64), np.uint8), {},
+                              camera, run)
+
+    try:
+        for seq in range(5):
+            link.handle(frame(seq, 1))
+        assert link.status()["started"] and link.restarts == 0
+        link.handle(frame(5, 2))          # same numbering, new front-end run
+        assert link.restarts == 1
+        link.handle(frame(0, 2))          # numbering went back
+        assert link.restarts == 2
+        link.handle(frame(1, 2))
+        assert link.restarts == 2
+    finally:
+        link.close()
