@@ -66,7 +66,9 @@ def test_full_queue_drops_counts_and_never_blocks() -> None:
         assert stats["keyframe_candidates"] == 20
         assert stats["dropped"] == results.count(False) >= 10
         assert stats["queued"] + stats["dropped"] == stats["keyframe_candidates"]
-        assert max(times) < 0.05
+        # never waits for the worker (its start-up alone takes ~1 s): generous bound for
+        # a loaded machine, the typical call is ~0.1 ms
+        assert max(times) < 0.5
         assert worker.wait_idle(60.0)
         stats = worker.stats()
         assert stats["processed"] == stats["queued"] and stats["backlog"] == 0

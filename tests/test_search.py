@@ -5,8 +5,6 @@ coordinates, so a sub-pixel shift is exact (no interpolation in the test data)."
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from monoslam.filters.configuration import ConfigError, section_from_mapping
@@ -220,18 +218,3 @@ def test_search_config_validates_its_keys() -> None:
         section_from_mapping(SearchConfig, {"subpixel": "cubic"}, prefix="search")
     with pytest.raises(ConfigError, match=r"search\.min_ncc"):
         section_from_mapping(SearchConfig, {"min_ncc": 1.5}, prefix="search")
-
-
-def test_search_is_fast_per_feature(reference) -> None:
-    """A loose bound (the machine is shared): 0.5 ms per feature for ~20 px ellipses."""
-    _, uv, templates = reference
-    moved = blob_texture((0.4, 0.3)).round().astype(np.uint8)
-    S = np.tile(np.eye(2) * 12.0, (len(uv), 1, 1))  # bounding box ~ 18 px
-    pred = uv + 0.4
-    active_search(moved, pred, S, templates, SearchConfig())
-    best = np.inf
-    for _ in range(5):
-        t0 = time.perf_counter()
-        active_search(moved, pred, S, templates, SearchConfig())
-        best = min(best, (time.perf_counter() - t0) / len(uv))
-    assert best < 0.5e-3

@@ -217,10 +217,18 @@ def test_configured_cameras_only(net: Net) -> None:
     config = replace(CONFIG, cameras=(CameraEntry("cam0"),), annotated_rate_hz=0.0)
     with ServiceNode(net.service, config, fake_factory(), calibrations={"cam0": CAMERA}) as node:
         other = CameraPublisher(net.client, PublishOptions(camera="intruder"))
-        time.sleep(0.3)
+        mine = CameraPublisher(net.client, PublishOptions(camera="cam0"))
+        watcher = PoseWatcher(net.client, "*")
+        assert mine.wait_for_subscriber(5.0, threading.Event())
         other.publish(frame_image(0), 1.0)
-        time.sleep(0.3)
-        assert node.cameras == ["cam0"]
+        mine.publish(frame_image(0), 1.0)  # sent after the intruder's frame
+        # cam0 is served (so delivery works), the intruder never gets a pipeline: the
+        # service subscribes to the configured cameras' keys only
+        assert wait_until(lambda: watcher.pose_count("cam0") == 1)
+        assert node.cameras == ["cam0"] and node.pipeline("intruder") is None
+        assert watcher.pose_count("intruder") == 0
+        watcher.close()
+        mine.close()
         other.close()
 
 
@@ -332,6 +340,8 @@ def test_publisher_goes_away_and_comes_back(net: Net) -> None:
         status = pipeline.status()
         assert status["stream_restarts"] == 1
         assert made[0].resets == 1
-        assert len(pipeline.trajectory()) == pipeline.stats.processed_count - before
+        # frames already sent may still be in the pipeline: compare once both settle
+        assert wait_until(lambda: len(pipeline.trajectory())
+                          == pipeline.stats.processed_count - before)
         pub.close()
         second.close()

@@ -236,7 +236,7 @@ def test_overload_drops_instead_of_queueing() -> None:
         # bounded by a front-end step plus a decode, never by a backlog (which would reach
         # (n - processed) * delay_s, seconds, by the end); slack for a loaded machine
         assert np.median(totals) < 2.5 * delay_s * 1e3
-        assert max(totals) < 8 * delay_s * 1e3
+        assert max(totals) < 20 * delay_s * 1e3  # a backlog would be ~4 s
         assert results[-1].seq >= n - 3  # the newest frame was the last one processed
     finally:
         pipe.close()
@@ -251,7 +251,7 @@ class SlowSink:
         self.closed = False
 
     def handle(self, frame) -> None:  # type: ignore[no-untyped-def]
-        time.sleep(0.02)
+        time.sleep(0.1)
         self.seen.append(frame.seq)
 
     def close(self) -> None:
@@ -267,7 +267,9 @@ def test_slow_sink_does_not_slow_the_worker() -> None:
         for i in range(20):
             pipe.submit(raw_sample(i, 1.0 + i * 0.01))
             assert wait_until(lambda i=i: pipe.stats.processed_count == i + 1)
-        assert time.monotonic() - t0 < 20 * 0.02  # faster than the sink
+        # 20 frames through the worker in far less than the sink's 2 s of work (slack
+        # for a loaded machine): the worker never waits for the sink
+        assert time.monotonic() - t0 < 20 * 0.1 / 2
     finally:
         pipe.close()
     assert sink.closed

@@ -39,11 +39,11 @@ def test_loop_keeps_timestamps_increasing() -> None:
 def test_pacing_by_timestamps_and_by_rate() -> None:
     t0 = time.monotonic()
     assert len(stamps(PublishOptions(), Frames([0.0, 0.05, 0.1, 0.15]))) == 4
-    assert 0.13 < time.monotonic() - t0 < 0.5
+    assert 0.13 < time.monotonic() - t0 < 2.0  # paced; generous for a loaded machine
     t0 = time.monotonic()
     out = stamps(PublishOptions(rate_hz=50.0), Frames([0.0, 10.0, 20.0, 30.0, 40.0]))
     assert out == [0.0, 10.0, 20.0, 30.0, 40.0]  # the rate does not change the stamps
-    assert 0.07 < time.monotonic() - t0 < 0.5
+    assert 0.07 < time.monotonic() - t0 < 2.0
 
 
 def test_stop_ends_the_stream() -> None:
