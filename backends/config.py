@@ -3,7 +3,7 @@
     backend:
       kind: isam2            # none | isam2 | batch | fixed_lag
       sigma_px: 1.0
-      keyframes: {min_translation_m: 0.1, min_rotation_deg: 5, ...}
+      keyframes: {min_translation_m: 0.05, min_rotation_deg: 3.0, ...}   # the defaults
 
 Nothing here imports gtsam: the service and the tools read this section whether or not a
 backend runs.
