@@ -7,7 +7,6 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import TypeVar
 
-import numpy as np
 from monoslam.filters.camera import CameraModel
 
 from .config import BackendConfig
@@ -71,6 +70,3 @@ class GraphBackendBase:
             n_factors=self.builder.n_factors,
             n_weak_priors=self.builder.n_weak_priors,
         )
-
-    def keyframe_frame_indices(self) -> np.ndarray:
-        return np.array([kf.frame_index for kf in self.builder.keyframes.values()], dtype=int)

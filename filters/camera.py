@@ -82,14 +82,6 @@ class CameraModel:
     def has_distortion(self) -> bool:
         return self.distortion_model != "none"
 
-    def opencv_distortion(self) -> np.ndarray | None:
-        """Coefficients for cv2 functions (radtan only), else None."""
-        if self.distortion_model == "radtan":
-            return np.array(self.distortion, dtype=np.float64)
-        if self.distortion_model == "none":
-            return np.zeros(5)
-        return None
-
     def scaled(self, factor: float) -> CameraModel:
         """The same camera for an image resized by ``factor`` (pixel-domain coefficients of
         the ``davison`` and ``civera`` models are scaled accordingly)."""

@@ -12,6 +12,7 @@ from .configuration import setting
 from .detection import DetectionConfig
 from .health import HealthConfig
 from .inverse_depth import FeatureInitConfig
+from .iterated import IteratedConfig
 from .jcbb import JcbbConfig
 from .klt import KltConfig
 from .map_management import MapConfig
@@ -37,9 +38,6 @@ class FrontendConfig:
     outlier_rejection: str = setting(
         "ransac", choices=("ransac", "jcbb", "gate"),
         doc="1-point RANSAC (Civera 2010), JCBB (Neira & Tardos 2001), or every gated match",
-    )
-    update_iterations: int = setting(
-        1, low=1, high=10, doc="iterated EKF steps for the jcbb/gate update (1: plain EKF)"
     )
     klt_recovery: bool = setting(True, doc="Liu et al. 2014 KLT-assisted re-prediction")
     klt_trigger_ratio: float = setting(
@@ -69,5 +67,6 @@ class FrontendConfig:
     klt: KltConfig = field(default_factory=KltConfig)
     ransac: RansacConfig = field(default_factory=RansacConfig)
     jcbb: JcbbConfig = field(default_factory=JcbbConfig)
+    iterated: IteratedConfig = field(default_factory=IteratedConfig)  # jcbb/gate updates
     map: MapConfig = field(default_factory=MapConfig)
     health: HealthConfig = field(default_factory=HealthConfig)

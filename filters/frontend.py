@@ -401,10 +401,11 @@ class Frontend:
                                       cfg.sigma_pixel, cfg.jcbb).compatible
             rows = np.flatnonzero(found)
             if rows.size:
-                if cfg.update_iterations > 1:  # iterated EKF (Liu et al. 2014)
+                if cfg.iterated.iterations > 1:  # iterated EKF (Liu et al. 2014)
                     iterated_ekf_update(self.state, self.camera, pred, rows,
                                         result.uv_px[rows], cfg.sigma_pixel,
-                                        iterations=cfg.update_iterations)
+                                        iterations=cfg.iterated.iterations,
+                                        step_tolerance=cfg.iterated.step_tolerance)
                 else:
                     ekf_update(self.state, pred, rows, result.uv_px[rows], cfg.sigma_pixel)
             accepted[rows] = True

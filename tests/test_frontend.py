@@ -14,6 +14,7 @@ from monoslam.filters.config import FrontendConfig
 from monoslam.filters.estimate import TrackingState
 from monoslam.filters.frontend import FrameRejected, Frontend
 from monoslam.filters.inverse_depth import FeatureInitConfig
+from monoslam.filters.iterated import IteratedConfig
 from monoslam.filters.target import TargetSpec
 from monoslam.tools.bench_frontend import InMemorySequence
 from monoslam.tools.dataset_base import Frame
@@ -127,7 +128,7 @@ def test_blank_frames_report_lost_and_reinitialise(smooth: InMemorySequence) -> 
 @pytest.mark.parametrize("changes", [
     {"outlier_rejection": "gate"},
     {"outlier_rejection": "jcbb"},
-    {"outlier_rejection": "jcbb", "update_iterations": 2},
+    {"outlier_rejection": "jcbb", "iterated": IteratedConfig(iterations=2)},
     {"features": FeatureInitConfig(method="particles")},
 ])
 def test_other_update_options_also_track(smooth: InMemorySequence, changes: dict) -> None:
