@@ -29,7 +29,7 @@ import numpy as np
 
 from .client import PoseWatcher
 from .publisher import CameraPublisher, PublishOptions
-from .session import loopback_settings, open_session
+from .session import free_loopback_port, loopback_settings, open_session
 from .sources import SourceFrame, SyntheticSource
 
 log = logging.getLogger(__name__)
@@ -72,14 +72,6 @@ class BenchResult:
     rss_end_mib: float = float("nan")
     rss_series_mib: list[tuple[int, float]] = field(default_factory=list)
     memory_frames_received: int = 0
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def rss_mib(pid: int) -> float:
@@ -145,7 +137,7 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
                              supersample=1)
     source.render()
     frames = list(source.frames())
-    port = _free_port()
+    port = free_loopback_port()
     camera = "bench"
     workdir = Path(tempfile.mkdtemp(prefix="monoslam-bench-"))
     config = workdir / "service.yaml"

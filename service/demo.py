@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import logging
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -23,7 +22,7 @@ import numpy as np
 from monoslam.tools.trajectory import read_tum
 
 from .client import PoseWatcher
-from .session import loopback_settings, open_session
+from .session import free_loopback_port, loopback_settings, open_session
 
 log = logging.getLogger(__name__)
 
@@ -65,12 +64,6 @@ class DemoResult:
                 and all(code == 0 for code in self.exit_codes.values()))
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "monoslam.tools.cli", *args]
 
@@ -95,7 +88,7 @@ def run_demo(options: DemoOptions, out: TextIO = sys.stdout) -> DemoResult:
     out_dir = Path(options.out_dir or tempfile.mkdtemp(prefix="monoslam-demo-"))
     out_dir.mkdir(parents=True, exist_ok=True)
     result = DemoResult(out_dir)
-    port = _free_port()
+    port = free_loopback_port()
     listen = ["-l", f"tcp/127.0.0.1:{port}", "--no-multicast"]
     connect = ["-e", f"tcp/127.0.0.1:{port}", "--no-multicast"]
     streamed = out_dir / "streamed.txt"

@@ -90,3 +90,12 @@ def settings_from_args(args: argparse.Namespace,
     if getattr(args, "zenoh_config", None):
         changes["config_file"] = args.zenoh_config
     return dataclasses.replace(settings, **changes)  # type: ignore[arg-type]
+
+
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now (for loopback demos and benchmarks)."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
