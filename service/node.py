@@ -187,8 +187,8 @@ class ServiceNode:
         """The pipeline of ``camera``, created on first use (None when not served)."""
         with self._lock:
             existing = self._pipelines.get(camera)
-            if existing is not None:
-                return existing
+            if existing is not None or self._stop.is_set():
+                return existing  # a callback in flight during close() starts nothing new
             configured = {c.name for c in self._config.cameras}
             if configured and camera not in configured:
                 return None
