@@ -40,6 +40,8 @@ class FeatureReport:
         S: (2, 2) innovation covariance in pixels^2 (the search ellipse), or None.
         uv_measured: (2,) matched pixel (distorted, as observed), or None.
         matched: True when the measurement was accepted by the update (an inlier).
+        searched: False for a feature predicted in view but not searched this frame (its
+            gate too large, or beyond ``max_searched_per_frame``); meaningful with ``S``.
     """
 
     feature_id: int
@@ -50,6 +52,7 @@ class FeatureReport:
     S: np.ndarray | None = None
     uv_measured: np.ndarray | None = None
     matched: bool = False
+    searched: bool = True
 
 
 @dataclass(frozen=True)

@@ -569,7 +569,7 @@ class Frontend:
                     slot.feature_id, p_w, cov, kind,
                     uv_predicted=matches.pred.uv_px[r].copy(), S=matches.S[r].copy(),
                     uv_measured=res.uv_px[r].copy() if res.found[r] else None,
-                    matched=bool(matches.accepted[r]),
+                    matched=bool(matches.accepted[r]), searched=bool(res.searched[r]),
                 ))
             else:
                 reports.append(FeatureReport(slot.feature_id, p_w, cov, kind))

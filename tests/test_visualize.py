@@ -188,3 +188,14 @@ def test_auto_scale_ignores_unconverged_far_features():
         return np.array([xs.mean(), ys.mean()])
 
     np.testing.assert_allclose(green_centroid((good, far)), green_centroid((good,)), atol=1.0)
+
+
+def test_predicted_but_not_searched_is_not_drawn_as_missed() -> None:
+    from monoslam.tools.visualize import feature_status
+
+    f = FeatureReport(3, np.zeros(3), np.eye(3), "xyz", uv_predicted=np.array([5.0, 5.0]),
+                      S=np.eye(2), searched=False)
+    assert feature_status(f) == "not_searched"
+    searched = FeatureReport(3, np.zeros(3), np.eye(3), "xyz",
+                             uv_predicted=np.array([5.0, 5.0]), S=np.eye(2))
+    assert feature_status(searched) == "missed"

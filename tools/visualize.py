@@ -68,7 +68,7 @@ def feature_status(f: FeatureReport) -> str:
         return "matched"
     if f.uv_measured is not None:
         return "rejected"
-    if f.S is not None:
+    if f.S is not None and f.searched:
         return "missed"
     if f.uv_predicted is not None:
         return "not_searched"
