@@ -6,7 +6,7 @@
 #   monoslam run ../shared/data/kitti06_clip --config tools/configs/vehicle.yaml
 # Measured on the 51-frame KITTI 06 clip: 94 % of frames tracked, ATE (Sim(3)) 0.28 m =
 # 0.46 % of the 59.9 m path. The same file on hand-held data is worse than the defaults
-# (TUM teddy 1.44 % instead of 0.54 %): it is not a default.
+# (TUM teddy 1.44 % instead of 0.62 %): it is not a default.
 frontend:
   sigma_v_init_mps: 1.0
   motion:
