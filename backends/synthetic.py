@@ -1,5 +1,5 @@
 """A synthetic keyframe problem (no images): points in front of a camera moving sideways,
-with perturbed initial values. Used by the tests and ``monoslam bench-backend``.
+with perturbed initial values. Used by the tests and ``monoslam bench backend``.
 """
 
 from __future__ import annotations

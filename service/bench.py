@@ -1,4 +1,4 @@
-"""``monoslam bench-service``: the live service measured from outside, over loopback zenoh.
+"""``monoslam bench service``: the live service measured from outside, over loopback zenoh.
 
 The service runs as a child process (``monoslam serve``); this process publishes
 pre-rendered synthetic frames and receives the poses. Three measurements:
@@ -249,7 +249,7 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
 def format_bench(r: BenchResult) -> str:
     o = r.options
     lines = [
-        f"monoslam bench-service: front end {o['frontend']}, {o['width']}x{o['height']} "
+        f"monoslam bench service: front end {o['frontend']}, {o['width']}x{o['height']} "
         f"{o['encoding']} frames, loopback tcp",
         f"  latency at {o['latency_rate_hz']:g} Hz (publish -> pose received): median "
         f"{r.latency_ms_median:.2f} ms, p99 {r.latency_ms_p99:.2f} ms over {r.latency_poses} "

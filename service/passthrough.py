@@ -1,5 +1,5 @@
 """A front end that does nothing: the identity pose for every frame. It measures the
-service alone (transport, decoding, publishing) in ``monoslam bench-service`` and
+service alone (transport, decoding, publishing) in ``monoslam bench service`` and
 ``monoslam serve --frontend none``; it is not a SLAM method."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""``monoslam bench-backend`` on a small synthetic problem."""
+"""``monoslam bench backend`` on a small synthetic problem."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from monoslam.tools.cli import main
 
 
 def test_bench_backend_reports_update_times(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench-backend", "--keyframes", "12", "--points", "60", "--json"]) == 0
+    assert main(["bench", "backend", "--keyframes", "12", "--points", "60", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)["graph"]
     assert result["keyframes"] == 12 and result["landmarks"] > 20
     u = result["isam2_update_ms"]
@@ -19,5 +19,5 @@ def test_bench_backend_reports_update_times(capsys: pytest.CaptureFixture[str]) 
 
 
 def test_bench_backend_rejects_tiny_problems(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench-backend", "--keyframes", "2"]) == 1
+    assert main(["bench", "backend", "--keyframes", "2"]) == 1
     assert "--keyframes" in capsys.readouterr().err

@@ -10,23 +10,40 @@ import sys
 from monoslam.tools.config import add_config_arguments, config_from_args
 
 NAME = "bench"
-HELP = "benchmark the front end: ms per frame by stage and feature budget, or its NEES"
+HELP = ("benchmarks: frontend (ms per frame), consistency (NEES), service (latency, rate, "
+        "memory), backend (iSAM2 per keyframe)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("what", choices=["frontend", "consistency"],
-                        help="frontend: ms per frame; consistency: camera NEES vs truth")
-    add_config_arguments(parser)
-    parser.add_argument("--frames", type=int, default=150, help="synthetic frames")
-    parser.add_argument("--size", default="640x480", help="image size WxH")
-    parser.add_argument("--budgets", default="25,50,100,200",
-                        help="comma-separated feature budgets for the scaling table")
-    parser.add_argument("--noise", type=float, default=3.0,
-                        help="pixel noise std of the consistency run")
-    parser.add_argument("--json", action="store_true", help="print JSON")
+    from monoslam.tools.commands import _bench_backend, _bench_service
+
+    sub = parser.add_subparsers(dest="what", metavar="WHAT")
+    sub.required = True
+    for name, help_text in (("frontend", "ms per frame by stage and by feature budget"),
+                            ("consistency", "camera NEES of the whole front end vs truth")):
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        add_config_arguments(p)
+        p.add_argument("--frames", type=int, default=150 if name == "frontend" else 200,
+                       help="synthetic frames")
+        p.add_argument("--size", default="640x480" if name == "frontend" else "320x240",
+                       help="image size WxH")
+        p.add_argument("--budgets", default="25,50,100,200",
+                       help="comma-separated feature budgets for the scaling table")
+        p.add_argument("--noise", type=float, default=3.0,
+                       help="pixel noise std of the consistency run")
+        p.add_argument("--json", action="store_true", help="print JSON")
+        p.set_defaults(_bench=_frontend_or_consistency)
+    for name, module in (("service", _bench_service), ("backend", _bench_backend)):
+        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.add_arguments(p)
+        p.set_defaults(_bench=module.run)
 
 
 def run(args: argparse.Namespace) -> int:
+    return int(args._bench(args))
+
+
+def _frontend_or_consistency(args: argparse.Namespace) -> int:
     from monoslam.tools.bench_frontend import bench_frontend, format_bench
 
     config = config_from_args(args)

@@ -1,4 +1,4 @@
-"""``monoslam bench-service``: end-to-end latency, highest sustained rate and memory of the
+"""``monoslam bench service``: end-to-end latency, highest sustained rate and memory of the
 live service over loopback zenoh (see monoslam.service.bench)."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from dataclasses import asdict
 from monoslam.service.bench import BenchOptions, format_bench, run_bench
 from monoslam.service.serve import FRONTENDS
 
-NAME = "bench-service"
+NAME = "service"  # a subcommand of ``monoslam bench``
 HELP = "benchmark the live service: latency at 30 Hz, highest sustained rate, memory"
 
 

@@ -1,4 +1,4 @@
-"""``monoslam bench-backend``: iSAM2 update time per keyframe as the graph grows, batch LM
+"""``monoslam bench backend``: iSAM2 update time per keyframe as the graph grows, batch LM
 time over the same graph, and (``--live DATASET``) the front end's per-frame time with the
 backend worker off and on.
 
@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from monoslam.tools.config import Config, add_config_arguments, config_from_args
 
-NAME = "bench-backend"
+NAME = "backend"  # a subcommand of ``monoslam bench``
 HELP = "benchmark the GTSAM backend: iSAM2 ms per keyframe as the graph grows, batch LM"
 
 
