@@ -60,6 +60,14 @@ from .update import ekf_update, pose_covariance_w
 
 log = logging.getLogger(__name__)
 
+# Std of the first pose (position in m and each quaternion component). Targetless, the
+# first pose defines the world frame: (near) zero covariance fixes the gauge (Civera et al.
+# 2010). From a target, the pose comes from PnP on a small board: about 1-2 cm and 1 degree
+# of error seen on the synthetic target, so it is uncertain at that level and the known
+# corners (the gauge then) correct it.
+GAUGE_POSE_SIGMA = 1e-9
+TARGET_POSE_SIGMA = 0.02
+
 
 @dataclass
 class _FrameMatches:
@@ -203,7 +211,6 @@ class Frontend:
         x_v[0:3] = T_w_c[:3, 3]
         x_v[3:7] = rotmat_to_quat(T_w_c[:3, :3])
         P_vv = np.zeros((CAMERA_DIM, CAMERA_DIM))
-        # The first pose fixes the gauge: (near) zero covariance, as in Civera et al. 2010.
         P_vv[0:7, 0:7] = np.eye(7) * sigma_pose**2
         P_vv[7:10, 7:10] = np.eye(3) * cfg.sigma_v_init_mps**2
         P_vv[10:13, 10:13] = np.eye(3) * cfg.sigma_omega_init_radps**2
@@ -224,11 +231,11 @@ class Frontend:
                 log.warning("start-up target never found; starting without it (no scale)")
             else:
                 T_w_c_target, corners_px = found
-                self.state = self._initial_camera(T_w_c_target, 0.02)
+                self.state = self._initial_camera(T_w_c_target, TARGET_POSE_SIGMA)
                 self._add_known_features(gray, frame_index, corners_px)
                 self._add_features(gray, frame_index, self._n_initial_features())
                 return True
-        self.state = self._initial_camera(T_w_c, 1e-9)
+        self.state = self._initial_camera(T_w_c, GAUGE_POSE_SIGMA)
         self._add_features(gray, frame_index, self._n_initial_features())
         return True
 
