@@ -30,7 +30,7 @@ import numpy as np
 from .client import PoseWatcher
 from .publisher import CameraPublisher, PublishOptions
 from .session import free_loopback_port, loopback_settings, open_session
-from .sources import SourceFrame, SyntheticSource
+from .sources import SourceFrame, SyntheticSource, default_synthetic_options
 
 log = logging.getLogger(__name__)
 
@@ -133,8 +133,8 @@ def _settle(watcher: PoseWatcher, camera: str, quiet_s: float = 0.6,
 
 def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
     result = BenchResult(options=asdict(options))
-    source = SyntheticSource(frames_total=300, width=options.width, height=options.height,
-                             supersample=1)
+    source = SyntheticSource(default_synthetic_options(width=options.width,
+                                                       height=options.height, supersample=1))
     source.render()
     frames = list(source.frames())
     port = free_loopback_port()

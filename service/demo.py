@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
+from monoslam.tools.synth import SynthOptions, generate
 from monoslam.tools.trajectory import read_tum
 
 from .client import PoseWatcher
@@ -27,17 +28,16 @@ from .session import free_loopback_port, loopback_settings, open_session
 log = logging.getLogger(__name__)
 
 
+def _demo_sequence() -> SynthOptions:
+    return SynthOptions(frames=240, seed=1)  # 640x480 smooth at 30 Hz
+
+
 @dataclass(frozen=True)
 class DemoOptions:
-    """The synthetic run: frames, size, rate, motion and seed of the sequence."""
+    """The synthetic run (``synth``: frames, size, rate, motion, seed of the sequence), the
+    camera name, where the logs go and how long the demo may take."""
 
-    frames: int = 240
-    width: int = 640
-    height: int = 480
-    fps: float = 30.0
-    motion: str = "smooth"
-    seed: int = 1
-    supersample: int = 2
+    synth: SynthOptions = field(default_factory=_demo_sequence)
     camera: str = "cam0"
     out_dir: str | None = None
     timeout_s: float = 110.0
@@ -82,7 +82,6 @@ def _stop(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> int | None:
 def run_demo(options: DemoOptions, out: TextIO = sys.stdout) -> DemoResult:
     """Run the demo; progress and the summary are written to ``out``."""
     from monoslam.tools.evaluation import evaluate
-    from monoslam.tools.synth import SynthOptions, generate
 
     t_start = time.monotonic()
     out_dir = Path(options.out_dir or tempfile.mkdtemp(prefix="monoslam-demo-"))
@@ -92,16 +91,13 @@ def run_demo(options: DemoOptions, out: TextIO = sys.stdout) -> DemoResult:
     listen = ["-l", f"tcp/127.0.0.1:{port}", "--no-multicast"]
     connect = ["-e", f"tcp/127.0.0.1:{port}", "--no-multicast"]
     streamed = out_dir / "streamed.txt"
-    spec = (f"synthetic:frames={options.frames},width={options.width},"
-            f"height={options.height},fps={options.fps},motion={options.motion},"
-            f"seed={options.seed},supersample={options.supersample}")
-    groundtruth = generate(SynthOptions(
-        width=options.width, height=options.height, frames=options.frames, fps=options.fps,
-        motion=options.motion, seed=options.seed, supersample=options.supersample,
-    )).groundtruth
+    seq = options.synth
+    spec = (f"synthetic:frames={seq.frames},width={seq.width},height={seq.height},"
+            f"fps={seq.fps},motion={seq.motion},seed={seq.seed},supersample={seq.supersample}")
+    groundtruth = generate(seq).groundtruth
     logs = {name: (out_dir / f"{name}.log").open("wb") for name in ("serve", "publish")}
-    print(f"monoslam demo: {options.frames} synthetic {options.width}x{options.height} frames "
-          f"at {options.fps:g} Hz over tcp/127.0.0.1:{port}; logs in {out_dir}", file=out,
+    print(f"monoslam demo: {seq.frames} synthetic {seq.width}x{seq.height} frames "
+          f"at {seq.fps:g} Hz over tcp/127.0.0.1:{port}; logs in {out_dir}", file=out,
           flush=True)
     procs: dict[str, subprocess.Popen[bytes]] = {}
     try:

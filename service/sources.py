@@ -11,13 +11,16 @@ import logging
 import re
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import cv2
 import numpy as np
 from monoslam.filters.camera import CameraModel
+
+if TYPE_CHECKING:
+    from monoslam.tools.synth import SynthOptions
 
 log = logging.getLogger(__name__)
 
@@ -46,36 +49,26 @@ class FrameSource(Protocol):
         ...
 
 
-@dataclass
 class SyntheticSource:
     """A ``monoslam.tools.synth`` sequence, rendered into memory before publishing (the
-    renderer is slower than real time). ``groundtruth`` is its exact trajectory."""
+    renderer is slower than real time). ``groundtruth`` is its exact trajectory.
 
-    frames_total: int = 300
-    width: int = 320
-    height: int = 240
-    fps: float = 30.0
-    motion: str = "smooth"
-    seed: int = 1
-    supersample: int = 2
-    name: str = "synthetic"
-    live: bool = False
-    camera: CameraModel | None = None
-    _rendered: list[SourceFrame] = field(default_factory=list)
+    Args:
+        options: the sequence (``SynthOptions``; the service's default is 320x240).
+    """
 
-    def __post_init__(self) -> None:
-        from monoslam.tools.synth import SynthOptions, generate
+    name = "synthetic"
+    live = False
 
-        try:
-            options = SynthOptions(width=self.width, height=self.height,
-                                   frames=self.frames_total, fps=self.fps,
-                                   motion=self.motion, seed=self.seed,
-                                   supersample=self.supersample)
-        except ValueError as exc:
-            raise SourceError(f"synthetic source: {exc}") from exc
-        self.sequence = generate(options)
-        self.camera = self.sequence.camera
+    def __init__(self, options: SynthOptions | None = None) -> None:
+        from monoslam.tools.synth import generate
+
+        self.options = options if options is not None else default_synthetic_options()
+        self.sequence = generate(self.options)
+        self.camera: CameraModel | None = self.sequence.camera
         self.groundtruth = self.sequence.groundtruth
+        self.fps = self.options.fps
+        self._rendered: list[SourceFrame] = []
 
     def render(self) -> None:
         """Render every frame now (otherwise done on the first pass)."""
@@ -83,11 +76,24 @@ class SyntheticSource:
             t0 = time.perf_counter()
             self._rendered = [SourceFrame(t, g) for t, g in self.sequence.frames()]
             log.info("rendered %d synthetic %dx%d frames in %.1f s", len(self._rendered),
-                     self.width, self.height, time.perf_counter() - t0)
+                     self.options.width, self.options.height, time.perf_counter() - t0)
 
     def frames(self) -> Iterator[SourceFrame]:
         self.render()
         yield from self._rendered
+
+
+def default_synthetic_options(**changes: object) -> SynthOptions:
+    """The service's synthetic source: 300 frames of 320x240 ``smooth``, seed 1, unless
+    ``changes`` say otherwise (a bad value is a SourceError)."""
+    from monoslam.tools.synth import SynthOptions
+
+    base: dict[str, object] = {"frames": 300, "width": 320, "height": 240, "seed": 1}
+    base.update(changes)
+    try:
+        return SynthOptions(**base)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as exc:
+        raise SourceError(f"synthetic source: {exc}") from exc
 
 
 class DatasetSource:
@@ -185,7 +191,7 @@ def open_source(spec: str, *, camera_path: str | None = None, fps: float | None 
             if key not in kinds:
                 raise SourceError(f"{spec}: unknown option {key!r}; known {sorted(kinds)}")
             try:
-                kwargs["frames_total" if key == "frames" else key] = kinds[key](value)
+                kwargs[key] = kinds[key](value)
             except ValueError as exc:
                 raise SourceError(f"{spec}: {key}: {exc}") from exc
         if width:
@@ -194,7 +200,7 @@ def open_source(spec: str, *, camera_path: str | None = None, fps: float | None 
             kwargs["height"] = height
         if fps:
             kwargs["fps"] = fps
-        return SyntheticSource(**kwargs)  # type: ignore[arg-type]
+        return SyntheticSource(default_synthetic_options(**kwargs))
     camera = None
     if camera_path:
         from monoslam.tools.camera_io import load_camera

@@ -7,13 +7,14 @@ import argparse
 import sys
 
 from monoslam.service.demo import DemoOptions, run_demo
+from monoslam.tools.synth import SynthOptions
 
 NAME = "demo"
 HELP = "end-to-end live demo over loopback zenoh on a built-in synthetic sequence"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    d = DemoOptions()
+    d = DemoOptions().synth
     parser.add_argument("--frames", type=int, default=d.frames, help=f"default {d.frames}")
     parser.add_argument("--width", type=int, default=d.width, help=f"default {d.width}")
     parser.add_argument("--height", type=int, default=d.height, help=f"default {d.height}")
@@ -27,10 +28,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    result = run_demo(DemoOptions(
-        frames=args.frames, width=args.width, height=args.height, fps=args.fps,
-        motion=args.motion, seed=args.seed, supersample=args.supersample, out_dir=args.out,
-    ), out=sys.stdout)
+    try:
+        sequence = SynthOptions(frames=args.frames, width=args.width, height=args.height,
+                                fps=args.fps, motion=args.motion, seed=args.seed,
+                                supersample=args.supersample)
+    except ValueError as exc:
+        raise ValueError(f"demo: {exc}") from exc
+    result = run_demo(DemoOptions(synth=sequence, out_dir=args.out), out=sys.stdout)
     if not result.ok:
         raise RuntimeError(f"the demo failed (exit codes {result.exit_codes}, "
                            f"{result.poses_streamed} poses); see the logs in {result.out_dir}")
