@@ -21,6 +21,11 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy filters backends service tools
+	@# import-linter reads the source tree as a plain package; the editable install's
+	@# folder mapping (pyproject.toml package-dir) is not visible to it, so link one.
+	rm -rf build/layers && mkdir -p build/layers/monoslam && touch build/layers/monoslam/__init__.py
+	for d in filters backends service tools; do ln -s $(CURDIR)/$$d build/layers/monoslam/$$d; done
+	cd build/layers && PYTHONPATH=. $(CURDIR)/$(BIN)/lint-imports $(CURDIR)/pyproject.toml
 
 test: lint
 	$(BIN)/python -m pytest -q

@@ -7,11 +7,11 @@ from pathlib import Path
 
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.configuration import ConfigError
-from monoslam.tools.camera_io import load_camera
+from monoslam.tools.io.camera_io import load_camera
 
 
 def load_calibration(path: str | Path) -> CameraModel:
-    """A calibration file in any format :func:`monoslam.tools.camera_io.load_camera` reads
+    """A calibration file in any format :func:`monoslam.tools.io.camera_io.load_camera` reads
     (ConfigError naming the file on any problem)."""
     return load_camera(path)
 

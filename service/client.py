@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from monoslam.tools.trajectory import Trajectory
+from monoslam.tools.io.trajectory import Trajectory
 
 from .keys import camera_from_key, camera_key
 from .messages import from_json

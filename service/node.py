@@ -17,7 +17,7 @@ from typing import Any
 
 import zenoh
 from monoslam.filters.camera import CameraModel
-from monoslam.tools.trajectory import format_tum
+from monoslam.tools.io.trajectory import format_tum
 
 from .calibration import calibration_from_json, load_calibration
 from .codecs import DecodeLimits

@@ -9,7 +9,7 @@ from collections.abc import Callable
 
 import cv2
 import numpy as np
-from monoslam.tools.visualize import draw_image_annotations
+from monoslam.tools.io.visualize import draw_image_annotations
 
 from .codecs import encode_image
 from .frames import ProcessedFrame
@@ -103,7 +103,7 @@ class MapPublisher:
 
 def annotate(frame: ProcessedFrame) -> np.ndarray:
     """(H, W, 3) BGR drawing of a frame: the look of ``monoslam run --video``
-    (:func:`monoslam.tools.visualize.draw_image_annotations`, 3-sigma ellipses)."""
+    (:func:`monoslam.tools.io.visualize.draw_image_annotations`, 3-sigma ellipses)."""
     image = cv2.cvtColor(frame.gray, cv2.COLOR_GRAY2BGR)
     draw_image_annotations(image, frame.estimate)
     return np.asarray(image)

@@ -24,7 +24,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.geometry import rotmat_to_quat
-from monoslam.tools.trajectory import Trajectory
+from monoslam.tools.io.trajectory import Trajectory
 
 from .codecs import DecodeLimits, decode_gray
 from .errors import DropReason, InputError

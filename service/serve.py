@@ -13,7 +13,7 @@ from typing import Any
 from monoslam.backends.config import BackendConfig
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.config import FrontendConfig
-from monoslam.tools.trajectory import Trajectory, write_tum
+from monoslam.tools.io.trajectory import Trajectory, write_tum
 from threadpoolctl import threadpool_limits
 
 from .backend_link import BackendLink

@@ -20,7 +20,7 @@ import numpy as np
 from monoslam.filters.camera import CameraModel
 
 if TYPE_CHECKING:
-    from monoslam.tools.synth import SynthOptions
+    from monoslam.tools.io.synth import SynthOptions
 
 log = logging.getLogger(__name__)
 
@@ -50,7 +50,7 @@ class FrameSource(Protocol):
 
 
 class SyntheticSource:
-    """A ``monoslam.tools.synth`` sequence, rendered into memory before publishing (the
+    """A ``monoslam.tools.io.synth`` sequence, rendered into memory before publishing (the
     renderer is slower than real time). ``groundtruth`` is its exact trajectory.
 
     Args:
@@ -61,7 +61,7 @@ class SyntheticSource:
     live = False
 
     def __init__(self, options: SynthOptions | None = None) -> None:
-        from monoslam.tools.synth import generate
+        from monoslam.tools.io.synth import generate
 
         self.options = options if options is not None else default_synthetic_options()
         self.sequence = generate(self.options)
@@ -86,7 +86,7 @@ class SyntheticSource:
 def default_synthetic_options(**changes: object) -> SynthOptions:
     """The service's synthetic source: 300 frames of 320x240 ``smooth``, seed 1, unless
     ``changes`` say otherwise (a bad value is a SourceError)."""
-    from monoslam.tools.synth import SynthOptions
+    from monoslam.tools.io.synth import SynthOptions
 
     base: dict[str, object] = {"frames": 300, "width": 320, "height": 240, "seed": 1}
     base.update(changes)
@@ -97,14 +97,14 @@ def default_synthetic_options(**changes: object) -> SynthOptions:
 
 
 class DatasetSource:
-    """Any dataset :func:`monoslam.tools.datasets.open_dataset` reads (video file, image
+    """Any dataset :func:`monoslam.tools.io.datasets.open_dataset` reads (video file, image
     folder, TUM, EuRoC, KITTI), with its calibration when it has one."""
 
     live = False
 
     def __init__(self, path: str, camera_path: str | None = None, fps: float | None = None,
                  with_color: bool = False) -> None:
-        from monoslam.tools.datasets import open_dataset
+        from monoslam.tools.io.datasets import open_dataset
 
         self.name = str(path)
         self._open = lambda: open_dataset(path, camera_path=camera_path, fps=fps,
@@ -203,7 +203,7 @@ def open_source(spec: str, *, camera_path: str | None = None, fps: float | None 
         return SyntheticSource(default_synthetic_options(**kwargs))
     camera = None
     if camera_path:
-        from monoslam.tools.camera_io import load_camera
+        from monoslam.tools.io.camera_io import load_camera
 
         camera = load_camera(camera_path)
     if spec.isdigit() or spec.startswith("/dev/video"):

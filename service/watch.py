@@ -9,7 +9,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
-from monoslam.tools.trajectory import Trajectory, write_tum
+from monoslam.tools.io.trajectory import Trajectory, write_tum
 
 from .client import PoseWatcher, format_line
 from .config import ZenohSettings

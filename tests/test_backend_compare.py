@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 from monoslam.tools.cli import main
-from monoslam.tools.synth import SynthOptions, generate, write_sequence
+from monoslam.tools.io.synth import SynthOptions, generate, write_sequence
 
 
 @pytest.fixture(scope="module")

@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 from monoslam.filters.geometry import quat_multiply, quat_to_rotmat, rotvec_to_quat
 from monoslam.tools import cli
-from monoslam.tools.evaluation import (
+from monoslam.tools.io.evaluation import (
     Alignment,
     EvaluationError,
     associate,
     evaluate,
     umeyama_alignment,
 )
-from monoslam.tools.trajectory import Trajectory, write_tum
+from monoslam.tools.io.trajectory import Trajectory, write_tum
 
 
 def smooth_trajectory(rng: np.random.Generator, n: int = 300, rate_hz: float = 30.0
@@ -228,7 +228,7 @@ def test_eval_cli_json_and_plot(tmp_path, rng, capsys):
 
 
 def test_top_plane_follows_the_cameras_down_axis(rng):
-    from monoslam.tools.plots import choose_top_plane
+    from monoslam.tools.io.plots import choose_top_plane
 
     p = rng.normal(size=(100, 3)) * np.array([1.0, 3.0, 2.0])  # y has the largest extent
     y_down = np.tile(np.eye(3), (100, 1, 1))  # cameras aligned with the world: y down

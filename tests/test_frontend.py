@@ -17,10 +17,10 @@ from monoslam.filters.inverse_depth import FeatureInitConfig
 from monoslam.filters.iterated import IteratedConfig
 from monoslam.filters.target import TargetSpec
 from monoslam.tools.bench_frontend import InMemorySequence
-from monoslam.tools.dataset_base import Frame
-from monoslam.tools.evaluation import evaluate
+from monoslam.tools.io.dataset_base import Frame
+from monoslam.tools.io.evaluation import evaluate
+from monoslam.tools.io.synth import SyntheticSequence, SynthOptions, generate
 from monoslam.tools.offline import run_frontend, summarise
-from monoslam.tools.synth import SyntheticSequence, SynthOptions, generate
 
 
 def _render(options: SynthOptions) -> tuple[InMemorySequence, SyntheticSequence]:

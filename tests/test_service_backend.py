@@ -24,7 +24,7 @@ from test_service_net import free_port
 def test_backend_trajectory_is_streamed_beside_the_poses() -> None:
     from monoslam.filters.config import FrontendConfig
     from monoslam.filters.frontend import Frontend
-    from monoslam.tools.synth import SynthOptions, generate
+    from monoslam.tools.io.synth import SynthOptions, generate
     from threadpoolctl import threadpool_limits
 
     seq = generate(SynthOptions(width=320, height=240, frames=90, seed=2, supersample=1))

@@ -19,7 +19,7 @@ from monoslam.service.config import ServiceConfig
 from monoslam.service.node import ServiceNode
 from monoslam.service.publisher import CameraPublisher, PublishOptions
 from monoslam.service.session import loopback_settings, open_session
-from monoslam.tools.trajectory import Trajectory, read_tum
+from monoslam.tools.io.trajectory import Trajectory, read_tum
 from test_service_doubles import frame_image, wait_until
 from test_service_net import free_port
 
@@ -29,8 +29,8 @@ frontend_module = pytest.importorskip("monoslam.filters.frontend")
 @pytest.mark.timeout(90)
 def test_streamed_trajectory_matches_offline_and_ground_truth() -> None:
     from monoslam.filters.config import FrontendConfig
-    from monoslam.tools.evaluation import evaluate
-    from monoslam.tools.synth import SynthOptions, generate
+    from monoslam.tools.io.evaluation import evaluate
+    from monoslam.tools.io.synth import SynthOptions, generate
     from threadpoolctl import threadpool_limits
 
     seq = generate(SynthOptions(width=320, height=240, frames=120, seed=1, supersample=1))

@@ -12,9 +12,9 @@ import yaml
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.target import TargetSpec, detect_target
 from monoslam.tools.cli import main
-from monoslam.tools.synth import ROOM, SyntheticSequence, SynthOptions, generate, write_sequence
-from monoslam.tools.synth_motion import MOTIONS
-from monoslam.tools.trajectory import read_tum
+from monoslam.tools.io.synth import ROOM, SyntheticSequence, SynthOptions, generate, write_sequence
+from monoslam.tools.io.synth_motion import MOTIONS
+from monoslam.tools.io.trajectory import read_tum
 
 PATCH = 11
 HALF = PATCH // 2

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from monoslam.filters.configuration import ConfigError
 from monoslam.filters.target import TargetSpec, detect_target
-from monoslam.tools.synth import SynthOptions, generate
+from monoslam.tools.io.synth import SynthOptions, generate
 
 
 @pytest.fixture(scope="module")

@@ -68,7 +68,7 @@ def bench_live(config: Config, dataset_path: str, max_frames: int | None) -> dic
     import dataclasses
 
     from monoslam.backends.worker import BackendWorker
-    from monoslam.tools.datasets import open_dataset
+    from monoslam.tools.io.datasets import open_dataset
     from monoslam.tools.offline import run_frontend
 
     backend_cfg = config.backend

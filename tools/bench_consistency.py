@@ -16,7 +16,7 @@ from monoslam.filters.config import FrontendConfig
 from monoslam.filters.geometry import quat_to_rotvec, rotmat_to_quat
 from monoslam.filters.target import TargetSpec
 from monoslam.tools.bench_frontend import InMemorySequence
-from monoslam.tools.dataset_base import Frame
+from monoslam.tools.io.dataset_base import Frame
 from monoslam.tools.offline import run_frontend
 
 
@@ -31,7 +31,7 @@ def camera_nees(
     skip: int = 10,
 ) -> dict[str, Any]:
     """Mean and median 6-dof, position and rotation NEES of one rendered target run."""
-    from monoslam.tools.synth import SynthOptions, generate
+    from monoslam.tools.io.synth import SynthOptions, generate
 
     seq = generate(SynthOptions(width=width, height=height, frames=frames, seed=seed,
                                 target=True, noise_sigma=noise_sigma))

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 from monoslam.filters.config import FrontendConfig
-from monoslam.tools.dataset_base import Frame
+from monoslam.tools.io.dataset_base import Frame
 from monoslam.tools.offline import OfflineRun, run_frontend
 
 STAGES = ("predict", "search", "update", "map", "output", "total")
@@ -39,7 +39,7 @@ def rendered_sequence(
     frames: int, width: int, height: int, motion: str = "smooth", seed: int = 1
 ) -> InMemorySequence:
     """Render a ``monoslam synth`` sequence into memory."""
-    from monoslam.tools.synth import SynthOptions, generate
+    from monoslam.tools.io.synth import SynthOptions, generate
 
     seq = generate(SynthOptions(width=width, height=height, frames=frames, motion=motion,
                                 seed=seed))

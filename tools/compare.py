@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 from monoslam.backends.config import BackendConfig, KeyframePolicyConfig
 from monoslam.tools.config import Config
-from monoslam.tools.trajectory import Trajectory
+from monoslam.tools.io.trajectory import Trajectory
 
 METHODS = ("ekf", "isam2", "batch")
 ALL_METHODS = ("ekf", "isam2", "batch", "fixed_lag")
@@ -43,7 +43,7 @@ def _trajectory(stamps: np.ndarray, T_w_c: np.ndarray) -> Trajectory:
 
 
 def _evaluate(gt: Trajectory | None, traj: Trajectory) -> dict[str, Any]:
-    from monoslam.tools.evaluation import EvaluationError, evaluate
+    from monoslam.tools.io.evaluation import EvaluationError, evaluate
 
     out: dict[str, Any] = {"ate_rmse_m": None, "ate_percent_of_path": None,
                            "rpe_trans_rmse_m": None, "rpe_rot_rmse_deg": None, "scale": None}
@@ -149,7 +149,7 @@ def compare_dataset(path: str, config: Config, *, camera_path: str | None = None
     of {budget, interval, method, ate_rmse_m, ms_per_frame, ...}. Trajectories for plots
     are under the private key ``_trajectories`` (with ``_groundtruth``).
     """
-    from monoslam.tools.datasets import open_dataset
+    from monoslam.tools.io.datasets import open_dataset
     from monoslam.tools.offline import load_target, run_frontend
 
     dataset = open_dataset(path, camera_path=camera_path, max_frames=max_frames, fps=fps)

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from monoslam.tools.compare import ALL_METHODS
-from monoslam.tools.trajectory import Trajectory
+from monoslam.tools.io.trajectory import Trajectory
 
 
 def plot_compare(result: dict[str, Any], out_png: str | Path, title: str = "") -> Path:
@@ -16,8 +16,8 @@ def plot_compare(result: dict[str, Any], out_png: str | Path, title: str = "") -
     (labelled budget f / keyframe interval) with each method's Pareto front."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-    from monoslam.tools.evaluation import EvaluationError, evaluate
-    from monoslam.tools.plots import choose_top_plane
+    from monoslam.tools.io.evaluation import EvaluationError, evaluate
+    from monoslam.tools.io.plots import choose_top_plane
 
     gt: Trajectory | None = result.get("_groundtruth")
     trajs: dict[str, Trajectory] = result.get("_trajectories", {})

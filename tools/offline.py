@@ -20,7 +20,7 @@ from monoslam.filters.config import FrontendConfig
 from monoslam.filters.estimate import Estimate, TrackingState
 from monoslam.filters.frontend import FrameRejected, Frontend
 from monoslam.filters.target import TargetSpec
-from monoslam.tools.trajectory import Trajectory
+from monoslam.tools.io.trajectory import Trajectory
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
@@ -87,7 +87,7 @@ def run_frontend(
     """Run the EKF front end over every frame of ``dataset``.
 
     Args:
-        dataset: a ``monoslam.tools.datasets`` dataset (``camera``, iterable of Frames with
+        dataset: a ``monoslam.tools.io.datasets`` dataset (``camera``, iterable of Frames with
             ``index``, ``timestamp_s``, ``gray``) or a synthetic sequence with the same.
         config: the front-end configuration.
         target: a known start-up target (metric scale) or None.
@@ -124,7 +124,7 @@ def run_frontend(
 
 def summarise(run: OfflineRun, groundtruth: Trajectory | None) -> dict[str, Any]:
     """The run's summary as JSON-ready data (keys documented in the README)."""
-    from monoslam.tools.evaluation import evaluate
+    from monoslam.tools.io.evaluation import evaluate
 
     est = run.estimates
     n = len(est)

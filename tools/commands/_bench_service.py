@@ -1,5 +1,5 @@
 """``monoslam bench service``: end-to-end latency, highest sustained rate and memory of the
-live service over loopback zenoh (see monoslam.service.bench)."""
+live service over loopback zenoh (see monoslam.tools.bench_service)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import argparse
 import json
 from dataclasses import asdict
 
-from monoslam.service.bench import BenchOptions, format_bench, run_bench
 from monoslam.service.serve import FRONTENDS
+from monoslam.tools.bench_service import BenchOptions, format_bench, run_bench
 
 NAME = "service"  # a subcommand of ``monoslam bench``
 HELP = "benchmark the live service: latency at 30 Hz, highest sustained rate, memory"

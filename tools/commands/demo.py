@@ -6,8 +6,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from monoslam.service.demo import DemoOptions, run_demo
-from monoslam.tools.synth import SynthOptions
+from monoslam.tools.demo import DemoOptions, run_demo
+from monoslam.tools.io.synth import SynthOptions
 
 NAME = "demo"
 HELP = "end-to-end live demo over loopback zenoh on a built-in synthetic sequence"

@@ -6,8 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from monoslam.tools.evaluation import ALIGN_METHODS, EvaluationResult, evaluate
-from monoslam.tools.trajectory import read_tum
+from monoslam.tools.io.evaluation import ALIGN_METHODS, EvaluationResult, evaluate
+from monoslam.tools.io.trajectory import read_tum
 
 NAME = "eval"
 HELP = "evaluate a TUM trajectory against ground truth (ATE, RPE; Sim(3)/SE(3) alignment)"
@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     result = evaluate(gt, est, align=args.align, max_dt_s=args.max_dt,
                       rpe_delta_frames=args.rpe_delta, segment_m=args.segment)
     if args.plot is not None:
-        from monoslam.tools.plots import plot_trajectories
+        from monoslam.tools.io.plots import plot_trajectories
 
         aligned = result.alignment.apply(est)
         plot_trajectories(gt, {args.est.name: aligned}, args.plot,

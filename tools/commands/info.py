@@ -7,7 +7,7 @@ import json
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from monoslam.tools.datasets import Dataset, DatasetError, open_dataset
+from monoslam.tools.io.datasets import Dataset, DatasetError, open_dataset
 from tqdm import tqdm
 
 NAME = "info"

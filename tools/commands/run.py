@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 from monoslam.tools.config import config_from_args
 from monoslam.tools.dataset_args import add_dataset_arguments, find_target_file
-from monoslam.tools.trajectory import write_tum
+from monoslam.tools.io.trajectory import write_tum
 
 NAME = "run"
 HELP = "run the EKF MonoSLAM front end over a dataset and summarise (ATE where GT exists)"
@@ -54,7 +54,7 @@ def format_summary(summary: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from monoslam.tools.datasets import open_dataset
+    from monoslam.tools.io.datasets import open_dataset
     from monoslam.tools.offline import OfflineRun, load_target, run_frontend, summarise
 
     config = config_from_args(args)
@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     writer = None
     on_estimate = None
     if args.video:
-        from monoslam.tools.visualize import AnnotatedVideoWriter, render_annotated
+        from monoslam.tools.io.visualize import AnnotatedVideoWriter, render_annotated
 
         writer = AnnotatedVideoWriter(args.video, args.video_fps)
         history: list[np.ndarray] = []

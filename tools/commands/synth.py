@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 import time
 
-from monoslam.tools.synth import SynthOptions, generate, write_sequence
-from monoslam.tools.synth_motion import MOTIONS
+from monoslam.tools.io.synth import SynthOptions, generate, write_sequence
+from monoslam.tools.io.synth_motion import MOTIONS
 
 NAME = "synth"
 HELP = "render a synthetic room sequence with exact ground truth into a TUM-format folder"

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import cv2
 from monoslam.filters.camera import CameraModel
-from monoslam.tools.dataset_base import (
+from monoslam.tools.io.dataset_base import (
     Dataset,
     DatasetError,
     RawFrame,

@@ -11,7 +11,7 @@ into the world, and intersected with the six room planes (from inside the neares
 plane is the hit) and with every box (slab test); the nearest positive hit wins. The texture
 coordinate of a hit is an affine function of the hit point on its face, and one atlas
 holding all face textures is sampled bilinearly by ``cv2.remap``. Antialiasing
-(supersampling) and image effects belong to :mod:`monoslam.tools.synth`.
+(supersampling) and image effects belong to :mod:`monoslam.tools.io.synth`.
 
 Textures are real photographs shipped in the scikit-image wheel (``skimage/data``), read
 from disk with OpenCV (no network), tiled over each face with random choice, crop, flips

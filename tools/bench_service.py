@@ -26,11 +26,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from .client import PoseWatcher
-from .publisher import CameraPublisher, PublishOptions
-from .session import free_loopback_port, loopback_settings, open_session
-from .sources import SourceFrame, SyntheticSource, default_synthetic_options
+from monoslam.service.client import PoseWatcher
+from monoslam.service.publisher import CameraPublisher, PublishOptions
+from monoslam.service.session import free_loopback_port, loopback_settings, open_session
+from monoslam.service.sources import SourceFrame, SyntheticSource, default_synthetic_options
 
 log = logging.getLogger(__name__)
 

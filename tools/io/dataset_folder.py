@@ -9,7 +9,7 @@ import logging
 import re
 from pathlib import Path
 
-from monoslam.tools.dataset_base import (
+from monoslam.tools.io.dataset_base import (
     DatasetError,
     ImageListDataset,
     ReadOptions,

@@ -19,11 +19,10 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
-from monoslam.tools.synth import SynthOptions, generate
-from monoslam.tools.trajectory import read_tum
-
-from .client import PoseWatcher
-from .session import free_loopback_port, loopback_settings, open_session
+from monoslam.service.client import PoseWatcher
+from monoslam.service.session import free_loopback_port, loopback_settings, open_session
+from monoslam.tools.io.synth import SynthOptions, generate
+from monoslam.tools.io.trajectory import read_tum
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +80,7 @@ def _stop(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> int | None:
 
 def run_demo(options: DemoOptions, out: TextIO = sys.stdout) -> DemoResult:
     """Run the demo; progress and the summary are written to ``out``."""
-    from monoslam.tools.evaluation import evaluate
+    from monoslam.tools.io.evaluation import evaluate
 
     t_start = time.monotonic()
     out_dir = Path(options.out_dir or tempfile.mkdtemp(prefix="monoslam-demo-"))

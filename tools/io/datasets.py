@@ -3,7 +3,7 @@
 ``open_dataset(path)`` detects the format and returns a :class:`Dataset` that yields
 :class:`Frame` objects (timestamp in s, (H, W) uint8 grey image, optional BGR image) and
 exposes the camera and, where the format has it, the ground truth as a camera-to-world
-:class:`~monoslam.tools.trajectory.Trajectory`::
+:class:`~monoslam.tools.io.trajectory.Trajectory`::
 
     dataset = open_dataset("../shared/data/tum_fr3_teddy")
     for frame in dataset:
@@ -19,12 +19,12 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from monoslam.tools.dataset_base import Dataset, DatasetError, Frame, ReadOptions
-from monoslam.tools.dataset_euroc import euroc_mav0, open_euroc
-from monoslam.tools.dataset_folder import IMAGE_SUFFIXES, image_folder_of, open_image_folder
-from monoslam.tools.dataset_kitti import is_kitti, open_kitti
-from monoslam.tools.dataset_tum import is_tum, open_tum
-from monoslam.tools.dataset_video import open_video
+from monoslam.tools.io.dataset_base import Dataset, DatasetError, Frame, ReadOptions
+from monoslam.tools.io.dataset_euroc import euroc_mav0, open_euroc
+from monoslam.tools.io.dataset_folder import IMAGE_SUFFIXES, image_folder_of, open_image_folder
+from monoslam.tools.io.dataset_kitti import is_kitti, open_kitti
+from monoslam.tools.io.dataset_tum import is_tum, open_tum
+from monoslam.tools.io.dataset_video import open_video
 
 __all__ = ["FORMATS", "Dataset", "DatasetError", "Frame", "detect_format", "open_dataset"]
 
@@ -80,7 +80,7 @@ def open_dataset(
     Args:
         path: dataset folder or video file.
         camera_path: calibration file to use instead of the dataset's own ``camera.yaml``
-            (any format :func:`~monoslam.tools.camera_io.load_camera` reads).
+            (any format :func:`~monoslam.tools.io.camera_io.load_camera` reads).
         fps: frame rate of an image folder (default 30 Hz, with a warning) or a video
             (default: the container's); ignored by formats with timestamps.
         skip_bad: skip bad frames (missing, truncated, wrong size, non-increasing

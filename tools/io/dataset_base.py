@@ -18,8 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 from monoslam.filters.camera import CameraModel
-from monoslam.tools.camera_io import load_camera
-from monoslam.tools.trajectory import Trajectory
+from monoslam.tools.io.camera_io import load_camera
+from monoslam.tools.io.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
 

@@ -11,8 +11,8 @@ import logging
 from pathlib import Path
 
 import numpy as np
-from monoslam.tools.camera_io import load_kitti_calib
-from monoslam.tools.dataset_base import (
+from monoslam.tools.io.camera_io import load_kitti_calib
+from monoslam.tools.io.dataset_base import (
     DatasetError,
     ImageListDataset,
     ReadOptions,
@@ -20,7 +20,7 @@ from monoslam.tools.dataset_base import (
     no_camera_error,
     read_image_file,
 )
-from monoslam.tools.trajectory import Trajectory
+from monoslam.tools.io.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
 

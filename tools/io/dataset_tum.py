@@ -6,14 +6,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from monoslam.tools.dataset_base import (
+from monoslam.tools.io.dataset_base import (
     DatasetError,
     ImageListDataset,
     ReadOptions,
     find_camera,
     no_camera_error,
 )
-from monoslam.tools.trajectory import read_tum
+from monoslam.tools.io.trajectory import read_tum
 
 
 def is_tum(folder: Path) -> bool:

@@ -1,8 +1,8 @@
 """Synthetic monocular sequences with exact ground truth: the in-memory generator and the
 writer of a TUM-format folder.
 
-``generate(SynthOptions(...))`` builds a textured room (:mod:`monoslam.tools.synth_scene`)
-and a camera trajectory (:mod:`monoslam.tools.synth_motion`) and returns a
+``generate(SynthOptions(...))`` builds a textured room (:mod:`monoslam.tools.io.synth_scene`)
+and a camera trajectory (:mod:`monoslam.tools.io.synth_motion`) and returns a
 :class:`SyntheticSequence` whose frames are rendered lazily by exact ray casting, at
 ``supersample`` x the resolution, blurred by a Gaussian optical point-spread function
 (``psf_sigma_px``, output pixels; real lenses have one, and without it corner detectors
@@ -57,15 +57,15 @@ import cv2
 import numpy as np
 import yaml
 from monoslam.filters.camera import CameraModel
-from monoslam.tools.synth_motion import MOTIONS, CameraMotion, MotionStage
-from monoslam.tools.synth_scene import (
+from monoslam.tools.io.synth_motion import MOTIONS, CameraMotion, MotionStage
+from monoslam.tools.io.synth_scene import (
     Box,
     ChessboardTarget,
     RoomScene,
     build_scene,
     image_rois,
 )
-from monoslam.tools.trajectory import Trajectory, write_tum
+from monoslam.tools.io.trajectory import Trajectory, write_tum
 from tqdm import tqdm
 
 ROOM = Box(np.array([-3.0, -2.5, 0.0]), np.array([3.0, 2.5, 3.0]))

@@ -15,15 +15,15 @@ from pathlib import Path
 
 import numpy as np
 from monoslam.filters.geometry import quat_to_rotmat
-from monoslam.tools.camera_io import load_camera, load_camera_extrinsics
-from monoslam.tools.dataset_base import (
+from monoslam.tools.io.camera_io import load_camera, load_camera_extrinsics
+from monoslam.tools.io.dataset_base import (
     DatasetError,
     ImageListDataset,
     ReadOptions,
     find_camera,
     no_camera_error,
 )
-from monoslam.tools.trajectory import Trajectory
+from monoslam.tools.io.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,88 @@
+"""The contract between the front end and a map that can relocalise it.
+
+``filters`` depends on nothing of ours, so the keyframe map (``monoslam.backends``) is
+reached only through this protocol; the front end takes any object that implements it.
+
+Williams, Klein and Reid 2007 ("Real-time SLAM relocalisation", ICCV): when MonoSLAM is
+lost, find the camera's pose from matches of the current image against a map, then hand
+the pose back to the EKF in the same frame. Here the map is a keyframe map with binary
+descriptors and 3D points (Mur-Artal et al. 2015 style) that the front end feeds while it
+tracks (``observe``) and queries while it is lost (``relocalise``).
+
+The front end's side (``Frontend``):
+
+- after every frame it calls ``observe(gray, estimate)`` (cheap: an implementation that
+  does real work runs it elsewhere, e.g. in a worker process, and only enqueues here);
+- when the health monitor declares the filter lost, it does not drop into a new map at
+  once: for up to ``relocalisation timeout`` seconds of frame time it calls
+  ``relocalise(gray, timestamp_s)`` on every frame; on a result it restarts the EKF at
+  ``T_w_c`` in the same world frame and scale, with XYZ features at the seeds' points
+  (patches cut from this image at ``uv_px``), and the frame's ``Estimate`` says
+  ``relocalised``; only after the timeout does it start a new map as before;
+- at start-up, while ``can_relocalise()`` is true (a loaded map), it tries ``relocalise``
+  before starting a map of its own, so a run localises in a saved map's frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from .estimate import Estimate
+
+
+@dataclass(frozen=True)
+class MapSeed:
+    """One map point matched in the current image, offered to the restarting filter.
+
+    Attributes:
+        point_w: (3,) position in the world frame, map units (metres when metric).
+        uv_px: (2,) where it was matched in the current image (distorted pixels).
+        sigma_w: std of the point's position in each axis, map units.
+        landmark_id: the point's id in the map (kept so later observations can be tied).
+    """
+
+    point_w: np.ndarray
+    uv_px: np.ndarray
+    sigma_w: float
+    landmark_id: int
+
+
+@dataclass(frozen=True)
+class Relocalisation:
+    """A verified pose of the current frame in the map's world frame.
+
+    Attributes:
+        T_w_c: (4, 4) camera-to-world pose from PnP + RANSAC on matched map points.
+        pose_sigma_m: std of the position, map units (rotation std follows from the fit).
+        pose_sigma_rad: std of the orientation, radians.
+        seeds: matched map points (inliers of the fit) to start the EKF's features from.
+        keyframe_id: the keyframe that was recognised.
+        n_inliers: inliers of the geometric verification.
+    """
+
+    T_w_c: np.ndarray
+    pose_sigma_m: float
+    pose_sigma_rad: float
+    seeds: tuple[MapSeed, ...]
+    keyframe_id: int
+    n_inliers: int
+
+
+class Relocaliser(Protocol):
+    """A map that the front end feeds while tracking and asks while lost."""
+
+    def observe(self, gray: np.ndarray, estimate: Estimate) -> None:
+        """Take one processed frame ((H, W) uint8) and its estimate; must return quickly."""
+        ...
+
+    def can_relocalise(self) -> bool:
+        """True when the map holds anything to relocalise against."""
+        ...
+
+    def relocalise(self, gray: np.ndarray, timestamp_s: float) -> Relocalisation | None:
+        """A verified pose of this (H, W) uint8 frame in the map, or None."""
+        ...
