@@ -19,6 +19,8 @@ from .map_management import MapConfig
 from .motion import MotionConfig
 from .patches import PatchConfig
 from .ransac import RansacConfig
+from .rejection import check_combination
+from .relocalisation import RelocalisationConfig
 from .search import SearchConfig
 
 
@@ -70,3 +72,8 @@ class FrontendConfig:
     iterated: IteratedConfig = field(default_factory=IteratedConfig)  # jcbb/gate updates
     map: MapConfig = field(default_factory=MapConfig)
     health: HealthConfig = field(default_factory=HealthConfig)
+    relocalisation: RelocalisationConfig = field(default_factory=RelocalisationConfig)
+
+    def validate(self) -> None:
+        """Combinations of keys that would otherwise be silently ignored."""
+        check_combination(self.outlier_rejection, self.iterated.iterations)

@@ -69,7 +69,9 @@ class Estimate:
         state: tracking health.
         features: every feature in the state (and those reported in initialisation).
         timing_ms: per-stage wall time of this frame, e.g. predict/search/update/map.
-        reinitialised: True on the frame where the filter was restarted.
+        reinitialised: True on the frame where the filter was restarted with a new map.
+        relocalised: True on the frame where the filter was restarted from a
+            relocalisation in the map's world frame (``filters.relocalisation``).
     """
 
     timestamp: float
@@ -82,6 +84,7 @@ class Estimate:
     features: tuple[FeatureReport, ...] = ()
     timing_ms: dict[str, float] = field(default_factory=dict)
     reinitialised: bool = False
+    relocalised: bool = False
 
     @property
     def n_features_in_state(self) -> int:

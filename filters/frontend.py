@@ -1,62 +1,53 @@
 """The MonoSLAM front end: one EKF over camera and map, driven frame by frame.
 
-Per frame (Davison et al. 2007; Civera et al. 2010; Liu et al. 2014):
+This module only orchestrates; each stage is a function over the frame's working set
+(``frame.FrameFeatures``) and the feature store (``features.FeatureStore``), see
+``filters/README.md``. Per processed frame (Davison et al. 2007; Civera et al. 2010; Liu et
+al. 2014):
 
 1. predict the camera with the constant-velocity model (``motion.predict``);
-2. predict every feature's pixel and innovation covariance S (``measurement``);
-3. active search: NCC of each feature's patch inside its chi2 gate (``search``);
-4. when active search fails under a sudden motion, KLT tracks from the previous frame give
-   a camera-only update whose velocity change becomes the mean of the process noise, and
-   the frame is predicted and searched again (Liu et al. 2014, sec. III);
-5. outlier rejection and update: 1-point RANSAC with rescue of high-innovation inliers
-   (``ransac``), or JCBB, or a plain gated update;
-6. map management: delete features found in fewer than half of their attempts, convert
-   inverse-depth features with a low linearity index to XYZ, add new features in image
-   regions away from the current ones (``map_management``, ``detection``);
-7. tracking health; when lost, re-initialise at the last pose (``health``).
+2. predict every feature's pixel and innovation covariance S (``frame.predict_frame``);
+3. select the features to search and search them by NCC inside their chi2 gates
+   (``selection``, ``matching``, ``search``, ``gating``);
+4. when active search fails under a sudden motion, KLT tracks from the previous processed
+   frame re-predict the frame (``recovery.klt_recover``, Liu et al. 2014 sec. III);
+5. outlier rejection and update: 1-point RANSAC, JCBB or the gate (``rejection``);
+6. map management: delete, convert, evict, promote, add (``map_management``);
+7. tracking health (``health``); when lost, relocalise in a map if the front end has a
+   ``Relocaliser`` (``relocalisation``), otherwise (or after the timeout) re-initialise at
+   the last pose with a new map.
 
-The front end owns the filter state (the only writer through ``FilterState``'s methods)
-and the image-side records (patches) of the features. It does no I/O.
+The front end counts its own processed frames (``n_processed``): feature ages, eviction and
+KLT recovery use that count; the caller's ``frame_index`` is only a label in the Estimate.
+It does no I/O.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
-from . import measurement, motion
+from . import motion
 from .camera import CameraModel
 from .config import FrontendConfig
 from .delayed_init import DelayedInitialiser
-from .detection import detect_corners
 from .estimate import Estimate, FeatureReport, TrackingState
+from .features import FeatureStore
+from .frame import FrameFeatures, predict_frame
 from .geometry import pose_matrix, rotmat_to_quat
 from .health import HealthMonitor
-from .inverse_depth import (
-    init_inverse_depth,
-    inverse_depth_to_xyz,
-    linearity_indices,
-)
-from .iterated import iterated_ekf_update
-from .jcbb import jcbb_matches
-from .klt import klt_track
-from .map_management import (
-    FeatureTrack,
-    features_to_delete,
-    features_to_evict,
-    n_features_to_add,
-)
-from .map_points import map_points, points_w
-from .patches import FeatureAppearance, make_appearance, predict_templates
-from .ransac import one_point_ransac
-from .recovery import klt_motion_impulse
-from .search import SearchResult, active_search
+from .map_management import add_new_features, manage_map
+from .map_points import map_points
+from .matching import search_frame
+from .patches import make_appearance
+from .recovery import klt_recover, needs_recovery
+from .rejection import make_rejection, reject_and_update
+from .relocalisation import Relocalisation, Relocaliser
 from .state import CAMERA_DIM, FeatureKind, FilterState
 from .target import TargetSpec, detect_target
-from .update import ekf_update, pose_covariance_w
+from .update import pose_covariance_w
 
 log = logging.getLogger(__name__)
 
@@ -68,17 +59,6 @@ log = logging.getLogger(__name__)
 # hold the gauge, correct it.
 GAUGE_POSE_SIGMA = 1e-9
 TARGET_POSE_SIGMA = 0.02
-
-
-@dataclass
-class _FrameMatches:
-    """Search outcome of one frame, aligned with the rows of a MeasurementPrediction."""
-
-    pred: measurement.MeasurementPrediction
-    S: np.ndarray  # (N, 2, 2)
-    result: SearchResult
-    accepted: np.ndarray  # (N,) bool, inliers used by the update
-    nis: float | None
 
 
 class FrameRejected(ValueError):
@@ -94,6 +74,8 @@ class Frontend:
         config: the ``frontend`` configuration section.
         seed: seed of the random generator (RANSAC hypotheses, detection boxes).
         target: a known start-up target (metric scale), or None for a targetless start.
+        relocaliser: a map to feed and to relocalise in when lost (``relocalisation``), or
+            None (lost means a new map, as without relocalisation).
     """
 
     def __init__(
@@ -102,16 +84,25 @@ class Frontend:
         config: FrontendConfig,
         seed: int = 0,
         target: TargetSpec | None = None,
+        relocaliser: Relocaliser | None = None,
     ) -> None:
         self.camera = camera
         self.config = config
         self.target = target
+        self.relocaliser = relocaliser
+        self.rejection = make_rejection(config)
         self._seed = seed
         self._next_feature_id = 0
-        self.state: FilterState | None = None
+        self.store: FeatureStore | None = None
         self.health = HealthMonitor(config.health)
         self.n_reinitialisations = 0
+        self.n_relocalisations = 0
         self.reset()
+
+    @property
+    def state(self) -> FilterState | None:
+        """The filter (None until a map is started, and while relocalising)."""
+        return self.store.state if self.store is not None else None
 
     # ------------------------------------------------------------------ public API
     def reset(self) -> None:
@@ -122,14 +113,15 @@ class Frontend:
         self._prev_gray: np.ndarray | None = None
         self._last_T_w_c = np.eye(4)
         self._target_tries = 0
+        self.n_processed = 0  # the front end's clock: frames processed since reset
+        self._started = False  # a map has been started since reset
+        self._relocalise_until_s: float | None = None  # relocalising until this time
 
     def _drop_map(self) -> None:
-        """No filter until the next frame initialises one (reset, or tracking lost)."""
-        if self.state is not None:
-            self._next_feature_id = self.state.next_feature_id
-        self.state = None
-        self.tracks: dict[int, FeatureTrack] = {}
-        self.delayed = self._new_delayed()
+        """No filter until a later frame starts one (reset, or tracking lost)."""
+        if self.store is not None:
+            self._next_feature_id = self.store.state.next_feature_id
+        self.store = None
         self.health.reset()
 
     def process(self, gray: np.ndarray, timestamp_s: float, frame_index: int) -> Estimate:
@@ -138,48 +130,64 @@ class Frontend:
         Args:
             gray: (H, W) uint8 image of the camera's size.
             timestamp_s: capture time, strictly increasing.
-            frame_index: index of the frame (reported in the Estimate).
+            frame_index: label of the frame, reported in the Estimate (any integers, gaps
+                allowed: the front end counts processed frames itself).
         Raises:
             FrameRejected: wrong image size or type, or a non-increasing timestamp (the
                 frame is rejected and the filter is unchanged).
         """
         self._check_frame(gray, timestamp_s)
+        frame_no = self.n_processed
         timing: dict[str, float] = {}
         t0 = time.perf_counter()
-        reinitialised = False
-        matches: _FrameMatches | None = None
+        reinitialised = relocalised = False
+        frame: FrameFeatures | None = None
 
-        if self.state is None:
-            reinitialised = self._initialise(gray, frame_index, self._last_T_w_c)
+        if self.store is None:
+            relocalised, reinitialised = self._start(gray, timestamp_s, frame_no)
             timing["map"] = (time.perf_counter() - t0) * 1e3
         else:
             assert self._last_t is not None
-            dt_s = timestamp_s - self._last_t
-            matches = self._track(gray, dt_s, frame_index, timing)
+            frame = self._track(gray, timestamp_s - self._last_t, frame_no, timing)
             t_map = time.perf_counter()
-            self._manage_map(gray, frame_index, matches)
+            manage_map(self.store, frame, gray, self.camera, self.config, self._rng, frame_no)
             timing["map"] = (time.perf_counter() - t_map) * 1e3
 
-        if self.state is None:  # still looking for the start-up target: nothing to lose
-            health = TrackingState.INITIALISING
+        if self.store is None:  # looking for the target, or relocalising
+            health = (TrackingState.LOST if self._relocalise_until_s is not None
+                      and self._started else TrackingState.INITIALISING)
+        elif frame is None:
+            health = self.health.update(0, None)
         else:
-            n_accepted = int(matches.accepted.sum()) if matches is not None else 0
-            health = self.health.update(n_accepted, matches.nis if matches else None)
+            health = self.health.update(frame.n_accepted, frame.nis_mean)
         t_out = time.perf_counter()
-        estimate = self._estimate(timestamp_s, frame_index, matches, health, reinitialised,
-                                  timing)
+        estimate = self._estimate(timestamp_s, frame_index, frame, health, reinitialised,
+                                  relocalised, timing)
         # the Estimate holds this very dict: the last two entries land in it too
         timing["output"] = (time.perf_counter() - t_out) * 1e3
         timing["total"] = (time.perf_counter() - t0) * 1e3
         self._last_t = timestamp_s
         self._prev_gray = gray
         self._last_T_w_c = estimate.T_w_c
-        if health == TrackingState.LOST:
+        self.n_processed += 1
+        if health == TrackingState.LOST and self.store is not None:
+            self._lose(timestamp_s, frame_index)
+        if self.relocaliser is not None:
+            self.relocaliser.observe(gray, estimate)
+        return estimate
+
+    def _lose(self, timestamp_s: float, frame_index: int) -> None:
+        """Tracking lost on this frame: drop the map; relocalise or start anew next frame."""
+        if self.relocaliser is None:
             log.warning("frame %d: tracking lost; re-initialising at the last pose",
                         frame_index)
             self.n_reinitialisations += 1
-            self._drop_map()
-        return estimate
+        else:
+            timeout = self.config.relocalisation.timeout_s
+            log.warning("frame %d: tracking lost; relocalising for up to %.1f s",
+                        frame_index, timeout)
+            self._relocalise_until_s = timestamp_s + timeout
+        self._drop_map()
 
     def _new_delayed(self) -> DelayedInitialiser | None:
         cfg = self.config
@@ -205,345 +213,165 @@ class Frontend:
             )
 
     # ------------------------------------------------------------------ start-up
-    def _initial_camera(self, T_w_c: np.ndarray, sigma_pose: float) -> FilterState:
-        """A filter with the camera at ``T_w_c``, at rest, with the configured priors."""
+    def _start(self, gray: np.ndarray, timestamp_s: float, frame_no: int) -> tuple[bool, bool]:
+        """No filter: relocalise, keep waiting, or start a map. Returns (relocalised,
+        reinitialised)."""
+        if self._wants_relocalisation(timestamp_s):
+            assert self.relocaliser is not None
+            found = self.relocaliser.relocalise(gray, timestamp_s)
+            if found is not None:
+                self._start_from_relocalisation(gray, frame_no, found)
+                return True, False
+            return False, False
+        if self._relocalise_until_s is not None:  # timed out
+            self._relocalise_until_s = None
+            if self._started:
+                log.warning("no relocalisation within %.1f s; starting a new map at the "
+                            "last pose", self.config.relocalisation.timeout_s)
+                self.n_reinitialisations += 1
+        started = self._initialise(gray, frame_no, self._last_T_w_c)
+        self._started = self._started or started
+        return False, started
+
+    def _wants_relocalisation(self, timestamp_s: float) -> bool:
+        """True while this frame should try the relocaliser: lost and within the timeout,
+        or at start-up while the relocaliser holds a (loaded) map, within the timeout."""
+        if self.relocaliser is None:
+            return False
+        if self._relocalise_until_s is None:
+            if self._started or not self.relocaliser.can_relocalise():
+                return False
+            self._relocalise_until_s = timestamp_s + self.config.relocalisation.timeout_s
+        if timestamp_s > self._relocalise_until_s:
+            return False
+        return self._started or self.relocaliser.can_relocalise()
+
+    def _initial_camera(self, T_w_c: np.ndarray, sigma_position: float,
+                        sigma_quaternion: float) -> FilterState:
+        """A filter with the camera at ``T_w_c``, at rest, with the configured priors
+        (stds of position, m, and of each quaternion component)."""
         cfg = self.config
         x_v = np.zeros(CAMERA_DIM)
         x_v[0:3] = T_w_c[:3, 3]
         x_v[3:7] = rotmat_to_quat(T_w_c[:3, :3])
         P_vv = np.zeros((CAMERA_DIM, CAMERA_DIM))
-        P_vv[0:7, 0:7] = np.eye(7) * sigma_pose**2
+        P_vv[0:3, 0:3] = np.eye(3) * sigma_position**2
+        P_vv[3:7, 3:7] = np.eye(4) * sigma_quaternion**2
         P_vv[7:10, 7:10] = np.eye(3) * cfg.sigma_v_init_mps**2
         P_vv[10:13, 10:13] = np.eye(3) * cfg.sigma_omega_init_radps**2
         capacity = CAMERA_DIM + 6 * cfg.map.max_features + 16
         # Ids continue across restarts: the backend keys landmarks by feature id.
         return FilterState(x_v, P_vv, capacity=capacity, first_feature_id=self._next_feature_id)
 
-    def _initialise(self, gray: np.ndarray, frame_index: int, T_w_c: np.ndarray) -> bool:
-        """Start (or restart) the filter on this frame. Returns True when started."""
+    def _new_store(self, T_w_c: np.ndarray, sigma_position: float,
+                   sigma_quaternion: float) -> FeatureStore:
+        self.store = FeatureStore(self._initial_camera(T_w_c, sigma_position,
+                                                       sigma_quaternion),
+                                  self._new_delayed())
+        return self.store
+
+    def _initialise(self, gray: np.ndarray, frame_no: int, T_w_c: np.ndarray) -> bool:
+        """Start (or restart) the filter with a new map on this frame. Returns True when
+        started."""
         if self.target is not None and self._target_tries < self.config.target_max_tries:
             self._target_tries += 1
             found = detect_target(gray, self.camera, self.target)
             if found is None:
-                log.info("frame %d: start-up target not found (try %d)", frame_index,
+                log.info("frame %d: start-up target not found (try %d)", frame_no,
                          self._target_tries)
                 if self._target_tries < self.config.target_max_tries:
                     return False
                 log.warning("start-up target never found; starting without it (no scale)")
             else:
                 T_w_c_target, corners_px = found
-                self.state = self._initial_camera(T_w_c_target, TARGET_POSE_SIGMA)
-                self._add_known_features(gray, frame_index, corners_px)
-                self._add_features(gray, frame_index, self._n_initial_features())
+                store = self._new_store(T_w_c_target, TARGET_POSE_SIGMA, TARGET_POSE_SIGMA)
+                self._add_known_features(gray, frame_no, corners_px)
+                self._top_up(store, gray, frame_no)
                 return True
-        self.state = self._initial_camera(T_w_c, GAUGE_POSE_SIGMA)
-        self._add_features(gray, frame_index, self._n_initial_features())
+        store = self._new_store(T_w_c, GAUGE_POSE_SIGMA, GAUGE_POSE_SIGMA)
+        self._top_up(store, gray, frame_no)
         return True
 
-    def _n_initial_features(self) -> int:
-        """Features to start a map with: the measured target, within the state bound."""
-        cfg = self.config.map
-        return max(0, min(cfg.target_measured, cfg.max_features - len(self.tracks)))
-
-    def _add_known_features(
-        self, gray: np.ndarray, frame_index: int, corners_px: np.ndarray
-    ) -> None:
-        """The target's extreme inner corners as XYZ features with a small covariance."""
-        assert self.state is not None and self.target is not None
-        sigma = self.config.target_corner_sigma_m
-        for i in self.target.key_corner_indices():
-            appearance = self._appearance(gray, corners_px[i])
+    def _start_from_relocalisation(self, gray: np.ndarray, frame_no: int,
+                                   found: Relocalisation) -> None:
+        """Williams, Klein and Reid 2007: restart the EKF at the relocalised pose in the
+        map's frame, with XYZ features at the matched map points (patches cut from this
+        image), then new inverse-depth features as usual (their depth prior follows the
+        seeds' depths, so the map keeps its scale). A quaternion component's std is half
+        the rotation std (dq = q * (0, dtheta / 2) to first order)."""
+        cfg = self.config
+        store = self._new_store(found.T_w_c, found.pose_sigma_m, 0.5 * found.pose_sigma_rad)
+        n_max = min(cfg.relocalisation.max_seeds, cfg.map.max_features)
+        for seed in found.seeds:
+            if len(store) >= n_max:
+                break
+            appearance = make_appearance(gray, seed.uv_px, self.camera, found.T_w_c,
+                                         cfg.patches)
             if appearance is None:
                 continue
-            fid = self.state.add_feature(
-                FeatureKind.XYZ, self.target.inner_corners_w[i],
-                np.zeros((3, CAMERA_DIM)), np.eye(3), np.eye(3) * sigma**2,
-            )
-            self.tracks[fid] = FeatureTrack(
-                fid, appearance, corners_px[i].copy(), frame_index, known=True
-            )
+            store.add(FeatureKind.XYZ, seed.point_w, np.zeros((3, CAMERA_DIM)), np.eye(3),
+                      np.eye(3) * seed.sigma_w**2, appearance, seed.uv_px, frame_no)
+        self._top_up(store, gray, frame_no)
+        self._relocalise_until_s = None
+        self._started = True
+        self.n_relocalisations += 1
+        log.info("frame %d: relocalised on keyframe %d (%d inliers, %d seeds)", frame_no,
+                 found.keyframe_id, found.n_inliers, len(store))
 
-    def _appearance(self, gray: np.ndarray, uv_px: np.ndarray) -> FeatureAppearance | None:
-        return make_appearance(gray, uv_px, self.camera, self._T_w_c(), self.config.patches)
+    def _top_up(self, store: FeatureStore, gray: np.ndarray, frame_no: int) -> None:
+        """New inverse-depth features up to the measured target, within the state bound."""
+        cfg = self.config.map
+        n = max(0, min(cfg.target_measured, cfg.max_features - len(store)))
+        add_new_features(store, gray, self.camera, self.config, self._rng, n, frame_no)
+
+    def _add_known_features(self, gray: np.ndarray, frame_no: int,
+                            corners_px: np.ndarray) -> None:
+        """The target's extreme inner corners as XYZ features with a small covariance."""
+        assert self.store is not None and self.target is not None
+        store = self.store
+        sigma = self.config.target_corner_sigma_m
+        T_w_c = self._T_w_c()
+        for i in self.target.key_corner_indices():
+            appearance = make_appearance(gray, corners_px[i], self.camera, T_w_c,
+                                         self.config.patches)
+            if appearance is None:
+                continue
+            store.add(FeatureKind.XYZ, self.target.inner_corners_w[i],
+                      np.zeros((3, CAMERA_DIM)), np.eye(3), np.eye(3) * sigma**2,
+                      appearance, corners_px[i], frame_no, known=True)
 
     # ------------------------------------------------------------------ tracking
-    def _predicted_visible(self) -> tuple[measurement.MeasurementPrediction, np.ndarray]:
-        assert self.state is not None
-        pred = measurement.predict_measurements(self.state, self.camera)
-        S = measurement.innovation_covariances(self.state, pred, self.config.sigma_pixel)
-        return pred, S
-
-    def _search(
-        self, gray: np.ndarray, pred: measurement.MeasurementPrediction, S: np.ndarray
-    ) -> SearchResult:
-        """Active search of the chosen features (rows of ``pred``); the result has a row
-        per row of ``pred`` (not searched where not chosen)."""
-        assert self.state is not None
-        rows = np.flatnonzero(self._select_for_search(pred, S))
-        ids = pred.feature_ids[rows]
-        appearances = [self.tracks[int(fid)].appearance for fid in ids]
-        templates, _ = predict_templates(appearances, self.camera, self._T_w_c(),
-                                         points_w(self.state, ids), self.config.patches)
-        sub = active_search(gray, pred.uv_px[rows], S[rows], templates, self.config.search)
-        n = len(pred.feature_ids)
-        full = SearchResult(
-            found=np.zeros(n, dtype=bool), uv_px=np.full((n, 2), np.nan),
-            score=np.full(n, np.nan), searched=np.zeros(n, dtype=bool),
-            ambiguous=np.zeros(n, dtype=bool),
-        )
-        for name in ("found", "uv_px", "score", "searched", "ambiguous"):
-            getattr(full, name)[rows] = getattr(sub, name)
-        return full
-
-    def _select_for_search(
-        self, pred: measurement.MeasurementPrediction, S: np.ndarray
-    ) -> np.ndarray:
-        """(N,) bool: the visible features to search this frame, at most
-        ``max_searched_per_frame``. When there are more, the most uncertain predictions
-        (largest trace of S, whose measurement carries the most information; Davison et
-        al. 2007 sec. 3.7) among those whose gate fits the search box limit are chosen."""
-        chosen = pred.visible.copy()
-        limit = self.config.max_searched_per_frame
-        if chosen.sum() <= limit:
-            return chosen
-        trace = np.trace(S, axis1=1, axis2=2)
-        half_box = np.sqrt(np.maximum(trace, 0.0) * self.config.search.gate_chi2)
-        fits = half_box * 2.0 <= self.config.search.max_box_px
-        score = np.where(chosen & fits, trace, -np.inf)
-        score = np.where(chosen & ~fits, -1e300, score)  # too large: last resort only
-        order = np.argsort(-score, kind="stable")
-        chosen[:] = False
-        chosen[order[:limit]] = np.isfinite(score[order[:limit]])
-        return chosen
-
-    def _track(
-        self, gray: np.ndarray, dt_s: float, frame_index: int, timing: dict[str, float]
-    ) -> _FrameMatches:
-        assert self.state is not None
-        cfg = self.config
+    def _track(self, gray: np.ndarray, dt_s: float, frame_no: int,
+               timing: dict[str, float]) -> FrameFeatures:
+        """Predict, search (with KLT recovery), reject outliers and update."""
+        assert self.store is not None
+        store, cfg = self.store, self.config
+        state = store.state
         t = time.perf_counter()
-        before_predict = self.state.camera_rows() if cfg.klt_recovery else None
-        motion.predict(self.state, dt_s, cfg.motion)
+        before_predict = state.camera_rows() if cfg.klt_recovery else None
+        motion.predict(state, dt_s, cfg.motion)
         timing["predict"] = (time.perf_counter() - t) * 1e3
 
         t = time.perf_counter()
-        pred, S = self._predicted_visible()
-        result = self._search(gray, pred, S)
-        n_searched = int(result.searched.sum())
-        n_found = int(result.found.sum())
-        if (
-            before_predict is not None
-            and n_searched >= cfg.health.min_measured
-            and n_found < cfg.klt_trigger_ratio * n_searched
-        ):
-            recovered = self._klt_recovery(gray, dt_s, before_predict, frame_index)
+        frame = predict_frame(store, self.camera, cfg.sigma_pixel)
+        search_frame(frame, gray, store, self.camera, cfg.search, cfg.patches,
+                     cfg.max_searched_per_frame)
+        if before_predict is not None and needs_recovery(frame, cfg.health.min_measured,
+                                                         cfg.klt_trigger_ratio):
+            assert self._prev_gray is not None
+            recovered = klt_recover(gray, self._prev_gray, store, self.camera, dt_s,
+                                    before_predict, frame_no - 1, cfg, self._rng)
             if recovered is not None:
-                pred, S, result = recovered
+                log.debug("frame %d: KLT recovery", frame_no)
+                frame = recovered
         timing["search"] = (time.perf_counter() - t) * 1e3
 
         t = time.perf_counter()
-        accepted, nis = self._update(pred, S, result)
+        reject_and_update(frame, state, self.camera, self.rejection, self._rng)
         timing["update"] = (time.perf_counter() - t) * 1e3
-
-        for row, fid in enumerate(pred.feature_ids):
-            track = self.tracks[int(fid)]
-            if result.searched[row]:
-                track.attempts += 1
-            if accepted[row]:
-                track.matches += 1
-                track.last_seen_frame = frame_index
-                track.last_uv_px = result.uv_px[row].copy()
-        return _FrameMatches(pred, S, result, accepted, nis)
-
-    def _klt_recovery(
-        self,
-        gray: np.ndarray,
-        dt_s: float,
-        before_predict: tuple[np.ndarray, np.ndarray],
-        frame_index: int,
-    ) -> tuple[measurement.MeasurementPrediction, np.ndarray, SearchResult] | None:
-        """Liu et al. 2014: estimate the sudden velocity change from KLT tracks, use it as
-        the mean of the process noise, predict again and search again."""
-        assert self.state is not None and self._prev_gray is not None
-        ids = [fid for fid, tr in self.tracks.items()
-               if tr.last_seen_frame == frame_index - 1 and tr.last_uv_px is not None]
-        if len(ids) < self.config.health.min_measured:
-            return None
-        uv_prev = np.array([self.tracks[f].last_uv_px for f in ids])
-        guess = measurement.predict_measurements(self.state, self.camera, feature_ids=ids,
-                                               with_jacobians=False)
-        uv_guess = np.where(guess.visible[:, None], guess.uv_px, uv_prev)
-        uv_klt, ok = klt_track(self._prev_gray, gray, uv_prev, uv_guess, self.config.klt)
-        if ok.sum() < self.config.health.min_measured:
-            return None
-        self.state.restore_camera_rows(*before_predict)
-        mean_impulse = klt_motion_impulse(self.state, self.camera, ids, uv_klt, ok, dt_s,
-                                          self.config, self._rng)
-        if mean_impulse is None:
-            motion.predict(self.state, dt_s, self.config.motion)
-            return None
-        log.debug("frame %d: KLT recovery, mean impulse %s", frame_index, mean_impulse)
-        motion.predict(self.state, dt_s, self.config.motion, mean_impulse=mean_impulse)
-        pred2, S2 = self._predicted_visible()
-        return pred2, S2, self._search(gray, pred2, S2)
-
-    def _update(
-        self, pred: measurement.MeasurementPrediction, S: np.ndarray, result: SearchResult
-    ) -> tuple[np.ndarray, float | None]:
-        """Outlier rejection and the EKF update. Returns (accepted (N,) bool, mean NIS)."""
-        assert self.state is not None
-        cfg = self.config
-        found = result.found & pred.visible
-        accepted = np.zeros(len(found), dtype=bool)
-        if not found.any():
-            return accepted, None
-        innov = result.uv_px - pred.uv_px
-        nis_all = np.einsum("ni,nij,nj->n", innov, np.linalg.inv(S), innov)
-        if cfg.outlier_rejection == "ransac":
-            res = one_point_ransac(self.state, self.camera, pred, S, result.uv_px, found,
-                                   cfg.sigma_pixel, self._rng, cfg.ransac)
-            accepted[np.asarray(res.inliers, dtype=int)] = True
-        else:
-            if cfg.outlier_rejection == "jcbb":  # Liu et al. 2014; Neira & Tardos 2001
-                found &= jcbb_matches(self.state, pred, result.uv_px, found,
-                                      cfg.sigma_pixel, cfg.jcbb).compatible
-            rows = np.flatnonzero(found)
-            if rows.size:
-                if cfg.iterated.iterations > 1:  # iterated EKF (Liu et al. 2014)
-                    iterated_ekf_update(self.state, self.camera, pred, rows,
-                                        result.uv_px[rows], cfg.sigma_pixel,
-                                        iterations=cfg.iterated.iterations,
-                                        step_tolerance=cfg.iterated.step_tolerance)
-                else:
-                    ekf_update(self.state, pred, rows, result.uv_px[rows], cfg.sigma_pixel)
-            accepted[rows] = True
-        nis = float(nis_all[accepted].mean()) if accepted.any() else None
-        return accepted, nis
-
-    # ------------------------------------------------------------------ map management
-    def _manage_map(self, gray: np.ndarray, frame_index: int, matches: _FrameMatches) -> None:
-        assert self.state is not None
-        cfg = self.config
-        self._remove(features_to_delete(self.tracks, cfg.map))
-        self._convert_low_linearity()
-        n_measured = int(matches.accepted.sum())
-        n_add = n_features_to_add(n_measured, len(self.tracks), cfg.map)
-        wanted = cfg.map.target_measured - n_measured
-        if wanted > n_add and len(self.tracks) >= cfg.map.max_features:
-            self._remove(features_to_evict(self.tracks, wanted - n_add, frame_index, cfg.map))
-            n_add = n_features_to_add(n_measured, len(self.tracks), cfg.map)
-        if self.delayed is not None:
-            n_add -= self._promote_delayed(gray, frame_index)
-        if n_add > 0:
-            self._add_features(gray, frame_index, n_add, matches.pred,
-                               delayed=self.delayed is not None)
-
-    def _promote_delayed(self, gray: np.ndarray, frame_index: int) -> int:
-        """Davison's delayed initialisation: step the partial features, add the converged
-        ones as XYZ features. Returns how many were added."""
-        assert self.state is not None and self.delayed is not None
-        promoted = self.delayed.step(gray, self.state.x_v, self.state.P_vv)
-        room = self.config.map.max_features - len(self.tracks)
-        for p in promoted[:max(room, 0)]:
-            fid = self.state.add_feature(FeatureKind.XYZ, p.y, p.dy_dxv, p.dy_dm, p.R_m)
-            self.tracks[fid] = FeatureTrack(fid, p.appearance, p.uv_px, frame_index)
-        return min(len(promoted), max(room, 0))
-
-    def _remove(self, feature_ids: list[int]) -> None:
-        """Delete features from the state (one compaction) and their image records."""
-        assert self.state is not None
-        self.state.remove_features(feature_ids)
-        for fid in feature_ids:
-            del self.tracks[fid]
-
-    def _convert_low_linearity(self) -> None:
-        """Inverse depth -> XYZ when the linearity index is low (Civera et al. 2008).
-        An inverse-depth feature whose inverse depth went negative (behind the camera that
-        first saw it) is deleted: no consistent point explains it."""
-        assert self.state is not None
-        slots = [sl for sl in self.state.slots() if sl.kind == FeatureKind.INVERSE_DEPTH]
-        if not slots:
-            return
-        starts = np.array([sl.start for sl in slots])
-        Y = self.state.x[starts[:, None] + np.arange(6)]
-        var_rho = self.state.P[starts + 5, starts + 5]
-        L = linearity_indices(Y, var_rho, self.state.x_v[0:3])
-        self._remove([sl.feature_id for sl, y in zip(slots, Y) if y[5] <= 0.0])
-        threshold = self.config.features.linearity_threshold
-        # slots move as features change size: look each one up anew
-        for fid in [sl.feature_id for sl, y, li in zip(slots, Y, L)
-                    if y[5] > 0.0 and li < threshold]:
-            y = self.state.x[self.state.slot(fid).sl]
-            p_w, dp_dy = inverse_depth_to_xyz(y)
-            self.state.reparametrise(fid, FeatureKind.XYZ, p_w, dp_dy)
-
-    def _add_features(
-        self,
-        gray: np.ndarray,
-        frame_index: int,
-        n_wanted: int,
-        pred: measurement.MeasurementPrediction | None = None,
-        delayed: bool = False,
-    ) -> None:
-        """Detect up to ``n_wanted`` corners away from the current features and start
-        them: undelayed inverse-depth features, or (``delayed``) particle sets."""
-        assert self.state is not None
-        cfg = self.config
-        if pred is None or list(pred.feature_ids) != self.state.feature_ids():
-            # features were deleted, converted or promoted since: predict the current map
-            pred = measurement.predict_measurements(self.state, self.camera,
-                                                    with_jacobians=False)
-        avoid = pred.uv_px[pred.visible] if len(pred.feature_ids) else np.zeros((0, 2))
-        if self.delayed is not None:
-            avoid = np.concatenate([avoid, self.delayed.pixels()])
-            if delayed:
-                n_wanted = min(n_wanted, cfg.max_partial_features - len(self.delayed.partials))
-                if n_wanted <= 0:
-                    return
-        corners = detect_corners(gray, n_wanted, avoid, cfg.detection, self._rng)
-        rho0, sigma_rho = self._inverse_depth_prior(pred)
-        for uv in corners[:n_wanted]:
-            appearance = self._appearance(gray, uv)
-            if appearance is None:
-                continue
-            if delayed:
-                assert self.delayed is not None
-                self.delayed.start(self.state.x_v, self.state.P_vv, uv, appearance)
-                continue
-            y, dy_dxv, dy_dm, R_m = init_inverse_depth(
-                self.state.x_v, uv, self.camera, rho0, sigma_rho, cfg.sigma_pixel,
-            )
-            fid = self.state.add_feature(FeatureKind.INVERSE_DEPTH, y, dy_dxv, dy_dm, R_m)
-            self.tracks[fid] = FeatureTrack(fid, appearance, np.asarray(uv, float).copy(),
-                                            frame_index)
-
-    def _inverse_depth_prior(
-        self, pred: measurement.MeasurementPrediction
-    ) -> tuple[float, float]:
-        """Prior (rho0, sigma_rho) of a new inverse-depth feature, 1/m.
-
-        Departure from Civera et al. 2008, who use one fixed prior: a new feature most
-        likely lies at the depth of the scene already mapped, so rho0 is the inverse of the
-        median depth of the visible XYZ features (the start-up target, converted
-        features), with the configured relative spread. A prior far from the scene's
-        depth biases every new feature the same way, and the filter then explains their
-        image motion with a wrongly scaled translation (seen with a metric target start:
-        translation underestimated threefold). Without XYZ features the configured prior
-        holds (its value then sets the map's arbitrary scale).
-        """
-        cfg = self.config.features
-        assert self.state is not None
-        if not self.config.adaptive_depth_prior:
-            return cfg.rho0_inv_m, cfg.sigma_rho_inv_m
-        depths = [
-            float(pred.p_c[row, 2])
-            for row, fid in enumerate(pred.feature_ids)
-            if pred.visible[row] and self.state.slot(int(fid)).kind == FeatureKind.XYZ
-        ]
-        if len(depths) < 3:
-            return cfg.rho0_inv_m, cfg.sigma_rho_inv_m
-        rho0 = 1.0 / max(float(np.median(depths)), 1e-6)
-        return rho0, rho0 * cfg.sigma_rho_inv_m / cfg.rho0_inv_m
+        store.record_frame(frame.feature_ids, frame.search.searched, frame.accepted,
+                           frame.search.uv_px, frame_no)
+        return frame
 
     # ------------------------------------------------------------------ output
     def _T_w_c(self) -> np.ndarray:
@@ -554,30 +382,30 @@ class Frontend:
         self,
         timestamp_s: float,
         frame_index: int,
-        matches: _FrameMatches | None,
+        frame: FrameFeatures | None,
         health: TrackingState,
         reinitialised: bool,
+        relocalised: bool,
         timing: dict[str, float],
     ) -> Estimate:
-        if self.state is None:  # still waiting for the target
+        state = self.state
+        if state is None:  # waiting for the target, or relocalising
             return Estimate(timestamp_s, frame_index, self._last_T_w_c.copy(),
                             np.eye(6) * 1e6, np.zeros(3), np.zeros(3),
-                            TrackingState.INITIALISING, (), timing, False)
-        x_v = self.state.x_v
-        rows: dict[int, int] = {}
-        if matches is not None:
-            rows = {int(fid): r for r, fid in enumerate(matches.pred.feature_ids)}
-        points, covs_w, kinds = map_points(self.state)
+                            health, (), timing, False)
+        x_v = state.x_v
+        rows = frame.row_of() if frame is not None else {}
+        points, covs_w, kinds = map_points(state)
         reports = []
-        for slot, p_w, cov, kind in zip(self.state.slots(), points, covs_w, kinds):
+        for slot, p_w, cov, kind in zip(state.slots(), points, covs_w, kinds):
             r = rows.get(slot.feature_id)
-            if r is not None and matches is not None and matches.pred.visible[r]:
-                res = matches.result
+            if r is not None and frame is not None and frame.pred.visible[r]:
+                res = frame.search
                 reports.append(FeatureReport(
                     slot.feature_id, p_w, cov, kind,
-                    uv_predicted=matches.pred.uv_px[r].copy(), S=matches.S[r].copy(),
+                    uv_predicted=frame.pred.uv_px[r].copy(), S=frame.S[r].copy(),
                     uv_measured=res.uv_px[r].copy() if res.found[r] else None,
-                    matched=bool(matches.accepted[r]), searched=bool(res.searched[r]),
+                    matched=bool(frame.accepted[r]), searched=bool(res.searched[r]),
                 ))
             else:
                 reports.append(FeatureReport(slot.feature_id, p_w, cov, kind))
@@ -585,11 +413,12 @@ class Frontend:
             timestamp=timestamp_s,
             frame_index=frame_index,
             T_w_c=pose_matrix(x_v[0:3], x_v[3:7]),
-            pose_cov_w=pose_covariance_w(x_v, self.state.P_vv),
+            pose_cov_w=pose_covariance_w(x_v, state.P_vv),
             v_w=x_v[7:10].copy(),
             omega_c=x_v[10:13].copy(),
             state=health,
             features=tuple(reports),
             timing_ms=timing,
             reinitialised=reinitialised,
+            relocalised=relocalised,
         )

@@ -43,13 +43,14 @@ compatible, and after the first descent at least a greedy maximal set) and
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from .configuration import setting
+from .gating import chi2_quantile, chi2_quantiles_even_dof
+from .gating import nis as gated_nis
 from .measurement import MeasurementPrediction, feature_columns
 from .state import FilterState
 
@@ -88,54 +89,6 @@ class JcbbResult:
     joint_nis: float
     nodes: int
     complete: bool
-
-
-def _normal_quantile(probability: float) -> float:
-    """Phi^{-1}(p) by Newton's method on Phi(z) = (1 + erf(z / sqrt 2)) / 2."""
-    z = 0.0
-    for _ in range(60):
-        step = (0.5 * (1.0 + math.erf(z / math.sqrt(2.0))) - probability) / (
-            math.exp(-0.5 * z * z) / math.sqrt(2.0 * math.pi)
-        )
-        z -= max(min(step, 2.0), -2.0)
-        if abs(step) < 1e-13:
-            break
-    return z
-
-
-def chi2_quantiles_even_dof(k_max: int, probability: float) -> np.ndarray:
-    """chi2 quantiles for 2, 4, ..., 2 k_max degrees of freedom: (k_max,).
-
-    For 2k degrees of freedom the upper tail has a closed form (a Poisson sum)
-    Q(x) = exp(-x/2) sum_{i<k} (x/2)^i / i!, evaluated in the log domain. Newton's method on
-    Q(x) = 1 - p, vectorised over k, starts from the Wilson-Hilferty approximation
-    (within ~1 %) and converges to ~1e-12 relative in a few steps; no scipy needed.
-    """
-    if k_max <= 0:
-        return np.zeros(0)
-    if not 0.0 < probability < 1.0:
-        raise ValueError(f"probability must be in (0, 1), got {probability}")
-    k = np.arange(1, k_max + 1, dtype=np.float64)
-    i = np.arange(k_max, dtype=np.float64)
-    log_fact = np.array([math.lgamma(v + 1.0) for v in i])  # log i!
-    mask = i[None, :] < k[:, None]  # (k_max, k_max): terms i < k of each row
-    dof = 2.0 * k
-    z = _normal_quantile(probability)
-    h = 2.0 / (9.0 * dof)
-    x = np.maximum(dof * (1.0 - h + z * np.sqrt(h)) ** 3, 1e-3)  # Wilson-Hilferty
-    tail = 1.0 - probability
-    for _ in range(50):
-        half = x / 2.0
-        log_terms = np.where(mask, i[None, :] * np.log(half)[:, None] - log_fact[None, :], -np.inf)
-        top = log_terms.max(axis=1)
-        log_q = top + np.log(np.exp(log_terms - top[:, None]).sum(axis=1)) - half
-        # chi2 density with 2k dof: x^(k-1) exp(-x/2) / (2^k (k-1)!)
-        log_pdf = (k - 1.0) * np.log(x) - half - k * math.log(2.0) - log_fact[k.astype(int) - 1]
-        step = (np.exp(log_q) - tail) / np.exp(log_pdf)
-        x = np.maximum(x + step, 0.5 * x)
-        if np.all(np.abs(step) < 1e-12 * x):
-            break
-    return x
 
 
 def joint_innovation_covariance(
@@ -180,15 +133,6 @@ def joint_innovation_covariance(
     S = 0.5 * (S + S.T)  # exact symmetry; the two triangles are rounded differently
     S[np.diag_indices(2 * m)] += sigma_px**2
     return S
-
-
-def _block_nis(e: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """e_j^T C_j^{-1} e_j for (R, 2) innovations and (R, 2, 2) covariances: (R,)."""
-    a, b, d = C[:, 0, 0], C[:, 0, 1], C[:, 1, 1]
-    det = a * d - b * b
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q = (d * e[:, 0] ** 2 - 2.0 * b * e[:, 0] * e[:, 1] + a * e[:, 1] ** 2) / det
-    return np.where(det > 0, q, np.inf)
 
 
 class _Search:
@@ -243,7 +187,7 @@ class _Search:
         if R == 0:
             self._leaf(nis)
             return
-        d = np.where(undecided, _block_nis(e, blocks), np.inf)
+        d = np.where(undecided, gated_nis(e, blocks), np.inf)
         alive = nis + d < self.thresholds[k + R - 1]
         R_alive = int(alive.sum())
         if k + R_alive <= len(self.best):
@@ -312,14 +256,14 @@ def jcbb_search(
                 cache[j] = np.asarray(fn(j), dtype=np.float64)
             return cache[j]
 
-    gate2 = -2.0 * math.log1p(-cfg.probability)  # chi2 quantile, 2 dof (closed form)
+    gate2 = chi2_quantile(cfg.probability, 2)
     cand_idx = np.flatnonzero(cand)
     rows = (2 * cand_idx[:, None] + np.array([0, 1])).ravel()
     S_c = np.empty((rows.size, rows.size))
     for c, j in enumerate(cand_idx):
         S_c[:, 2 * c : 2 * c + 2] = column_block(int(j))[rows]
     ar = np.arange(cand_idx.size)
-    individual_nis = _block_nis(nu[cand_idx], S_c.reshape(ar.size, 2, ar.size, 2)[ar, :, ar, :])
+    individual_nis = gated_nis(nu[cand_idx], S_c.reshape(ar.size, 2, ar.size, 2)[ar, :, ar, :])
     keep = np.flatnonzero(individual_nis < gate2)
     order = cand_idx[keep]
     keep_rows = (2 * keep[:, None] + np.array([0, 1])).ravel()

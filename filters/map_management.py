@@ -6,18 +6,33 @@ features are added while fewer than a target number are measured (Civera et al. 
 about 25). The state size is bounded: when full, the least useful feature (lowest match
 ratio among those not seen recently) is evicted to make room.
 
-The image-side record of a feature (its patch, where it was first seen) lives here too,
-outside the filter state: the EKF state holds only the geometry.
+The policy functions read the feature store's records; :func:`manage_map` is the
+front end's map stage over the store and the frame's working set, and
+:func:`add_new_features` starts new features (also used to start a map). Frame numbers are
+the front end's processed-frame counts.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .camera import CameraModel
 from .configuration import setting
-from .patches import FeatureAppearance
+from .detection import detect_corners
+from .features import FeatureRecord, FeatureStore
+from .frame import FrameFeatures, predict_pixels
+from .geometry import pose_matrix
+from .inverse_depth import init_inverse_depth, inverse_depth_to_xyz, linearity_indices
+from .measurement import MeasurementPrediction
+from .patches import make_appearance
+from .state import FeatureKind
+
+if TYPE_CHECKING:
+    from .config import FrontendConfig
 
 
 @dataclass(frozen=True)
@@ -40,39 +55,7 @@ class MapConfig:
     )
 
 
-@dataclass
-class FeatureTrack:
-    """Image-side record of one map feature.
-
-    Attributes:
-        feature_id: id of the feature's slice in the filter state.
-        appearance: its patches at the first observation and the pose then (for warping
-            the patch to the predicted view, Davison 2007 sec. 3.6).
-        uv_init_px: (2,) pixel of the first observation.
-        frame_init: frame index of the first observation.
-        attempts: frames in which the feature was predicted in view and searched.
-        matches: frames in which it was matched and accepted as an inlier.
-        last_seen_frame: frame index of the last accepted match.
-        last_uv_px: (2,) pixel of the last accepted match (for KLT), or None.
-        known: a feature of the start-up target (never deleted).
-    """
-
-    feature_id: int
-    appearance: FeatureAppearance
-    uv_init_px: np.ndarray
-    frame_init: int
-    attempts: int = 0
-    matches: int = 0
-    last_seen_frame: int = -1
-    last_uv_px: np.ndarray | None = None
-    known: bool = False
-
-    @property
-    def match_ratio(self) -> float:
-        return self.matches / self.attempts if self.attempts else 1.0
-
-
-def features_to_delete(tracks: dict[int, FeatureTrack], config: MapConfig) -> list[int]:
+def features_to_delete(tracks: Mapping[int, FeatureRecord], config: MapConfig) -> list[int]:
     """Ids of features matched in fewer than ``delete_min_ratio`` of more than
     ``delete_min_attempts`` attempts (Davison 2007). Known target features are kept."""
     return [
@@ -85,10 +68,11 @@ def features_to_delete(tracks: dict[int, FeatureTrack], config: MapConfig) -> li
 
 
 def features_to_evict(
-    tracks: dict[int, FeatureTrack], n_needed: int, frame_index: int, config: MapConfig
+    tracks: Mapping[int, FeatureRecord], n_needed: int, frame_index: int, config: MapConfig
 ) -> list[int]:
     """Up to ``n_needed`` ids to evict to make room: features unseen for
-    ``unseen_frames_evictable`` frames, the longest unseen first."""
+    ``unseen_frames_evictable`` processed frames (``frame_index`` is the current
+    processed-frame count), the longest unseen first."""
     if n_needed <= 0:
         return []
     stale = [
@@ -106,3 +90,115 @@ def n_features_to_add(n_measured: int, n_in_state: int, config: MapConfig) -> in
     wanted = config.target_measured - n_measured
     room = config.max_features - n_in_state
     return max(0, min(wanted, room, config.max_new_per_frame))
+
+
+def convert_low_linearity(store: FeatureStore, threshold: float) -> None:
+    """Inverse depth -> XYZ when the linearity index is low (Civera et al. 2008, sec. V).
+    An inverse-depth feature whose inverse depth went negative (behind the camera that
+    first saw it) is deleted: no consistent point explains it."""
+    state = store.state
+    slots = [sl for sl in state.slots() if sl.kind == FeatureKind.INVERSE_DEPTH]
+    if not slots:
+        return
+    starts = np.array([sl.start for sl in slots])
+    Y = state.x[starts[:, None] + np.arange(6)]
+    var_rho = state.P[starts + 5, starts + 5]
+    L = linearity_indices(Y, var_rho, state.x_v[0:3])
+    store.remove([sl.feature_id for sl, y in zip(slots, Y) if y[5] <= 0.0])
+    # slots move as features change size: look each one up anew
+    for fid in [sl.feature_id for sl, y, li in zip(slots, Y, L)
+                if y[5] > 0.0 and li < threshold]:
+        y = state.x[state.slot(fid).sl]
+        p_w, dp_dy = inverse_depth_to_xyz(y)
+        store.convert(fid, FeatureKind.XYZ, p_w, dp_dy)
+
+
+def inverse_depth_prior(store: FeatureStore, pred: MeasurementPrediction,
+                        config: FrontendConfig) -> tuple[float, float]:
+    """Prior (rho0, sigma_rho) of a new inverse-depth feature, 1/m.
+
+    Departure from Civera et al. 2008, who use one fixed prior: a new feature most
+    likely lies at the depth of the scene already mapped, so rho0 is the inverse of the
+    median depth of the visible XYZ features (the start-up target, converted
+    features, relocalisation seeds), with the configured relative spread. A prior far from
+    the scene's depth biases every new feature the same way, and the filter then explains
+    their image motion with a wrongly scaled translation (seen with a metric target start:
+    translation underestimated threefold). Without XYZ features the configured prior
+    holds (its value then sets the map's arbitrary scale).
+    """
+    cfg = config.features
+    if not config.adaptive_depth_prior:
+        return cfg.rho0_inv_m, cfg.sigma_rho_inv_m
+    depths = [
+        float(pred.p_c[row, 2])
+        for row, fid in enumerate(pred.feature_ids)
+        if pred.visible[row] and store.kind(int(fid)) == FeatureKind.XYZ
+    ]
+    if len(depths) < 3:
+        return cfg.rho0_inv_m, cfg.sigma_rho_inv_m
+    rho0 = 1.0 / max(float(np.median(depths)), 1e-6)
+    return rho0, rho0 * cfg.sigma_rho_inv_m / cfg.rho0_inv_m
+
+
+def add_new_features(
+    store: FeatureStore,
+    gray: np.ndarray,
+    camera: CameraModel,
+    config: FrontendConfig,
+    rng: np.random.Generator,
+    n_wanted: int,
+    frame_no: int,
+    frame: FrameFeatures | None = None,
+    delayed: bool = False,
+) -> None:
+    """Detect up to ``n_wanted`` corners away from the current features and start them:
+    undelayed inverse-depth features (Civera et al. 2008), or (``delayed``) particle sets
+    (Davison 2003). ``frame``: this frame's working set; its (prior) predictions place
+    the corners while the layout is unchanged, otherwise the current map is predicted."""
+    state = store.state
+    pred = (frame.pred if frame is not None and frame.is_current(store)
+            else predict_pixels(store, camera))
+    avoid = pred.uv_px[pred.visible] if len(pred.feature_ids) else np.zeros((0, 2))
+    if store.delayed is not None:
+        avoid = np.concatenate([avoid, store.partial_pixels()])
+        if delayed:
+            n_wanted = min(n_wanted, config.max_partial_features - store.n_partial())
+            if n_wanted <= 0:
+                return
+    corners = detect_corners(gray, n_wanted, avoid, config.detection, rng)
+    rho0, sigma_rho = inverse_depth_prior(store, pred, config)
+    T_w_c = pose_matrix(state.x_v[0:3], state.x_v[3:7])
+    for uv in corners[:n_wanted]:
+        appearance = make_appearance(gray, uv, camera, T_w_c, config.patches)
+        if appearance is None:
+            continue
+        if delayed:
+            store.start_partial(uv, appearance)
+            continue
+        y, dy_dxv, dy_dm, R_m = init_inverse_depth(
+            state.x_v, uv, camera, rho0, sigma_rho, config.sigma_pixel,
+        )
+        store.add(FeatureKind.INVERSE_DEPTH, y, dy_dxv, dy_dm, R_m, appearance, uv, frame_no)
+
+
+def manage_map(store: FeatureStore, frame: FrameFeatures, gray: np.ndarray,
+               camera: CameraModel, config: FrontendConfig, rng: np.random.Generator,
+               frame_no: int) -> None:
+    """The map stage of one frame (Davison 2007 sec. 3.7, Civera et al. 2010): delete
+    features found in fewer than half of their attempts, convert linear inverse-depth
+    features to XYZ, evict stale features when the state is full, promote converged
+    partial features, and add new ones while fewer than the target are measured."""
+    cfg = config.map
+    store.remove(features_to_delete(store.records, cfg))
+    convert_low_linearity(store, config.features.linearity_threshold)
+    n_measured = frame.n_accepted
+    n_add = n_features_to_add(n_measured, len(store), cfg)
+    wanted = cfg.target_measured - n_measured
+    if wanted > n_add and len(store) >= cfg.max_features:
+        store.remove(features_to_evict(store.records, wanted - n_add, frame_no, cfg))
+        n_add = n_features_to_add(n_measured, len(store), cfg)
+    if store.delayed is not None:
+        n_add -= store.step_partials(gray, frame_no, cfg.max_features - len(store))
+    if n_add > 0:
+        add_new_features(store, gray, camera, config, rng, n_add, frame_no, frame,
+                         delayed=store.delayed is not None)

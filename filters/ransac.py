@@ -35,6 +35,8 @@ import numpy as np
 
 from .camera import CameraModel
 from .configuration import ConfigError, setting
+from .gating import chi2_quantile
+from .gating import nis as gated_nis
 from .measurement import MeasurementPrediction, innovation_covariances, predict_measurements
 from .state import FilterState
 from .update import ekf_update, kalman_correction
@@ -88,11 +90,6 @@ class RansacResult:
         return np.sort(np.concatenate([self.low_innovation_inliers, self.rescued]))
 
 
-def chi2_2dof_quantile(probability: float) -> float:
-    """Quantile of chi2 with 2 degrees of freedom: -2 ln(1 - p) (closed form)."""
-    return math.inf if probability >= 1.0 else -2.0 * math.log1p(-probability)
-
-
 def hypotheses_needed(inlier_ratio: float, probability: float) -> float:
     """Civera et al. 2010, eq. 1 with a 1-point model: log(1 - p) / log(1 - inlier_ratio)."""
     if inlier_ratio >= 1.0:
@@ -100,13 +97,6 @@ def hypotheses_needed(inlier_ratio: float, probability: float) -> float:
     if inlier_ratio <= 0.0:
         return math.inf
     return math.log1p(-probability) / math.log1p(-inlier_ratio)
-
-
-def _nis(nu: np.ndarray, S: np.ndarray) -> np.ndarray:
-    """nu^T S^-1 nu for (N, 2) innovations and (N, 2, 2) covariances: (N,)."""
-    a, b, d = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
-    det = a * d - b * b
-    return (d * nu[:, 0] ** 2 - 2 * b * nu[:, 0] * nu[:, 1] + a * nu[:, 1] ** 2) / det
 
 
 def one_point_ransac(
@@ -138,8 +128,8 @@ def one_point_ransac(
     matched = np.asarray(matched, bool) & np.asarray(pred.visible, bool)
     nu = np.where(matched[:, None], z_px - pred.uv_px, 0.0)
     nis = np.full(N, np.inf)
-    nis[matched] = _nis(nu[matched], np.asarray(S)[matched])
-    cand = np.flatnonzero(matched & (nis < chi2_2dof_quantile(config.prior_gate_probability)))
+    nis[matched] = gated_nis(nu[matched], np.asarray(S)[matched])
+    cand = np.flatnonzero(matched & (nis < chi2_quantile(config.prior_gate_probability, 2)))
     empty = np.zeros(0, dtype=np.int64)
     if cand.size == 0:
         return RansacResult(empty, empty, np.flatnonzero(matched), 0, 0.0)
@@ -183,9 +173,9 @@ def one_point_ransac(
         else:  # nothing changed the state: the prior prediction is still valid
             pred_r, S_r, rows_r = pred, np.asarray(S), rest
         uv_r = np.asarray(pred_r.uv_px)[rows_r]
-        nis_r = _nis(z_px[rest] - uv_r, np.asarray(S_r)[rows_r])
+        nis_r = gated_nis(z_px[rest] - uv_r, np.asarray(S_r)[rows_r])
         ok = np.asarray(pred_r.visible, bool)[rows_r] & (
-            nis_r < chi2_2dof_quantile(config.rescue_probability)
+            nis_r < chi2_quantile(config.rescue_probability, 2)
         )
         if ok.any():
             ekf_update(state, pred_r, rows_r[ok], z_px[rest[ok]], sigma_px)

@@ -30,8 +30,29 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from .configuration import setting
+
 if TYPE_CHECKING:
     from .estimate import Estimate
+
+
+@dataclass(frozen=True)
+class RelocalisationConfig:
+    """The front end's side of relocalisation (the ``frontend.relocalisation`` section).
+
+    Used only when the front end is given a :class:`Relocaliser`; without one the filter
+    starts a new map on the frame after it is lost, as before.
+    """
+
+    timeout_s: float = setting(
+        3.0, low=0.0, high=3600.0,
+        doc="when lost (or at start-up with a loaded map), try relocalising for this much "
+            "frame time before starting a new map, s",
+    )
+    max_seeds: int = setting(
+        40, low=3, high=1000,
+        doc="map points taken as XYZ features when restarting from a relocalisation",
+    )
 
 
 @dataclass(frozen=True)

@@ -8,8 +8,9 @@ its innovation covariance S (2x2, pixels^2) define the gate
 an ellipse (chi2 with 2 dof: 5.99 for 95 % as in Civera's code, 9.0 for Davison's
 "3 sigma"; note chi2(2) 3-sigma probability 99.7 % would be 11.8). For every feature:
 
-1. the ellipse's bounding box (half sides sqrt(gate * S_xx), sqrt(gate * S_yy)); a feature
-   whose box is larger than ``max_box_px`` is not searched this frame (``searched`` False,
+1. the ellipse's bounding box (half sides sqrt(gate * S_xx), sqrt(gate * S_yy),
+   ``gating.gate_half_extents``); a feature whose box is larger than ``max_box_px``
+   (``gating.gate_fits``) is not searched this frame (``searched`` False,
    Davison 2007: too uncertain to be worth the cost), nor one whose box has no pixel where
    the template fits in the image;
 2. zero-mean NCC of the template against every position of the box (one
@@ -32,6 +33,7 @@ import cv2
 import numpy as np
 
 from .configuration import setting
+from .gating import gate_fits, gate_half_extents
 
 SUBPIXEL_METHODS = ("none", "parabola", "lk")
 
@@ -41,8 +43,9 @@ class SearchConfig:
     """Active-search settings (the ``search:`` section)."""
 
     gate_chi2: float = setting(5.991, low=0.1, high=100.0,
-                               doc="chi2(2) gate on the Mahalanobis distance^2 "
-                                   "(5.991 = 95 %, 9.0 = Davison's 3 sigma)")
+                               doc="chi2(2) gate on the Mahalanobis distance^2, a quantile: "
+                                   "probability = 1 - exp(-gate/2) (5.991 = 95 %, 9.0 = "
+                                   "Davison's 3 sigma = 98.9 %; gating.chi2_probability)")
     max_box_px: float = setting(120.0, low=3.0, high=2000.0,
                                 doc="skip a feature whose gate bounding box side exceeds this, px")
     min_ncc: float = setting(0.8, low=-1.0, high=1.0, doc="NCC acceptance threshold")
@@ -78,14 +81,6 @@ class SearchResult:
     score: np.ndarray
     searched: np.ndarray
     ambiguous: np.ndarray
-
-
-def gate_half_extents(S: np.ndarray, gate_chi2: float) -> np.ndarray:
-    """(N, 2) half sides (px) of the bounding boxes of the gate ellipses of (N, 2, 2) S:
-    the extreme of x over {d: d^T S^-1 d <= g} is sqrt(g S_xx)."""
-    S = np.asarray(S, dtype=np.float64).reshape(-1, 2, 2)
-    diag = np.stack([S[:, 0, 0], S[:, 1, 1]], axis=1)
-    return np.asarray(np.sqrt(gate_chi2 * np.clip(diag, 0.0, None)))
 
 
 def _parabola_offset(left: float, centre: float, right: float) -> float:
@@ -138,8 +133,7 @@ def active_search(
     safe_det = np.where(pd, det, 1.0)
     ia, ib, ic = c / safe_det, -b / safe_det, a / safe_det
     half = gate_half_extents(S, config.gate_chi2)
-    small = pd & (2.0 * half[:, 0] + 1.0 <= config.max_box_px) & (
-        2.0 * half[:, 1] + 1.0 <= config.max_box_px)
+    small = pd & gate_fits(S, config.gate_chi2, config.max_box_px)
     h_img, w_img = gray.shape[:2]
     gate = config.gate_chi2
 

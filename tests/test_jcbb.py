@@ -8,9 +8,9 @@ import itertools
 import numpy as np
 import pytest
 from monoslam.filters.configuration import ConfigError, section_from_mapping
+from monoslam.filters.gating import chi2_quantiles_even_dof
 from monoslam.filters.jcbb import (
     JcbbConfig,
-    chi2_quantiles_even_dof,
     jcbb,
     jcbb_matches,
     jcbb_search,
@@ -90,15 +90,6 @@ def test_config_section_validates_ranges() -> None:
     assert section_from_mapping(JcbbConfig, {"max_nodes": 200}).max_nodes == 200
     with pytest.raises(ConfigError, match=r"jcbb\.max_nodes"):
         section_from_mapping(JcbbConfig, {"max_nodes": 0}, prefix="jcbb")
-
-
-def test_chi2_quantiles_match_tables() -> None:
-    q99 = chi2_quantiles_even_dof(10, 0.99)
-    assert q99[0] == pytest.approx(-2 * np.log(0.01), rel=1e-9)  # closed form for 2 dof
-    assert q99[1] == pytest.approx(13.2767, abs=1e-4)
-    assert q99[9] == pytest.approx(37.5662, abs=1e-4)
-    assert chi2_quantiles_even_dof(10, 0.95)[9] == pytest.approx(31.4104, abs=1e-4)
-    assert chi2_quantiles_even_dof(60, 0.99)[59] == pytest.approx(158.950, abs=1e-3)
 
 
 def test_finds_planted_compatible_set() -> None:

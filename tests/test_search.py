@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from monoslam.filters.configuration import ConfigError, section_from_mapping
 from monoslam.filters.detection import DetectionConfig, detect_corners
+from monoslam.filters.gating import gate_half_extents
 from monoslam.filters.patches import extract_patch
 from monoslam.filters.search import (
     SearchConfig,
     active_search,
-    gate_half_extents,
     refine_translation_lk,
 )
 

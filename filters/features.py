@@ -1,0 +1,175 @@
+"""The feature store: the one owner of every map feature of one filter run.
+
+A feature is one thing with several parts, all kept here under its stable id:
+
+- its slot in the EKF state (through :class:`~monoslam.filters.state.FilterState`, still
+  the only writer of x and P): inverse depth (Civera et al. 2008) or XYZ;
+- its appearance (the patch and the pose it was cut at, Davison 2007 sec. 3.6);
+- its track counters (attempts, matches, last processed frame it was matched in and
+  where), the input of map management (Davison 2007 sec. 3.7) and KLT recovery;
+- or, before it has a slot, a partial particle set of depth hypotheses (Davison 2003
+  sec. 5; :mod:`~monoslam.filters.delayed_init`).
+
+Its only operations are :meth:`FeatureStore.add`, :meth:`~FeatureStore.remove`,
+:meth:`~FeatureStore.convert` (inverse depth -> XYZ), :meth:`~FeatureStore.start_partial`
+and :meth:`~FeatureStore.step_partials` (partial -> XYZ), plus
+:meth:`~FeatureStore.record_frame` for the counters. Each layout change bumps
+:attr:`FeatureStore.layout`; a per-frame working set (:mod:`~monoslam.filters.frame`)
+remembers the layout it was built from and is rebuilt when it differs.
+
+Frames are counted by the front end (processed frames, not the caller's frame index).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+
+import numpy as np
+
+from .delayed_init import DelayedInitialiser
+from .patches import FeatureAppearance
+from .state import FeatureKind, FilterState
+
+
+@dataclass
+class FeatureRecord:
+    """The image-side part and track counters of one map feature.
+
+    Attributes:
+        feature_id: id of the feature's slot in the filter state.
+        appearance: its patches at the first observation and the pose then.
+        uv_init_px: (2,) pixel of the first observation.
+        frame_init: processed-frame count when it was added.
+        attempts: frames in which it was predicted in view and searched.
+        matches: frames in which it was matched and accepted as an inlier.
+        last_seen_frame: processed-frame count of the last accepted match (-1: never).
+        last_uv_px: (2,) pixel of the last accepted match (for KLT), or None.
+        known: a feature of the start-up target (never deleted).
+    """
+
+    feature_id: int
+    appearance: FeatureAppearance
+    uv_init_px: np.ndarray
+    frame_init: int
+    attempts: int = 0
+    matches: int = 0
+    last_seen_frame: int = -1
+    last_uv_px: np.ndarray | None = None
+    known: bool = False
+
+    @property
+    def match_ratio(self) -> float:
+        return self.matches / self.attempts if self.attempts else 1.0
+
+
+class FeatureStore:
+    """Every feature of one filter run: state slots, appearance, counters, partials.
+
+    Args:
+        state: the filter (camera already set up); the store adds and removes its features.
+        delayed: the particle initialiser when ``features.method`` is ``particles``.
+    """
+
+    def __init__(self, state: FilterState, delayed: DelayedInitialiser | None = None) -> None:
+        self.state = state
+        self.delayed = delayed
+        self._records: dict[int, FeatureRecord] = {}
+        self.layout = 0  # bumped by every change of which slots exist or their kind
+
+    # ------------------------------------------------------------------ read access
+    def __len__(self) -> int:
+        return len(self._records)
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self._records)
+
+    def __getitem__(self, feature_id: int) -> FeatureRecord:
+        return self._records[feature_id]
+
+    @property
+    def records(self) -> Mapping[int, FeatureRecord]:
+        """Read-only mapping id -> record, in the order features were added."""
+        return MappingProxyType(self._records)
+
+    def kind(self, feature_id: int) -> FeatureKind:
+        return self.state.slot(feature_id).kind
+
+    def n_partial(self) -> int:
+        return len(self.delayed.partials) if self.delayed is not None else 0
+
+    def partial_pixels(self) -> np.ndarray:
+        """(K, 2) last pixels of the partial features (new corners keep away from them)."""
+        return self.delayed.pixels() if self.delayed is not None else np.zeros((0, 2))
+
+    def seen_in(self, frame: int) -> list[int]:
+        """Ids matched in processed frame ``frame`` with a known pixel, in store order."""
+        return [fid for fid, r in self._records.items()
+                if r.last_seen_frame == frame and r.last_uv_px is not None]
+
+    # ------------------------------------------------------------------ operations
+    def add(
+        self,
+        kind: FeatureKind,
+        y: np.ndarray,
+        dy_dxv: np.ndarray,
+        dy_dm: np.ndarray,
+        R_m: np.ndarray,
+        appearance: FeatureAppearance,
+        uv_px: np.ndarray,
+        frame: int,
+        known: bool = False,
+    ) -> int:
+        """Add a feature ``y = g(x_v, m)`` (``FilterState.add_feature``) with its patch,
+        first seen at ``uv_px`` (2,) in processed frame ``frame``. Returns its id."""
+        fid = self.state.add_feature(kind, y, dy_dxv, dy_dm, R_m)
+        self._records[fid] = FeatureRecord(fid, appearance,
+                                           np.asarray(uv_px, float).copy(), frame, known=known)
+        self.layout += 1
+        return fid
+
+    def remove(self, feature_ids: list[int]) -> None:
+        """Delete features from the state (one compaction) and their records."""
+        if not feature_ids:
+            return
+        self.state.remove_features(feature_ids)
+        for fid in feature_ids:
+            del self._records[fid]
+        self.layout += 1
+
+    def convert(self, feature_id: int, kind: FeatureKind, y_new: np.ndarray,
+                dynew_dy: np.ndarray) -> None:
+        """Change a feature's parametrisation in place (``FilterState.reparametrise``)."""
+        self.state.reparametrise(feature_id, kind, y_new, dynew_dy)
+        self.layout += 1
+
+    def start_partial(self, uv_px: np.ndarray, appearance: FeatureAppearance) -> None:
+        """Begin Davison's delayed initialisation of a corner at ``uv_px`` (2,)."""
+        assert self.delayed is not None
+        self.delayed.start(self.state.x_v, self.state.P_vv, uv_px, appearance)
+
+    def step_partials(self, gray: np.ndarray, frame: int, room: int) -> int:
+        """Search and re-weight the partial features; add at most ``room`` converged ones
+        as XYZ features. Returns how many were added."""
+        if self.delayed is None:
+            return 0
+        promoted = self.delayed.step(gray, self.state.x_v, self.state.P_vv)
+        n = min(len(promoted), max(room, 0))
+        for p in promoted[:n]:
+            self.add(FeatureKind.XYZ, p.y, p.dy_dxv, p.dy_dm, p.R_m, p.appearance, p.uv_px,
+                     frame)
+        return n
+
+    def record_frame(self, feature_ids: np.ndarray, searched: np.ndarray,
+                     accepted: np.ndarray, uv_px: np.ndarray, frame: int) -> None:
+        """Count one frame's outcome for (N,) features: searched (N,) bool, accepted (N,)
+        bool at (N, 2) pixels, in processed frame ``frame``."""
+        for row, fid in enumerate(feature_ids):
+            rec = self._records[int(fid)]
+            if searched[row]:
+                rec.attempts += 1
+            if accepted[row]:
+                rec.matches += 1
+                rec.last_seen_frame = frame
+                rec.last_uv_px = uv_px[row].copy()

@@ -1,0 +1,93 @@
+"""The per-frame working set: what one frame knows about every feature of the store.
+
+Built from the :class:`~monoslam.filters.features.FeatureStore` by :func:`predict_frame`
+(Davison 2007 sec. 3.4: the predicted pixel h_i and innovation covariance
+S_i = H_i P H_i^T + R of every feature, ``measurement``), then filled in by the stages in
+order: ``selected`` (:mod:`~monoslam.filters.selection`), ``search``
+(:mod:`~monoslam.filters.matching`), ``accepted`` and ``nis_mean``
+(:mod:`~monoslam.filters.rejection`). Every array has one row per feature, in the state
+order of the layout it was built from (``feature_ids``); rows never move.
+
+A working set belongs to one layout of the store (``layout``): after features are added,
+removed or converted it describes a map that no longer exists, and code that needs a
+prediction of the current map builds a new one (:meth:`FrameFeatures.is_current`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import measurement
+from .camera import CameraModel
+from .features import FeatureStore
+from .search import SearchResult
+
+
+def empty_search(n: int) -> SearchResult:
+    """A search outcome of ``n`` rows where nothing was searched."""
+    return SearchResult(
+        found=np.zeros(n, dtype=bool), uv_px=np.full((n, 2), np.nan),
+        score=np.full(n, np.nan), searched=np.zeros(n, dtype=bool),
+        ambiguous=np.zeros(n, dtype=bool),
+    )
+
+
+@dataclass
+class FrameFeatures:
+    """One frame's predictions and decisions, a row per feature.
+
+    Attributes:
+        layout: the store layout the rows follow.
+        pred: predictions with Jacobians (``pred.feature_ids`` are the rows' ids).
+        S: (N, 2, 2) innovation covariances, pixels^2.
+        selected: (N,) bool, chosen for active search.
+        search: search outcome, (N,) rows (not searched where not selected).
+        accepted: (N,) bool, inliers used by the update.
+        nis_mean: mean NIS of the accepted matches at the prior (None when none).
+        klt_recovered: the frame was re-predicted from KLT tracks (Liu et al. 2014).
+    """
+
+    layout: int
+    pred: measurement.MeasurementPrediction
+    S: np.ndarray
+    selected: np.ndarray
+    search: SearchResult
+    accepted: np.ndarray
+    nis_mean: float | None = None
+    klt_recovered: bool = False
+
+    @property
+    def n(self) -> int:
+        return len(self.pred)
+
+    @property
+    def feature_ids(self) -> np.ndarray:
+        return self.pred.feature_ids
+
+    @property
+    def n_accepted(self) -> int:
+        return int(self.accepted.sum())
+
+    def is_current(self, store: FeatureStore) -> bool:
+        """True while the store's layout is the one these rows follow."""
+        return self.layout == store.layout
+
+    def row_of(self) -> dict[int, int]:
+        """{feature id: row}."""
+        return {int(fid): r for r, fid in enumerate(self.pred.feature_ids)}
+
+
+def predict_frame(store: FeatureStore, camera: CameraModel, sigma_px: float) -> FrameFeatures:
+    """A fresh working set: h, H and S of every feature of the store at the current mean."""
+    pred = measurement.predict_measurements(store.state, camera)
+    S = measurement.innovation_covariances(store.state, pred, sigma_px)
+    n = len(pred)
+    return FrameFeatures(store.layout, pred, S, np.zeros(n, dtype=bool), empty_search(n),
+                         np.zeros(n, dtype=bool))
+
+
+def predict_pixels(store: FeatureStore, camera: CameraModel) -> measurement.MeasurementPrediction:
+    """Pixels (no Jacobians) of every feature of the store's current layout."""
+    return measurement.predict_measurements(store.state, camera, with_jacobians=False)

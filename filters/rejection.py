@@ -1,0 +1,155 @@
+"""Outlier rejection and the EKF update, behind one interface.
+
+Each strategy takes the working set after search, decides which matches are inliers,
+updates the filter with them (``FilterState`` stays the only writer of x and P; the
+update is the sparse one of ``update``) and returns the accepted rows:
+
+- ``ransac``: 1-point RANSAC with rescue of high-innovation inliers (Civera et al. 2010,
+  Algorithm 1 and sec. 3.3); it makes its own two updates;
+- ``jcbb``: the largest jointly compatible subset (Neira & Tardos 2001; Liu et al. 2014),
+  then one update;
+- ``gate``: every match inside its search gate, one update.
+
+The iterated EKF (``iterated.iterations`` > 1, Liu et al. 2014) replaces the single update
+of ``jcbb`` and ``gate``. 1-point RANSAC's two partial updates are not iterated: the
+combination is refused by :func:`check_combination` (``FrontendConfig.validate``) rather
+than silently ignored.
+
+A new strategy is a class with ``update(state, camera, frame, rng) -> accepted (N,)``
+registered in :data:`STRATEGIES`.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+from .camera import CameraModel
+from .configuration import ConfigError
+from .frame import FrameFeatures
+from .gating import nis
+from .iterated import IteratedConfig, iterated_ekf_update
+from .jcbb import JcbbConfig, jcbb_matches
+from .ransac import RansacConfig, one_point_ransac
+from .state import FilterState
+from .update import ekf_update
+
+if TYPE_CHECKING:
+    from .config import FrontendConfig
+
+
+class OutlierRejection(Protocol):
+    """Decide the inliers of a searched frame and update the filter with them."""
+
+    def update(self, state: FilterState, camera: CameraModel, frame: FrameFeatures,
+               rng: np.random.Generator) -> np.ndarray:
+        """(N,) bool, the rows of ``frame`` accepted and used by the update."""
+        ...
+
+
+def _matched(frame: FrameFeatures) -> np.ndarray:
+    return np.asarray(frame.search.found & frame.pred.visible)
+
+
+class _SingleUpdate:
+    """Update once (plain or iterated EKF) with the rows a subclass keeps."""
+
+    def __init__(self, sigma_px: float, iterated: IteratedConfig) -> None:
+        self.sigma_px = sigma_px
+        self.iterated = iterated
+
+    def keep(self, state: FilterState, frame: FrameFeatures, matched: np.ndarray) -> np.ndarray:
+        return matched
+
+    def update(self, state: FilterState, camera: CameraModel, frame: FrameFeatures,
+               rng: np.random.Generator) -> np.ndarray:
+        matched = _matched(frame)
+        accepted = np.zeros(frame.n, dtype=bool)
+        if not matched.any():
+            return accepted
+        rows = np.flatnonzero(self.keep(state, frame, matched))
+        z = frame.search.uv_px[rows]
+        if rows.size:
+            if self.iterated.iterations > 1:
+                iterated_ekf_update(state, camera, frame.pred, rows, z, self.sigma_px,
+                                    iterations=self.iterated.iterations,
+                                    step_tolerance=self.iterated.step_tolerance)
+            else:
+                ekf_update(state, frame.pred, rows, z, self.sigma_px)
+        accepted[rows] = True
+        return accepted
+
+
+class GateRejection(_SingleUpdate):
+    """Every match found inside its search gate is an inlier."""
+
+
+class JcbbRejection(_SingleUpdate):
+    """JCBB over the matches (Neira & Tardos 2001)."""
+
+    def __init__(self, sigma_px: float, iterated: IteratedConfig, config: JcbbConfig) -> None:
+        super().__init__(sigma_px, iterated)
+        self.config = config
+
+    def keep(self, state: FilterState, frame: FrameFeatures, matched: np.ndarray) -> np.ndarray:
+        return matched & jcbb_matches(state, frame.pred, frame.search.uv_px, matched,
+                                      self.sigma_px, self.config).compatible
+
+
+class RansacRejection:
+    """1-point RANSAC with rescue (Civera et al. 2010)."""
+
+    def __init__(self, sigma_px: float, config: RansacConfig) -> None:
+        self.sigma_px = sigma_px
+        self.config = config
+
+    def update(self, state: FilterState, camera: CameraModel, frame: FrameFeatures,
+               rng: np.random.Generator) -> np.ndarray:
+        matched = _matched(frame)
+        accepted = np.zeros(frame.n, dtype=bool)
+        if not matched.any():
+            return accepted
+        res = one_point_ransac(state, camera, frame.pred, frame.S, frame.search.uv_px,
+                               matched, self.sigma_px, rng, self.config)
+        accepted[np.asarray(res.inliers, dtype=int)] = True
+        return accepted
+
+
+STRATEGIES = ("ransac", "jcbb", "gate")
+
+
+def check_combination(outlier_rejection: str, iterations: int) -> None:
+    """Refuse settings whose combination would be ignored (ConfigError names the keys)."""
+    if outlier_rejection == "ransac" and iterations > 1:
+        raise ConfigError(
+            f"frontend.iterated.iterations: {iterations} needs frontend.outlier_rejection "
+            "jcbb or gate (1-point RANSAC makes its own two plain updates); allowed with "
+            "ransac: 1"
+        )
+
+
+def make_rejection(config: FrontendConfig) -> OutlierRejection:
+    """The strategy named by ``config.outlier_rejection``."""
+    check_combination(config.outlier_rejection, config.iterated.iterations)
+    kind = config.outlier_rejection
+    if kind == "ransac":
+        return RansacRejection(config.sigma_pixel, config.ransac)
+    if kind == "jcbb":
+        return JcbbRejection(config.sigma_pixel, config.iterated, config.jcbb)
+    if kind == "gate":
+        return GateRejection(config.sigma_pixel, config.iterated)
+    raise ConfigError(f"frontend.outlier_rejection: {kind!r}; allowed {STRATEGIES}")
+
+
+def reject_and_update(frame: FrameFeatures, state: FilterState, camera: CameraModel,
+                      strategy: OutlierRejection, rng: np.random.Generator) -> None:
+    """Run the strategy; fill ``frame.accepted`` and ``frame.nis_mean`` (mean NIS of the
+    accepted matches at the prior prediction, for the health monitor)."""
+    frame.accepted = strategy.update(state, camera, frame, rng)
+    if frame.accepted.any():
+        rows = np.flatnonzero(frame.accepted)
+        innov = frame.search.uv_px[rows] - frame.pred.uv_px[rows]
+        frame.nis_mean = float(nis(innov, frame.S[rows]).mean())
+    else:
+        frame.nis_mean = None

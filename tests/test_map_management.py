@@ -1,0 +1,127 @@
+"""Map management over the feature store: deletion, eviction at the state limit, addition.
+
+A textured image and a camera looking at a plane 2 m away: features are added by the real
+detector, so the store, the state and the records stay consistent through every operation.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from monoslam.filters.camera import CameraModel
+from monoslam.filters.config import FrontendConfig
+from monoslam.filters.features import FeatureStore
+from monoslam.filters.frame import predict_frame
+from monoslam.filters.map_management import (
+    MapConfig,
+    add_new_features,
+    features_to_delete,
+    features_to_evict,
+    manage_map,
+    n_features_to_add,
+)
+from monoslam.filters.state import CAMERA_DIM, FeatureKind, FilterState
+
+CAMERA = CameraModel(320, 240, 250.0, 250.0, 159.5, 119.5)
+
+
+@pytest.fixture(scope="module")
+def image() -> np.ndarray:
+    rng = np.random.default_rng(7)
+    noise = rng.normal(128, 60, (240, 320)).astype(np.float32)
+    return np.clip(cv2.GaussianBlur(noise, (0, 0), 2.0) * 3 - 256, 0, 255).astype(np.uint8)
+
+
+def _store(config: FrontendConfig) -> FeatureStore:
+    x_v = np.zeros(CAMERA_DIM)
+    x_v[3] = 1.0
+    P = np.eye(CAMERA_DIM) * 1e-6
+    return FeatureStore(FilterState(x_v, P, capacity=200))
+
+
+def _filled(image: np.ndarray, config: FrontendConfig, n: int) -> FeatureStore:
+    store = _store(config)
+    add_new_features(store, image, CAMERA, config, np.random.default_rng(0), n, frame_no=0)
+    return store
+
+
+def test_added_features_are_one_record_per_slot(image: np.ndarray) -> None:
+    config = FrontendConfig()
+    store = _filled(image, config, 12)
+    assert len(store) == 12 == store.state.n_features
+    assert list(store) == store.state.feature_ids()
+    assert all(store.kind(f) == FeatureKind.INVERSE_DEPTH for f in store)
+    layout = store.layout
+    first = list(store)[0]
+    y = store.state.x[store.state.slot(first).sl]
+    from monoslam.filters.inverse_depth import inverse_depth_to_xyz
+    p_w, J = inverse_depth_to_xyz(y)
+    store.convert(first, FeatureKind.XYZ, p_w, J)
+    assert store.kind(first) == FeatureKind.XYZ and store.layout > layout
+    store.remove([list(store)[1], list(store)[2]])
+    assert len(store) == 10 == store.state.n_features
+    assert list(store) == store.state.feature_ids()
+
+
+def test_deletion_when_found_in_fewer_than_half_of_enough_attempts(image: np.ndarray) -> None:
+    cfg = MapConfig(delete_min_attempts=8, delete_min_ratio=0.5)
+    store = _filled(image, FrontendConfig(), 4)
+    a, b, c, d = list(store)
+    for fid, (attempts, matches) in zip((a, b, c, d), [(8, 3), (8, 4), (7, 0), (20, 9)]):
+        store[fid].attempts, store[fid].matches = attempts, matches
+    # b: exactly half is kept; c: too few attempts to judge
+    assert features_to_delete(store.records, cfg) == [a, d]
+    store[a].known = True  # a target corner is never deleted
+    assert features_to_delete(store.records, cfg) == [d]
+
+
+def test_eviction_takes_the_longest_unseen_first(image: np.ndarray) -> None:
+    cfg = MapConfig(unseen_frames_evictable=30)
+    store = _filled(image, FrontendConfig(), 4)
+    ids = list(store)
+    for fid, seen in zip(ids, [-1, 5, 60, 20]):
+        store[fid].last_seen_frame = seen
+    # now = 70: unseen for 70 (added at frame 0, never seen), 65, 10, 50 frames
+    assert features_to_evict(store.records, 2, 70, cfg) == [ids[0], ids[1]]
+    assert features_to_evict(store.records, 9, 70, cfg) == [ids[0], ids[1], ids[3]]
+    assert features_to_evict(store.records, 0, 70, cfg) == []
+
+
+def test_addition_count() -> None:
+    cfg = MapConfig(target_measured=25, max_features=40, max_new_per_frame=8)
+    assert n_features_to_add(20, 30, cfg) == 5  # what is missing
+    assert n_features_to_add(0, 30, cfg) == 8  # at most per frame
+    assert n_features_to_add(0, 37, cfg) == 3  # room left
+    assert n_features_to_add(30, 10, cfg) == 0
+
+
+def test_manage_map_evicts_at_the_state_limit_and_refills(image: np.ndarray) -> None:
+    """A full state (max_features) that measures nothing: stale features are evicted to
+    make room for the missing measurements (all six stale ones, since ten are missing), the
+    recently seen ones stay, and as many new ones are added as the per-frame limit allows
+    (the policy evicts for the whole shortfall, not only for this frame's additions)."""
+    config = FrontendConfig(map=MapConfig(max_features=12, target_measured=10,
+                                          max_new_per_frame=4, unseen_frames_evictable=30))
+    store = _filled(image, config, 12)
+    old = list(store)
+    for fid in old[:6]:  # the first six were seen recently, the rest never
+        store[fid].last_seen_frame = 95
+    frame = predict_frame(store, CAMERA, config.sigma_pixel)  # nothing accepted
+    manage_map(store, frame, image, CAMERA, config, np.random.default_rng(1), frame_no=100)
+    assert len(store) == 10 == store.state.n_features
+    assert set(old) - set(store) == set(old[6:])
+    new = set(store) - set(old)
+    assert len(new) == 4 and all(store[f].frame_init == 100 for f in new)
+    assert list(store) == store.state.feature_ids()
+
+
+def test_manage_map_deletes_unreliable_features(image: np.ndarray) -> None:
+    config = FrontendConfig(map=MapConfig(max_features=20, target_measured=3))
+    store = _filled(image, config, 6)
+    bad = list(store)[2]
+    store[bad].attempts, store[bad].matches = 10, 2
+    frame = predict_frame(store, CAMERA, config.sigma_pixel)
+    frame.accepted[:] = True  # 6 measured: nothing to add
+    manage_map(store, frame, image, CAMERA, config, np.random.default_rng(1), frame_no=10)
+    assert bad not in store.records and len(store) == 5
