@@ -8,13 +8,15 @@ from __future__ import annotations
 
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 from monoslam.filters.config import FrontendConfig
-from monoslam.filters.estimate import TrackingState
+from monoslam.filters.estimate import Estimate, TrackingState
 from monoslam.filters.frontend import FrameRejected, Frontend
 from monoslam.filters.inverse_depth import FeatureInitConfig
 from monoslam.filters.iterated import IteratedConfig
+from monoslam.filters.relocalisation import MapSeed, Relocalisation
 from monoslam.filters.target import TargetSpec
 from monoslam.tools.bench_frontend import InMemorySequence
 from monoslam.tools.io.dataset_base import Frame
@@ -30,8 +32,19 @@ def _render(options: SynthOptions) -> tuple[InMemorySequence, SyntheticSequence]
 
 
 @pytest.fixture(scope="module")
-def smooth() -> InMemorySequence:
-    return _render(SynthOptions(width=320, height=240, frames=300, motion="smooth", seed=3))[0]
+def smooth_rendered() -> tuple[InMemorySequence, SyntheticSequence]:
+    return _render(SynthOptions(width=320, height=240, frames=300, motion="smooth", seed=3))
+
+
+@pytest.fixture(scope="module")
+def smooth(smooth_rendered: tuple[InMemorySequence, SyntheticSequence]) -> InMemorySequence:
+    return smooth_rendered[0]
+
+
+@pytest.fixture(scope="module")
+def disturbance() -> InMemorySequence:
+    return _render(SynthOptions(width=320, height=240, frames=200, motion="disturbance",
+                                seed=3))[0]
 
 
 @pytest.fixture(scope="module")
@@ -42,21 +55,25 @@ def with_target() -> tuple[InMemorySequence, TargetSpec]:
     return data, TargetSpec.from_mapping(seq.target.to_mapping())
 
 
-def test_smooth_sequence_within_one_percent_of_path(smooth: InMemorySequence) -> None:
-    run = run_frontend(smooth, FrontendConfig(), progress=False)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_smooth_sequence_within_a_percent_of_path(smooth: InMemorySequence, seed: int) -> None:
+    """Front-end seeds 0-2 (RANSAC hypotheses, detection boxes): ATE measured 0.38, 0.36,
+    0.33 % of the path, 24.9-25.4 features measured per frame."""
+    run = run_frontend(smooth, FrontendConfig(), progress=False, seed=seed)
     summary = summarise(run, smooth.groundtruth)
     assert summary["frames"] == 300
     assert summary["lost_frames"] == 0 and summary["reinitialisations"] == 0
     # Only the start-up frames (before the health monitor has seen enough matches) are
     # not 'tracking'.
     assert summary["tracked_fraction"] >= 0.98
-    assert summary["ate_percent_of_path"] <= 1.0
-    assert summary["features_measured_mean"] >= 15
+    assert summary["ate_percent_of_path"] <= 0.9
+    assert summary["features_measured_mean"] >= 20
 
 
 def test_noise_free_run_converges_to_truth(smooth: InMemorySequence) -> None:
     """The images are noise-free: once the map has converged (last third of the run) the
-    Sim(3)-aligned camera is within 0.5% of the path length of the truth."""
+    Sim(3)-aligned camera is within 0.5% of the path length of the truth (measured 0.25 %,
+    0.22-0.26 % over front-end seeds 0-3)."""
     run = run_frontend(smooth, FrontendConfig(), progress=False)
     result = evaluate(smooth.groundtruth, run.trajectory, align="sim3")
     late = result.stamps_s >= result.stamps_s[0] + (2 / 3) * (
@@ -74,11 +91,13 @@ def test_target_start_gives_metric_scale(
     assert run.estimates[0].n_features_in_state > 0, "target not found in the first frame"
     sim3 = evaluate(data.groundtruth, run.trajectory, align="sim3")
     se3 = evaluate(data.groundtruth, run.trajectory, align="se3")
-    assert abs(sim3.scale - 1.0) <= 0.03
-    assert se3.ate_rmse <= 0.02 * se3.gt_path_length_m
+    # measured (front-end seeds 0-2): scale off by 0.6-0.9 %, SE(3) ATE 3.6 mm = 0.42 %
+    # of the path, first pose 2.7 mm from the truth
+    assert abs(sim3.scale - 1.0) <= 0.02
+    assert se3.ate_rmse <= 0.01 * se3.gt_path_length_m
     # The first pose comes from PnP on the target: it is metric from frame 0.
     first_error = np.linalg.norm(run.estimates[0].T_w_c[:3, 3] - data.groundtruth.positions_w[0])
-    assert first_error < 0.03
+    assert first_error < 0.008
 
 
 def test_bad_frames_are_rejected_and_change_nothing(smooth: InMemorySequence) -> None:
@@ -136,14 +155,16 @@ def test_other_update_options_also_track(smooth: InMemorySequence, changes: dict
     config = dataclasses.replace(FrontendConfig(), **changes)
     summary = summarise(run_frontend(short, config, progress=False), short.groundtruth)
     assert summary["lost_frames"] == 0
-    assert summary["ate_percent_of_path"] <= 2.0
+    # measured 0.77 (gate), 0.77 (jcbb: these scenes have no outliers, see
+    # tests/test_rejection.py for scenes that tell them apart), 0.80 (jcbb iterated),
+    # 0.70 % (particles)
+    assert summary["ate_percent_of_path"] <= 1.6
 
 
-def test_klt_recovery_keeps_track_through_jolts() -> None:
+def test_klt_recovery_keeps_track_through_jolts(disturbance: InMemorySequence) -> None:
     """Liu et al. 2014: short strong jolts (up to ~40 px per frame) break the constant
     velocity prediction; the KLT-assisted re-prediction keeps the estimate on track."""
-    data, _ = _render(SynthOptions(width=320, height=240, frames=200, motion="disturbance",
-                                   seed=3))
+    data = disturbance
     with_klt = summarise(run_frontend(data, FrontendConfig(), progress=False),
                          data.groundtruth)
     without = summarise(
@@ -152,6 +173,7 @@ def test_klt_recovery_keeps_track_through_jolts() -> None:
         data.groundtruth,
     )
     assert with_klt["lost_frames"] == 0
+    # measured 0.53 % with KLT, 6.9 % without (front-end seed 0)
     assert with_klt["ate_percent_of_path"] <= 1.0
     assert with_klt["ate_percent_of_path"] < without["ate_percent_of_path"]
 
@@ -214,3 +236,102 @@ def test_searching_for_the_target_is_not_being_lost(
     assert fe.n_reinitialisations == 0
     first = data.frames[0]
     assert fe.process(first.gray, 2.0, 15).n_features_in_state > 0  # the target starts it
+
+
+def _positions(fe: Frontend, frames: list[Frame], labels: list[int]) -> np.ndarray:
+    return np.array([fe.process(f.gray, f.timestamp_s, label).T_w_c[:3, 3]
+                     for f, label in zip(frames, labels)])
+
+
+def test_frame_index_is_only_a_label(disturbance: InMemorySequence) -> None:
+    """Issue 11: the front end counts its own frames. Indices with holes (dropped frames
+    upstream, a publisher's sequence numbers) give exactly the trajectory of contiguous
+    ones; on the disturbance sequence that needs KLT recovery from the previous processed
+    frame, which the old ``last_seen_frame == frame_index - 1`` switched off at a hole."""
+    frames = disturbance.frames[:120]
+    contiguous = list(range(len(frames)))
+    holes = [3 * i + 7 * (i // 10) + 1000 for i in range(len(frames))]
+    a = _positions(Frontend(disturbance.camera, FrontendConfig()), frames, contiguous)
+    b = _positions(Frontend(disturbance.camera, FrontendConfig()), frames, holes)
+    np.testing.assert_array_equal(a, b)
+    fe = Frontend(disturbance.camera, FrontendConfig())
+    estimates = [fe.process(f.gray, f.timestamp_s, label) for f, label in zip(frames, holes)]
+    assert [e.frame_index for e in estimates] == holes and fe.n_processed == len(frames)
+
+
+class GroundTruthRelocaliser:
+    """A fake map for the relocalisation contract (``filters.relocalisation``): it
+    recognises every frame that is not black and answers with the rendered sequence's true
+    pose and true surface points at corners of the image (so the filter lives in the
+    ground-truth frame, metric)."""
+
+    def __init__(self, seq: SyntheticSequence, times_s: np.ndarray) -> None:
+        self.seq = seq
+        self.times_s = times_s
+        self.observed = 0
+        self.queries = 0
+
+    def observe(self, gray: np.ndarray, estimate: object) -> None:
+        self.observed += 1
+
+    def can_relocalise(self) -> bool:
+        return True
+
+    def relocalise(self, gray: np.ndarray, timestamp_s: float) -> Relocalisation | None:
+        self.queries += 1
+        if gray.max() < 10:
+            return None
+        i = int(np.argmin(np.abs(self.times_s - timestamp_s)))
+        T_w_c = self.seq.pose(i)
+        corners = cv2.goodFeaturesToTrack(gray, 30, 0.01, 12, blockSize=5)
+        uv = corners.reshape(-1, 2).astype(np.float64)
+        points_w = self.seq.point_on_surface(T_w_c, uv)
+        seeds = tuple(MapSeed(p, u, 0.01, k) for k, (p, u) in enumerate(zip(points_w, uv)))
+        return Relocalisation(T_w_c, 0.01, 0.01, seeds, keyframe_id=i, n_inliers=len(seeds))
+
+
+def _run_with_blackout(data: InMemorySequence, relocaliser: GroundTruthRelocaliser | None,
+                       black: range) -> tuple[Frontend, list[Estimate]]:
+    fe = Frontend(data.camera, FrontendConfig(), relocaliser=relocaliser)
+    dark = np.zeros_like(data.frames[0].gray)
+    estimates = [fe.process(dark if f.index in black else f.gray, f.timestamp_s, f.index)
+                 for f in data.frames]
+    return fe, estimates
+
+
+def test_relocalisation_after_a_blackout_keeps_the_map_frame(
+    smooth_rendered: tuple[InMemorySequence, SyntheticSequence],
+) -> None:
+    """Williams, Klein and Reid 2007 through the ``Relocaliser`` contract: one second of
+    black frames (100-129 of 300); the filter is lost, relocalises when the light returns
+    instead of starting a new map, and stays in the map's (here the true, metric) frame:
+    no alignment is applied to the error."""
+    data, seq = smooth_rendered
+    black = range(100, 130)
+    times = np.array([f.timestamp_s for f in data.frames])
+    fake = GroundTruthRelocaliser(seq, times)
+    fe, estimates = _run_with_blackout(data, fake, black)
+    assert estimates[0].relocalised  # start-up in the (loaded) map
+    assert fe.n_reinitialisations == 0 and fe.n_relocalisations == 2
+    assert fake.observed == len(data.frames)
+    states = [e.state for e in estimates]
+    assert TrackingState.LOST in states[100:130]
+    back = [e.frame_index for e in estimates if e.relocalised][1]
+    assert 130 <= back <= 131
+    assert states[-1] == TrackingState.TRACKING
+    err_m = np.array([np.linalg.norm(e.T_w_c[:3, 3] - data.groundtruth.positions_w[e.frame_index])
+                      for e in estimates])
+    after = float(np.sqrt(np.mean(err_m[back:] ** 2)))
+    before = float(np.sqrt(np.mean(err_m[:100] ** 2)))
+    # measured: 6.2 mm before the blackout, 6.9 mm after it, on a 1.68 m path
+    assert before <= 0.015 and after <= 0.015
+
+
+def test_without_a_relocaliser_a_blackout_means_a_new_map(
+    smooth_rendered: tuple[InMemorySequence, SyntheticSequence],
+) -> None:
+    data, _ = smooth_rendered
+    short = InMemorySequence(data.camera, data.groundtruth, data.frames[:160])
+    fe, estimates = _run_with_blackout(short, None, range(100, 130))
+    assert fe.n_reinitialisations >= 1 and fe.n_relocalisations == 0
+    assert not any(e.relocalised for e in estimates)

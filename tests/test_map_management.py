@@ -53,7 +53,7 @@ def test_added_features_are_one_record_per_slot(image: np.ndarray) -> None:
     assert list(store) == store.state.feature_ids()
     assert all(store.kind(f) == FeatureKind.INVERSE_DEPTH for f in store)
     layout = store.layout
-    first = list(store)[0]
+    first = next(iter(store))
     y = store.state.x[store.state.slot(first).sl]
     from monoslam.filters.inverse_depth import inverse_depth_to_xyz
     p_w, J = inverse_depth_to_xyz(y)
