@@ -48,12 +48,25 @@ class OutlierRejection(Protocol):
         ...
 
 
-def _matched(frame: FrameFeatures) -> np.ndarray:
-    return np.asarray(frame.search.found & frame.pred.visible)
+class _Strategy:
+    """The shared frame: the found, visible matches in, the accepted rows out."""
+
+    def update(self, state: FilterState, camera: CameraModel, frame: FrameFeatures,
+               rng: np.random.Generator) -> np.ndarray:
+        matched = np.asarray(frame.search.found & frame.pred.visible)
+        accepted = np.zeros(frame.n, dtype=bool)
+        if matched.any():
+            accepted[self._inliers(state, camera, frame, matched, rng)] = True
+        return accepted
+
+    def _inliers(self, state: FilterState, camera: CameraModel, frame: FrameFeatures,
+                 matched: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Rows (M,) int accepted, after updating ``state`` with them."""
+        raise NotImplementedError
 
 
-class _SingleUpdate:
-    """Update once (plain or iterated EKF) with the rows a subclass keeps."""
+class _SingleUpdate(_Strategy):
+    """Update once (plain or iterated EKF) with the rows :meth:`keep` keeps."""
 
     def __init__(self, sigma_px: float, iterated: IteratedConfig) -> None:
         self.sigma_px = sigma_px
@@ -62,23 +75,17 @@ class _SingleUpdate:
     def keep(self, state: FilterState, frame: FrameFeatures, matched: np.ndarray) -> np.ndarray:
         return matched
 
-    def update(self, state: FilterState, camera: CameraModel, frame: FrameFeatures,
-               rng: np.random.Generator) -> np.ndarray:
-        matched = _matched(frame)
-        accepted = np.zeros(frame.n, dtype=bool)
-        if not matched.any():
-            return accepted
+    def _inliers(self, state: FilterState, camera: CameraModel, frame: FrameFeatures,
+                 matched: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         rows = np.flatnonzero(self.keep(state, frame, matched))
         z = frame.search.uv_px[rows]
-        if rows.size:
-            if self.iterated.iterations > 1:
-                iterated_ekf_update(state, camera, frame.pred, rows, z, self.sigma_px,
-                                    iterations=self.iterated.iterations,
-                                    step_tolerance=self.iterated.step_tolerance)
-            else:
-                ekf_update(state, frame.pred, rows, z, self.sigma_px)
-        accepted[rows] = True
-        return accepted
+        if rows.size and self.iterated.iterations > 1:
+            iterated_ekf_update(state, camera, frame.pred, rows, z, self.sigma_px,
+                                iterations=self.iterated.iterations,
+                                step_tolerance=self.iterated.step_tolerance)
+        elif rows.size:
+            ekf_update(state, frame.pred, rows, z, self.sigma_px)
+        return rows
 
 
 class GateRejection(_SingleUpdate):
@@ -97,23 +104,18 @@ class JcbbRejection(_SingleUpdate):
                                       self.sigma_px, self.config).compatible
 
 
-class RansacRejection:
+class RansacRejection(_Strategy):
     """1-point RANSAC with rescue (Civera et al. 2010)."""
 
     def __init__(self, sigma_px: float, config: RansacConfig) -> None:
         self.sigma_px = sigma_px
         self.config = config
 
-    def update(self, state: FilterState, camera: CameraModel, frame: FrameFeatures,
-               rng: np.random.Generator) -> np.ndarray:
-        matched = _matched(frame)
-        accepted = np.zeros(frame.n, dtype=bool)
-        if not matched.any():
-            return accepted
+    def _inliers(self, state: FilterState, camera: CameraModel, frame: FrameFeatures,
+                 matched: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         res = one_point_ransac(state, camera, frame.pred, frame.S, frame.search.uv_px,
                                matched, self.sigma_px, rng, self.config)
-        accepted[np.asarray(res.inliers, dtype=int)] = True
-        return accepted
+        return np.asarray(res.inliers, dtype=int)
 
 
 STRATEGIES = ("ransac", "jcbb", "gate")
