@@ -13,9 +13,12 @@ A feature is one thing with several parts, all kept here under its stable id:
 Its only operations are :meth:`FeatureStore.add`, :meth:`~FeatureStore.remove`,
 :meth:`~FeatureStore.convert` (inverse depth -> XYZ), :meth:`~FeatureStore.start_partial`
 and :meth:`~FeatureStore.step_partials` (partial -> XYZ), plus
-:meth:`~FeatureStore.record_frame` for the counters. Each layout change bumps
-:attr:`FeatureStore.layout`; a per-frame working set (:mod:`~monoslam.filters.frame`)
-remembers the layout it was built from and is rebuilt when it differs.
+:meth:`~FeatureStore.record_frame` for the counters. Each change of the slots bumps
+:attr:`FeatureStore.layout` (and :attr:`~FeatureStore.members` when features come or go);
+a per-frame working set (:mod:`~monoslam.filters.frame`) remembers both: its rows are
+valid for the state (slots, Jacobians) while ``layout`` is unchanged, and its pixels
+describe the current features while ``members`` is unchanged (a conversion does not move a
+feature in the image).
 
 Frames are counted by the front end (processed frames, not the caller's frame index).
 """
@@ -76,7 +79,8 @@ class FeatureStore:
         self.state = state
         self.delayed = delayed
         self._records: dict[int, FeatureRecord] = {}
-        self.layout = 0  # bumped by every change of which slots exist or their kind
+        self.layout = 0  # bumped by every change of the slots (add, remove, convert)
+        self.members = 0  # bumped when features come or go (add, remove), not on convert
 
     # ------------------------------------------------------------------ read access
     def __len__(self) -> int:
@@ -127,6 +131,7 @@ class FeatureStore:
         self._records[fid] = FeatureRecord(fid, appearance,
                                            np.asarray(uv_px, float).copy(), frame, known=known)
         self.layout += 1
+        self.members += 1
         return fid
 
     def remove(self, feature_ids: list[int]) -> None:
@@ -137,6 +142,7 @@ class FeatureStore:
         for fid in feature_ids:
             del self._records[fid]
         self.layout += 1
+        self.members += 1
 
     def convert(self, feature_id: int, kind: FeatureKind, y_new: np.ndarray,
                 dynew_dy: np.ndarray) -> None:

@@ -9,8 +9,11 @@ order: ``selected`` (:mod:`~monoslam.filters.selection`), ``search``
 order of the layout it was built from (``feature_ids``); rows never move.
 
 A working set belongs to one layout of the store (``layout``): after features are added,
-removed or converted it describes a map that no longer exists, and code that needs a
-prediction of the current map builds a new one (:meth:`FrameFeatures.is_current`).
+removed or converted its slots and Jacobians describe a state that no longer exists
+(:meth:`FrameFeatures.is_current` is False and the state-side stages refuse it). Its
+predicted pixels stay those of the current features across a conversion
+(:meth:`FrameFeatures.has_same_features`), which is all that placing new corners needs;
+after an addition or removal a new prediction is made.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ class FrameFeatures:
 
     Attributes:
         layout: the store layout the rows follow.
+        members: the store's feature membership the rows follow.
         pred: predictions with Jacobians (``pred.feature_ids`` are the rows' ids).
         S: (N, 2, 2) innovation covariances, pixels^2.
         selected: (N,) bool, chosen for active search.
@@ -50,6 +54,7 @@ class FrameFeatures:
     """
 
     layout: int
+    members: int
     pred: measurement.MeasurementPrediction
     S: np.ndarray
     selected: np.ndarray
@@ -74,6 +79,11 @@ class FrameFeatures:
         """True while the store's layout is the one these rows follow."""
         return self.layout == store.layout
 
+    def has_same_features(self, store: FeatureStore) -> bool:
+        """True while no feature was added to or removed from the store (the predicted
+        pixels are still those of its features; slots may have moved)."""
+        return self.members == store.members
+
     def row_of(self) -> dict[int, int]:
         """{feature id: row}."""
         return {int(fid): r for r, fid in enumerate(self.pred.feature_ids)}
@@ -84,8 +94,8 @@ def predict_frame(store: FeatureStore, camera: CameraModel, sigma_px: float) -> 
     pred = measurement.predict_measurements(store.state, camera)
     S = measurement.innovation_covariances(store.state, pred, sigma_px)
     n = len(pred)
-    return FrameFeatures(store.layout, pred, S, np.zeros(n, dtype=bool), empty_search(n),
-                         np.zeros(n, dtype=bool))
+    return FrameFeatures(store.layout, store.members, pred, S, np.zeros(n, dtype=bool),
+                         empty_search(n), np.zeros(n, dtype=bool))
 
 
 def predict_pixels(store: FeatureStore, camera: CameraModel) -> measurement.MeasurementPrediction:

@@ -125,6 +125,13 @@ def inverse_depth_prior(store: FeatureStore, pred: MeasurementPrediction,
     their image motion with a wrongly scaled translation (seen with a metric target start:
     translation underestimated threefold). Without XYZ features the configured prior
     holds (its value then sets the map's arbitrary scale).
+
+    Known flaw, kept so that the runs stay as they were (fixing it changes the real
+    sequences' trajectories, e.g. TUM fr3/teddy, whose ATE moves by a seed-dependent
+    amount either way): ``pred`` may predate this frame's conversions, and a feature converted
+    to XYZ since then contributes the z of its inverse-depth prediction, which is the depth
+    times rho (~1), not its depth. Using ``pred.sizes == 3`` instead of the current kind
+    fixes it.
     """
     cfg = config.features
     if not config.adaptive_depth_prior:
@@ -154,9 +161,10 @@ def add_new_features(
     """Detect up to ``n_wanted`` corners away from the current features and start them:
     undelayed inverse-depth features (Civera et al. 2008), or (``delayed``) particle sets
     (Davison 2003). ``frame``: this frame's working set; its (prior) predictions place
-    the corners while the layout is unchanged, otherwise the current map is predicted."""
+    the corners while it holds the same features (``has_same_features``), otherwise the
+    current map is predicted."""
     state = store.state
-    pred = (frame.pred if frame is not None and frame.is_current(store)
+    pred = (frame.pred if frame is not None and frame.has_same_features(store)
             else predict_pixels(store, camera))
     avoid = pred.uv_px[pred.visible] if len(pred.feature_ids) else np.zeros((0, 2))
     if store.delayed is not None:

@@ -39,9 +39,12 @@ def test_a_working_set_belongs_to_one_layout(image: np.ndarray) -> None:  # noqa
     fid = int(frame.feature_ids[0])
     p_w, J = inverse_depth_to_xyz(store.state.x[store.state.slot(fid).sl])
     store.convert(fid, FeatureKind.XYZ, p_w, J)  # same ids, but slots moved
-    assert not frame.is_current(store)
+    assert not frame.is_current(store) and frame.has_same_features(store)
     with pytest.raises(AssertionError, match="another layout"):
         search_frame(frame, image, store, CAMERA, config.search, config.patches, 30)
+    fresh = predict_frame(store, CAMERA, config.sigma_pixel)
+    store.remove([int(fresh.feature_ids[-1])])
+    assert not fresh.has_same_features(store)
     fresh = predict_frame(store, CAMERA, config.sigma_pixel)
     search_frame(fresh, image, store, CAMERA, config.search, config.patches, 30)
     # the camera has not moved: every visible feature is found where it was detected

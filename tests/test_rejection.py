@@ -26,7 +26,7 @@ def _frame(scene) -> FrameFeatures:  # type: ignore[no-untyped-def]
     search.found[:] = True
     search.searched[:] = True
     search.uv_px[:] = scene.z_px
-    return FrameFeatures(0, pred, S, np.ones(n, bool), search, np.zeros(n, bool))
+    return FrameFeatures(0, 0, pred, S, np.ones(n, bool), search, np.zeros(n, bool))
 
 
 def _run(kind: str, seed: int, iterations: int = 1) -> tuple[np.ndarray, np.ndarray, float]:
