@@ -16,7 +16,7 @@ from monoslam.filters.estimate import Estimate, TrackingState
 from monoslam.filters.frontend import FrameRejected, Frontend
 from monoslam.filters.inverse_depth import FeatureInitConfig
 from monoslam.filters.iterated import IteratedConfig
-from monoslam.filters.relocalisation import MapSeed, Relocalisation
+from monoslam.filters.relocalisation import MapSeed, Relocalisation, RelocalisationConfig
 from monoslam.filters.target import TargetSpec
 from monoslam.tools.bench_frontend import InMemorySequence
 from monoslam.tools.io.dataset_base import Frame
@@ -335,3 +335,44 @@ def test_without_a_relocaliser_a_blackout_means_a_new_map(
     fe, estimates = _run_with_blackout(short, None, range(100, 130))
     assert fe.n_reinitialisations >= 1 and fe.n_relocalisations == 0
     assert not any(e.relocalised for e in estimates)
+
+
+class NeverRecognises:
+    """A loaded map that never recognises anything."""
+
+    def __init__(self) -> None:
+        self.queries: list[float] = []
+
+    def observe(self, gray: np.ndarray, estimate: object) -> None:
+        pass
+
+    def can_relocalise(self) -> bool:
+        return True
+
+    def relocalise(self, gray: np.ndarray, timestamp_s: float) -> Relocalisation | None:
+        self.queries.append(timestamp_s)
+        return None
+
+
+def test_relocalisation_gives_up_after_its_timeout(smooth: InMemorySequence) -> None:
+    """At start-up and after a loss the front end asks the map for ``timeout_s`` of frame
+    time, then starts a new map (only the one after a loss counts as a re-initialisation)."""
+    config = dataclasses.replace(FrontendConfig(),
+                                 relocalisation=RelocalisationConfig(timeout_s=0.5))
+    fake = NeverRecognises()
+    fe = Frontend(smooth.camera, config, relocaliser=fake)
+    frames = smooth.frames
+    start = [fe.process(f.gray, f.timestamp_s, f.index) for f in frames[:40]]
+    t0 = frames[0].timestamp_s
+    assert all(t - t0 <= 0.5 for t in fake.queries) and len(fake.queries) == 16
+    first_map = next(e for e in start if e.reinitialised)
+    assert first_map.frame_index == 16 and fe.n_reinitialisations == 0
+    assert {e.state for e in start[:16]} == {TrackingState.INITIALISING}
+    blank = np.full_like(frames[0].gray, 128)
+    lost = [fe.process(blank, f.timestamp_s, f.index) for f in frames[40:70]]
+    # lost on the 10th bad frame (49); frames 50-64 (0.5 s) ask the map and report lost;
+    # frame 65 starts a new map
+    assert [e.frame_index for e in lost if e.state == TrackingState.LOST] == list(range(49, 65))
+    assert fake.queries[16:] == [f.timestamp_s for f in frames[50:65]]
+    assert [e.frame_index for e in lost if e.reinitialised] == [65]
+    assert fe.n_reinitialisations == 1 and fe.n_relocalisations == 0
