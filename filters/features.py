@@ -112,6 +112,21 @@ class FeatureStore:
         return [fid for fid, r in self._records.items()
                 if r.last_seen_frame == frame and r.last_uv_px is not None]
 
+    def pixels_in(self, frame: int) -> tuple[list[int], np.ndarray]:
+        """Ids with a known pixel in processed frame ``frame`` and those pixels (K, 2):
+        matched there (``last_uv_px``), or added there and not matched since
+        (``uv_init_px``; right after a map starts, every feature is such a one)."""
+        ids: list[int] = []
+        uv: list[np.ndarray] = []
+        for fid, r in self._records.items():
+            if r.last_seen_frame == frame and r.last_uv_px is not None:
+                ids.append(fid)
+                uv.append(r.last_uv_px)
+            elif r.frame_init == frame and r.last_seen_frame < 0:
+                ids.append(fid)
+                uv.append(r.uv_init_px)
+        return ids, np.array(uv, dtype=np.float64).reshape(-1, 2)
+
     # ------------------------------------------------------------------ operations
     def add(
         self,

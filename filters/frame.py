@@ -51,6 +51,9 @@ class FrameFeatures:
         accepted: (N,) bool, inliers used by the update.
         nis_mean: mean NIS of the accepted matches at the prior (None when none).
         klt_recovered: the frame was re-predicted from KLT tracks (Liu et al. 2014).
+        S_search: (N, 2, 2) search gates when they differ from ``S`` (a KLT search prior,
+            ``recovery``), else None. Only where to look: the update weighs every match
+            with ``S``, the prior of the filter.
     """
 
     layout: int
@@ -62,6 +65,12 @@ class FrameFeatures:
     accepted: np.ndarray
     nis_mean: float | None = None
     klt_recovered: bool = False
+    S_search: np.ndarray | None = None
+
+    @property
+    def gates(self) -> np.ndarray:
+        """(N, 2, 2) the covariances whose chi2 ellipses the search looks in."""
+        return self.S if self.S_search is None else self.S_search
 
     @property
     def n(self) -> int:

@@ -9,6 +9,9 @@ al. 2014):
 2. predict every feature's pixel and innovation covariance S (``frame.predict_frame``);
 3. select the features to search and search them by NCC inside their chi2 gates
    (``selection``, ``matching``, ``search``, ``gating``);
+   When the gates are wide (low frame rate, dropped frames, jolts, a vehicle), KLT
+   tracks from the previous processed frame first re-predict the frame and narrow the
+   search gates (``recovery.klt_search_prior``);
 4. when active search fails under a sudden motion, KLT tracks from the previous processed
    frame re-predict the frame (``recovery.klt_recover``, Liu et al. 2014 sec. III);
 5. outlier rejection and update: 1-point RANSAC, JCBB or the gate (``rejection``);
@@ -42,7 +45,7 @@ from .map_management import add_new_features, manage_map
 from .map_points import map_points
 from .matching import search_frame
 from .patches import make_appearance
-from .recovery import klt_recover, needs_recovery
+from .recovery import gates_are_wide, klt_recover, klt_search_prior, needs_recovery
 from .rejection import make_rejection, reject_and_update
 from .relocalisation import Relocalisation, Relocaliser
 from .state import CAMERA_DIM, FeatureKind, FilterState
@@ -97,6 +100,8 @@ class Frontend:
         self.health = HealthMonitor(config.health)
         self.n_reinitialisations = 0
         self.n_relocalisations = 0
+        self.n_klt_priors = 0  # frames searched with the KLT search prior
+        self.n_klt_recoveries = 0  # frames re-predicted by Liu's KLT recovery
         self.reset()
 
     @property
@@ -354,16 +359,27 @@ class Frontend:
 
         t = time.perf_counter()
         frame = predict_frame(store, self.camera, cfg.sigma_pixel)
-        search_frame(frame, gray, store, self.camera, cfg.search, cfg.patches,
-                     cfg.max_searched_per_frame)
-        if before_predict is not None and needs_recovery(frame, cfg.health.min_measured,
-                                                         cfg.klt_trigger_ratio):
+        guided = None
+        if (before_predict is not None and cfg.klt.search_prior
+                and gates_are_wide(frame, cfg.search.gate_chi2, cfg.klt.prior_box_px)):
+            assert self._prev_gray is not None
+            guided = klt_search_prior(gray, self._prev_gray, store, self.camera, dt_s,
+                                      before_predict, frame_no - 1, cfg, self._rng)
+        if guided is not None:
+            frame = guided
+            self.n_klt_priors += 1
+        else:
+            search_frame(frame, gray, store, self.camera, cfg.search, cfg.patches,
+                         cfg.max_searched_per_frame)
+        if (guided is None and before_predict is not None
+                and needs_recovery(frame, cfg.health.min_measured, cfg.klt_trigger_ratio)):
             assert self._prev_gray is not None
             recovered = klt_recover(gray, self._prev_gray, store, self.camera, dt_s,
                                     before_predict, frame_no - 1, cfg, self._rng)
             if recovered is not None:
                 log.debug("frame %d: KLT recovery", frame_no)
                 frame = recovered
+                self.n_klt_recoveries += 1
         timing["search"] = (time.perf_counter() - t) * 1e3
 
         t = time.perf_counter()

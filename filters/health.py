@@ -24,7 +24,9 @@ class HealthConfig:
         5, low=1, high=100, doc="accepted matches per frame needed to count as tracking"
     )
     frames_to_track: int = setting(
-        3, low=1, high=100, doc="good frames in a row before initialising -> tracking"
+        1, low=1, high=100, doc="good frames in a row before initialising -> tracking "
+        "(1: the first frame whose update accepted min_measured mutually consistent "
+        "matches; at 7.5 Hz three frames would be 0.4 s reported as not tracking)"
     )
     frames_to_lose: int = setting(
         10, low=1, high=1000, doc="bad frames in a row before tracking -> lost"

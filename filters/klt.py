@@ -35,6 +35,15 @@ class KltConfig:
                                      doc="forward-backward error accepted, px")
     border_px: float = setting(0.0, low=0.0, high=500.0,
                                doc="a track must end this far inside the image, px")
+    search_prior: bool = setting(
+        True, doc="when the gates are wide, search where KLT tracks put the camera "
+                  "(recovery.klt_search_prior) instead of in the wide gates")
+    prior_box_px: float = setting(
+        40.0, low=0.0, high=2000.0,
+        doc="the search prior runs when the median gate box side exceeds this, px")
+    prior_floor_px: float = setting(
+        2.0, low=0.0, high=100.0,
+        doc="std added to the probe's gates (the tracks' own error), px")
 
     def validate(self) -> None:
         if self.window_px % 2 != 1:

@@ -21,6 +21,7 @@ from . import measurement, motion
 from .camera import CameraModel
 from .features import FeatureStore
 from .frame import FrameFeatures, predict_frame
+from .gating import gate_box_sides
 from .klt import klt_track
 from .matching import search_frame
 from .ransac import one_point_ransac
@@ -52,6 +53,26 @@ def klt_motion_impulse(
         uv_klt_px: (N, 2) their KLT positions in this frame.
         ok: (N,) bool, which tracks converged.
     """
+    probe = klt_probe(state, camera, feature_ids, uv_klt_px, ok, dt_s, config, rng)
+    if probe is None:
+        return None
+    return motion.impulse_between(state.x_v, probe.x_v, dt_s)
+
+
+def klt_probe(
+    state: FilterState,
+    camera: CameraModel,
+    feature_ids: list[int],
+    uv_klt_px: np.ndarray,
+    ok: np.ndarray,
+    dt_s: float,
+    config: FrontendConfig,
+    rng: np.random.Generator,
+) -> FilterState | None:
+    """A throw-away copy of ``state`` (before prediction) predicted with the process
+    noise inflated by ``config.klt_noise_scale`` and updated by the KLT tracks with
+    1-point RANSAC, or None when too few tracks are usable or accepted (arguments as
+    :func:`klt_motion_impulse`)."""
     probe = state.copy()
     scale = config.klt_noise_scale
     loose = dataclasses.replace(
@@ -65,9 +86,11 @@ def klt_motion_impulse(
     usable = ok & pred.visible
     if usable.sum() < config.health.min_measured:
         return None
-    one_point_ransac(probe, camera, pred, S, uv_klt_px, usable, config.sigma_pixel, rng,
-                     config.ransac)
-    return motion.impulse_between(state.x_v, probe.x_v, dt_s)
+    res = one_point_ransac(probe, camera, pred, S, uv_klt_px, usable, config.sigma_pixel,
+                           rng, config.ransac)
+    if len(res.inliers) < config.health.min_measured:
+        return None
+    return probe
 
 
 def needs_recovery(frame: FrameFeatures, min_measured: int, trigger_ratio: float) -> bool:
@@ -75,6 +98,55 @@ def needs_recovery(frame: FrameFeatures, min_measured: int, trigger_ratio: float
     n_searched = int(frame.search.searched.sum())
     n_found = int(frame.search.found.sum())
     return n_searched >= min_measured and n_found < trigger_ratio * n_searched
+
+
+def gates_are_wide(frame: FrameFeatures, gate_chi2: float, box_px: float) -> bool:
+    """The median gate box side (the larger of its two) of the features predicted in
+    view exceeds ``box_px``: the prediction is too uncertain to search cheaply."""
+    vis = frame.pred.visible
+    if not vis.any():
+        return False
+    sides = gate_box_sides(frame.S[vis], gate_chi2).max(axis=1)
+    return bool(np.median(sides) > box_px)
+
+
+def _probe_from_tracks(
+    gray: np.ndarray, prev_gray: np.ndarray, store: FeatureStore, camera: CameraModel,
+    dt_s: float, before_predict: tuple[np.ndarray, np.ndarray], previous_frame: int,
+    config: FrontendConfig, rng: np.random.Generator,
+) -> FilterState | None:
+    """KLT tracks of the features seen in ``previous_frame`` (started at the current,
+    predicted pixels), then the probe from the state before prediction. On success the
+    state is left *un*predicted (camera rows restored); on failure it keeps its
+    ordinary prediction."""
+    state = store.state
+    min_measured = config.health.min_measured
+    ids, uv_prev = store.pixels_in(previous_frame)
+    if len(ids) < min_measured:
+        return None
+    guess = measurement.predict_measurements(state, camera, feature_ids=ids,
+                                             with_jacobians=False)
+    uv_guess = np.where(guess.visible[:, None], guess.uv_px, uv_prev)
+    uv_klt, ok = klt_track(prev_gray, gray, uv_prev, uv_guess, config.klt)
+    if ok.sum() < min_measured:
+        return None
+    predicted = state.camera_rows()
+    state.restore_camera_rows(*before_predict)
+    probe = klt_probe(state, camera, ids, uv_klt, ok, dt_s, config, rng)
+    if probe is None:
+        state.restore_camera_rows(*predicted)
+    return probe
+
+
+def _repredict(store: FeatureStore, camera: CameraModel, dt_s: float, probe: FilterState,
+               config: FrontendConfig) -> FrameFeatures:
+    """Predict the (unpredicted) state with the probe's mean impulse; a new working set."""
+    state = store.state
+    mean_impulse = motion.impulse_between(state.x_v, probe.x_v, dt_s)
+    motion.predict(state, dt_s, config.motion, mean_impulse=mean_impulse)
+    frame = predict_frame(store, camera, config.sigma_pixel)
+    frame.klt_recovered = True
+    return frame
 
 
 def klt_recover(
@@ -89,34 +161,50 @@ def klt_recover(
     rng: np.random.Generator,
 ) -> FrameFeatures | None:
     """Liu et al. 2014: estimate the sudden velocity change from KLT tracks of the
-    features matched in the previous processed frame (``previous_frame``), use it as the
+    features seen in the previous processed frame (``previous_frame``), use it as the
     mean of the process noise, predict again and search again.
 
     Args:
         before_predict: ``state.camera_rows()`` taken before this frame's prediction.
     Returns:
-        the new working set, or None (the state then holds the ordinary prediction).
+        the new, searched working set, or None (the state then holds the ordinary
+        prediction).
     """
-    state = store.state
-    min_measured = config.health.min_measured
-    ids = store.seen_in(previous_frame)
-    if len(ids) < min_measured:
+    probe = _probe_from_tracks(gray, prev_gray, store, camera, dt_s, before_predict,
+                               previous_frame, config, rng)
+    if probe is None:
         return None
-    uv_prev = np.array([store[f].last_uv_px for f in ids])
-    guess = measurement.predict_measurements(state, camera, feature_ids=ids,
-                                             with_jacobians=False)
-    uv_guess = np.where(guess.visible[:, None], guess.uv_px, uv_prev)
-    uv_klt, ok = klt_track(prev_gray, gray, uv_prev, uv_guess, config.klt)
-    if ok.sum() < min_measured:
-        return None
-    state.restore_camera_rows(*before_predict)
-    mean_impulse = klt_motion_impulse(state, camera, ids, uv_klt, ok, dt_s, config, rng)
-    if mean_impulse is None:
-        motion.predict(state, dt_s, config.motion)
-        return None
-    motion.predict(state, dt_s, config.motion, mean_impulse=mean_impulse)
-    frame = predict_frame(store, camera, config.sigma_pixel)
+    frame = _repredict(store, camera, dt_s, probe, config)
     search_frame(frame, gray, store, camera, config.search, config.patches,
                  config.max_searched_per_frame)
-    frame.klt_recovered = True
+    return frame
+
+
+def klt_search_prior(
+    gray: np.ndarray,
+    prev_gray: np.ndarray,
+    store: FeatureStore,
+    camera: CameraModel,
+    dt_s: float,
+    before_predict: tuple[np.ndarray, np.ndarray],
+    previous_frame: int,
+    config: FrontendConfig,
+    rng: np.random.Generator,
+) -> FrameFeatures | None:
+    """The KLT search prior (module docstring): re-predict with the probe's mean impulse
+    and search inside the probe's gates, S_probe + ``klt.prior_floor_px``^2 I (the
+    filter's S where the probe has none). Arguments and result as :func:`klt_recover`."""
+    probe = _probe_from_tracks(gray, prev_gray, store, camera, dt_s, before_predict,
+                               previous_frame, config, rng)
+    if probe is None:
+        return None
+    frame = _repredict(store, camera, dt_s, probe, config)
+    p_pred = measurement.predict_measurements(probe, camera)
+    S_probe = measurement.innovation_covariances(probe, p_pred, config.sigma_pixel)
+    S_probe = S_probe + np.eye(2) * config.klt.prior_floor_px**2
+    usable = (np.asarray(p_pred.visible, bool)
+              & np.all(np.isfinite(S_probe), axis=(1, 2)))
+    frame.S_search = np.where(usable[:, None, None], S_probe, frame.S)
+    search_frame(frame, gray, store, camera, config.search, config.patches,
+                 config.max_searched_per_frame)
     return frame

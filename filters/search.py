@@ -10,9 +10,12 @@ an ellipse (chi2 with 2 dof: 5.99 for 95 % as in Civera's code, 9.0 for Davison'
 
 1. the ellipse's bounding box (half sides sqrt(gate * S_xx), sqrt(gate * S_yy),
    ``gating.gate_half_extents``); a feature whose box is larger than ``max_box_px``
-   (``gating.gate_fits``) is not searched this frame (``searched`` False,
-   Davison 2007: too uncertain to be worth the cost), nor one whose box has no pixel where
-   the template fits in the image;
+   (``gating.gate_fits``) is searched in the central ``max_box_px`` square of its gate
+   (``oversize: clip``, the default: the cost per feature stays bounded and a wide prior
+   still yields matches; the front end first narrows wide gates with a KLT search prior,
+   ``recovery``) or not at all (``oversize: skip``, Davison 2007: too uncertain to be
+   worth the cost); a feature whose box has no pixel where the template fits in the image
+   is not searched;
 2. zero-mean NCC of the template against every position of the box (one
    cv2.matchTemplate TM_CCOEFF_NORMED on the box region), positions outside the ellipse
    masked;
@@ -48,6 +51,10 @@ class SearchConfig:
                                    "Davison's 3 sigma = 98.9 %; gating.chi2_probability)")
     max_box_px: float = setting(120.0, low=3.0, high=2000.0,
                                 doc="skip a feature whose gate bounding box side exceeds this, px")
+    oversize: str = setting("clip", choices=("clip", "skip"),
+                            doc="a gate whose box exceeds max_box_px: search the "
+                                "max_box_px box centred on the prediction (clip) or not "
+                                "at all (skip, Davison 2007)")
     min_ncc: float = setting(0.8, low=-1.0, high=1.0, doc="NCC acceptance threshold")
     subpixel: str = setting("lk", choices=SUBPIXEL_METHODS,
                             doc="sub-pixel refinement of the NCC peak: none, parabola in x "
@@ -133,7 +140,12 @@ def active_search(
     safe_det = np.where(pd, det, 1.0)
     ia, ib, ic = c / safe_det, -b / safe_det, a / safe_det
     half = gate_half_extents(S, config.gate_chi2)
-    small = pd & gate_fits(S, config.gate_chi2, config.max_box_px)
+    if config.oversize == "clip":
+        # the gate's central max_box_px square: the cost stays bounded, the search goes on
+        half = np.minimum(half, 0.5 * (config.max_box_px - 1.0))
+        small = pd
+    else:
+        small = pd & gate_fits(S, config.gate_chi2, config.max_box_px)
     h_img, w_img = gray.shape[:2]
     gate = config.gate_chi2
 
