@@ -35,7 +35,7 @@ class FrontendConfig:
     sigma_omega_init_radps: float = setting(0.025, low=0.0, high=100.0,
                                             doc="initial angular velocity std")
     max_searched_per_frame: int = setting(
-        30, low=1, high=1000, doc="features searched per frame at most (largest S first)"
+        60, low=1, high=1000, doc="features searched per frame at most (largest S first)"
     )
     outlier_rejection: str = setting(
         "ransac", choices=("ransac", "jcbb", "gate"),

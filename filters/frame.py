@@ -54,6 +54,8 @@ class FrameFeatures:
         S_search: (N, 2, 2) search gates when they differ from ``S`` (a KLT search prior,
             ``recovery``), else None. Only where to look: the update weighs every match
             with ``S``, the prior of the filter.
+        mean_impulse: (6,) the mean of the process noise this frame was predicted with
+            (KLT, ``recovery``), or None (zero).
     """
 
     layout: int
@@ -66,6 +68,7 @@ class FrameFeatures:
     nis_mean: float | None = None
     klt_recovered: bool = False
     S_search: np.ndarray | None = None
+    mean_impulse: np.ndarray | None = None
 
     @property
     def gates(self) -> np.ndarray:

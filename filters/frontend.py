@@ -44,13 +44,14 @@ from .health import HealthMonitor
 from .map_management import add_new_features, manage_map
 from .map_points import map_points
 from .matching import search_frame
+from .motion_models import MotionModelMixture
 from .patches import make_appearance
 from .recovery import gates_are_wide, klt_recover, klt_search_prior, needs_recovery
 from .rejection import make_rejection, reject_and_update
 from .relocalisation import Relocalisation, Relocaliser
 from .state import CAMERA_DIM, FeatureKind, FilterState
 from .target import TargetSpec, detect_target
-from .update import pose_covariance_w
+from .update import joint_innovation_covariance, pose_covariance_w
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +99,7 @@ class Frontend:
         self._next_feature_id = 0
         self.store: FeatureStore | None = None
         self.health = HealthMonitor(config.health)
+        self.motion_models = MotionModelMixture(config.motion)
         self.n_reinitialisations = 0
         self.n_relocalisations = 0
         self.n_klt_priors = 0  # frames searched with the KLT search prior
@@ -113,6 +115,7 @@ class Frontend:
     def reset(self) -> None:
         """Forget the map and the trajectory; the next frame starts a new run."""
         self._rng = np.random.default_rng(self._seed)
+        self.motion_models.reset()
         self._drop_map()
         self._last_t: float | None = None
         self._prev_gray: np.ndarray | None = None
@@ -354,7 +357,8 @@ class Frontend:
         state = store.state
         t = time.perf_counter()
         before_predict = state.camera_rows() if cfg.klt_recovery else None
-        motion.predict(state, dt_s, cfg.motion)
+        motion_cfg = self.motion_models.predict(state.x_v, dt_s)
+        motion.predict(state, dt_s, motion_cfg)
         timing["predict"] = (time.perf_counter() - t) * 1e3
 
         t = time.perf_counter()
@@ -364,7 +368,8 @@ class Frontend:
                 and gates_are_wide(frame, cfg.search.gate_chi2, cfg.klt.prior_box_px)):
             assert self._prev_gray is not None
             guided = klt_search_prior(gray, self._prev_gray, store, self.camera, dt_s,
-                                      before_predict, frame_no - 1, cfg, self._rng)
+                                      before_predict, frame_no - 1, cfg, motion_cfg,
+                                      self._rng)
         if guided is not None:
             frame = guided
             self.n_klt_priors += 1
@@ -375,7 +380,8 @@ class Frontend:
                 and needs_recovery(frame, cfg.health.min_measured, cfg.klt_trigger_ratio)):
             assert self._prev_gray is not None
             recovered = klt_recover(gray, self._prev_gray, store, self.camera, dt_s,
-                                    before_predict, frame_no - 1, cfg, self._rng)
+                                    before_predict, frame_no - 1, cfg, motion_cfg,
+                                    self._rng)
             if recovered is not None:
                 log.debug("frame %d: KLT recovery", frame_no)
                 frame = recovered
@@ -383,7 +389,15 @@ class Frontend:
         timing["search"] = (time.perf_counter() - t) * 1e3
 
         t = time.perf_counter()
+        found = np.flatnonzero(frame.search.found & frame.pred.visible)
+        S_found = (joint_innovation_covariance(state, frame.pred, found, cfg.sigma_pixel)
+                   if self.motion_models.n_models > 1 and found.size >= 2 else None)
         reject_and_update(frame, state, self.camera, self.rejection, self._rng)
+        if S_found is not None:
+            keep = frame.accepted[found]
+            kept = np.flatnonzero(np.repeat(keep, 2))
+            self.motion_models.update(frame, found[keep], S_found[np.ix_(kept, kept)],
+                                      frame.mean_impulse)
         timing["update"] = (time.perf_counter() - t) * 1e3
         store.record_frame(frame.feature_ids, frame.search.searched, frame.accepted,
                            frame.search.uv_px, frame_no)

@@ -41,6 +41,18 @@ class MotionConfig:
     sigma_alpha_radps2: float = setting(
         6.0, low=1e-6, high=100.0, doc="angular acceleration noise std, rad/s^2 (camera)"
     )
+    multiple_model: bool = setting(
+        True, doc="weigh a vehicle model against the hand-held one by the images "
+                  "(motion_models: one filter, IMM with models that share f)")
+    vehicle_sigma_a_mps2: float = setting(
+        8.0, low=1e-6, high=100.0, doc="vehicle model: linear acceleration noise std, m/s^2")
+    vehicle_sigma_alpha_radps2: float = setting(
+        1.0, low=1e-6, high=100.0,
+        doc="vehicle model: angular acceleration noise std, rad/s^2")
+    model_switch_time_s: float = setting(
+        1.0, low=1e-3, high=1e4,
+        doc="mean time between model switches of the Markov chain, s (the switching "
+            "probability over dt is 1 - exp(-dt / this))")
 
 
 # ---------------------------------------------------------------- quaternion Jacobians

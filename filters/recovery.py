@@ -24,6 +24,8 @@ from .frame import FrameFeatures, predict_frame
 from .gating import gate_box_sides
 from .klt import klt_track
 from .matching import search_frame
+from .motion import MotionConfig
+from .motion_models import model_sigmas
 from .ransac import one_point_ransac
 from .state import FilterState
 
@@ -74,12 +76,10 @@ def klt_probe(
     1-point RANSAC, or None when too few tracks are usable or accepted (arguments as
     :func:`klt_motion_impulse`)."""
     probe = state.copy()
-    scale = config.klt_noise_scale
-    loose = dataclasses.replace(
-        config.motion,
-        sigma_a_mps2=config.motion.sigma_a_mps2 * scale,
-        sigma_alpha_radps2=config.motion.sigma_alpha_radps2 * scale,
-    )
+    # the widest of the motion models, inflated: a jolt must fit inside the probe's gates
+    s_a, s_alpha = model_sigmas(config.motion).max(axis=0) * config.klt_noise_scale
+    loose = dataclasses.replace(config.motion, sigma_a_mps2=float(s_a),
+                                sigma_alpha_radps2=float(s_alpha))
     motion.predict(probe, dt_s, loose)
     pred = measurement.predict_measurements(probe, camera, feature_ids=feature_ids)
     S = measurement.innovation_covariances(probe, pred, config.sigma_pixel)
@@ -139,13 +139,14 @@ def _probe_from_tracks(
 
 
 def _repredict(store: FeatureStore, camera: CameraModel, dt_s: float, probe: FilterState,
-               config: FrontendConfig) -> FrameFeatures:
+               motion_config: MotionConfig, sigma_px: float) -> FrameFeatures:
     """Predict the (unpredicted) state with the probe's mean impulse; a new working set."""
     state = store.state
     mean_impulse = motion.impulse_between(state.x_v, probe.x_v, dt_s)
-    motion.predict(state, dt_s, config.motion, mean_impulse=mean_impulse)
-    frame = predict_frame(store, camera, config.sigma_pixel)
+    motion.predict(state, dt_s, motion_config, mean_impulse=mean_impulse)
+    frame = predict_frame(store, camera, sigma_px)
     frame.klt_recovered = True
+    frame.mean_impulse = mean_impulse
     return frame
 
 
@@ -158,6 +159,7 @@ def klt_recover(
     before_predict: tuple[np.ndarray, np.ndarray],
     previous_frame: int,
     config: FrontendConfig,
+    motion_config: MotionConfig,
     rng: np.random.Generator,
 ) -> FrameFeatures | None:
     """Liu et al. 2014: estimate the sudden velocity change from KLT tracks of the
@@ -166,6 +168,7 @@ def klt_recover(
 
     Args:
         before_predict: ``state.camera_rows()`` taken before this frame's prediction.
+        motion_config: the motion model of this frame's prediction (``motion_models``).
     Returns:
         the new, searched working set, or None (the state then holds the ordinary
         prediction).
@@ -174,7 +177,7 @@ def klt_recover(
                                previous_frame, config, rng)
     if probe is None:
         return None
-    frame = _repredict(store, camera, dt_s, probe, config)
+    frame = _repredict(store, camera, dt_s, probe, motion_config, config.sigma_pixel)
     search_frame(frame, gray, store, camera, config.search, config.patches,
                  config.max_searched_per_frame)
     return frame
@@ -189,6 +192,7 @@ def klt_search_prior(
     before_predict: tuple[np.ndarray, np.ndarray],
     previous_frame: int,
     config: FrontendConfig,
+    motion_config: MotionConfig,
     rng: np.random.Generator,
 ) -> FrameFeatures | None:
     """The KLT search prior (module docstring): re-predict with the probe's mean impulse
@@ -198,7 +202,7 @@ def klt_search_prior(
                                previous_frame, config, rng)
     if probe is None:
         return None
-    frame = _repredict(store, camera, dt_s, probe, config)
+    frame = _repredict(store, camera, dt_s, probe, motion_config, config.sigma_pixel)
     p_pred = measurement.predict_measurements(probe, camera)
     S_probe = measurement.innovation_covariances(probe, p_pred, config.sigma_pixel)
     S_probe = S_probe + np.eye(2) * config.klt.prior_floor_px**2

@@ -68,6 +68,30 @@ def _gain_terms(
     return PHt, L
 
 
+def joint_innovation_covariance(
+    state: FilterState, pred: MeasurementPrediction, idx: np.ndarray, sigma_px: float
+) -> np.ndarray:
+    """S = H P H^T + sigma^2 I (2M, 2M) of the rows ``idx`` jointly, at the current P
+    (nothing changed). Only the rows and columns of P that H touches (the camera's and
+    the M features' windows) are read, so the cost does not grow with the map."""
+    idx = np.asarray(idx, dtype=np.intp).reshape(-1)
+    n = state.n
+    Hv, Hy, cols = _stacked_jacobians(pred, idx, n)
+    M = Hy.shape[0]
+    rows = np.concatenate([np.arange(CAMERA_DIM), cols.reshape(-1)])  # 13 + 6M
+    P_r = state.P[np.ix_(rows, rows)]
+    # (P H^T) restricted to those rows; the feature windows are P_r's rows 13 + 6j + k
+    PHt = P_r[:, :CAMERA_DIM] @ Hv.T
+    PHt += np.einsum("rmk,mik->rmi", P_r[:, CAMERA_DIM:].reshape(-1, M, 6),
+                     Hy).reshape(-1, 2 * M)
+    S = Hv @ PHt[:CAMERA_DIM]
+    S += np.einsum("mik,mkc->mic", Hy, PHt[CAMERA_DIM:].reshape(M, 6, 2 * M)).reshape(
+        2 * M, 2 * M)
+    S = 0.5 * (S + S.T)
+    S[np.diag_indices(2 * M)] += sigma_px**2
+    return np.asarray(S)
+
+
 def _innovation(pred: MeasurementPrediction, idx: np.ndarray, z_px: np.ndarray) -> np.ndarray:
     z = np.asarray(z_px, dtype=np.float64).reshape(-1, 2)
     if z.shape[0] != idx.shape[0]:

@@ -1,0 +1,143 @@
+"""Two motion models in one filter: hand-held and vehicle, weighed by the images.
+
+A hand-held camera turns quickly (angular accelerations of several rad/s^2); a camera
+on a car turns slowly but may move fast. One constant-velocity prior cannot serve both:
+the hand-held one makes a 10 Hz car's gates far too wide and lets rotation explain its
+translation, the vehicle one cannot follow a hand. The two models here share the state and
+the transition f (constant velocity, ``motion``) and differ only in the impulse covariance
+Pn (``sigma_a_mps2``, ``sigma_alpha_radps2`` against ``vehicle_sigma_a_mps2``,
+``vehicle_sigma_alpha_radps2``).
+
+With a shared f, the interacting multiple model filter (IMM, Blom and Bar-Shalom 1988)
+reduces to one filter whose process noise is the probability-weighted mixture of the
+models' (moment matching of the mixed prediction: means equal, covariances
+F P F^T + sum_k mu_k Q_k). Per processed frame:
+
+1. Markov step: mu_pred = Pi^T mu with a switching probability 1 - exp(-dt / tau)
+   (``model_switch_time_s``), so the same time constant holds at any frame rate and
+   neither model's probability ever reaches zero;
+2. the prediction uses sigma^2 = sum_k mu_pred_k sigma_k^2 (Q is linear in Pn);
+3. after outlier rejection, each model's likelihood of the accepted innovations, jointly:
+   S_k = S_mix + (H_v G) (Pn_k - Pn_mix) (H_v G)^T (S_mix the joint innovation covariance
+   of the accepted matches at the prior, H_v G the Jacobian of the pixels with respect to
+   the impulses). When the frame was re-predicted with a mean impulse n from KLT tracks
+   (``recovery``), the innovations are taken against the prediction without it,
+   nu + H_v G n to first order: the impulse is part of the motion the models must explain;
+4. mu = mu_pred * L_k / sum.
+
+The joint (not per-feature) likelihood matters: the innovations of one frame share the
+camera's error and are strongly correlated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from .frame import FrameFeatures
+from .motion import MotionConfig, df_dn, quat_normalise_jacobian
+from .state import CAMERA_DIM
+
+
+def model_sigmas(config: MotionConfig) -> np.ndarray:
+    """(K, 2) (sigma_a, sigma_alpha) of each model: hand-held first; the vehicle model
+    when ``multiple_model`` is on."""
+    rows = [(config.sigma_a_mps2, config.sigma_alpha_radps2)]
+    if config.multiple_model:
+        rows.append((config.vehicle_sigma_a_mps2, config.vehicle_sigma_alpha_radps2))
+    return np.array(rows, dtype=np.float64)
+
+
+def impulse_variances(sigmas: np.ndarray, dt_s: float) -> np.ndarray:
+    """(K, 6) diagonal of Pn_k = diag(sigma_a^2 dt^2 I3, sigma_alpha^2 dt^2 I3)."""
+    return np.repeat((sigmas * dt_s) ** 2, 3, axis=1)
+
+
+def noise_jacobian(x_v: np.ndarray, dt_s: float) -> np.ndarray:
+    """(13, 6) G of the prediction from ``x_v`` (zero mean impulse), with the quaternion
+    normalisation folded in as in ``motion.transition``."""
+    G = df_dn(x_v, dt_s)
+    x_q = np.asarray(x_v, dtype=np.float64)[3:7]
+    G[3:7] = quat_normalise_jacobian(x_q) @ G[3:7]
+    return G
+
+
+class MotionModelMixture:
+    """Probabilities of the motion models of ``config`` and the mixed prior they give.
+
+    ``probabilities`` (K,) sums to 1; ``reset`` returns to ``initial_probabilities``.
+    """
+
+    def __init__(self, config: MotionConfig) -> None:
+        self.config = config
+        self.sigmas = model_sigmas(config)
+        self.reset()
+
+    def reset(self) -> None:
+        k = len(self.sigmas)
+        self.probabilities = np.full(k, 1.0 / k)
+        self._predicted = self.probabilities.copy()
+        self._G: np.ndarray | None = None
+        self._dt_s = 0.0
+
+    @property
+    def n_models(self) -> int:
+        return len(self.sigmas)
+
+    def mixed_sigmas(self, probabilities: np.ndarray) -> np.ndarray:
+        """(2,) sqrt(sum_k mu_k sigma_k^2) of (sigma_a, sigma_alpha)."""
+        return np.sqrt(probabilities @ self.sigmas**2)
+
+    def predict(self, x_v: np.ndarray, dt_s: float) -> MotionConfig:
+        """The Markov step over ``dt_s`` from the camera state ``x_v`` (13,) before the
+        prediction; returns the mixed motion configuration to predict with."""
+        mu = self.probabilities
+        k = self.n_models
+        if k > 1:
+            p = 1.0 - math.exp(-dt_s / self.config.model_switch_time_s)
+            mu = (1.0 - p) * mu + p * (1.0 - mu) / (k - 1)
+        self._predicted = mu
+        self._G = noise_jacobian(x_v, dt_s) if k > 1 else None
+        self._dt_s = dt_s
+        s_a, s_alpha = self.mixed_sigmas(mu)
+        return dataclasses.replace(self.config, sigma_a_mps2=float(s_a),
+                                   sigma_alpha_radps2=float(s_alpha))
+
+    def log_likelihoods(self, frame: FrameFeatures, rows: np.ndarray, S_joint: np.ndarray,
+                        mean_impulse: np.ndarray | None) -> np.ndarray:
+        """(K,) log-likelihood of each model given the accepted ``rows`` of ``frame``
+        (S_joint: their joint innovation covariance at the prior, 2M x 2M)."""
+        assert self._G is not None
+        var = impulse_variances(self.sigmas, self._dt_s)  # (K, 6)
+        var_mix = self._predicted @ var
+        nu = (frame.search.uv_px[rows] - frame.pred.uv_px[rows]).reshape(-1)
+        HG = frame.pred.dh_dxv[rows].reshape(-1, CAMERA_DIM) @ self._G  # (2M, 6)
+        if mean_impulse is not None:
+            # the innovations against the prediction without the impulse, to first order
+            nu = nu + HG @ mean_impulse
+        out = np.empty(self.n_models)
+        for k in range(self.n_models):
+            S_k = S_joint + (HG * (var[k] - var_mix)) @ HG.T
+            try:
+                L = np.linalg.cholesky(S_k)
+            except np.linalg.LinAlgError:
+                out[k] = -np.inf
+                continue
+            e = np.linalg.solve(L, nu)
+            out[k] = -0.5 * float(e @ e) - float(np.log(np.diag(L)).sum())
+        return out
+
+    def update(self, frame: FrameFeatures, rows: np.ndarray, S_joint: np.ndarray | None,
+               mean_impulse: np.ndarray | None) -> None:
+        """Bayes' rule on the models with this frame's evidence (nothing when fewer than
+        two matches were accepted)."""
+        mu = self._predicted
+        if self.n_models > 1 and S_joint is not None and rows.size >= 2:
+            ll = self.log_likelihoods(frame, rows, S_joint, mean_impulse)
+            if np.any(np.isfinite(ll)):
+                w = mu * np.exp(ll - np.max(ll))
+                if w.sum() > 0:
+                    mu = w / w.sum()
+        self.probabilities = np.asarray(mu, dtype=np.float64)
