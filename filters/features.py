@@ -50,6 +50,9 @@ class FeatureRecord:
         last_seen_frame: processed-frame count of the last accepted match (-1: never).
         last_uv_px: (2,) pixel of the last accepted match (for KLT), or None.
         known: a feature of the start-up target (never deleted).
+        estimated_frame: processed-frame count of ``estimated_uv_px`` (-1: none).
+        estimated_uv_px: (2,) the feature projected from the updated state in that frame,
+            a KLT start when it was not matched there (``record_estimated_pixels``).
     """
 
     feature_id: int
@@ -61,6 +64,8 @@ class FeatureRecord:
     last_seen_frame: int = -1
     last_uv_px: np.ndarray | None = None
     known: bool = False
+    estimated_frame: int = -1
+    estimated_uv_px: np.ndarray | None = None
 
     @property
     def match_ratio(self) -> float:
@@ -113,9 +118,11 @@ class FeatureStore:
                 if r.last_seen_frame == frame and r.last_uv_px is not None]
 
     def pixels_in(self, frame: int) -> tuple[list[int], np.ndarray]:
-        """Ids with a known pixel in processed frame ``frame`` and those pixels (K, 2):
-        matched there (``last_uv_px``), or added there and not matched since
-        (``uv_init_px``; right after a map starts, every feature is such a one)."""
+        """Ids with a pixel in processed frame ``frame`` and those pixels (K, 2): matched
+        there (``last_uv_px``), added there and not matched since (``uv_init_px``; right
+        after a map starts, every feature is such a one), or else projected there from
+        the updated state (``estimated_uv_px``, recorded after a frame with few matches,
+        so that KLT can still start on the next frame)."""
         ids: list[int] = []
         uv: list[np.ndarray] = []
         for fid, r in self._records.items():
@@ -125,6 +132,9 @@ class FeatureStore:
             elif r.frame_init == frame and r.last_seen_frame < 0:
                 ids.append(fid)
                 uv.append(r.uv_init_px)
+            elif r.estimated_frame == frame and r.estimated_uv_px is not None:
+                ids.append(fid)
+                uv.append(r.estimated_uv_px)
         return ids, np.array(uv, dtype=np.float64).reshape(-1, 2)
 
     # ------------------------------------------------------------------ operations
@@ -181,6 +191,15 @@ class FeatureStore:
             self.add(FeatureKind.XYZ, p.y, p.dy_dxv, p.dy_dm, p.R_m, p.appearance, p.uv_px,
                      frame)
         return n
+
+    def record_estimated_pixels(self, feature_ids: np.ndarray, uv_px: np.ndarray,
+                                frame: int) -> None:
+        """The (N, 2) pixels of (N,) features projected from the updated state in
+        processed frame ``frame`` (KLT starts for the next frame, ``pixels_in``)."""
+        for fid, uv in zip(feature_ids, uv_px):
+            rec = self._records[int(fid)]
+            rec.estimated_frame = frame
+            rec.estimated_uv_px = np.asarray(uv, dtype=np.float64).copy()
 
     def record_frame(self, feature_ids: np.ndarray, searched: np.ndarray,
                      accepted: np.ndarray, uv_px: np.ndarray, frame: int) -> None:

@@ -38,7 +38,7 @@ from .config import FrontendConfig
 from .delayed_init import DelayedInitialiser
 from .estimate import Estimate, FeatureReport, TrackingState
 from .features import FeatureStore
-from .frame import FrameFeatures, predict_frame
+from .frame import FrameFeatures, predict_frame, predict_pixels
 from .geometry import pose_matrix, rotmat_to_quat
 from .health import HealthMonitor
 from .map_management import add_new_features, manage_map
@@ -401,6 +401,11 @@ class Frontend:
         timing["update"] = (time.perf_counter() - t) * 1e3
         store.record_frame(frame.feature_ids, frame.search.searched, frame.accepted,
                            frame.search.uv_px, frame_no)
+        if frame.n_accepted < 2 * cfg.health.min_measured:
+            # few matches: KLT on the next frame starts from the updated projections
+            post = predict_pixels(store, self.camera)
+            vis = np.flatnonzero(post.visible & ~frame.accepted)
+            store.record_estimated_pixels(post.feature_ids[vis], post.uv_px[vis], frame_no)
         return frame
 
     # ------------------------------------------------------------------ output

@@ -128,6 +128,12 @@ def _probe_from_tracks(
                                              with_jacobians=False)
     uv_guess = np.where(guess.visible[:, None], guess.uv_px, uv_prev)
     uv_klt, ok = klt_track(prev_gray, gray, uv_prev, uv_guess, config.klt)
+    if not ok.all():
+        # the prediction may be what is wrong: start the failed tracks at rest instead
+        retry = np.flatnonzero(~ok)
+        uv_r, ok_r = klt_track(prev_gray, gray, uv_prev[retry], None, config.klt)
+        uv_klt[retry[ok_r]] = uv_r[ok_r]
+        ok[retry] = ok_r
     if ok.sum() < min_measured:
         return None
     predicted = state.camera_rows()
