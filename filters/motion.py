@@ -51,8 +51,7 @@ class MotionConfig:
         doc="vehicle model: angular acceleration noise std, rad/s^2")
     model_switch_time_s: float = setting(
         1.0, low=1e-3, high=1e4,
-        doc="mean time between model switches of the Markov chain, s (the switching "
-            "probability over dt is 1 - exp(-dt / this))")
+        doc="mean time between model switches of the Markov chain, s (motion_models)")
 
 
 # ---------------------------------------------------------------- quaternion Jacobians

@@ -13,9 +13,10 @@ reduces to one filter whose process noise is the probability-weighted mixture of
 models' (moment matching of the mixed prediction: means equal, covariances
 F P F^T + sum_k mu_k Q_k). Per processed frame:
 
-1. Markov step: mu_pred = Pi^T mu with a switching probability 1 - exp(-dt / tau)
-   (``model_switch_time_s``), so the same time constant holds at any frame rate and
-   neither model's probability ever reaches zero;
+1. Markov step: mu_pred = Pi(dt)^T mu, Pi(dt) the transition matrix over dt of a
+   continuous-time chain that leaves each model at rate 1 / ``model_switch_time_s``: the
+   same chain at any frame rate or with dropped frames, and neither model's probability
+   ever reaches zero;
 2. the prediction uses sigma^2 = sum_k mu_pred_k sigma_k^2 (Q is linear in Pn);
 3. after outlier rejection, each model's likelihood of the accepted innovations, jointly:
    S_k = S_mix + (H_v G) (Pn_k - Pn_mix) (H_v G)^T (S_mix the joint innovation covariance
@@ -83,6 +84,11 @@ class MotionModelMixture:
         self._dt_s = 0.0
 
     @property
+    def predicted(self) -> np.ndarray:
+        """(K,) the probabilities after the last Markov step (before this frame's update)."""
+        return self._predicted
+
+    @property
     def n_models(self) -> int:
         return len(self.sigmas)
 
@@ -96,8 +102,11 @@ class MotionModelMixture:
         mu = self.probabilities
         k = self.n_models
         if k > 1:
-            p = 1.0 - math.exp(-dt_s / self.config.model_switch_time_s)
-            mu = (1.0 - p) * mu + p * (1.0 - mu) / (k - 1)
+            # continuous-time chain leaving each model at rate 1 / tau towards the others
+            # equally: Pi(dt) = 1/K + (I - 1/K) exp(-K dt / ((K - 1) tau)), exactly
+            # composable (two steps of dt/2 are one step of dt)
+            decay = math.exp(-k * dt_s / ((k - 1) * self.config.model_switch_time_s))
+            mu = 1.0 / k + (mu - 1.0 / k) * decay
         self._predicted = mu
         self._G = noise_jacobian(x_v, dt_s) if k > 1 else None
         self._dt_s = dt_s

@@ -78,6 +78,8 @@ def joint_innovation_covariance(
     n = state.n
     Hv, Hy, cols = _stacked_jacobians(pred, idx, n)
     M = Hy.shape[0]
+    if M == 0:
+        return np.zeros((0, 0))
     rows = np.concatenate([np.arange(CAMERA_DIM), cols.reshape(-1)])  # 13 + 6M
     P_r = state.P[np.ix_(rows, rows)]
     # (P H^T) restricted to those rows; the feature windows are P_r's rows 13 + 6j + k

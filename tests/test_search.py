@@ -151,10 +151,33 @@ def test_large_ellipse_off_image_and_bad_inputs_are_not_searched(reference) -> N
     pred[3] = (np.nan, 10.0)
     tmpl: list[np.ndarray | None] = list(templates[:n])
     tmpl[4] = None
-    r = active_search(img, pred, S, tmpl, SearchConfig(max_box_px=100.0))
+    r = active_search(img, pred, S, tmpl, SearchConfig(max_box_px=100.0, oversize="skip"))
     assert not r.searched.any()
     assert not r.found.any()
     assert np.isnan(r.uv_px).all() and np.isnan(r.score).all()
+    # by default (oversize: clip) the large gate is searched in its central box, the
+    # other bad inputs still are not
+    r_clip = active_search(img, pred, S, tmpl, SearchConfig(max_box_px=100.0))
+    np.testing.assert_array_equal(r_clip.searched, [True, False, False, False, False])
+    assert r_clip.found[0] and np.linalg.norm(r_clip.uv_px[0] - uv[0]) < 0.1
+
+
+def test_gates_larger_than_the_box_still_produce_matches(reference) -> None:
+    """Gates of sigma 80 px (box ~390 px, the whole 320x240 image) with the truth 20 px
+    off the prediction: clipped to the 120 px box around the prediction, the matches are
+    found at the truth; with oversize skip nothing is searched."""
+    _, uv, templates = reference
+    moved = blob_texture((20.0, -12.0))
+    truth = uv + np.array([20.0, -12.0])
+    S = np.tile(np.eye(2) * 80.0**2, (len(uv), 1, 1))
+    r = active_search(moved, uv, S, templates, SearchConfig())
+    assert r.searched.all()
+    inside = np.all(np.abs(truth - uv) <= 59.5, axis=1) & np.all(
+        (truth >= 10) & (truth <= np.array([SHAPE[1], SHAPE[0]]) - 11), axis=1)
+    good = r.found & (np.linalg.norm(r.uv_px - truth, axis=1) < 0.2)
+    assert inside.sum() >= 20 and good[inside].mean() >= 0.8
+    skipped = active_search(moved, uv, S, templates, SearchConfig(oversize="skip"))
+    assert not skipped.searched.any()
 
 
 def test_gate_half_extents_are_the_ellipse_bounding_box() -> None:

@@ -1,0 +1,69 @@
+"""Frame rates, dropped frames and irregular time steps, by the same code path (issue 11).
+
+Rendered smooth hand-held rooms (320x240, 150 frames at 30 Hz, synthesis seeds 3 and 4)
+are thinned to every 2nd, 3rd and 4th frame (15, 10, 7.5 Hz) and, separately, drop
+frames at random (gaps of 1-4 frames, dt from 1/30 to 1/6 s). The old front end lost
+track at every 3rd frame (gates wider than the search box); with the KLT search prior,
+the clipped search and the model mixture it keeps one map in every cell.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from monoslam.filters.config import FrontendConfig
+from monoslam.tools.bench_frontend import InMemorySequence
+from monoslam.tools.io.dataset_base import Frame
+from monoslam.tools.io.synth import SynthOptions, generate
+from monoslam.tools.offline import run_frontend, summarise
+
+SYNTH_SEEDS = (3, 4)
+
+
+@pytest.fixture(scope="module")
+def renders() -> dict[int, InMemorySequence]:
+    out = {}
+    for seed in SYNTH_SEEDS:
+        seq = generate(SynthOptions(width=320, height=240, frames=150, motion="smooth",
+                                    seed=seed))
+        frames = [Frame(i, float(t), g, None, f"synth:{i}")
+                  for i, (t, g) in enumerate(seq.frames())]
+        out[seed] = InMemorySequence(seq.camera, seq.groundtruth, frames)
+    return out
+
+
+def _subset(data: InMemorySequence, keep: np.ndarray) -> InMemorySequence:
+    """The frames at indices ``keep``, renumbered as a camera that delivered only these."""
+    frames = [Frame(i, f.timestamp_s, f.gray, None, f.source)
+              for i, f in enumerate(data.frames[k] for k in keep)]
+    return InMemorySequence(data.camera, data.groundtruth, frames)
+
+
+def _summary(data: InMemorySequence) -> dict:
+    return summarise(run_frontend(data, FrontendConfig(), progress=False), data.groundtruth)
+
+
+@pytest.mark.parametrize("seed", SYNTH_SEEDS)
+@pytest.mark.parametrize("step", [1, 2, 3, 4])
+def test_every_kth_frame_keeps_one_map(renders: dict[int, InMemorySequence], seed: int,
+                                       step: int) -> None:
+    data = _subset(renders[seed], np.arange(0, 150, step))
+    s = _summary(data)
+    assert s["reinitialisations"] == 0 and s["lost_frames"] == 0
+    assert s["tracked_fraction"] >= 0.95
+    # measured 0.54-0.74 % (seeds 3, 4; every 1st to 4th frame)
+    assert s["ate_percent_of_path"] <= 2.0
+
+
+@pytest.mark.parametrize("seed", SYNTH_SEEDS)
+def test_random_frame_drops_keep_one_map(renders: dict[int, InMemorySequence],
+                                         seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    keep = np.cumsum(rng.integers(1, 6, size=150))
+    keep = np.r_[0, keep[keep < 150]]
+    data = _subset(renders[seed], keep)
+    s = _summary(data)
+    assert s["reinitialisations"] == 0 and s["lost_frames"] == 0
+    assert s["tracked_fraction"] >= 0.95
+    # measured 0.70-0.71 % (44 and 52 of 150 frames kept)
+    assert s["ate_percent_of_path"] <= 2.0

@@ -1,0 +1,131 @@
+"""The hand-held / vehicle model mixture (filters/motion_models.py) on a point world with
+perfect data association: the Markov step, the joint innovation covariance, and that the
+images' evidence picks the model the trajectory was drawn from."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from monoslam.filters.frame import FrameFeatures, empty_search
+from monoslam.filters.measurement import innovation_covariances, predict_measurements
+from monoslam.filters.motion import MotionConfig, predict
+from monoslam.filters.motion_models import MotionModelMixture
+from monoslam.filters.state import CAMERA_DIM, FeatureKind, FilterState
+from monoslam.filters.update import ekf_update, joint_innovation_covariance
+
+from tests.pointworld import (
+    WIDE_CAMERA,
+    cv_trajectory,
+    observe,
+    points_in_view,
+    points_on_shell,
+)
+
+HAND_HELD = (4.0, 6.0)
+VEHICLE = (8.0, 1.0)
+
+
+def test_markov_step_is_the_same_chain_at_any_frame_rate() -> None:
+    mix = MotionModelMixture(MotionConfig())
+    x_v = np.r_[np.zeros(3), 1.0, np.zeros(9)]
+    mix.probabilities = np.array([0.9, 0.1])
+    mix.predict(x_v, 0.1)
+    one_step = mix.predicted.copy()
+    mix.probabilities = np.array([0.9, 0.1])
+    mix.predict(x_v, 0.05)
+    mix.probabilities = mix.predicted.copy()
+    mix.predict(x_v, 0.05)
+    np.testing.assert_allclose(mix.predicted, one_step, rtol=1e-12)
+    assert 0.1 < one_step[1] < 0.2 and one_step.sum() == pytest.approx(1.0)
+    # a long gap forgets: both models equally likely
+    mix.probabilities = np.array([1.0, 0.0])
+    mix.predict(x_v, 100.0)
+    np.testing.assert_allclose(mix.predicted, [0.5, 0.5], atol=1e-9)
+    # the mixed prior: sigma^2 weighted by the probabilities
+    mix.probabilities = mix.predicted.copy()
+    cfg = mix.predict(x_v, 1e-9)
+    assert cfg.sigma_alpha_radps2 == pytest.approx(np.sqrt(0.5 * 36 + 0.5 * 1), rel=1e-6)
+    # one model only: nothing mixes
+    single = MotionModelMixture(MotionConfig(multiple_model=False))
+    assert single.n_models == 1
+    assert single.predict(x_v, 0.1).sigma_alpha_radps2 == 6.0
+
+
+def _world(seed: int, n_points: int = 40) -> tuple[np.ndarray, FilterState]:
+    rng = np.random.default_rng(seed)
+    x_v0 = np.r_[np.zeros(3), 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
+    points = (points_in_view(rng, n_points, x_v0, WIDE_CAMERA, 4.0, 30.0) if n_points < 100
+              else points_on_shell(rng, n_points, 8.0, 30.0))
+    state = FilterState(x_v0, np.diag([1e-10] * 7 + [1e-2] * 6), capacity=CAMERA_DIM
+                        + 3 * n_points)
+    for p in points:
+        state.add_feature_with_covariance(FeatureKind.XYZ, p, 1e-4 * np.eye(3))
+    return points, state
+
+
+def test_joint_innovation_covariance_is_h_p_ht_plus_r() -> None:
+    points, state = _world(2, 12)
+    state.add_feature(FeatureKind.INVERSE_DEPTH, np.array([0.1, 0.0, 0.0, 0.1, -0.05, 0.2]),
+                      np.zeros((6, CAMERA_DIM)), np.eye(6), np.eye(6) * 1e-3)
+    predict(state, 0.1, MotionConfig())
+    pred = predict_measurements(state, WIDE_CAMERA)
+    rows = np.flatnonzero(pred.visible)[::2]
+    H = np.zeros((2 * rows.size, state.n))
+    for j, r in enumerate(rows):
+        H[2 * j:2 * j + 2, :CAMERA_DIM] = pred.dh_dxv[r]
+        size = int(pred.sizes[r])
+        H[2 * j:2 * j + 2, pred.starts[r]:pred.starts[r] + size] = pred.dh_dy[r][:, :size]
+    dense = H @ state.P @ H.T + 0.7**2 * np.eye(2 * rows.size)
+    S = joint_innovation_covariance(state, pred, rows, 0.7)
+    np.testing.assert_allclose(S, dense, rtol=1e-9, atol=1e-9)
+    # its 2x2 diagonal blocks are the per-feature S
+    S_each = innovation_covariances(state, pred, 0.7)[rows]
+    np.testing.assert_allclose(S[0:2, 0:2], S_each[0], rtol=1e-9)
+
+
+def _vehicle_probability(truth_sigmas: tuple[float, float], seed: int) -> float:
+    """Mean probability of the vehicle model over the second half of a 10 Hz run drawn
+    from the constant-velocity model with ``truth_sigmas``."""
+    rng = np.random.default_rng(seed)
+    points, state = _world(seed, 150)
+    dt = 0.1
+    x_v0 = state.x_v.copy()
+    truth = cv_trajectory(rng, x_v0, 30, dt, *truth_sigmas)
+    config = MotionConfig()
+    mix = MotionModelMixture(config)
+    sigma_px = 0.5
+    vehicle = []
+    for k in range(1, len(truth)):
+        motion_cfg = mix.predict(state.x_v, dt)
+        predict(state, dt, motion_cfg)
+        idx, z = observe(points, truth.x_v[k], WIDE_CAMERA, sigma_px, rng)
+        pred = predict_measurements(state, WIDE_CAMERA)
+        rows = idx[pred.visible[idx]]
+        z_rows = z[pred.visible[idx]]
+        n = len(pred)
+        search = empty_search(n)
+        search.found[rows] = True
+        search.uv_px[rows] = z_rows
+        frame = FrameFeatures(0, 0, pred, innovation_covariances(state, pred, sigma_px),
+                              search.found.copy(), search, search.found.copy())
+        S_joint = joint_innovation_covariance(state, pred, rows, sigma_px)
+        mix.update(frame, rows, S_joint, None)
+        ekf_update(state, pred, rows, z_rows, sigma_px)
+        vehicle.append(mix.probabilities[1])
+    return float(np.mean(vehicle[len(vehicle) // 2:]))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_images_pick_the_model_the_motion_came_from(seed: int) -> None:
+    p_vehicle = _vehicle_probability(VEHICLE, seed)
+    p_hand_held = _vehicle_probability(HAND_HELD, seed)
+    assert p_vehicle > 0.8
+    assert p_hand_held < 0.3
+
+
+def test_configuration_names_the_models() -> None:
+    cfg = dataclasses.replace(MotionConfig(), vehicle_sigma_alpha_radps2=0.5)
+    mix = MotionModelMixture(cfg)
+    np.testing.assert_array_equal(mix.sigmas, [[4.0, 6.0], [8.0, 0.5]])
