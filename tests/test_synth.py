@@ -1,5 +1,6 @@
 """Synthetic sequences: the ground truth matches the rendered images, the folder reads back,
-generation is deterministic, the target is where target.yaml says, disturbance jolts."""
+generation is deterministic, the target is where target.yaml says, disturbance jolts (and
+their magnitude), the loop, blackouts, kidnaps, movers and repeated texture."""
 
 from __future__ import annotations
 
@@ -12,8 +13,16 @@ import yaml
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.target import TargetSpec, detect_target
 from monoslam.tools.cli import main
-from monoslam.tools.io.synth import ROOM, SyntheticSequence, SynthOptions, generate, write_sequence
+from monoslam.tools.io.synth import (
+    REPEAT_PERIOD_M,
+    ROOM,
+    SyntheticSequence,
+    SynthOptions,
+    generate,
+    write_sequence,
+)
 from monoslam.tools.io.synth_motion import MOTIONS
+from monoslam.tools.io.synth_scene import Box
 from monoslam.tools.io.trajectory import read_tum
 
 PATCH = 11
@@ -247,3 +256,204 @@ def test_motions_start_at_rest_stay_clear_and_have_the_described_extent(motion: 
     elif motion == "forward":
         assert length > 2.5
         assert P[-1, 1] - P[0, 1] > 2.5
+    elif motion == "loop":  # two laps of a 0.8 m circle: 2 * 2 pi 0.8 = 10 m
+        assert 9.0 < length < 11.5
+
+
+# ------------------------------------------------------------------ motion options
+def _peak_rate_deg_per_frame(seq: SyntheticSequence, h_s: float = 1e-3) -> float:
+    """Largest angular rate of the continuous trajectory, degrees per frame interval."""
+    t = np.arange(0.0, (len(seq) - 1) / seq.options.fps, h_s)
+    R = seq.motion.poses(t)[:, :3, :3]
+    rel = np.einsum("nji,njk->nik", R[:-1], R[1:])
+    angle = np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    return float(np.degrees(angle.max()) / h_s / seq.options.fps)
+
+
+@pytest.mark.parametrize("jolt_deg", [2.0, 8.0])
+def test_jolt_magnitude_sets_the_peak_angular_rate(jolt_deg: float) -> None:
+    small = {"frames": 150, "seed": 1, "width": 64, "height": 48, "motion": "disturbance"}
+    # the hand-held motion beneath the jolts (same seed), with negligible jolts
+    smooth = _peak_rate_deg_per_frame(generate(SynthOptions(jolt_deg=1e-3, **small))) - 1e-3
+    jolted = _peak_rate_deg_per_frame(generate(SynthOptions(jolt_deg=jolt_deg, **small)))
+    assert smooth < 0.6
+    # the jolt's own rate plus at most the hand-held rotation beneath it
+    assert jolt_deg - smooth <= jolted <= jolt_deg + smooth
+    # the same jolt times as the default disturbance
+    default = generate(SynthOptions(**small))
+    assert _peak_rate_deg_per_frame(default) == pytest.approx(4.0, abs=1.2)
+
+
+def _wall_hit_by_axis(seq: SyntheticSequence) -> np.ndarray:
+    """(N,) room face id that each frame's optical axis meets first (walls 0..3)."""
+    faces = []
+    for k in range(len(seq)):
+        _, face = seq.scene.hits(seq.pose(k), np.array([[0.0, 0.0, 1.0]]))
+        faces.append(int(face[0]))
+    return np.array(faces)
+
+
+def test_loop_sees_every_wall_on_every_lap_and_returns_to_its_start() -> None:
+    seq = generate(SynthOptions(width=64, height=48, frames=600, motion="loop", seed=2,
+                                objects=False))
+    P = seq.groundtruth.positions_w
+    assert ROOM.inner_clearance_w(P).min() >= 0.8
+    faces = _wall_hit_by_axis(seq)
+    for lap in (faces[:300], faces[300:]):
+        assert set(lap) == {0, 1, 2, 3}  # x = min, x = max, y = min, y = max
+    # the heading turns twice round, monotonically, and the laps close
+    z = seq.groundtruth.poses()[:, :3, 2]
+    heading = np.unwrap(np.arctan2(z[:, 1], z[:, 0]))
+    assert np.degrees(heading[-1] - heading[0]) == pytest.approx(720.0, abs=10.0)
+    assert np.all(np.diff(heading) > -0.01)
+    assert np.linalg.norm(P[-1] - P[0]) < 0.1
+    # hand-held speed: at most ~2.5 degrees of heading per frame at 30 Hz
+    assert np.degrees(np.diff(heading)).max() < 2.5
+    with pytest.raises(ValueError, match=r"synth\.laps"):
+        SynthOptions(motion="loop", frames=30, laps=2)
+
+
+# ------------------------------------------------------------------ dark frames, kidnap
+def test_blackout_frames_are_black_and_the_truth_goes_on() -> None:
+    base = {"width": 64, "height": 48, "frames": 40, "seed": 3}
+    plain = generate(SynthOptions(**base))
+    dark = generate(SynthOptions(blackout=(10, 5), **base))
+    assert dark.dark_frames == frozenset(range(10, 15))
+    for k in range(40):
+        image = dark.render(k)
+        if 10 <= k < 15:
+            assert image.shape == (48, 64) and not image.any()
+        else:
+            np.testing.assert_array_equal(image, plain.render(k))
+    np.testing.assert_array_equal(dark.groundtruth.poses(), plain.groundtruth.poses())
+    for bad in [(35, 10), (-1, 3), (5, 0)]:
+        with pytest.raises(ValueError, match=r"synth\.blackout"):
+            SynthOptions(blackout=bad, **base)
+
+
+def test_kidnap_carries_the_camera_across_the_room_in_the_dark() -> None:
+    base = {"width": 160, "height": 120, "frames": 120, "seed": 4}
+    plain = generate(SynthOptions(**base))
+    seq = generate(SynthOptions(kidnap=(40, 20), **base))
+    assert seq.dark_frames == frozenset(range(40, 60))
+    assert not seq.render(45).any() and seq.render(39).any() and seq.render(60).any()
+    P0, P1 = plain.groundtruth.positions_w, seq.groundtruth.positions_w
+    np.testing.assert_allclose(P1[:41], P0[:41], atol=1e-12)  # untouched before
+    # after: the plain motion turned half round about the room's vertical centre line
+    np.testing.assert_allclose(P1[59:, :2], -P0[59:, :2], atol=1e-9)
+    np.testing.assert_allclose(P1[59:, 2], P0[59:, 2], atol=1e-12)
+    assert np.linalg.norm(P1[60] - P0[60]) > 1.0
+    z0, z1 = plain.pose(60)[:3, 2], seq.pose(60)[:3, 2]
+    assert z0 @ z1 < -0.8  # facing the other side of the room
+    steps = np.linalg.norm(np.diff(P1, axis=0), axis=1)
+    # carried along a ~2 m arc in 19 steps (smootherstep peaks at 1.9x the mean), not
+    # teleported (1.2 m or more in one step)
+    assert steps.max() < 0.35
+    assert ROOM.inner_clearance_w(P1).min() >= 0.8
+    with pytest.raises(ValueError, match=r"synth\.kidnap"):
+        SynthOptions(kidnap=(110, 10), **base)  # no lit frame after it
+
+
+def test_images_after_a_kidnap_match_the_carried_ground_truth() -> None:
+    seq = generate(SynthOptions(width=320, height=240, frames=90, seed=3, kidnap=(30, 20)))
+    rng = np.random.default_rng(8)
+    uv_i, uv_j = _covisible_points(seq, 60, 70, rng)
+    assert len(uv_i) > 100
+    scores = _ncc_scores(seq.render(60), seq.render(70), uv_i, uv_j)
+    assert np.mean(scores > 0.9) > 0.9
+
+
+# ------------------------------------------------------------------ outlier scenes
+def test_movers_move_with_their_texture_and_are_outliers_for_a_static_world() -> None:
+    seq = generate(SynthOptions(width=320, height=240, frames=90, seed=5, movers=2))
+    assert len(seq.movers) == 2 and len(seq.scene.boxes) >= 2
+    n_static = len(seq.scene.boxes) - 2
+    i, j = 30, 45
+    t_i, t_j = float(seq.stamps_s[i]), float(seq.stamps_s[j])
+    T_i, T_j = seq.pose(i), seq.pose(j)
+    cam = seq.camera
+    rng = np.random.default_rng(3)
+    uv = np.column_stack([rng.uniform(10, cam.width - 11, 3000),
+                          rng.uniform(10, cam.height - 11, 3000)])
+    p_w, face = seq.surface_at(T_i, uv, t_i)
+    on_mover = face >= 6 + 6 * n_static
+    assert on_mover.sum() > 100  # the movers are in view
+    offsets_i, offsets_j = seq.mover_offsets_w(t_i), seq.mover_offsets_w(t_j)
+    box = n_static + (face[on_mover] - 6 - 6 * n_static) // 6
+    shift = np.array([offsets_j[b] - offsets_i[b] for b in box])
+    assert np.linalg.norm(shift, axis=1).min() > 0.02  # they really moved
+    uv_i = uv[on_mover]
+
+    def seen_at(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p_c = (p - T_j[:3, 3]) @ T_j[:3, :3]
+        uv_j, _ = cam.project(p_c)
+        ok = cam.in_image(uv_j, 10) & (p_c[:, 2] > 0.1)
+        ok &= np.linalg.norm(seq.point_on_surface(T_j, uv_j, t_j) - p, axis=1) < 1e-4
+        return uv_j, ok
+
+    moving_uv, ok = seen_at(p_w[on_mover] + shift)
+    img_i, img_j = seq.render(i), seq.render(j)
+    moving = _ncc_scores(img_i, img_j, uv_i[ok], moving_uv[ok])
+    assert len(moving) > 50 and np.mean(moving > 0.9) > 0.8
+    static_uv, _ = cam.project((p_w[on_mover] - T_j[:3, 3]) @ T_j[:3, :3])
+    static = _ncc_scores(img_i, img_j, uv_i[ok], static_uv[ok])
+    assert np.mean(static > 0.9) < 0.3  # where a static world puts them: not there
+    clear = seq.groundtruth.positions_w
+    for k, mover in enumerate(seq.movers):
+        b = seq.scene.boxes[n_static + k]
+        offsets = mover.offset_w(seq.stamps_s)
+        gaps = [Box(b.min_w + d, b.max_w + d).distance_w(clear[n:n + 1])[0]
+                for n, d in enumerate(offsets)]
+        assert min(gaps) >= 0.5
+
+
+def test_repeated_texture_wall_has_identical_twins() -> None:
+    base = {"width": 320, "height": 240, "frames": 1, "seed": 6}
+    period = REPEAT_PERIOD_M
+    for repeated, expect in ((True, True), (False, False)):
+        seq = generate(SynthOptions(repeated_texture=repeated, **base))
+        T = seq.pose(0)
+        rng = np.random.default_rng(1)
+        uv = np.column_stack([rng.uniform(40, 280, 400), rng.uniform(20, 140, 400)])
+        p_w, face = seq.surface_at(T, uv)
+        p_w = p_w[face == 3]  # the wall y = max
+        twin = p_w + np.array([period, 0.0, 0.0])
+        uv_a, _ = seq.camera.project((p_w - T[:3, 3]) @ T[:3, :3])
+        uv_b, _ = seq.camera.project((twin - T[:3, 3]) @ T[:3, :3])
+        ok = seq.camera.in_image(uv_b, 10) & (seq.surface_at(T, uv_b)[1] == 3)
+        ok &= seq.surface_at(T, uv_a)[1] == 3
+        image = seq.render(0)
+        scores = _ncc_scores(image, image, uv_a[ok], uv_b[ok])
+        assert len(scores) > 50
+        assert (np.mean(scores > 0.8) > 0.8) == expect, np.median(scores)
+
+
+def test_new_options_are_deterministic_and_written_to_synth_yaml(tmp_path: Path) -> None:
+    def files(folder: str, seed: int) -> dict[str, bytes]:
+        code = main(["synth", str(tmp_path / folder), "--frames", "6", "--size", "80x60",
+                     "--seed", str(seed), "--movers", "1", "--kidnap", "2:2",
+                     "--blackout", "5:1", "--repeated-texture", "--quiet"])
+        assert code == 0
+        root = tmp_path / folder
+        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+                if p.is_file()}
+
+    a, b, c = files("a", 5), files("b", 5), files("c", 6)
+    assert a == b
+    assert a["rgb/0.000000.png"] != c["rgb/0.000000.png"]
+    written = yaml.safe_load(a["synth.yaml"])
+    assert written["kidnap"] == [2, 2] and written["blackout"] == [5, 1]
+    assert written["movers"] == 1 and written["repeated_texture"] is True
+    assert SynthOptions(**{k: tuple(v) if isinstance(v, list) else v
+                           for k, v in written.items()}).kidnap == (2, 2)
+
+
+def test_cli_rejects_bad_event_options(tmp_path: Path,
+                                      capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["synth", str(tmp_path / "x"), "--blackout", "10"])
+    assert main(["synth", str(tmp_path / "y"), "--jolt-deg", "4", "--quiet"]) == 1
+    assert "synth.jolt_deg" in capsys.readouterr().err
+    assert main(["synth", str(tmp_path / "z"), "--motion", "loop", "--laps", "0",
+                 "--quiet"]) == 1
+    assert "synth.laps" in capsys.readouterr().err

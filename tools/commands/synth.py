@@ -11,8 +11,6 @@ from monoslam.tools.io.synth_motion import MOTIONS
 NAME = "synth"
 HELP = "render a synthetic room sequence with exact ground truth into a TUM-format folder"
 
-
-
 def parse_size(text: str) -> tuple[int, int]:
     """``WxH`` -> (width, height)."""
     try:
@@ -34,10 +32,35 @@ def parse_distortion(text: str) -> tuple[str, tuple[float, ...]]:
     return model.lower(), values
 
 
+def parse_span(text: str) -> tuple[int, int]:
+    """``START:LEN`` -> (start frame, number of frames)."""
+    try:
+        start, length = (int(v) for v in text.split(":"))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected START:LEN in frames, e.g. 100:30") from exc
+    return start, length
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out", metavar="OUT", help="output folder (created)")
     parser.add_argument("--motion", choices=MOTIONS, default="smooth", help="camera motion")
-    parser.add_argument("--frames", type=int, default=300, help="number of frames (300)")
+    parser.add_argument("--frames", type=int, default=None,
+                        help="number of frames (300; with --motion loop 300 per lap)")
+    parser.add_argument("--jolt-deg", type=float, default=None, metavar="DEG",
+                        help="--motion disturbance: every jolt's peak angular rate, degrees "
+                             "per frame (default: random jolts of 3-5 deg/frame at 30 fps)")
+    parser.add_argument("--laps", type=int, default=2,
+                        help="--motion loop: laps around the room, looking outward (2)")
+    parser.add_argument("--blackout", type=parse_span, default=None, metavar="START:LEN",
+                        help="replace frames START..START+LEN-1 by black images")
+    parser.add_argument("--kidnap", type=parse_span, default=None, metavar="START:LEN",
+                        help="black frames during which the camera is carried to the other "
+                             "side of the room (half a turn about its centre)")
+    parser.add_argument("--movers", type=int, default=0, metavar="N",
+                        help="N textured boxes moving independently of the room (0)")
+    parser.add_argument("--repeated-texture", action="store_true",
+                        help="the wall faced first is one small photo tile repeated")
     parser.add_argument("--seed", type=int, default=0, help="seed of scene and motion (0)")
     parser.add_argument("--size", type=parse_size, default=(640, 480), metavar="WxH",
                         help="image size (640x480)")
@@ -64,12 +87,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def options_from_args(args: argparse.Namespace) -> SynthOptions:
     width, height = args.size
+    frames = args.frames
+    if frames is None:
+        frames = 300 * max(args.laps, 1) if args.motion == "loop" else 300
     return SynthOptions(
-        width=width, height=height, frames=args.frames, fps=args.fps, motion=args.motion,
+        width=width, height=height, frames=frames, fps=args.fps, motion=args.motion,
         seed=args.seed, noise_sigma=args.noise, blur=args.blur,
         exposure_drift=args.exposure_drift, target=args.target,
         objects=not args.no_objects, supersample=args.supersample,
         distortion_model=args.distortion[0], distortion=args.distortion[1],
+        jolt_deg=args.jolt_deg, laps=args.laps, blackout=args.blackout, kidnap=args.kidnap,
+        movers=args.movers, repeated_texture=args.repeated_texture,
     )
 
 

@@ -39,6 +39,23 @@ square is black and, with 9 x 6 squares, the bottom-right one white, so the colo
 square diagonally outside the first returned corner tells which order it is (or compare
 with the projection of ``inner_corners_w`` under a rough pose).
 
+Test events (each seeded apart from the scene, so the rest of the sequence is the same
+with or without it):
+
+- ``blackout = (start, length)``: frames ``start .. start + length - 1`` are black (all
+  zeros; a hand over the lens); the ground truth goes on.
+- ``kidnap = (start, length)``: those frames are black too, and meanwhile the camera is
+  carried by a half turn about the room's vertical centre line (:class:`Kidnapped`),
+  arriving at the last black frame; afterwards it goes on with its motion there, facing
+  the other half of the room. The ground truth follows the carried camera.
+- ``movers = N``: N floating textured boxes (0.3-0.6 m) that slide sideways (up to
+  +-0.8 m, about 0.15 and 0.4 Hz) independently of the room, placed in the first view
+  1.3-2.3 m away; their corners are outliers for a static-world filter. They are the last
+  N of ``scene.boxes`` (at their t = 0 positions); :meth:`SyntheticSequence.scene_at`
+  gives the scene at any time.
+- ``repeated_texture``: the wall faced first (y = max) is one photo tile of
+  ``REPEAT_PERIOD_M`` repeated, so every corner on it has identical twins.
+
 Files written by :func:`write_sequence`: ``rgb/<t>.png`` (8-bit grey), ``rgb.txt``,
 ``groundtruth.txt`` (TUM, camera-to-world), ``camera.yaml`` (``CameraModel.to_mapping()``),
 ``synth.yaml`` (the options), and ``target.yaml`` with ``target``.
@@ -57,7 +74,18 @@ import cv2
 import numpy as np
 import yaml
 from monoslam.filters.camera import CameraModel
-from monoslam.tools.io.synth_motion import MOTIONS, CameraMotion, MotionStage
+from monoslam.tools.io.synth_motion import (
+    LOOP_LOOK_AHEAD_M,
+    LOOP_LOOK_DOWN_M,
+    LOOP_RADIUS_M,
+    MOTIONS,
+    CameraMotion,
+    Kidnapped,
+    Motion,
+    MotionStage,
+    Mover,
+    loop_lap_period_s,
+)
 from monoslam.tools.io.synth_scene import (
     Box,
     ChessboardTarget,
@@ -75,6 +103,17 @@ OBJECT_CLEARANCE_M = 0.5
 EXPOSURE_FRACTION = 0.5  # of the frame interval, for motion blur
 _STRIP_ROWS = 48  # rows of the supersampled image cast and shaded at once
 _OUTPUT_FILES = ("rgb.txt", "groundtruth.txt", "camera.yaml", "target.yaml", "synth.yaml")
+REPEAT_PERIOD_M = 0.15  # of the repeated-texture wall
+MOVER_AMPLITUDE_M = 0.4  # sideways travel of a mover: within +-2x this
+
+
+def _frame_span(value: tuple[int, int] | None, frames: int, min_length: int,
+                first: int) -> bool:
+    """A (start, length) event lies inside the sequence (or is None)."""
+    if value is None:
+        return True
+    start, length = value
+    return first <= start and length >= min_length and start + length <= frames
 
 
 @dataclass(frozen=True)
@@ -96,8 +135,21 @@ class SynthOptions:
     psf_sigma_px: float = 0.5
     distortion_model: str = "none"
     distortion: tuple[float, ...] = ()
+    jolt_deg: float | None = None
+    laps: int = 2
+    blackout: tuple[int, int] | None = None
+    kidnap: tuple[int, int] | None = None
+    movers: int = 0
+    repeated_texture: bool = False
 
     def __post_init__(self) -> None:
+        for name in ("blackout", "kidnap"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, (int(value[0]), int(value[1])))
+        jolt_ok = self.jolt_deg is None or (self.motion == "disturbance"
+                                           and np.isfinite(self.jolt_deg)
+                                           and 0 < self.jolt_deg <= 30)
         checks = [
             ("width", self.width >= 16, "an integer >= 16"),
             ("height", self.height >= 16, "an integer >= 16"),
@@ -108,6 +160,14 @@ class SynthOptions:
             ("noise_sigma", np.isfinite(self.noise_sigma) and self.noise_sigma >= 0, ">= 0"),
             ("supersample", 1 <= self.supersample <= 4, "1..4"),
             ("psf_sigma_px", 0 <= self.psf_sigma_px <= 5, "0..5"),
+            ("jolt_deg", jolt_ok, "in (0, 30] degrees per frame, with motion disturbance"),
+            ("laps", self.laps >= 1 and (self.motion != "loop" or self.frames / self.fps
+                                         > 1.5), ">= 1, with more than 1.5 s of frames"),
+            ("blackout", _frame_span(self.blackout, self.frames, 1, 0),
+             "START:LEN with LEN >= 1 inside the frames"),
+            ("kidnap", _frame_span(self.kidnap, self.frames - 1, 2, 1),
+             "START:LEN with START >= 1, LEN >= 2, and a frame after it"),
+            ("movers", 0 <= self.movers <= 4, "0..4"),
         ]
         for name, ok, allowed in checks:
             if not ok:
@@ -123,6 +183,10 @@ class SynthOptions:
 def motion_stage(motion: str) -> MotionStage:
     """Start and fixation point of a motion in :data:`ROOM`."""
     look_at = np.array([0.0, ROOM.max_w[1], 1.2])
+    if motion == "loop":  # on the loop's circle about the room centre, looking outward
+        return MotionStage(np.array([0.0, LOOP_RADIUS_M, 1.4]),
+                           np.array([0.0, LOOP_RADIUS_M + LOOP_LOOK_AHEAD_M,
+                                     1.4 - LOOP_LOOK_DOWN_M]))
     if motion == "forward":
         start = np.array([0.0, -1.5, 1.4])
         walk = float(ROOM.max_w[1] - 1.1 - start[1])
@@ -140,15 +204,25 @@ class SyntheticSequence:
         scene: the room geometry and textures.
         target: the chessboard, or None.
         motion: the continuous-time trajectory.
+        movers: the motions of the last ``len(movers)`` boxes of ``scene``.
+        dark_frames: indices of the black frames (blackout and kidnap).
     """
 
-    def __init__(self, options: SynthOptions, camera: CameraModel, motion: CameraMotion,
-                 scene: RoomScene, target: ChessboardTarget | None) -> None:
+    def __init__(self, options: SynthOptions, camera: CameraModel, motion: Motion,
+                 scene: RoomScene, target: ChessboardTarget | None,
+                 movers: list[Mover] | None = None) -> None:
         self.options = options
         self.camera = camera
         self.motion = motion
         self.scene = scene
         self.target = target
+        self.movers = list(movers or [])
+        self._first_mover = len(scene.boxes) - len(self.movers)
+        dark: set[int] = set()
+        for event in (options.blackout, options.kidnap):
+            if event is not None:
+                dark.update(range(event[0], event[0] + event[1]))
+        self.dark_frames = frozenset(dark)
         self.stamps_s = np.round(np.arange(options.frames) / options.fps, 6)
         self._poses = motion.poses(self.stamps_s)
         self.groundtruth = Trajectory.from_poses(self.stamps_s, self._poses)
@@ -164,33 +238,49 @@ class SyntheticSequence:
         """(4, 4) T_w_c of frame ``index``."""
         return np.asarray(self._poses[index].copy())
 
-    # ---------------------------------------------------------------- geometry queries
-    def depth_along_rays(self, T_w_c: np.ndarray, rays_c: np.ndarray) -> np.ndarray:
-        """(N,) distance parameter s of the first surface along (N, 3) camera rays
-        (p_w = r_w + s R_w_c ray_c; for rays (x, y, 1) the camera-frame depth)."""
-        return self.scene.depth_along_rays(T_w_c, rays_c)
+    def mover_offsets_w(self, t_s: float) -> dict[int, np.ndarray]:
+        """Scene box index -> (3,) displacement of each mover at time ``t_s``."""
+        return {self._first_mover + k: m.offset_w(np.array([t_s]))[0]
+                for k, m in enumerate(self.movers)}
 
-    def surface_at(self, T_w_c: np.ndarray, uv_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def scene_at(self, t_s: float) -> RoomScene:
+        """The scene with the movers where they are at time ``t_s``."""
+        return self.scene.moved(self.mover_offsets_w(t_s)) if self.movers else self.scene
+
+    # ---------------------------------------------------------------- geometry queries
+    def depth_along_rays(self, T_w_c: np.ndarray, rays_c: np.ndarray,
+                         t_s: float = 0.0) -> np.ndarray:
+        """(N,) distance parameter s of the first surface along (N, 3) camera rays
+        (p_w = r_w + s R_w_c ray_c; for rays (x, y, 1) the camera-frame depth), with the
+        movers at time ``t_s``."""
+        return self.scene_at(t_s).depth_along_rays(T_w_c, rays_c)
+
+    def surface_at(self, T_w_c: np.ndarray, uv_px: np.ndarray,
+                   t_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """World points (N, 3) and geometric face ids (N,) seen at (N, 2) pixels of this
-        camera from pose T_w_c (face ids as in :class:`RoomScene`)."""
+        camera from pose T_w_c, movers at time ``t_s`` (face ids as in
+        :class:`RoomScene`)."""
         rays, _ = self.camera.unproject(np.asarray(uv_px, dtype=np.float64).reshape(-1, 2))
-        s, face = self.scene.hits(T_w_c, rays)
+        s, face = self.scene_at(t_s).hits(T_w_c, rays)
         return np.asarray(T_w_c[:3, 3] + (s[:, None] * rays) @ T_w_c[:3, :3].T), face
 
-    def point_on_surface(self, T_w_c: np.ndarray, uv_px: np.ndarray) -> np.ndarray:
+    def point_on_surface(self, T_w_c: np.ndarray, uv_px: np.ndarray,
+                         t_s: float = 0.0) -> np.ndarray:
         """(N, 3) world points seen at (N, 2) pixels of this camera from pose T_w_c."""
-        return self.surface_at(T_w_c, uv_px)[0]
+        return self.surface_at(T_w_c, uv_px, t_s)[0]
 
     # ---------------------------------------------------------------- rendering
     def render(self, index: int) -> np.ndarray:
         """(H, W) uint8 grey image of frame ``index``."""
         if not 0 <= index < len(self):
             raise IndexError(f"frame {index} outside 0..{len(self) - 1}")
+        if index in self.dark_frames:
+            return np.zeros((self.camera.height, self.camera.width), dtype=np.uint8)
         t = float(self.stamps_s[index])
         times = self._exposure_times(index) if self.options.blur else np.array([t])
         acc = None
-        for T_w_c in self.motion.poses(times):
-            image = self._render_supersampled(T_w_c)
+        for t_sub, T_w_c in zip(times, self.motion.poses(times)):
+            image = self._render_supersampled(T_w_c, self.scene_at(float(t_sub)))
             acc = image if acc is None else acc + image
         assert acc is not None
         acc /= len(times)
@@ -216,23 +306,23 @@ class SyntheticSequence:
         return (1.0 + 0.15 * np.sin(2 * np.pi * t_s / 17.0 + a),
                 10.0 * np.sin(2 * np.pi * t_s / 23.0 + b))
 
-    def _render_supersampled(self, T_w_c: np.ndarray) -> np.ndarray:
+    def _render_supersampled(self, T_w_c: np.ndarray, scene: RoomScene) -> np.ndarray:
         """(H_ss, W_ss) float32 image at the supersampled resolution, cast and shaded in
         strips of rows so that the per-pixel temporaries stay in the CPU cache."""
         rays = self._rays_ss
         h, w = rays.shape[1:]
         d_w = (T_w_c[:3, :3].astype(np.float32) @ rays.reshape(3, -1)).reshape(3, h, w)
         origin = T_w_c[:3, 3].astype(np.float32)
-        box_rois = [image_rois(b.corners_w(), T_w_c, self._camera_ss) for b in self.scene.boxes]
+        box_rois = [image_rois(b.corners_w(), T_w_c, self._camera_ss) for b in scene.boxes]
         decal_rois = [image_rois(d.patch.corners_w(), T_w_c, self._camera_ss)
-                      for d in self.scene.decals]
+                      for d in scene.decals]
         image: np.ndarray = np.empty((h, w), dtype=np.float32)
         for r0 in range(0, h, _STRIP_ROWS):
             r1 = min(h, r0 + _STRIP_ROWS)
             strip = d_w[:, r0:r1]
-            s, face = self.scene.cast(origin, strip, [_strip_roi(r, r0, r1) for r in box_rois])
-            image[r0:r1] = self.scene.shade(origin, strip, s, face,
-                                            [_strip_roi(r, r0, r1) for r in decal_rois])
+            s, face = scene.cast(origin, strip, [_strip_roi(r, r0, r1) for r in box_rois])
+            image[r0:r1] = scene.shade(origin, strip, s, face,
+                                       [_strip_roi(r, r0, r1) for r in decal_rois])
         if self.options.psf_sigma_px > 0:
             sigma = self.options.psf_sigma_px * self.options.supersample
             image = cv2.GaussianBlur(image, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
@@ -247,7 +337,7 @@ class SyntheticSequence:
         grid = np.stack(np.meshgrid(np.linspace(0.1, 0.9, 4) * (self.camera.width - 1),
                                     np.linspace(0.1, 0.9, 4) * (self.camera.height - 1)),
                         axis=-1).reshape(-1, 2)
-        p_w = self.point_on_surface(self.pose(index), grid)
+        p_w = self.point_on_surface(self.pose(index), grid, t)
         uv = []
         for T in (T0, T1):
             p_c = (p_w - T[:3, 3]) @ T[:3, :3]
@@ -281,9 +371,8 @@ def generate(options: SynthOptions) -> SyntheticSequence:
             visible in frame 0.
     """
     camera = options.camera()
-    stage = motion_stage(options.motion)
-    motion = CameraMotion(options.motion, stage, options.seed)
     duration_s = (options.frames - 1) / options.fps
+    motion = camera_motion(options)
     horizon = np.arange(0.0, max(30.0, duration_s) + 0.05, 0.05)
     path_w = motion.poses(horizon)[:, :3, 3]
     check_clearance(path_w[horizon <= duration_s + 0.05], [])
@@ -291,18 +380,47 @@ def generate(options: SynthOptions) -> SyntheticSequence:
     T0 = motion.poses(np.array([0.0]))[0]
     target = place_target(T0, camera) if options.target else None
     boxes_rng = np.random.default_rng([options.seed, 1234])
-    boxes = sample_boxes(boxes_rng, path_w, T0, camera, target) if options.objects else []
+    boxes = (sample_boxes(boxes_rng, path_w, T0, camera, target,
+                          first_in_view=options.motion != "loop")
+             if options.objects else [])
+    movers: list[tuple[Box, Mover]] = []
+    if options.movers:
+        movers_rng = np.random.default_rng([options.seed, 2468])
+        movers = sample_movers(movers_rng, options.movers, path_w, horizon, T0, camera,
+                               boxes, target)
     decals = []
     if target is not None:
         decals.append((target.decal(), TARGET_WALL_FACE, target.texture()))
     texels_per_m = float(np.clip(camera.fx * options.supersample / 2.5, 40.0, 800.0))
     texture_rng = np.random.default_rng([options.seed, 5678])  # same walls with or without
-    scene = build_scene(texture_rng, ROOM, boxes, decals, texels_per_m)
-    seq = SyntheticSequence(options, camera, motion, scene, target)
+    repeated = None
+    if options.repeated_texture:
+        repeated = {TARGET_WALL_FACE: (np.random.default_rng([options.seed, 1357]),
+                                       REPEAT_PERIOD_M)}
+    scene = build_scene(texture_rng, ROOM, boxes + [b for b, _ in movers], decals,
+                        texels_per_m, repeated=repeated)
+    seq = SyntheticSequence(options, camera, motion, scene, target, [m for _, m in movers])
     check_clearance(seq.groundtruth.positions_w, boxes)
     if target is not None:
         check_target_visible(seq, target)
     return seq
+
+
+def camera_motion(options: SynthOptions) -> Motion:
+    """The camera trajectory of ``options``: its motion kind on its stage, with the jolt
+    magnitude, lap period and kidnap applied."""
+    duration_s = (options.frames - 1) / options.fps
+    peak_rate = (None if options.jolt_deg is None
+                 else float(np.radians(options.jolt_deg)) * options.fps)
+    lap_s = loop_lap_period_s(duration_s, options.laps) if options.motion == "loop" else 10.0
+    motion: Motion = CameraMotion(options.motion, motion_stage(options.motion), options.seed,
+                                  jolt_peak_rate_radps=peak_rate, lap_period_s=lap_s)
+    if options.kidnap is not None:
+        start, length = options.kidnap
+        centre = 0.5 * (ROOM.min_w + ROOM.max_w)
+        motion = Kidnapped(motion, start / options.fps, (start + length - 1) / options.fps,
+                           centre)
+    return motion
 
 
 def check_clearance(positions_w: np.ndarray, boxes: list[Box]) -> None:
@@ -355,10 +473,12 @@ def check_target_visible(seq: SyntheticSequence, target: ChessboardTarget,
 
 def sample_boxes(rng: np.random.Generator, path_w: np.ndarray, T_w_c0: np.ndarray,
                  camera: CameraModel, target: ChessboardTarget | None,
-                 count: int = 3, tries: int = 2000) -> list[Box]:
+                 count: int = 3, tries: int = 2000, first_in_view: bool = True) -> list[Box]:
     """Up to ``count`` boxes standing on the floor, clear of the camera path (N, 3) by
     OBJECT_CLEARANCE_M + 0.1 m, apart from each other, never between the first camera and
-    the target, the first of them in view of the first frame (depth variety)."""
+    the target, with ``first_in_view`` the first of them in view of the first frame
+    (depth variety; the loop, which looks around the whole room, does without: from its
+    circle no floor-standing box fits in the first view)."""
     boxes: list[Box] = []
     sight_lines = None
     if target is not None:
@@ -379,10 +499,63 @@ def sample_boxes(rng: np.random.Generator, path_w: np.ndarray, T_w_c0: np.ndarra
             continue
         if sight_lines is not None and segments_hit_box(T_w_c0[:3, 3], sight_lines, box):
             continue
-        if not boxes and not _in_view(box, T_w_c0, camera):
+        if first_in_view and not boxes and not _in_view(box, T_w_c0, camera):
             continue
         boxes.append(box)
     return boxes
+
+
+def sample_movers(rng: np.random.Generator, count: int, path_w: np.ndarray,
+                  horizon_s: np.ndarray, T_w_c0: np.ndarray, camera: CameraModel,
+                  boxes: list[Box], target: ChessboardTarget | None,
+                  tries: int = 4000) -> list[tuple[Box, Mover]]:
+    """``count`` floating boxes in the first view (centre 1.3-2.3 m along a ray through
+    the central 60 % of frame 0), each sliding sideways (:class:`Mover`), whose swept
+    volume over ``horizon_s`` (camera path (N, 3) ``path_w`` at those times) keeps
+    OBJECT_CLEARANCE_M + 0.1 m from the camera path, 0.05 m inside the room, 0.1 m from
+    the static boxes and the other movers, and never hides the target in frame 0.
+
+    Raises:
+        ValueError: they cannot all be placed.
+    """
+    out: list[tuple[Box, Mover]] = []
+    swept: list[Box] = []
+    side_w = T_w_c0[:3, 0] * np.array([1.0, 1.0, 0.0])
+    side_w /= np.linalg.norm(side_w)
+    target_sheet = None
+    if target is not None:
+        sheet = target.decal()
+        u, v = np.meshgrid(np.linspace(0, sheet.width_m, 7), np.linspace(0, sheet.height_m, 5))
+        target_sheet = sheet.point_w(u.ravel(), v.ravel())
+    for _ in range(tries):
+        if len(out) == count:
+            return out
+        uv = np.array([[rng.uniform(0.2, 0.8) * (camera.width - 1),
+                        rng.uniform(0.2, 0.8) * (camera.height - 1)]])
+        ray_c, _ = camera.unproject(uv)
+        centre = T_w_c0[:3, 3] + T_w_c0[:3, :3] @ (ray_c[0] * rng.uniform(1.3, 2.3))
+        half = rng.uniform(0.15, 0.3, 3)
+        direction = side_w + rng.normal(0.0, 0.2, 3) * np.array([1.0, 1.0, 0.3])
+        mover = Mover.random(rng, direction / np.linalg.norm(direction), MOVER_AMPLITUDE_M)
+        box = Box(centre - half, centre + half)
+        offsets = mover.offset_w(horizon_s)
+        hull = Box(box.min_w + offsets.min(axis=0), box.max_w + offsets.max(axis=0))
+        if np.any(hull.min_w < ROOM.min_w + 0.05) or np.any(hull.max_w > ROOM.max_w - 0.05):
+            continue
+        if hull.distance_w(path_w).min() < OBJECT_CLEARANCE_M + 0.1:
+            continue
+        if any(_boxes_overlap_3d(hull, other, 0.1) for other in boxes + swept):
+            continue
+        if target_sheet is not None and segments_hit_box(T_w_c0[:3, 3], target_sheet, box):
+            continue
+        out.append((box, mover))
+        swept.append(hull)
+    raise ValueError(f"could not place {count} movers clear of the camera path "
+                     f"(placed {len(out)})")
+
+
+def _boxes_overlap_3d(a: Box, b: Box, gap_m: float) -> bool:
+    return bool(np.all(a.min_w - gap_m < b.max_w) and np.all(b.min_w - gap_m < a.max_w))
 
 
 def _boxes_overlap(a: Box, b: Box, gap_m: float) -> bool:
@@ -454,7 +627,9 @@ def write_sequence(seq: SyntheticSequence, out_dir: str | Path, progress: bool =
 
 def _options_mapping(options: SynthOptions) -> dict[str, Any]:
     data = dataclasses.asdict(options)
-    data["distortion"] = list(options.distortion)
+    for key, value in data.items():
+        if isinstance(value, tuple):
+            data[key] = list(value)
     return data
 
 

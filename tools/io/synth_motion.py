@@ -20,19 +20,45 @@ twice a sinusoid's amplitude:
   bob (1.8 Hz) and sway while fixating the wall.
 - ``disturbance``: ``smooth`` plus jolts (Liu et al. 2014): every 2-3 s from 1.5 s on, a
   0.12 s out-and-back rotation of 0.045-0.07 rad and a few centimetres, 20-40 px of image
-  motion per frame at 640x480 and 30 fps for 2-3 frames.
+  motion per frame at 640x480 and 30 fps for 2-3 frames (a peak angular rate of 3.1-4.8
+  degrees per frame at 30 fps). With ``jolt_peak_rate_radps`` every jolt has that peak
+  angular rate instead (:func:`jolt_angle_for_peak_rate`).
+- ``loop``: laps around a circle of radius :data:`LOOP_RADIUS_M` about the room centre,
+  looking outward (radially, slightly down), so that every wall passes through the view
+  once per lap and is seen again on the next lap; one lap per ``lap_period_s`` after the
+  start-up ramp, with a small hand-held wobble. The laps end exactly where they began.
+
+:class:`Kidnapped` moves any motion to another place while the lights are out (the
+``--kidnap`` of ``monoslam synth``), and :class:`Mover` is the independent motion of an
+object in the room (``--movers``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from monoslam.filters.geometry import quat_to_rotmat, rotvec_to_quat
 from numpy.typing import ArrayLike
 
-MOTIONS = ("smooth", "fast", "rotation", "forward", "disturbance")
+# new motions go at the end: the index seeds each motion's random numbers
+MOTIONS = ("smooth", "fast", "rotation", "forward", "disturbance", "loop")
 RAMP_S = 1.0  # the camera starts at rest and reaches its full motion after this long
+JOLT_DURATION_S = 0.12
+# peak of |d/dx sin^4(pi x)| = pi * 4 sin^3 cos at tan^2 = 3, i.e. pi * 3 sqrt(3) / 4
+_SIN4_PEAK_SLOPE = np.pi * 3.0 * np.sqrt(3.0) / 4.0
+LOOP_RADIUS_M = 0.8
+LOOP_LOOK_AHEAD_M = 2.0  # fixation distance along the outward ray
+LOOP_LOOK_DOWN_M = 0.2  # fixation point this much lower than the camera
+
+
+class Motion(Protocol):
+    """Anything that gives camera poses over time."""
+
+    def poses(self, t_s: np.ndarray) -> np.ndarray:
+        """(N,) times in seconds -> (N, 4, 4) T_w_c."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -54,6 +80,21 @@ def smootherstep(x: np.ndarray) -> np.ndarray:
     """C2 ramp 0 -> 1 on [0, 1] (6x^5 - 15x^4 + 10x^3), constant outside."""
     x = np.clip(x, 0.0, 1.0)
     return np.asarray(x**3 * (x * (6.0 * x - 15.0) + 10.0))
+
+
+def smootherstep_integral(x: np.ndarray) -> np.ndarray:
+    """Integral of :func:`smootherstep` from 0 to x (x^6 - 3x^5 + 2.5x^4 on [0, 1], then
+    0.5 + (x - 1))."""
+    x = np.asarray(x, dtype=np.float64)
+    c = np.clip(x, 0.0, 1.0)
+    return np.asarray(c**4 * (c * (c - 3.0) + 2.5) + np.maximum(x - 1.0, 0.0))
+
+
+def jolt_angle_for_peak_rate(peak_rate_radps: float,
+                             duration_s: float = JOLT_DURATION_S) -> float:
+    """Peak angle A (rad) of a jolt ``A sin^4(pi t / D)`` whose angular rate peaks at
+    ``peak_rate_radps`` (the rate peaks at A * 3 sqrt(3) pi / (4 D) = 4.08 A / D)."""
+    return float(peak_rate_radps * duration_s / _SIN4_PEAK_SLOPE)
 
 
 def rotations_from_rotvecs(omega: np.ndarray) -> np.ndarray:
@@ -120,17 +161,24 @@ class Jolts:
     trans_w: np.ndarray
 
     @classmethod
-    def random(cls, rng: np.random.Generator, horizon_s: float = 600.0) -> Jolts:
-        """A jolt every 2-3 s from about 1.5 s on, up to ``horizon_s``."""
+    def random(cls, rng: np.random.Generator, horizon_s: float = 600.0,
+               peak_rate_radps: float | None = None) -> Jolts:
+        """A jolt every 2-3 s from about 1.5 s on, up to ``horizon_s``; with
+        ``peak_rate_radps`` each jolt's angular rate peaks at that value (the same random
+        numbers are drawn either way, so timing, axes and translations do not change)."""
         gaps = rng.uniform(2.0, 3.0, int(horizon_s / 2.0) + 1)
         starts = 1.5 + rng.uniform(0.0, 0.5) + np.concatenate([[0.0], np.cumsum(gaps)[:-1]])
         n = len(starts)
         angle = rng.uniform(0.045, 0.07, n) * rng.choice([-1.0, 1.0], n)
         direction = rng.uniform(0, 2 * np.pi, n)  # of the rotation axis in the image plane
-        rot = np.stack([np.cos(direction), np.sin(direction), 0.1 * rng.standard_normal(n)],
-                       axis=1) * angle[:, None]
+        axis = np.stack([np.cos(direction), np.sin(direction), 0.1 * rng.standard_normal(n)],
+                        axis=1)
+        if peak_rate_radps is not None:
+            axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+            angle = np.sign(angle) * jolt_angle_for_peak_rate(peak_rate_radps)
+        rot = axis * angle[:, None]
         trans = rng.normal(0.0, 0.02, (n, 3))
-        return cls(starts, 0.12, rot, trans)
+        return cls(starts, JOLT_DURATION_S, rot, trans)
 
     def weights(self, t_s: np.ndarray) -> np.ndarray:
         """(N, J) bump values in [0, 1]."""
@@ -140,13 +188,27 @@ class Jolts:
 
 
 class CameraMotion:
-    """A seeded camera trajectory: :meth:`poses` gives T_w_c at any times."""
+    """A seeded camera trajectory: :meth:`poses` gives T_w_c at any times.
 
-    def __init__(self, kind: str, stage: MotionStage, seed: int) -> None:
+    Args:
+        kind: one of :data:`MOTIONS`.
+        stage: start and first fixation point.
+        seed: seed of the sinusoids and jolts.
+        jolt_peak_rate_radps: ``disturbance`` only: every jolt's peak angular rate (None:
+            the random 0.045-0.07 rad jolts).
+        lap_period_s: ``loop`` only: time per lap after the start-up ramp.
+    """
+
+    def __init__(self, kind: str, stage: MotionStage, seed: int, *,
+                 jolt_peak_rate_radps: float | None = None,
+                 lap_period_s: float = 10.0) -> None:
         if kind not in MOTIONS:
             raise ValueError(f"motion: {kind!r} is not one of {list(MOTIONS)}")
+        if lap_period_s <= 0:
+            raise ValueError(f"motion: lap period {lap_period_s} s must be > 0")
         self.kind = kind
         self.stage = stage
+        self.lap_period_s = float(lap_period_s)
         rng = np.random.default_rng([seed, MOTIONS.index(kind), 7031])
         # (K, 3) nominal amplitudes/frequencies, world x (sideways), y (towards wall), z
         self._position = SinusoidSum.random(
@@ -164,7 +226,7 @@ class CameraMotion:
         self._walk = SinusoidSum.random(rng, [[0.025, 0.0, 0.02], [0.1, 0.0, 0.0]],
                                         [[0.9, 1.0, 1.8], [0.06, 1.0, 1.0]], jitter=0.1)
         self._head = SinusoidSum.random(rng, [[0.05, 0.07, 0.02]], [[0.15, 0.12, 0.2]])
-        self._jolts = Jolts.random(rng)
+        self._jolts = Jolts.random(rng, peak_rate_radps=jolt_peak_rate_radps)
 
     def poses(self, t_s: np.ndarray) -> np.ndarray:
         """(N,) times in seconds -> (N, 4, 4) T_w_c."""
@@ -175,6 +237,8 @@ class CameraMotion:
             r_w, R_w_c = self._rotation(t)
         elif self.kind == "forward":
             r_w, R_w_c = self._forward(t)
+        elif self.kind == "loop":
+            r_w, R_w_c = self._loop(t)
         else:
             r_w, R_w_c = self._hand_held(t)
             if self.kind == "disturbance":
@@ -222,3 +286,98 @@ class CameraMotion:
                + walk[:, :1] * side + walk[:, 2:3] * np.array([0.0, 0.0, 1.0]))
         R = look_at_rotation(r_w, np.broadcast_to(self.stage.look_at_w, r_w.shape))
         return r_w, R @ rotations_from_rotvecs(env * self._head(t))
+
+    def _loop(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Laps about the vertical axis x = y = 0 (the room centre), starting at
+        ``stage.start_w`` (on the circle) and looking outward. The azimuth
+        advances at 2 pi / lap_period_s after the ramp (its rate ramps up with
+        :func:`smootherstep`, so the camera starts at rest)."""
+        start = self.stage.start_w
+        centre = np.array([0.0, 0.0, start[2]])
+        radial0 = start - centre
+        radius = float(np.linalg.norm(radial0))
+        azimuth0 = float(np.arctan2(radial0[1], radial0[0]))
+        azimuth = azimuth0 + 2 * np.pi / self.lap_period_s * RAMP_S * smootherstep_integral(
+            t / RAMP_S)
+        env = self._ramp(t)
+        outward = np.stack([np.cos(azimuth), np.sin(azimuth), np.zeros_like(t)], axis=1)
+        bob = env * self._position(t) * np.array([0.1, 0.1, 0.2])  # a few cm
+        r_w = centre + radius * outward + bob
+        look = (centre + (radius + LOOP_LOOK_AHEAD_M) * outward
+                - np.array([0.0, 0.0, LOOP_LOOK_DOWN_M]))
+        R = look_at_rotation(r_w, look)
+        return r_w, R @ rotations_from_rotvecs(0.5 * env * self._wobble(t))
+
+
+def loop_lap_period_s(duration_s: float, laps: int) -> float:
+    """Lap period such that the azimuth has turned exactly ``laps`` times at
+    ``duration_s`` (after the ramp it has advanced by (t - RAMP_S / 2) / period turns)."""
+    if laps < 1:
+        raise ValueError(f"laps: {laps} must be >= 1")
+    if duration_s <= RAMP_S:
+        raise ValueError(f"a loop needs more than {RAMP_S} s of frames")
+    return float((duration_s - 0.5 * RAMP_S) / laps)
+
+
+def yaw_about(centre_w: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) rigid transforms rotating by (N,) ``yaw`` rad about the vertical axis
+    through (3,) ``centre_w``."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    D = np.tile(np.eye(4), (len(yaw), 1, 1))
+    D[:, 0, 0], D[:, 0, 1], D[:, 1, 0], D[:, 1, 1] = c, -s, s, c
+    D[:, :3, 3] = centre_w - np.einsum("nij,j->ni", D[:, :3, :3], centre_w)
+    return D
+
+
+@dataclass(frozen=True)
+class Kidnapped:
+    """``base`` carried to another place between ``t0_s`` and ``t1_s`` (in the dark):
+    T_w_c(t) = D(t) T_base(t), with D(t) a rotation by ``yaw_rad * smootherstep((t - t0) /
+    (t1 - t0))`` about the vertical axis through ``centre_w``. A half turn about the room
+    centre maps the (symmetric) room onto itself, so the carried path keeps the base
+    path's clearance to the walls; the camera walks along an arc while carried (C2)."""
+
+    base: Motion
+    t0_s: float
+    t1_s: float
+    centre_w: np.ndarray
+    yaw_rad: float = np.pi
+
+    def poses(self, t_s: np.ndarray) -> np.ndarray:
+        """(N,) times in seconds -> (N, 4, 4) T_w_c."""
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        progress = smootherstep((t - self.t0_s) / (self.t1_s - self.t0_s))
+        return np.asarray(yaw_about(self.centre_w, self.yaw_rad * progress)
+                          @ self.base.poses(t))
+
+
+@dataclass(frozen=True)
+class Mover:
+    """An object's independent translation: ``offset_w(t) = sum_k a_k sin(2 pi f_k t +
+    p_k) - (its value at t = 0)`` along the (3,) unit ``direction_w``.
+
+    Attributes:
+        direction_w: (3,) unit direction of travel; amplitudes_m, freqs_hz, phases: (K,).
+    """
+
+    direction_w: np.ndarray
+    amplitudes_m: np.ndarray
+    freqs_hz: np.ndarray
+    phases: np.ndarray
+
+    @classmethod
+    def random(cls, rng: np.random.Generator, direction_w: np.ndarray,
+               amplitude_m: float) -> Mover:
+        """Two sinusoids (about 0.15 and 0.4 Hz) along ``direction_w``, of at most
+        ``amplitude_m`` together (the offset stays within +-2 ``amplitude_m``)."""
+        a = amplitude_m * np.array([0.75, 0.25]) * rng.uniform(0.8, 1.0, 2)
+        f = np.array([0.15, 0.4]) * rng.uniform(0.8, 1.25, 2)
+        return cls(np.asarray(direction_w, dtype=np.float64), a, f,
+                   rng.uniform(0, 2 * np.pi, 2))
+
+    def offset_w(self, t_s: np.ndarray) -> np.ndarray:
+        """(N,) times -> (N, 3) displacement from the object's position at t = 0."""
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1, 1)
+        s = (self.amplitudes_m * (np.sin(2 * np.pi * self.freqs_hz * t + self.phases)
+                                  - np.sin(self.phases))).sum(axis=1)
+        return np.asarray(s[:, None] * self.direction_w)

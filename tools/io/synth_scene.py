@@ -20,7 +20,9 @@ and a per-face brightness, contrast-stretched so that every tile carries texture
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -312,6 +314,20 @@ class RoomScene:
     atlas: np.ndarray
     coeffs: np.ndarray = field(repr=False)  # (n_faces, 8) float32: a_x (3), b_x, a_y (3), b_y
 
+    def moved(self, offsets_w: Mapping[int, np.ndarray]) -> RoomScene:
+        """This scene with box ``b`` translated by (3,) ``offsets_w[b]`` for each key; its
+        texture moves with it (each face's texture offset b_x, b_y absorbs a . d), so the
+        box carries its texture as a rigid object. Shares the atlas (no copy)."""
+        boxes = list(self.boxes)
+        coeffs = self.coeffs.copy()
+        for b, d_w in offsets_w.items():
+            d = np.asarray(d_w, dtype=np.float64)
+            boxes[b] = Box(self.boxes[b].min_w + d, self.boxes[b].max_w + d)
+            rows = slice(6 + 6 * b, 12 + 6 * b)
+            coeffs[rows, 3] -= coeffs[rows, 0:3] @ d
+            coeffs[rows, 7] -= coeffs[rows, 4:7] @ d
+        return dataclasses.replace(self, boxes=boxes, coeffs=coeffs)
+
     # ---------------------------------------------------------------- ray casting
     def hits(self, T_w_c: np.ndarray, rays_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Exact first surface hits along camera rays.
@@ -425,10 +441,24 @@ class RoomScene:
         return np.asarray(out, dtype=np.float32)
 
 
+def repeated_texture(rng: np.random.Generator, photos: list[np.ndarray], width_m: float,
+                     height_m: float, texels_per_m: float, period_m: float) -> np.ndarray:
+    """(H, W) uint8 texture of one square photo tile of side ``period_m`` repeated over
+    the face (no flips, no brightness change between copies): every corner on it has
+    identical twins ``period_m`` apart, a data-association trap for a gated search."""
+    tile = tiled_texture(rng, photos, period_m, period_m, texels_per_m, period_m)
+    h_px = int(np.ceil(height_m * texels_per_m))
+    w_px = int(np.ceil(width_m * texels_per_m))
+    reps = (-(-h_px // tile.shape[0]), -(-w_px // tile.shape[1]))
+    return np.ascontiguousarray(np.tile(tile, reps)[:h_px, :w_px])
+
+
 def build_scene(rng: np.random.Generator, room: Box, boxes: list[Box],
                 decal_patches: list[tuple[FacePatch, int, np.ndarray]],
                 texels_per_m: float, tile_m: float = 1.25,
-                photos: list[np.ndarray] | None = None) -> RoomScene:
+                photos: list[np.ndarray] | None = None,
+                repeated: Mapping[int, tuple[np.random.Generator, float]] | None = None,
+                ) -> RoomScene:
     """Texture the room and boxes and pack the atlas.
 
     Args:
@@ -438,6 +468,8 @@ def build_scene(rng: np.random.Generator, room: Box, boxes: list[Box],
             covers its patch exactly (its own resolution).
         texels_per_m: texture resolution of room and box faces.
         tile_m: side of one photo tile on the faces.
+        repeated: room face id -> (its own generator, period in m): that face gets a
+            :func:`repeated_texture` instead (the other faces are the same as without).
     """
     photos = photos if photos is not None else load_photographs()
     faces: list[FacePatch] = []
@@ -453,8 +485,13 @@ def build_scene(rng: np.random.Generator, room: Box, boxes: list[Box],
                 size = (patch.width_m, patch.height_m)
                 if not inside and axis == 2 and side == 0:
                     size = (0.05, 0.05)
-                textures.append(tiled_texture(rng, photos, size[0], size[1], texels_per_m,
-                                              tile_m))
+                texture = tiled_texture(rng, photos, size[0], size[1], texels_per_m, tile_m)
+                face_id = len(faces) - 1
+                if inside and repeated is not None and face_id in repeated:
+                    own_rng, period_m = repeated[face_id]
+                    texture = repeated_texture(own_rng, photos, size[0], size[1],
+                                               texels_per_m, period_m)
+                textures.append(texture)
                 resolutions.append(texels_per_m)
     decals = []
     for patch, host, tex in decal_patches:
