@@ -1,5 +1,6 @@
 """``monoslam bench frontend``: per-frame cost of the front end, with a feature-budget
-scaling table; ``monoslam bench consistency``: camera NEES of the whole front end."""
+scaling table; ``monoslam bench consistency``: camera NEES of the whole front end;
+``monoslam bench robustness``: tracking over frame rates, jolts and datasets."""
 
 from __future__ import annotations
 
@@ -10,8 +11,10 @@ import sys
 from monoslam.tools.config import add_config_arguments, config_from_args
 
 NAME = "bench"
-HELP = ("benchmarks: frontend (ms per frame), consistency (NEES), service (latency, rate, "
-        "memory), backend (iSAM2 per keyframe)")
+HELP = ("benchmarks: frontend (ms per frame), consistency (NEES), robustness (frame rates, "
+        "jolts, datasets), service (latency, rate, memory), backend (iSAM2 per keyframe)")
+ROBUSTNESS_HELP = ("tracked fraction, re-initialisations, ATE and ms per frame over frame "
+                   "rates (every Nth frame), jolt magnitudes and --dataset sequences")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="pixel noise std of the consistency run")
         p.add_argument("--json", action="store_true", help="print JSON")
         p.set_defaults(_bench=_frontend_or_consistency)
+    p = sub.add_parser("robustness", help=ROBUSTNESS_HELP, description=ROBUSTNESS_HELP)
+    add_robustness_arguments(p)
+    p.set_defaults(_bench=_robustness)
     for name, module in (("service", _bench_service), ("backend", _bench_backend)):
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
@@ -41,6 +47,63 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     return int(args._bench(args))
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected N,N,... e.g. 1,2,3") from exc
+
+
+def _float_list(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected X,X,... e.g. 2,4,6,8") from exc
+
+
+def add_robustness_arguments(parser: argparse.ArgumentParser) -> None:
+    from monoslam.tools.commands.synth import parse_size
+
+    add_config_arguments(parser)
+    parser.add_argument("--size", type=parse_size, default=(640, 480), metavar="WxH",
+                        help="synthetic image size (640x480)")
+    parser.add_argument("--frames", type=int, default=300, help="synthetic frames (300)")
+    parser.add_argument("--seeds", type=_int_list, default=(1, 2, 3), metavar="N,N,...",
+                        help="seeds of the smooth sequences (1,2,3); the first also seeds "
+                             "the disturbance sweep")
+    parser.add_argument("--steps", type=_int_list, default=(1, 2, 3, 4), metavar="N,N,...",
+                        help="keep every Nth synthetic frame (1,2,3,4: 30/15/10/7.5 Hz)")
+    parser.add_argument("--jolts", type=_float_list, default=(2.0, 4.0, 6.0, 8.0),
+                        metavar="DEG,...", help="disturbance sweep: peak jolt rates, deg per "
+                                                "frame (2,4,6,8; empty: none)")
+    parser.add_argument("--dataset", action="append", default=[], metavar="PATH",
+                        help="also run this dataset (repeatable), thinned by --dataset-steps")
+    parser.add_argument("--dataset-steps", type=_int_list, default=(1, 2, 3),
+                        metavar="N,N,...", help="keep every Nth dataset frame (1,2,3)")
+    parser.add_argument("--json", action="store_true", help="print JSON rows")
+
+
+def _robustness(args: argparse.Namespace) -> int:
+    from monoslam.tools.bench_robustness import (
+        bench_robustness,
+        dataset_matrix,
+        format_robustness,
+        synthetic_matrix,
+    )
+
+    config = config_from_args(args)
+    if config is None:
+        return 0
+    if any(s < 1 for s in args.steps + args.dataset_steps) or args.frames < 10:
+        raise ValueError("--steps and --dataset-steps must be >= 1, --frames >= 10")
+    width, height = args.size
+    sequences = synthetic_matrix(width, height, args.frames, args.seeds, args.steps,
+                                 args.jolts) + dataset_matrix(args.dataset, args.dataset_steps)
+    rows = bench_robustness(config.frontend, sequences, progress=sys.stderr.isatty())
+    print(json.dumps(rows, indent=2) if args.json else format_robustness(rows))
+    return 0
 
 
 def _frontend_or_consistency(args: argparse.Namespace) -> int:

@@ -8,12 +8,15 @@ policy (an error naming the frame, or with ``skip_bad`` a logged warning and a c
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import logging
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -252,6 +255,47 @@ class ImageListDataset(Dataset):
         for index, (stamp_s, path) in enumerate(zip(self.stamps_s, self.files)):
             image, error = read_image_file(path)
             yield RawFrame(index, float(stamp_s), str(path), image, error)
+
+
+class Subsampled:
+    """Every ``step``-th frame of a dataset (frames ``offset``, ``offset + step``, ...):
+    the same camera at 1 / ``step`` of the frame rate, or a stream that drops frames.
+
+    Works over any dataset look-alike: an object with ``camera``, optionally
+    ``groundtruth`` and ``name``, iterating :class:`Frame` objects, optionally with
+    ``len()`` (a :class:`Dataset`, or frames rendered into memory). Each pass iterates the
+    source again (frames in between are read and dropped).
+
+    Args:
+        renumber: number the kept frames 0, 1, 2, ... as a camera at the lower rate would
+            (default); False keeps the source's indices, so the gaps show (dropped frames).
+
+    Attributes:
+        source, step, offset, renumber: as given; camera, groundtruth, name: the source's
+        (the name gains ``/step``).
+    """
+
+    def __init__(self, source: Any, step: int, offset: int = 0, renumber: bool = True) -> None:
+        if step < 1 or offset < 0:
+            raise DatasetError(f"subsampling: step {step} must be >= 1 and offset {offset} "
+                               f">= 0")
+        self.source = source
+        self.step = step
+        self.offset = offset
+        self.renumber = renumber
+        self.camera: CameraModel = source.camera
+        self.groundtruth: Trajectory | None = getattr(source, "groundtruth", None)
+        base = getattr(source, "name", "frames")
+        self.name = base if step == 1 else f"{base}/{step}"
+
+    def __len__(self) -> int:
+        return max(0, -(-(len(self.source) - self.offset) // self.step))
+
+    def __iter__(self) -> Iterator[Frame]:
+        frames: Iterable[Frame] = self.source
+        kept = itertools.islice(frames, self.offset, None, self.step)
+        for k, frame in enumerate(kept):
+            yield dataclasses.replace(frame, index=k) if self.renumber else frame
 
 
 def read_image_file(path: Path) -> tuple[np.ndarray | None, str | None]:

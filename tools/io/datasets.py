@@ -12,6 +12,8 @@ exposes the camera and, where the format has it, the ground truth as a camera-to
 Formats (one module each): TUM RGB-D (``dataset_tum``), EuRoC ASL (``dataset_euroc``),
 KITTI odometry (``dataset_kitti``), a plain image folder (``dataset_folder``) and a video
 file (``dataset_video``). The checks shared by all of them live in ``dataset_base``.
+``Subsampled(dataset, step)`` keeps every ``step``-th frame (a lower frame rate, or dropped
+frames with ``renumber=False``).
 """
 
 from __future__ import annotations
@@ -19,14 +21,15 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from monoslam.tools.io.dataset_base import Dataset, DatasetError, Frame, ReadOptions
+from monoslam.tools.io.dataset_base import Dataset, DatasetError, Frame, ReadOptions, Subsampled
 from monoslam.tools.io.dataset_euroc import euroc_mav0, open_euroc
 from monoslam.tools.io.dataset_folder import IMAGE_SUFFIXES, image_folder_of, open_image_folder
 from monoslam.tools.io.dataset_kitti import is_kitti, open_kitti
 from monoslam.tools.io.dataset_tum import is_tum, open_tum
 from monoslam.tools.io.dataset_video import open_video
 
-__all__ = ["FORMATS", "Dataset", "DatasetError", "Frame", "detect_format", "open_dataset"]
+__all__ = ["FORMATS", "Dataset", "DatasetError", "Frame", "Subsampled", "detect_format",
+           "open_dataset"]
 
 log = logging.getLogger(__name__)
 
