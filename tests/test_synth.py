@@ -392,9 +392,13 @@ def test_movers_move_with_their_texture_and_are_outliers_for_a_static_world() ->
         return uv_j, ok
 
     moving_uv, ok = seen_at(p_w[on_mover] + shift)
+    offsets = np.array([[-HALF, -HALF], [HALF, -HALF], [-HALF, HALF], [HALF, HALF]], float)
+    for off in offsets:  # the whole patch on the same mover face in both frames
+        ok &= seq.surface_at(T_i, uv_i + off, t_i)[1] == face[on_mover]
+        ok &= seq.surface_at(T_j, moving_uv + off, t_j)[1] == face[on_mover]
     img_i, img_j = seq.render(i), seq.render(j)
     moving = _ncc_scores(img_i, img_j, uv_i[ok], moving_uv[ok])
-    assert len(moving) > 50 and np.mean(moving > 0.9) > 0.8
+    assert len(moving) > 30 and np.mean(moving > 0.9) > 0.8
     static_uv, _ = cam.project((p_w[on_mover] - T_j[:3, 3]) @ T_j[:3, :3])
     static = _ncc_scores(img_i, img_j, uv_i[ok], static_uv[ok])
     assert np.mean(static > 0.9) < 0.3  # where a static world puts them: not there

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -59,15 +60,15 @@ def synthetic_matrix(width: int, height: int, frames: int, seeds: Sequence[int],
 
     size = {"width": width, "height": height, "frames": frames}
     out = [BenchSequence(f"synth smooth seed {seed}",
-                         lambda seed=seed: synthetic_sequence(SynthOptions(seed=seed, **size)),
+                         partial(synthetic_sequence, SynthOptions(seed=seed, **size)),
                          tuple(steps))
            for seed in seeds]
     if seeds:
         seed = seeds[0]
         out += [BenchSequence(
             f"synth disturbance {jolt:g} deg/frame seed {seed}",
-            lambda jolt=jolt: synthetic_sequence(SynthOptions(
-                seed=seed, motion="disturbance", jolt_deg=jolt, **size)),
+            partial(synthetic_sequence, SynthOptions(seed=seed, motion="disturbance",
+                                                     jolt_deg=jolt, **size)),
             (1,)) for jolt in jolts_deg]
     return out
 
@@ -81,8 +82,8 @@ def dataset_matrix(paths: Sequence[str | Path], steps: Sequence[int]) -> list[Be
     for path in paths:
         path = Path(path)
         target = path / "target.yaml"
-        out.append(BenchSequence(path.name, lambda path=path: open_dataset(path),
-                                 tuple(steps), target if target.is_file() else None))
+        out.append(BenchSequence(path.name, partial(open_dataset, path), tuple(steps),
+                                 target if target.is_file() else None))
     return out
 
 

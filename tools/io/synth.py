@@ -48,7 +48,7 @@ with or without it):
   carried by a half turn about the room's vertical centre line (:class:`Kidnapped`),
   arriving at the last black frame; afterwards it goes on with its motion there, facing
   the other half of the room. The ground truth follows the carried camera.
-- ``movers = N``: N floating textured boxes (0.3-0.6 m) that slide sideways (up to
+- ``movers = N``: N floating textured boxes (0.16-0.3 m) that slide sideways (up to
   +-0.8 m, about 0.15 and 0.4 Hz) independently of the room, placed in the first view
   1.3-2.3 m away; their corners are outliers for a static-world filter. They are the last
   N of ``scene.boxes`` (at their t = 0 positions); :meth:`SyntheticSequence.scene_at`
@@ -105,6 +105,8 @@ _STRIP_ROWS = 48  # rows of the supersampled image cast and shaded at once
 _OUTPUT_FILES = ("rgb.txt", "groundtruth.txt", "camera.yaml", "target.yaml", "synth.yaml")
 REPEAT_PERIOD_M = 0.15  # of the repeated-texture wall
 MOVER_AMPLITUDE_M = 0.4  # sideways travel of a mover: within +-2x this
+MOVER_HALF_SIZE_M = (0.08, 0.15)  # range of a mover's half extent along each axis
+MOVER_DEPTH_M = (1.3, 2.3)  # range of a mover's distance in the first view
 
 
 def _frame_span(value: tuple[int, int] | None, frames: int, min_length: int,
@@ -533,8 +535,8 @@ def sample_movers(rng: np.random.Generator, count: int, path_w: np.ndarray,
         uv = np.array([[rng.uniform(0.2, 0.8) * (camera.width - 1),
                         rng.uniform(0.2, 0.8) * (camera.height - 1)]])
         ray_c, _ = camera.unproject(uv)
-        centre = T_w_c0[:3, 3] + T_w_c0[:3, :3] @ (ray_c[0] * rng.uniform(1.3, 2.3))
-        half = rng.uniform(0.15, 0.3, 3)
+        centre = T_w_c0[:3, 3] + T_w_c0[:3, :3] @ (ray_c[0] * rng.uniform(*MOVER_DEPTH_M))
+        half = rng.uniform(*MOVER_HALF_SIZE_M, 3)
         direction = side_w + rng.normal(0.0, 0.2, 3) * np.array([1.0, 1.0, 0.3])
         mover = Mover.random(rng, direction / np.linalg.norm(direction), MOVER_AMPLITUDE_M)
         box = Box(centre - half, centre + half)

@@ -1,0 +1,81 @@
+"""Outlier rejection must matter: on scenes with moving objects, whose corners are outliers
+for a static-world filter, 1-point RANSAC beats a plain gated update and a junk
+configuration by a wide margin in ATE.
+
+Scene: ``monoslam synth --movers 2`` (two floating boxes sliding sideways in the first
+view), 640x480, 120 frames. Measured on the front end of this commit (Sim(3) ATE, % of the
+path; seed 2 / seed 5):
+
+    ransac   0.25 / 4.61       jcbb     3.35 / 13.23
+    gate     3.15 / 12.6       junk     12.41 / 16.99  (gate, search.min_ncc 0.3)
+
+and on the same seed without movers, ransac 0.32 and gate 0.31: the movers make the
+difference. The margin below (RANSAC at most half of the others) is below the smallest
+measured ratio (2.7x, seed 5 gate); the test fails when rejection is switched off
+(``ransac`` replaced by ``gate``).
+
+JCBB rejects nothing here with the default noise models (its ATE equals the gate's to
+within a few %): they are pessimistic by a factor of 3-100 in NEES (README, consistency),
+so every set of matches is jointly compatible. That test is an expected failure until the
+noise models are consistent (issue 11); when it starts passing, strict xfail makes it
+fail, so that the marker is removed.
+
+Only the public API is used: the configuration loader, ``run_frontend`` and
+``summarise``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+from monoslam.tools.bench_robustness import synthetic_sequence
+from monoslam.tools.config import config_from_mapping
+from monoslam.tools.io.synth import SynthOptions
+from monoslam.tools.offline import run_frontend, summarise
+
+SEEDS = (2, 5)
+MARGIN = 0.5  # RANSAC's ATE at most this fraction of the others'
+CONFIGS: dict[str, dict[str, Any]] = {
+    "ransac": {"outlier_rejection": "ransac"},
+    "jcbb": {"outlier_rejection": "jcbb"},
+    "gate": {"outlier_rejection": "gate"},
+    "junk": {"outlier_rejection": "gate", "search": {"min_ncc": 0.3}},
+}
+
+
+@pytest.fixture(scope="module")
+def ate_percent() -> Any:
+    """ate_percent(seed, config name) -> ATE % of path, each scene rendered once."""
+    scenes: dict[int, Any] = {}
+    results: dict[tuple[int, str], float] = {}
+
+    def ate(seed: int, name: str) -> float:
+        if (seed, name) not in results:
+            if seed not in scenes:
+                scenes[seed] = synthetic_sequence(SynthOptions(
+                    width=640, height=480, frames=120, seed=seed, movers=2))
+            data = scenes[seed]
+            config = config_from_mapping({"frontend": CONFIGS[name]}).frontend
+            summary = summarise(run_frontend(data, config, progress=False), data.groundtruth)
+            assert summary["tracked_fraction"] > 0.9, (seed, name, summary)
+            results[seed, name] = float(summary["ate_percent_of_path"])
+        return results[seed, name]
+
+    return ate
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+@pytest.mark.parametrize("other", ["gate", "junk"])
+def test_ransac_beats_no_rejection_on_moving_objects(ate_percent: Any, seed: int,
+                                                    other: str) -> None:
+    ransac, worse = ate_percent(seed, "ransac"), ate_percent(seed, other)
+    assert ransac <= MARGIN * worse, (ransac, other, worse)
+
+
+@pytest.mark.xfail(strict=True, reason="JCBB rejects nothing with the default (pessimistic) "
+                                       "noise models: measured 3.35 % vs gate 3.15 %")
+def test_jcbb_beats_the_plain_gate_on_moving_objects(ate_percent: Any) -> None:
+    seed = SEEDS[0]
+    jcbb, gate = ate_percent(seed, "jcbb"), ate_percent(seed, "gate")
+    assert jcbb <= MARGIN * gate, (jcbb, gate)
