@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test lint typecheck bench clean
+.PHONY: setup demo test test-real lint typecheck bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -29,6 +29,11 @@ lint: $(STAMP)
 
 test: lint
 	$(BIN)/python -m pytest -q
+
+# Opt-in regression tier (not in `make test` or .ci/run): pins the real sequences of
+# $(MONOSLAM_DATA) (default ../shared/data) to their measured figures; skips without them.
+test-real: $(STAMP)
+	$(BIN)/python -m pytest -q -m real tests/real
 
 bench: $(STAMP)
 	$(BIN)/monoslam bench frontend
