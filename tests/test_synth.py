@@ -138,15 +138,19 @@ def test_written_folder_reads_back(tmp_path: Path) -> None:
         write_sequence(seq, out, progress=False)
 
 
+def _synth_files(root: Path, seed: int, *options: str) -> dict[str, bytes]:
+    """``monoslam synth`` into ``root`` (80x60): every file written, by relative path."""
+    code = main(["synth", str(root), "--size", "80x60", "--seed", str(seed), "--quiet",
+                 *options])
+    assert code == 0
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file()}
+
+
 def test_same_seed_gives_identical_bytes(tmp_path: Path) -> None:
     def files(folder: str, seed: int) -> dict[str, bytes]:
-        code = main(["synth", str(tmp_path / folder), "--frames", "3", "--size", "80x60",
-                     "--seed", str(seed), "--motion", "disturbance", "--noise", "2",
-                     "--blur", "--exposure-drift", "--quiet"])
-        assert code == 0
-        root = tmp_path / folder
-        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
-                if p.is_file()}
+        return _synth_files(tmp_path / folder, seed, "--frames", "3", "--motion",
+                            "disturbance", "--noise", "2", "--blur", "--exposure-drift")
 
     a, b, c = files("a", 5), files("b", 5), files("c", 6)
     assert a == b
@@ -434,13 +438,8 @@ def test_repeated_texture_wall_has_identical_twins() -> None:
 
 def test_new_options_are_deterministic_and_written_to_synth_yaml(tmp_path: Path) -> None:
     def files(folder: str, seed: int) -> dict[str, bytes]:
-        code = main(["synth", str(tmp_path / folder), "--frames", "6", "--size", "80x60",
-                     "--seed", str(seed), "--movers", "1", "--kidnap", "2:2",
-                     "--blackout", "5:1", "--repeated-texture", "--quiet"])
-        assert code == 0
-        root = tmp_path / folder
-        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
-                if p.is_file()}
+        return _synth_files(tmp_path / folder, seed, "--frames", "6", "--movers", "1",
+                            "--kidnap", "2:2", "--blackout", "5:1", "--repeated-texture")
 
     a, b, c = files("a", 5), files("b", 5), files("c", 6)
     assert a == b
