@@ -16,7 +16,7 @@ The room is 6 x 5 x 3 m (x in [-3, 3], y in [-2.5, 2.5], z in [0, 3], z up). Eve
 starts facing the wall y = 2.5 about 3 m (``forward``: 4 m; ``loop``: 1.7 m, from its
 circle of radius 0.8 m about the room centre) away; the camera keeps at least 0.8 m from
 the walls and 0.5 m from the box objects (checked). ``loop`` lasts ``laps`` laps over the
-sequence (one lap per 10 s at 300 frames per lap and 30 fps).
+sequence (a lap in about 10 s with 300 frames per lap at 30 fps).
 
 The camera is a pinhole with fx = fy = 500 * width / 640 and the principal point at the
 image centre ((W-1)/2, (H-1)/2 with pixel centres at integers), optionally with any
