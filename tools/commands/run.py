@@ -23,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--video", metavar="OUT.mp4", help="write an annotated video")
     parser.add_argument("--video-fps", type=float, default=30.0, help="frame rate of --video")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    parser.add_argument("--rerun", metavar="FILE.rrd",
+                        help="record the run for Rerun (image, features, map, trajectory, "
+                             "ground truth aligned as eval does, error); needs monoslam[viewer]")
 
 
 def format_summary(summary: dict[str, Any]) -> str:
@@ -65,24 +68,38 @@ def run(args: argparse.Namespace) -> int:
     found = find_target_file(args)
     target = load_target(found) if found else None
     writer = None
-    on_estimate = None
+    recorder = None
+    callbacks: list[Any] = []
+    if args.rerun:
+        from monoslam.tools.io.rerun_log.offline import OfflineRecorder
+
+        recorder = OfflineRecorder(args.rerun, dataset.camera)
+        callbacks.append(recorder)
     if args.video:
         from monoslam.tools.io.visualize import AnnotatedVideoWriter, render_annotated
 
         writer = AnnotatedVideoWriter(args.video, args.video_fps)
         history: list[np.ndarray] = []
 
-        def on_estimate(estimate: Any, gray: np.ndarray) -> None:
+        def write_video(estimate: Any, gray: np.ndarray) -> None:
             history.append(estimate.T_w_c[:3, 3].copy())
             writer.write(render_annotated(gray, estimate, dataset.camera, np.array(history)))
+
+        callbacks.append(write_video)
+
+    def on_estimate(estimate: Any, gray: np.ndarray) -> None:
+        for callback in callbacks:
+            callback(estimate, gray)
 
     try:
         result: OfflineRun = run_frontend(dataset, config.frontend, target=target,
                                           seed=args.seed, progress=sys.stderr.isatty(),
-                                          on_estimate=on_estimate)
+                                          on_estimate=on_estimate if callbacks else None)
     finally:
         if writer is not None:
             writer.close()
+        if recorder is not None:
+            recorder.finish(dataset.groundtruth, align="se3" if target is not None else "sim3")
     if not result.estimates:
         raise ValueError("no frame was processed")
     if args.out:
