@@ -20,6 +20,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--plot", metavar="OUT.png",
                         help="trajectories over the ground truth, accuracy vs computation")
+    parser.add_argument("--rerun", metavar="FILE.rrd",
+                        help="record each method's trajectory and per-frame error against "
+                             "the ground truth (Sim(3)-aligned) for Rerun; needs "
+                             "monoslam[viewer]")
     parser.add_argument("--sweep", action="store_true",
                         help="repeat over feature budgets and keyframe intervals")
     parser.add_argument("--methods", default="ekf,isam2,batch",
@@ -56,6 +60,11 @@ def run(args: argparse.Namespace) -> int:
         intervals=_ints(args.intervals, "--intervals"), methods=methods)
     if args.plot:
         plot_compare(result, args.plot, title=f"monoslam compare {args.dataset}")
+    if args.rerun:
+        from monoslam.tools.io.rerun_log.offline import record_comparison
+
+        record_comparison(args.rerun, result.get("_trajectories", {}),
+                          result.get("_groundtruth"))
     if args.json:
         print(json.dumps(public(result), indent=2))
     else:
