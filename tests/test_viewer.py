@@ -123,7 +123,7 @@ def test_web_viewer_serves_and_exits_on_sigint() -> None:
             except OSError:
                 return False
 
-        assert wait_until(serving, 30.0, step_s=0.2), proc.stderr.read() if proc.poll() else ""
+        assert wait_until(serving, 30.0, step_s=0.2), "the web viewer did not come up"
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=20)
     finally:
