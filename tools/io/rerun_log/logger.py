@@ -9,9 +9,9 @@ Entity tree (``<cam>`` is the camera name; every camera's filter has its own wor
 ``world/<cam>/camera``                 Transform3D per processed frame (T_w_c)
 ``world/<cam>/camera/image``           Pinhole from the calibration (the frustum); the image
                                        (offline: the frame; live: the ``annotated`` JPEG)
-``world/<cam>/camera/image/features``  offline: 3-sigma innovation ellipses, predicted and
-                                       measured pixels (green matched, red missed or
-                                       rejected, blue not searched)
+``world/<cam>/camera/image/features``  offline: 3-sigma innovation ellipses of the searched
+                                       features, predicted and measured pixels (green
+                                       matched, red missed or rejected, blue not searched)
 ``world/<cam>/trajectory``             the EKF path so far (LineStrips3D)
 ``world/<cam>/position_cov``           3-sigma ellipsoid of the camera position
 ``world/<cam>/map/{xyz,inverse_depth}``  feature positions (points) ...
@@ -60,6 +60,7 @@ STATUS_RGB = {
 EKF_RGB = (40, 150, 255)
 BACKEND_RGB = (255, 140, 0)
 GROUNDTRUTH_RGB = (230, 230, 230)
+EPOCH_LIKE_S = 1e8  # stamps above this (1973) are taken for Unix time
 MAX_PATH_POINTS = 2000  # a long live path is thinned to this many points when re-logged
 
 
@@ -87,14 +88,18 @@ def blueprint(cameras: Iterable[str]) -> Any:
               for c in cams]
     plots = []
     for c in cams:
-        plots.append(rrb.Tabs(
-            rrb.TimeSeriesView(origin=f"plots/{c}/latency_ms", name=f"{c} latency ms"),
-            rrb.TimeSeriesView(origin=f"plots/{c}/features", name=f"{c} features"),
-            rrb.TimeSeriesView(origin=f"plots/{c}/nis", name=f"{c} NIS"),
-            rrb.TimeSeriesView(origin=f"plots/{c}/tracking", name=f"{c} tracking"),
-            rrb.TimeSeriesView(origin=f"plots/{c}/error_m", name=f"{c} error m"),
-            rrb.TimeSeriesView(origin=f"plots/{c}/rates", name=f"{c} rates"),
-            rrb.TextLogView(origin=f"log/{c}", name=f"{c} log"),
+        plots.append(rrb.Horizontal(
+            rrb.Tabs(
+                rrb.TimeSeriesView(origin=f"plots/{c}/features", name=f"{c} features"),
+                rrb.TimeSeriesView(origin=f"plots/{c}/tracking", name=f"{c} tracking"),
+                rrb.TimeSeriesView(origin=f"plots/{c}/rates", name=f"{c} rates"),
+            ),
+            rrb.Tabs(
+                rrb.TimeSeriesView(origin=f"plots/{c}/latency_ms", name=f"{c} latency ms"),
+                rrb.TimeSeriesView(origin=f"plots/{c}/nis", name=f"{c} NIS"),
+                rrb.TimeSeriesView(origin=f"plots/{c}/error_m", name=f"{c} error m"),
+                rrb.TextLogView(origin=f"log/{c}", name=f"{c} log"),
+            ),
         ))
     right = rrb.Vertical(*images, *plots) if cams else rrb.TextLogView(origin="log")
     return rrb.Blueprint(
@@ -102,7 +107,7 @@ def blueprint(cameras: Iterable[str]) -> Any:
                        column_shares=[3, 2]),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline="frame"),
     )
 
 
@@ -129,6 +134,7 @@ class RerunLogger:
         self._events: dict[str, dict[str, list[np.ndarray]]] = {}
         self._frames_logged: dict[str, int] = {}
         self._calibrated: set[str] = set()
+        self._stamp_type: str | None = None
         self.rec.log("world", self.rr.ViewCoordinates.RDF, static=True)
 
     # time -----------------------------------------------------------------------------
@@ -136,7 +142,14 @@ class RerunLogger:
         if frame is not None:
             self.rec.set_time("frame", sequence=int(frame))
         if stamp_s is not None and np.isfinite(stamp_s):
-            self.rec.set_time("stamp", duration=float(stamp_s))
+            self.rec.set_time("stamp", **{self._stamp_kind(stamp_s): float(stamp_s)})
+
+    def _stamp_kind(self, stamp_s: float) -> str:
+        """``timestamp`` (shown as a date) when the first stamp looks like Unix time (TUM
+        datasets, device clocks), else ``duration`` (seconds from the sequence start)."""
+        if self._stamp_type is None:
+            self._stamp_type = "timestamp" if stamp_s > EPOCH_LIKE_S else "duration"
+        return self._stamp_type
 
     def _ensure(self, camera: str) -> None:
         if camera in self._cameras:
@@ -174,7 +187,7 @@ class RerunLogger:
         self._ensure(camera)
         self.rec.log(f"world/{camera}/camera/image", self.rr.Pinhole(
             image_from_camera=model.K, resolution=[model.width, model.height],
-            camera_xyz=self.rr.ViewCoordinates.RDF, image_plane_distance=0.1,
+            camera_xyz=self.rr.ViewCoordinates.RDF, image_plane_distance=0.25,
             color=EKF_RGB), static=True)
         self._calibrated.add(camera)
 
@@ -196,7 +209,9 @@ class RerunLogger:
         rr = self.rr
         base = f"world/{camera}/camera/image/features"
         colours = _colours(o.status)
-        has_S = np.all(np.isfinite(o.S), axis=(1, 2))
+        # As in ``monoslam run --video``: no ellipse for a feature that was not searched
+        # (its gate was too large, or over the per-frame budget).
+        has_S = np.all(np.isfinite(o.S), axis=(1, 2)) & (o.status != "not_searched")
         strips = ellipse_polylines(o.uv_predicted[has_S], o.S[has_S], N_SIGMA)
         self.rec.log(f"{base}/ellipses", rr.LineStrips2D(
             list(strips), colors=colours[has_S], radii=rr.Radius.ui_points(1.0)))
@@ -297,7 +312,7 @@ class RerunLogger:
                 colors=colours, line_radii=rr.Radius.ui_points(0.5)))
 
     def _clip_m(self, camera: str, p_w: np.ndarray) -> float:
-        """Largest drawn half-axis: the median distance of the map from the camera. A
+        """Largest drawn half-axis: half the median distance of the map from the camera. A
         low-parallax inverse-depth feature's first-order 3-sigma ellipsoid reaches far
         along its ray and would set the zoom of the 3D view; drawing it clipped at the
         scene's scale keeps the map readable (the direction is kept)."""
@@ -305,7 +320,7 @@ class RerunLogger:
         origin = path[-1] if path else np.zeros(3)
         if not len(p_w):
             return float("inf")
-        return float(max(np.median(np.linalg.norm(p_w - origin, axis=1)), 1e-6))
+        return float(max(0.5 * np.median(np.linalg.norm(p_w - origin, axis=1)), 1e-6))
 
     # backend --------------------------------------------------------------------------
     def backend(self, camera: str, b: BackendRecord, frame: int | None = None) -> None:
@@ -371,10 +386,13 @@ class RerunLogger:
                values: np.ndarray) -> None:
         """A whole time series at once (``plots/<cam>/<name>``), e.g. per-frame error."""
         self._ensure(camera)
+        if not len(values):
+            return
         rr = self.rr
         self.rec.send_columns(
             f"plots/{camera}/{name}",
             indexes=[rr.TimeColumn("frame", sequence=np.asarray(frames, dtype=np.int64)),
-                     rr.TimeColumn("stamp", duration=np.asarray(stamps_s, dtype=np.float64))],
+                     rr.TimeColumn("stamp", **{self._stamp_kind(float(stamps_s[0])):
+                                               np.asarray(stamps_s, dtype=np.float64)})],
             columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64)),
         )
