@@ -258,6 +258,9 @@ def view(settings: ZenohSettings, stop: threading.Event, outputs: Outputs, *,
             print(f"Rerun web viewer: {recording.url}", file=out, flush=True)
         with open_session(settings) as session:
             client = ViewerClient(session, logger, camera, key_prefix)
+            if out is not None:
+                print(f"viewer: subscribed to {camera_key(key_prefix, camera, 'pose')} and "
+                      "map, status, annotated, backend/trajectory", file=out, flush=True)
             deadline = None if duration_s is None else time.monotonic() + duration_s
             try:
                 while not stop.is_set():
@@ -272,6 +275,6 @@ def view(settings: ZenohSettings, stop: threading.Event, outputs: Outputs, *,
     counts = client.counts
     if out is not None:
         logged = ", ".join(f"{k} {v}" for k, v in counts.logged.items())
-        print(f"viewer: cameras {counts.cameras or 'none'}; logged {logged}; dropped "
+        print(f"viewer: done; cameras {counts.cameras or 'none'}; logged {logged}; dropped "
               f"{counts.dropped}, malformed {counts.bad}", file=out, flush=True)
     return counts

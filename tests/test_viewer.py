@@ -132,4 +132,5 @@ def test_web_viewer_serves_and_exits_on_sigint() -> None:
             proc.wait()
     assert proc.returncode == 0, err
     assert f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}" in out
-    assert "viewer: cameras none" in out
+    assert "viewer: subscribed to monoslam/*/pose" in out
+    assert "viewer: done; cameras none" in out

@@ -51,6 +51,9 @@ class BenchOptions:
     encoding: str = "mono8"
     backend: str = "none"
     latency_only: bool = False
+    # "off" / "on": the service publishes map (2 Hz) and annotated frames (5 Hz) as for a
+    # viewer, and with "on" a ``monoslam view --save`` child subscribes to all its topics.
+    viewer: str = ""
 
 
 @dataclass
@@ -71,6 +74,8 @@ class BenchResult:
     rss_end_mib: float = float("nan")
     rss_series_mib: list[tuple[int, float]] = field(default_factory=list)
     memory_frames_received: int = 0
+    viewer_summary: str = ""
+    viewer_cpu_s: float = 0.0
 
 
 def rss_mib(pid: int) -> float:
@@ -140,7 +145,9 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
     camera = "bench"
     workdir = Path(tempfile.mkdtemp(prefix="monoslam-bench-"))
     config = workdir / "service.yaml"
-    config.write_text("service:\n  status_period_s: 0.2\n  map_rate_hz: 0.0\n"
+    outputs = ("  map_rate_hz: 2.0\n  annotated_rate_hz: 5.0\n" if options.viewer
+               else "  map_rate_hz: 0.0\n")
+    config.write_text("service:\n  status_period_s: 0.2\n" + outputs +
                       f"backend:\n  kind: {options.backend}\n")
     service_log = (workdir / "serve.log").open("wb")
     log.info("service log: %s", workdir / "serve.log")
@@ -149,6 +156,7 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
          "--frontend", options.frontend, "-l", f"tcp/127.0.0.1:{port}", "--no-multicast",
          "--camera", camera],
         stdout=service_log, stderr=subprocess.STDOUT)
+    viewer = _start_viewer(workdir, port, camera) if options.viewer == "on" else None
     looper = _Looper(frames, source.fps)
 
     def say(text: str) -> None:
@@ -170,6 +178,7 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
 
             say(f"latency: {options.latency_frames} frames at {options.latency_rate_hz:g} Hz")
             watcher.clear_latencies()
+            viewer_cpu0_s = cpu_s(viewer.pid) if viewer is not None else 0.0
             _send(publisher, looper, options.latency_frames, options.latency_rate_hz)
             _settle(watcher, camera)
             lat = watcher.latencies_ms(camera)
@@ -177,6 +186,8 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
             if lat.size:
                 result.latency_ms_median = float(np.median(lat))
                 result.latency_ms_p99 = float(np.percentile(lat, 99))
+            if viewer is not None:
+                result.viewer_cpu_s = cpu_s(viewer.pid) - viewer_cpu0_s
             status = watcher.status(camera) or {}
             lat_status = status.get("latency_ms") or {}
             fe = lat_status.get("frontend_median")
@@ -235,14 +246,48 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
             publisher.close()
             watcher.close()
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        for child in (proc, viewer):
+            if child is None:
+                continue
+            if child.poll() is None:
+                child.send_signal(signal.SIGINT)
+            try:
+                child.wait(15)
+            except subprocess.TimeoutExpired:
+                child.kill()
         service_log.close()
+        if viewer is not None:
+            lines = (workdir / "view.log").read_text().splitlines()
+            result.viewer_summary = next(
+                (ln for ln in lines if ln.startswith("viewer: done")), "")
     return result
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU time of a process so far (Linux /proc), seconds."""
+    import os
+
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _start_viewer(workdir: Path, port: int, camera: str) -> subprocess.Popen[bytes]:
+    """``monoslam view --save`` subscribed to every topic of the camera (a second client
+    of the service, as a user's viewer is); returns once it has subscribed, so that its
+    start-up (imports, session) is not measured."""
+    log_path = workdir / "view.log"
+    with log_path.open("wb") as out:
+        child = subprocess.Popen(
+            [sys.executable, "-m", "monoslam.tools.cli", "view", "--save",
+             str(workdir / "view.rrd"), "-e", f"tcp/127.0.0.1:{port}", "--no-multicast",
+             "--camera", camera], stdout=out, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 60.0
+    while "viewer: subscribed" not in log_path.read_text() and child.poll() is None:
+        if time.monotonic() > deadline:
+            child.kill()
+            raise RuntimeError("the viewer did not subscribe within 60 s")
+        time.sleep(0.1)
+    return child
 
 
 def format_bench(r: BenchResult) -> str:

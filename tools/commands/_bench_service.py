@@ -6,7 +6,9 @@ from __future__ import annotations
 import argparse
 import json
 from dataclasses import asdict
+from typing import Any
 
+import numpy as np
 from monoslam.service.serve import FRONTENDS
 from monoslam.tools.bench_service import BenchOptions, format_bench, run_bench
 
@@ -30,12 +32,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=("isam2", "batch", "fixed_lag"),
                         help="instead: front-end time at 30 Hz with this backend off, then on "
                              "(latency phase only, same frames, one invocation)")
+    parser.add_argument("--viewer", action="store_true",
+                        help="instead: latency at 30 Hz without, then with a `monoslam view` "
+                             "client (map 2 Hz and annotated 5 Hz published in both runs)")
+    parser.add_argument("--repeats", type=int, default=2,
+                        help="off/on pairs of --viewer (default 2)")
     parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.backend:
         return _backend_on_off(args)
+    if args.viewer:
+        return _viewer_on_off(args)
     result = run_bench(BenchOptions(
         frontend=args.frontend, width=args.width, height=args.height, encoding=args.encoding,
         latency_frames=args.latency_frames, memory_frames=args.memory_frames,
@@ -66,4 +75,37 @@ def _backend_on_off(args: argparse.Namespace) -> int:
     if args.json:
         with open(args.json, "w") as f:
             json.dump({k: asdict(v) for k, v in runs.items()}, f, indent=2)
+    return 0
+
+
+def _viewer_on_off(args: argparse.Namespace) -> int:
+    """Issue 10: a connected viewer must not slow the service (same frames, one
+    invocation, viewer off then on)."""
+    runs: list[tuple[str, Any]] = []
+    for state in ("off", "on") * args.repeats:  # interleaved: load drifts between runs
+        runs.append((state, run_bench(BenchOptions(
+            frontend=args.frontend, width=args.width, height=args.height,
+            encoding=args.encoding, latency_frames=args.latency_frames, viewer=state,
+            latency_only=True,
+        ))))
+    print(f"service at 30 Hz, {args.latency_frames} frames {args.width}x{args.height}, "
+          f"map 2 Hz and annotated 5 Hz published, viewer off/on interleaved x{args.repeats}")
+    for state, r in runs:
+        viewer = (f"; viewer CPU {1e3 * r.viewer_cpu_s / max(r.latency_poses, 1):.2f} ms "
+                  "per pose" if state == "on" else "")
+        print(f"  viewer {state:3s} front end median {r.frontend_ms_median:.2f} ms, "
+              f"p99 {r.frontend_ms_p99:.2f} ms; end-to-end median {r.latency_ms_median:.2f} "
+              f"ms, p99 {r.latency_ms_p99:.2f} ms over {r.latency_poses} poses{viewer}")
+        if r.viewer_summary:
+            print(f"    {r.viewer_summary}")
+
+    def median(state: str, key: str) -> float:
+        return float(np.median([getattr(r, key) for s, r in runs if s == state]))
+
+    fe = median("on", "frontend_ms_median") / median("off", "frontend_ms_median")
+    e2e = median("on", "latency_ms_median") / median("off", "latency_ms_median")
+    print(f"  ratio on/off (medians over the runs): front end {fe:.3f}, end-to-end {e2e:.3f}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump([{"viewer": s, **asdict(r)} for s, r in runs], f, indent=2)
     return 0
