@@ -6,7 +6,11 @@ Nothing here touches the service's hot path: the viewer is one more zenoh subscr
 zenoh's callbacks only parse and enqueue (a bounded queue; when the viewer falls behind
 the oldest messages are dropped and counted); one worker thread does the Rerun logging.
 The calibration (for the frustum) is queried from ``<prefix>/<camera>/calibration``, which
-``monoslam publish`` answers; without one the camera is drawn without its frustum.
+``monoslam publish`` answers; without one the camera is drawn without its frustum. The
+image view shows the ``annotated`` JPEGs when the service sends them
+(``service.annotated_rate_hz``), and each map message's features projected at the pose of
+its frame, coloured by outcome (points only: the map message carries no innovation
+covariances; the annotated JPEG has the search ellipses).
 
 Message fields that later versions may add are used when present and ignored when absent:
 ``nis`` and ``relocalised`` in the pose, ``status`` / ``searched`` per map feature,
@@ -25,8 +29,15 @@ from typing import Any, TextIO
 
 import numpy as np
 import zenoh
+from monoslam.filters.camera import CameraModel
+from monoslam.filters.geometry import pose_matrix
 from monoslam.tools.io.rerun_log.logger import RerunLogger
-from monoslam.tools.io.rerun_log.records import BackendRecord, MapRecord, PoseRecord
+from monoslam.tools.io.rerun_log.records import (
+    BackendRecord,
+    MapRecord,
+    PoseRecord,
+    overlay_from_map,
+)
 from monoslam.tools.io.rerun_log.sinks import Outputs, open_recording
 
 from .calibration import calibration_from_json
@@ -39,6 +50,7 @@ from .session import open_session
 log = logging.getLogger(__name__)
 TOPICS = ("pose", "map", "status", "annotated", "backend/trajectory")
 CALIBRATION_RETRY_S = 5.0
+POSES_KEPT = 300  # recent poses by frame, to draw a map message at its own frame
 
 
 def _vector(values: Any, n: int) -> np.ndarray:
@@ -142,6 +154,8 @@ class ViewerClient:
         self.counts = ViewCounts()
         self._last_pose: dict[str, tuple[int, float]] = {}
         self._calibration_tried: dict[str, float] = {}
+        self._models: dict[str, CameraModel] = {}
+        self._poses: dict[str, dict[int, np.ndarray]] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._work, name="viewer-log", daemon=True)
         self._thread.start()
@@ -205,8 +219,19 @@ class ViewerClient:
             record = pose_record(m, received_ns)
             self._last_pose[name] = (record.frame, record.stamp_s)
             self._logger.pose(name, record)
+            if record.finite:
+                poses = self._poses.setdefault(name, {})
+                poses[record.frame] = pose_matrix(record.position_w, record.q_wc_wxyz)
+                while len(poses) > POSES_KEPT:  # for the maps, which trail the poses
+                    del poses[next(iter(poses))]
         elif topic == "map":
-            self._logger.map(name, map_record(m))
+            record = map_record(m)
+            self._logger.map(name, record)
+            pose = self._poses.get(name, {}).get(record.frame)
+            model = self._models.get(name)
+            if pose is not None and model is not None:
+                self._logger.overlay(name, record.frame, record.stamp_s,
+                                     overlay_from_map(record, pose, model))
         elif topic == "status":
             frame = m.get("last_seq")
             self._logger.scalars(name, "rates", {
@@ -231,10 +256,13 @@ class ViewerClient:
         for _key, payload in query(self._session,
                                    camera_key(self._prefix, name, "calibration"), 1.0):
             try:
-                self._logger.calibration(name, calibration_from_json(payload))
-                return
+                model = calibration_from_json(payload)
             except ValueError as exc:
                 log.warning("camera %s: bad calibration reply: %s", name, exc)
+                continue
+            self._models[name] = model
+            self._logger.calibration(name, model)
+            return
 
     def close(self) -> None:
         """Undeclare the subscriptions, log what is queued, stop the thread."""

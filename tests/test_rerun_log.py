@@ -137,3 +137,24 @@ def test_comparison_recording(tmp_path: Path, rng: np.random.Generator) -> None:
     for method in done:
         assert rows[f"/plots/cam0/error_m/{method}"] == 30
     assert {f"/world/cam0/{m}" for m in (*done, "groundtruth")} <= _static_entities(path)
+
+
+def test_map_overlay_projects_the_points_in_view(rng: np.random.Generator) -> None:
+    from monoslam.filters.camera import CameraModel
+    from monoslam.filters.geometry import pose_matrix
+    from monoslam.tools.io.rerun_log.records import MapRecord, overlay_from_map
+
+    camera = CameraModel(320, 240, 250.0, 240.0, 159.5, 119.5,
+                         distortion_model="radtan", distortion=(-0.1, 0.01, 0.0, 0.0))
+    T = pose_matrix(np.array([0.1, -0.2, 0.3]), rotvec_to_quat(np.array([0.05, -0.1, 0.02])))
+    p_c = np.array([[0.1, 0.05, 2.0], [-0.3, 0.2, 1.5], [0.0, 0.0, -1.0], [5.0, 0.0, 1.0]])
+    p_w = p_c @ T[:3, :3].T + T[:3, 3]
+    A = rng.normal(scale=0.02, size=(4, 3, 3))
+    cov = A @ np.swapaxes(A, 1, 2)
+    m = MapRecord(3, 0.1, np.arange(4), p_w, cov, np.array([False, True, False, False]),
+                  np.array(["matched", "missed", "matched", "matched"], dtype=object))
+    o = overlay_from_map(m, T, camera)
+    assert list(o.ids) == [0, 1]  # behind the camera / outside the image: left out
+    assert o.uv_predicted == pytest.approx(camera.project(p_c[:2])[0])
+    assert list(o.status) == ["matched", "missed"] and list(o.inverse_depth) == [False, True]
+    assert np.isnan(o.S).all()  # no search ellipses without cross-covariances

@@ -101,6 +101,8 @@ def test_viewer_against_a_loopback_service(net: Net, tmp_path: Path) -> None:  #
     assert rows["/world/cam0/camera"] == watcher.pose_count("cam0") >= 20
     assert rows["/plots/cam0/latency_ms/end_to_end"] == watcher.pose_count("cam0")
     assert rows["/world/cam0/map/xyz"] == len(maps)  # the map at its publish rate
+    # each map drawn in the image at its frame's pose (calibration from the publisher)
+    assert rows["/world/cam0/camera/image/features/predicted"] == len(maps)
     assert rows["/world/cam0/camera/image"] == counts.logged["annotated"]
     assert rows["/plots/cam0/rates/fps_in"] == counts.logged["status"] > 0
     assert rows["/world/cam0/backend/keyframes"] == 1

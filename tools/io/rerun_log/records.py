@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from monoslam.filters.camera import CameraModel
 from monoslam.filters.estimate import Estimate
 from monoslam.filters.geometry import rotmat_to_quat
 from monoslam.tools.io.visualize import feature_status
@@ -211,3 +212,21 @@ def ellipse_polylines(centres_px: np.ndarray, S: np.ndarray, n_sigma: float = N_
     t = np.linspace(0.0, 2.0 * np.pi, n_points)
     unit = np.stack([np.cos(t), np.sin(t)])  # (2, n_points)
     return np.asarray(centres_px)[:, None, :] + n_sigma * np.einsum("mij,jt->mti", L, unit)
+
+
+def overlay_from_map(m: MapRecord, T_w_c: np.ndarray, camera: CameraModel) -> OverlayRecord:
+    """The image-plane drawing of a map message (live, where no pixels are sent): each
+    feature in front of the camera and inside the image, projected through the camera
+    model at pose ``T_w_c`` (4, 4). Without ellipses: the search ellipse S needs the
+    camera-feature cross-covariances, which the map message does not carry, and the
+    projected marginal ``J cov_p_w J^T`` is no substitute (the world-frame marginals
+    grow with the camera's drift while S stays small: they are correlated)."""
+    T = np.asarray(T_w_c, dtype=np.float64)
+    R_wc, t_w = T[:3, :3], T[:3, 3]
+    p_c = (m.p_w - t_w) @ R_wc  # R_wc^T (p_w - t_w), row-wise
+    uv, _ = camera.project(p_c)
+    ok = (p_c[:, 2] > 1e-9) & camera.in_image(uv) & np.all(np.isfinite(uv), axis=1)
+    k = int(ok.sum())
+    return OverlayRecord(ids=m.ids[ok], status=m.status[ok], inverse_depth=m.inverse_depth[ok],
+                         uv_predicted=uv[ok], S=np.full((k, 2, 2), np.nan),
+                         uv_measured=np.full((k, 2), np.nan))
