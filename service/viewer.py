@@ -3,7 +3,7 @@ map, status, annotated and backend topics (one camera or all) and logs them to R
 through :mod:`monoslam.tools.io.rerun_log`.
 
 Nothing here touches the service's hot path: the viewer is one more zenoh subscriber.
-zenoh's callbacks only parse and enqueue (a bounded queue; when the viewer falls behind
+zenoh's callbacks only copy and enqueue (a bounded queue; when the viewer falls behind
 the oldest messages are dropped and counted); one worker thread does the Rerun logging.
 The calibration (for the frustum) is queried from ``<prefix>/<camera>/calibration``, which
 ``monoslam publish`` answers; without one the camera is drawn without its frustum. The
@@ -20,9 +20,9 @@ Message fields that later versions may add are used when present and ignored whe
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TextIO
@@ -149,14 +149,14 @@ class ViewerClient:
         self._session = session
         self._logger = logger
         self._prefix = key_prefix
-        self._queue: queue.Queue[tuple[str, str, Any, int]] = queue.Queue(queue_size)
-        self._lock = threading.Lock()
+        self._pending: deque[tuple[str, str, bytes, int]] = deque(maxlen=queue_size)
+        self._wake = threading.Condition()
+        self._stopping = False
         self.counts = ViewCounts()
         self._last_pose: dict[str, tuple[int, float]] = {}
         self._calibration_tried: dict[str, float] = {}
         self._models: dict[str, CameraModel] = {}
         self._poses: dict[str, dict[int, np.ndarray]] = {}
-        self._stop = threading.Event()
         self._thread = threading.Thread(target=self._work, name="viewer-log", daemon=True)
         self._thread.start()
         self._subs = [session.declare_subscriber(camera_key(key_prefix, camera, topic),
@@ -170,38 +170,33 @@ class ViewerClient:
             if name is None:
                 self._count_bad()
                 return
-            item = (topic, name, payload, now_ns)
-            while True:
-                try:
-                    self._queue.put_nowait(item)
-                    return
-                except queue.Full:
-                    try:
-                        self._queue.get_nowait()
-                        with self._lock:
-                            self.counts.dropped += 1
-                    except queue.Empty:
-                        pass
+            with self._wake:  # a full deque drops its oldest item on append
+                if len(self._pending) == self._pending.maxlen:
+                    self.counts.dropped += 1
+                self._pending.append((topic, name, payload, now_ns))
+                self._wake.notify()
 
         return on_sample
 
     def _count_bad(self) -> None:
-        with self._lock:
+        with self._wake:
             self.counts.bad += 1
 
     def _work(self) -> None:
-        while not self._stop.is_set() or not self._queue.empty():
-            try:
-                topic, name, payload, received_ns = self._queue.get(timeout=0.1)
-            except queue.Empty:
-                continue
+        while True:
+            with self._wake:
+                while not self._pending and not self._stopping:
+                    self._wake.wait()
+                if not self._pending:
+                    return  # stopping, and everything queued is logged
+                topic, name, payload, received_ns = self._pending.popleft()
             try:
                 self._log(topic, name, payload, received_ns)
             except (ValueError, TypeError, KeyError) as exc:
                 log.debug("camera %s: bad %s message: %s", name, topic, exc)
                 self._count_bad()
                 continue
-            with self._lock:
+            with self._wake:
                 self.counts.logged[topic] += 1
                 if name not in self.counts.cameras:
                     self.counts.cameras.append(name)
@@ -269,7 +264,9 @@ class ViewerClient:
         for sub in self._subs:
             sub.undeclare()
         self._subs.clear()
-        self._stop.set()
+        with self._wake:
+            self._stopping = True
+            self._wake.notify()
         self._thread.join(10.0)
         self._logger.flush_paths()
 
@@ -289,13 +286,8 @@ def view(settings: ZenohSettings, stop: threading.Event, outputs: Outputs, *,
             if out is not None:
                 print(f"viewer: subscribed to {camera_key(key_prefix, camera, 'pose')} and "
                       "map, status, annotated, backend/trajectory", file=out, flush=True)
-            deadline = None if duration_s is None else time.monotonic() + duration_s
             try:
-                while not stop.is_set():
-                    timeout = 0.5 if deadline is None else min(0.5, deadline - time.monotonic())
-                    if timeout <= 0:
-                        break
-                    stop.wait(timeout)
+                stop.wait(duration_s)  # None: until stopped (the signal handler sets it)
             finally:
                 client.close()
     finally:

@@ -8,7 +8,6 @@ import argparse
 import signal
 import sys
 import threading
-import time
 from types import FrameType
 from typing import TYPE_CHECKING
 
@@ -83,9 +82,7 @@ def _open(args: argparse.Namespace, outputs: Outputs, stop: threading.Event) -> 
         recording.stream.flush()
         if recording.url:
             print(f"Rerun web viewer: {recording.url}", flush=True)
-            deadline = None if args.duration is None else time.monotonic() + args.duration
-            while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-                stop.wait(0.5)
+            stop.wait(args.duration)  # None: until Ctrl-C
     finally:
         recording.close()
     return 0
