@@ -5,6 +5,7 @@ processed frame, the map at its rate, the aligned ground truth and per-frame err
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -158,3 +159,24 @@ def test_map_overlay_projects_the_points_in_view(rng: np.random.Generator) -> No
     assert o.uv_predicted == pytest.approx(camera.project(p_c[:2])[0])
     assert list(o.status) == ["matched", "missed"] and list(o.inverse_depth) == [False, True]
     assert np.isnan(o.S).all()  # no search ellipses without cross-covariances
+
+
+def test_outputs_are_checked_and_a_missing_sdk_is_named(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from monoslam.tools.io.rerun_log.logger import import_rerun
+    from monoslam.tools.io.rerun_log.sinks import Outputs
+
+    with pytest.raises(ValueError, match="no Rerun output"):
+        Outputs().validate()
+    with pytest.raises(ValueError, match="folder does not exist"):
+        Outputs(save=str(tmp_path / "missing" / "x.rrd")).validate()
+    with pytest.raises(ValueError, match="both 9090"):
+        Outputs(web=True, web_port=9090, grpc_port=9090).validate()
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    if sys.platform.startswith("linux"):
+        with pytest.raises(RuntimeError, match="no display"):
+            Outputs(spawn=True).validate()
+    monkeypatch.setitem(sys.modules, "rerun", None)  # as if rerun-sdk were not installed
+    with pytest.raises(RuntimeError, match=r"monoslam\[viewer\]"):
+        import_rerun()

@@ -10,6 +10,8 @@ Both live as long as this process.
 from __future__ import annotations
 
 import logging
+import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -47,6 +49,10 @@ class Outputs:
                 raise ValueError(f"{name} {port} is out of range [0, 65535]")
         if self.web and self.web_port != 0 and self.web_port == self.grpc_port:
             raise ValueError(f"web port and gRPC port are both {self.web_port}")
+        if self.spawn and sys.platform.startswith("linux") and not (
+                os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise RuntimeError("no display for the native Rerun viewer (DISPLAY unset): "
+                               "use --web (and open the printed URL) or --save FILE.rrd")
         if self.save and not Path(self.save).parent.resolve().is_dir():
             raise ValueError(f"{self.save}: the folder does not exist")
 
