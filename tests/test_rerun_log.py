@@ -180,3 +180,26 @@ def test_outputs_are_checked_and_a_missing_sdk_is_named(
     monkeypatch.setitem(sys.modules, "rerun", None)  # as if rerun-sdk were not installed
     with pytest.raises(RuntimeError, match=r"monoslam\[viewer\]"):
         import_rerun()
+
+
+def test_relocalisations_and_reinitialisations_are_marked(tmp_path: Path) -> None:
+    from monoslam.tools.io.rerun_log.logger import RerunLogger
+    from monoslam.tools.io.rerun_log.records import pose_from_estimate
+    from monoslam.tools.io.rerun_log.sinks import Outputs, open_recording
+
+    path = tmp_path / "events.rrd"
+    recording = open_recording(Outputs(save=str(path)))
+    logger = RerunLogger(recording.stream)
+    flags = [dict(reinitialised=True), {}, dict(relocalised=True), {},
+             dict(reinitialised=True)]
+    for i, flag in enumerate(flags):
+        T = np.eye(4)
+        T[0, 3] = 0.1 * i
+        logger.pose("cam0", pose_from_estimate(Estimate(
+            0.1 * i, i, T, np.eye(6), np.zeros(3), np.zeros(3), TrackingState.TRACKING,
+            **flag)))  # type: ignore[arg-type]
+    recording.close()
+    rows = rows_by_entity(path)
+    assert rows["/world/cam0/camera"] == 5
+    assert rows["/world/cam0/events/relocalised"] == 1
+    assert rows["/world/cam0/events/reinitialised"] == 1  # the first start is no event

@@ -148,7 +148,7 @@ def pose_from_estimate(estimate: Estimate, latency_ms: dict[str, float] | None =
         state=str(estimate.state), n_features=estimate.n_features_in_state,
         n_matched=estimate.n_measured, latency_ms=dict(latency_ms or {}),
         nis=nis_per_measurement(estimate), reinitialised=bool(estimate.reinitialised),
-        relocalised=bool(getattr(estimate, "relocalised", False)),
+        relocalised=bool(estimate.relocalised),
     )
 
 
