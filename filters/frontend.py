@@ -165,9 +165,9 @@ class Frontend:
             health = (TrackingState.LOST if self._relocalise_until_s is not None
                       and self._started else TrackingState.INITIALISING)
         elif frame is None:
-            health = self.health.update(0, None)
+            health = self.health.update(0, None, timestamp_s)
         else:
-            health = self.health.update(frame.n_accepted, frame.nis_mean)
+            health = self.health.update(frame.n_accepted, frame.nis_mean, timestamp_s)
         t_out = time.perf_counter()
         estimate = self._estimate(timestamp_s, frame_index, frame, health, reinitialised,
                                   relocalised, timing)

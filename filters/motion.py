@@ -42,7 +42,7 @@ class MotionConfig:
         6.0, low=1e-6, high=100.0, doc="angular acceleration noise std, rad/s^2 (camera)"
     )
     multiple_model: bool = setting(
-        True, doc="weigh a vehicle model against the hand-held one by the images "
+        False, doc="weigh a vehicle model against the hand-held one by the images "
                   "(motion_models: one filter, IMM with models that share f)")
     vehicle_sigma_a_mps2: float = setting(
         8.0, low=1e-6, high=100.0, doc="vehicle model: linear acceleration noise std, m/s^2")

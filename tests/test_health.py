@@ -45,3 +45,17 @@ def test_high_nis_counts_as_bad_even_with_many_matches() -> None:
 def test_initialising_that_never_tracks_is_lost() -> None:
     h = HealthMonitor(CFG)
     assert [h.update(1, None) for _ in range(4)][-1] == TrackingState.LOST
+
+
+def test_start_up_takes_the_same_time_at_any_frame_rate() -> None:
+    """seconds_to_track 0.09: the third frame at 30 Hz, the first after the start at
+    10 Hz and 7.5 Hz (timestamps from the first frame fed)."""
+    cfg = HealthConfig(min_measured=5, frames_to_track=1, seconds_to_track=0.09)
+    for rate_hz, first_tracking in ((30.0, 3), (15.0, 2), (10.0, 1), (7.5, 1)):
+        monitor = HealthMonitor(cfg)
+        monitor.update(0, None, 0.0)  # the frame that starts the map
+        states = [monitor.update(20, 2.0, k / rate_hz) for k in range(1, 5)]
+        assert states.index(TrackingState.TRACKING) + 1 == first_tracking, rate_hz
+    # without timestamps, only the frame count applies
+    monitor = HealthMonitor(cfg)
+    assert monitor.update(20, 2.0) == TrackingState.TRACKING

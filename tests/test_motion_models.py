@@ -66,7 +66,7 @@ def _world(seed: int, n_points: int = 40) -> tuple[np.ndarray, FilterState]:
 
 
 def test_joint_innovation_covariance_is_h_p_ht_plus_r() -> None:
-    points, state = _world(2, 12)
+    _, state = _world(2, 12)
     state.add_feature(FeatureKind.INVERSE_DEPTH, np.array([0.1, 0.0, 0.0, 0.1, -0.05, 0.2]),
                       np.zeros((6, CAMERA_DIM)), np.eye(6), np.eye(6) * 1e-3)
     predict(state, 0.1, MotionConfig())
