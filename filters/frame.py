@@ -54,6 +54,8 @@ class FrameFeatures:
         S_search: (N, 2, 2) search gates when they differ from ``S`` (a KLT search prior,
             ``recovery``), else None. Only where to look: the update weighs every match
             with ``S``, the prior of the filter.
+        uv_search: (N, 2) centres of the search gates when they differ from the
+            prediction ``pred.uv_px`` (the KLT search prior), else None.
         mean_impulse: (6,) the mean of the process noise this frame was predicted with
             (KLT, ``recovery``), or None (zero).
     """
@@ -68,12 +70,18 @@ class FrameFeatures:
     nis_mean: float | None = None
     klt_recovered: bool = False
     S_search: np.ndarray | None = None
+    uv_search: np.ndarray | None = None
     mean_impulse: np.ndarray | None = None
 
     @property
     def gates(self) -> np.ndarray:
         """(N, 2, 2) the covariances whose chi2 ellipses the search looks in."""
         return self.S if self.S_search is None else self.S_search
+
+    @property
+    def gate_centres(self) -> np.ndarray:
+        """(N, 2) the pixels the search gates are centred on."""
+        return self.pred.uv_px if self.uv_search is None else self.uv_search
 
     @property
     def n(self) -> int:

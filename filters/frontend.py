@@ -363,20 +363,18 @@ class Frontend:
 
         t = time.perf_counter()
         frame = predict_frame(store, self.camera, cfg.sigma_pixel)
-        guided = None
+        guided = False
         if (before_predict is not None and cfg.klt.search_prior
                 and gates_are_wide(frame, cfg.search.gate_chi2, cfg.klt.prior_box_px)):
             assert self._prev_gray is not None
-            guided = klt_search_prior(gray, self._prev_gray, store, self.camera, dt_s,
-                                      before_predict, frame_no - 1, cfg, motion_cfg,
-                                      self._rng)
-        if guided is not None:
-            frame = guided
+            guided = klt_search_prior(frame, gray, self._prev_gray, store, self.camera,
+                                      dt_s, before_predict, frame_no - 1, cfg, self._rng)
+        if guided:
             self.n_klt_priors += 1
         else:
             search_frame(frame, gray, store, self.camera, cfg.search, cfg.patches,
                          cfg.max_searched_per_frame)
-        if (guided is None and before_predict is not None
+        if (not guided and before_predict is not None
                 and needs_recovery(frame, cfg.health.min_measured, cfg.klt_trigger_ratio)):
             assert self._prev_gray is not None
             recovered = klt_recover(gray, self._prev_gray, store, self.camera, dt_s,

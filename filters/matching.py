@@ -23,7 +23,8 @@ from .selection import select_for_search
 def search_frame(frame: FrameFeatures, gray: np.ndarray, store: FeatureStore,
                  camera: CameraModel, search: SearchConfig, patches: PatchConfig,
                  max_searched: int) -> None:
-    """Select the features to search and search them inside ``frame.gates``; fills
+    """Select the features to search and search them inside ``frame.gates`` around
+    ``frame.gate_centres``; fills
     ``frame.selected`` and ``frame.search`` (the store's layout must be the frame's)."""
     assert frame.is_current(store), "the working set was built for another layout"
     pred = frame.pred
@@ -36,7 +37,7 @@ def search_frame(frame: FrameFeatures, gray: np.ndarray, store: FeatureStore,
     appearances = [store[int(fid)].appearance for fid in ids]
     T_w_c = pose_matrix(state.x_v[0:3], state.x_v[3:7])
     templates, _ = predict_templates(appearances, camera, T_w_c, points_w(state, ids), patches)
-    sub = active_search(gray, pred.uv_px[rows], gates[rows], templates, search)
+    sub = active_search(gray, frame.gate_centres[rows], gates[rows], templates, search)
     full = empty_search(frame.n)
     for name in ("found", "uv_px", "score", "searched", "ambiguous"):
         getattr(full, name)[rows] = getattr(sub, name)

@@ -116,9 +116,8 @@ def _probe_from_tracks(
     config: FrontendConfig, rng: np.random.Generator,
 ) -> FilterState | None:
     """KLT tracks of the features seen in ``previous_frame`` (started at the current,
-    predicted pixels), then the probe from the state before prediction. On success the
-    state is left *un*predicted (camera rows restored); on failure it keeps its
-    ordinary prediction."""
+    predicted pixels), then the probe from the state before prediction. The state keeps
+    its ordinary prediction."""
     state = store.state
     min_measured = config.health.min_measured
     ids, uv_prev = store.pixels_in(previous_frame)
@@ -139,14 +138,14 @@ def _probe_from_tracks(
     predicted = state.camera_rows()
     state.restore_camera_rows(*before_predict)
     probe = klt_probe(state, camera, ids, uv_klt, ok, dt_s, config, rng)
-    if probe is None:
-        state.restore_camera_rows(*predicted)
+    state.restore_camera_rows(*predicted)
     return probe
 
 
 def _repredict(store: FeatureStore, camera: CameraModel, dt_s: float, probe: FilterState,
                motion_config: MotionConfig, sigma_px: float) -> FrameFeatures:
-    """Predict the (unpredicted) state with the probe's mean impulse; a new working set."""
+    """Predict the state again, from before this frame's prediction, with the probe's
+    mean impulse; a new working set."""
     state = store.state
     mean_impulse = motion.impulse_between(state.x_v, probe.x_v, dt_s)
     motion.predict(state, dt_s, motion_config, mean_impulse=mean_impulse)
@@ -183,6 +182,7 @@ def klt_recover(
                                previous_frame, config, rng)
     if probe is None:
         return None
+    store.state.restore_camera_rows(*before_predict)
     frame = _repredict(store, camera, dt_s, probe, motion_config, config.sigma_pixel)
     search_frame(frame, gray, store, camera, config.search, config.patches,
                  config.max_searched_per_frame)
@@ -190,6 +190,7 @@ def klt_recover(
 
 
 def klt_search_prior(
+    frame: FrameFeatures,
     gray: np.ndarray,
     prev_gray: np.ndarray,
     store: FeatureStore,
@@ -198,23 +199,25 @@ def klt_search_prior(
     before_predict: tuple[np.ndarray, np.ndarray],
     previous_frame: int,
     config: FrontendConfig,
-    motion_config: MotionConfig,
     rng: np.random.Generator,
-) -> FrameFeatures | None:
-    """The KLT search prior (module docstring): re-predict with the probe's mean impulse
-    and search inside the probe's gates, S_probe + ``klt.prior_floor_px``^2 I (the
-    filter's S where the probe has none). Arguments and result as :func:`klt_recover`."""
+) -> bool:
+    """The KLT search prior (module docstring) on this frame's working set ``frame``
+    (the ordinary prediction, which stays the filter's prior): search centred on the
+    probe's predicted pixels inside the probe's gates, S_probe + ``klt.prior_floor_px``^2
+    I (the prediction and S where the probe has none). Returns False, with ``frame``
+    untouched and unsearched, when the probe failed."""
     probe = _probe_from_tracks(gray, prev_gray, store, camera, dt_s, before_predict,
                                previous_frame, config, rng)
     if probe is None:
-        return None
-    frame = _repredict(store, camera, dt_s, probe, motion_config, config.sigma_pixel)
+        return False
     p_pred = measurement.predict_measurements(probe, camera)
     S_probe = measurement.innovation_covariances(probe, p_pred, config.sigma_pixel)
     S_probe = S_probe + np.eye(2) * config.klt.prior_floor_px**2
-    usable = (np.asarray(p_pred.visible, bool)
+    usable = (np.asarray(p_pred.visible, bool) & np.all(np.isfinite(p_pred.uv_px), axis=1)
               & np.all(np.isfinite(S_probe), axis=(1, 2)))
     frame.S_search = np.where(usable[:, None, None], S_probe, frame.S)
+    frame.uv_search = np.where(usable[:, None], p_pred.uv_px, frame.pred.uv_px)
+    frame.klt_recovered = True
     search_frame(frame, gray, store, camera, config.search, config.patches,
                  config.max_searched_per_frame)
-    return frame
+    return True
