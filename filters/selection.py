@@ -1,12 +1,13 @@
 """Which features to search this frame (Davison et al. 2007 sec. 3.7).
 
 At most ``max_searched`` of the features predicted in view are searched. When there are
-more, the most informative ones go first: the largest trace of S, whose measurement reduces
-the uncertainty most (Davison 2007; Chli and Davison 2008 choose by mutual information,
-of which the trace of S is the cheap single-feature proxy). A feature whose gate does not
-fit the largest search box (``gating.gate_fits``, the same test the search applies) is
-chosen only as a last resort, when fewer than ``max_searched`` gates fit; the search then
-skips it (``searched`` False), so it costs nothing.
+more, the most informative ones go first: the largest trace of the gate covariance (S, or
+the KLT search prior's gates), whose measurement reduces the uncertainty most (Davison
+2007; Chli and Davison 2008 choose by mutual information, of which the trace of S is the
+cheap single-feature proxy). A feature whose gate does not fit the largest search box
+(``gating.gate_fits``, the same test the search applies) is chosen only as a last resort,
+when fewer than ``max_searched`` gates fit; the search then looks only in the central
+``max_box_px`` square of its gate (``search.oversize: clip``) or skips it (``skip``).
 """
 
 from __future__ import annotations
