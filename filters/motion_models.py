@@ -101,14 +101,15 @@ class MotionModelMixture:
         prediction; returns the mixed motion configuration to predict with."""
         mu = self.probabilities
         k = self.n_models
-        if k > 1:
-            # continuous-time chain leaving each model at rate 1 / tau towards the others
-            # equally: Pi(dt) = 1/K + (I - 1/K) exp(-K dt / ((K - 1) tau)), exactly
-            # composable (two steps of dt/2 are one step of dt)
-            decay = math.exp(-k * dt_s / ((k - 1) * self.config.model_switch_time_s))
-            mu = 1.0 / k + (mu - 1.0 / k) * decay
+        if k == 1:
+            return self.config
+        # continuous-time chain leaving each model at rate 1 / tau towards the others
+        # equally: Pi(dt) = 1/K + (I - 1/K) exp(-K dt / ((K - 1) tau)), exactly
+        # composable (two steps of dt/2 are one step of dt)
+        decay = math.exp(-k * dt_s / ((k - 1) * self.config.model_switch_time_s))
+        mu = 1.0 / k + (mu - 1.0 / k) * decay
         self._predicted = mu
-        self._G = noise_jacobian(x_v, dt_s) if k > 1 else None
+        self._G = noise_jacobian(x_v, dt_s)
         self._dt_s = dt_s
         s_a, s_alpha = self.mixed_sigmas(mu)
         return dataclasses.replace(self.config, sigma_a_mps2=float(s_a),
