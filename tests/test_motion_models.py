@@ -28,7 +28,7 @@ VEHICLE = (8.0, 1.0)
 
 
 def test_markov_step_is_the_same_chain_at_any_frame_rate() -> None:
-    mix = MotionModelMixture(MotionConfig())
+    mix = MotionModelMixture(MotionConfig(multiple_model=True))
     x_v = np.r_[np.zeros(3), 1.0, np.zeros(9)]
     mix.probabilities = np.array([0.9, 0.1])
     mix.predict(x_v, 0.1)
@@ -93,8 +93,7 @@ def _vehicle_probability(truth_sigmas: tuple[float, float], seed: int) -> float:
     dt = 0.1
     x_v0 = state.x_v.copy()
     truth = cv_trajectory(rng, x_v0, 30, dt, *truth_sigmas)
-    config = MotionConfig()
-    mix = MotionModelMixture(config)
+    mix = MotionModelMixture(MotionConfig(multiple_model=True))
     sigma_px = 0.5
     vehicle = []
     for k in range(1, len(truth)):
@@ -126,6 +125,6 @@ def test_the_images_pick_the_model_the_motion_came_from(seed: int) -> None:
 
 
 def test_configuration_names_the_models() -> None:
-    cfg = dataclasses.replace(MotionConfig(), vehicle_sigma_alpha_radps2=0.5)
+    cfg = dataclasses.replace(MotionConfig(multiple_model=True), vehicle_sigma_alpha_radps2=0.5)
     mix = MotionModelMixture(cfg)
     np.testing.assert_array_equal(mix.sigmas, [[4.0, 6.0], [8.0, 0.5]])
