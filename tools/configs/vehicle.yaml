@@ -1,12 +1,15 @@
 # A motion prior for a camera on a car (KITTI-like: ~12 m/s forward at 10 Hz, slow turns).
-# The hand-held defaults (sigma_alpha 6 rad/s^2) predict 60+ px of uncertainty per frame
-# at 10 Hz, wider than the default 120 px search box, so nothing is searched and the filter
-# is lost. A vehicle turns slowly (small angular acceleration) but may move fast from the
-# first frame (large initial velocity uncertainty, larger linear acceleration).
-#   monoslam run ../shared/data/kitti06_clip --config tools/configs/vehicle.yaml
-# Measured on the 51-frame KITTI 06 clip: 94 % of frames tracked, ATE (Sim(3)) 0.28 m =
-# 0.46 % of the 59.9 m path. The same file on hand-held data is worse than the defaults
-# (TUM teddy 1.44 % instead of 0.62 %): it is not a default.
+# A vehicle turns slowly (small angular acceleration) but may move fast from the first
+# frame (large initial velocity uncertainty, larger linear acceleration).
+#   monoslam run ../shared/data/kitti06_clip --config tools/configs/vehicle.yaml --seed N
+# With the KLT search prior the defaults also track the KITTI clip (0 re-initialisations
+# in most front-end seeds); neither reaches its accuracy reliably. Measured on the 51-frame
+# KITTI 06 clip, front-end seeds 0-3 (ATE, Sim(3), % of the 59.9 m path):
+#   this file  16.9 (1 re-init), 0.39, 0.39, 7.0
+#   defaults   13.2, 0.93, 6.7, 10.5 (0 re-inits)
+# On TUM teddy this file gives 7.8, 6.4, 7.7, 2.4 % (defaults 0.78, 0.89, 0.74, 1.05 %):
+# it is not a default. motion.multiple_model (motion_models.py) weighs both priors by the
+# images but was not reliably better on either sequence.
 frontend:
   sigma_v_init_mps: 1.0
   motion:
