@@ -1,0 +1,157 @@
+"""Loop closure: a new keyframe recognises a place seen long ago; the map is corrected.
+
+Detection (ORB-SLAM's recipe, simplified): the candidates are keyframes of the same
+segment at least ``loops.min_frames_back`` frames older and not covisible with the new
+keyframe; the bag-of-words floor is the lowest score of the new keyframe against its own
+covisible keyframes (a revisit must look at least as similar as the neighbours do).
+Verification: the place recognition's PnP fit with ``loops.min_inliers``, then a Sim(3)
+from the matched points' two positions (the new keyframe's own points, in the drifted
+frame, against the old ones; Umeyama, one re-fit without residuals over 3x the median),
+accepted when its RMS is below ``max_sim3_rms_rel`` of the mean depth and its rigid part
+agrees with the PnP pose (centre within 10 % of the depth, rotation within 5 degrees).
+The corrected pose of the new keyframe takes rotation and centre from PnP (against the
+old points) and the scale change from the Sim(3); with fewer than 10 point pairs the
+scale is left unchanged.
+
+Correction: the matched points are fused (the new keyframe's points merge into the old
+ones), the Sim(3) pose graph (:mod:`monoslam.backends.sim3_graph`) is solved over the
+segment's keyframes (chain edges, covisibility edges between keyframes close in time, every
+loop constraint so far), and each point moves with the keyframe that first observed it.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+from monoslam.filters.camera import CameraModel
+
+from .keyframe_map import KeyframeMap, MapKeyframe
+from .map_config import KeyframeMapConfig
+from .map_geometry import umeyama_sim3 as umeyama
+from .map_geometry import world_to_camera
+from .place_recognition import PlaceMatch, recognise
+from .sim3 import Sim3
+from .vocabulary import scores
+
+_MIN_SIM3_PAIRS = 10
+_COVISIBLE_EDGE_MIN = 30
+
+
+@dataclass(frozen=True)
+class LoopConstraint:
+    """A verified loop: ``Z`` is the measured relative pose S_old^-1 S_new (Sim(3))."""
+
+    old_kf: int
+    new_kf: int
+    Z: Sim3
+    n_inliers: int
+    scale_change: float
+
+
+def _robust_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[Sim3, float]:
+    s, R, t = umeyama(src, dst)
+    res = np.linalg.norm(dst - (s * src @ R.T + t), axis=1)
+    keep = res <= 3 * max(np.median(res), 1e-12)
+    if keep.sum() >= _MIN_SIM3_PAIRS:
+        s, R, t = umeyama(src[keep], dst[keep])
+        res = np.linalg.norm(dst[keep] - (s * src[keep] @ R.T + t), axis=1)
+    return Sim3(s, R, t), float(np.sqrt(np.mean(res**2)))
+
+
+def _min_covisible_score(kmap: KeyframeMap, kf: MapKeyframe) -> float:
+    if kf.bow is None:
+        return 0.0
+    cov = [k for k in kmap.covisibility(kf.kf_id) if kmap.keyframes[k].bow is not None]
+    if not cov:
+        return 0.0
+    db = np.stack([kmap.keyframes[k].bow for k in cov])  # type: ignore[misc]
+    return float(scores(kf.bow, db).min())
+
+
+def detect_loop(kmap: KeyframeMap, camera: CameraModel, kf: MapKeyframe,
+                config: KeyframeMapConfig) -> tuple[LoopConstraint, PlaceMatch] | None:
+    """A verified loop from ``kf`` to an old keyframe, or None (module docstring)."""
+    lc = config.loops
+    if kmap.vocabulary is None or kf.bow is None:
+        return None
+    covisible = set(kmap.covisibility(kf.kf_id))
+    allowed = {k for k, o in kmap.keyframes.items()
+               if o.segment == kf.segment and k not in covisible and k != kf.kf_id
+               and o.frame_index <= kf.frame_index - lc.min_frames_back}
+    if not allowed:
+        return None
+    floor = max(config.verification.min_score, _min_covisible_score(kmap, kf))
+    match = recognise(kmap, camera, kf.features, config.verification, allowed,
+                      min_score=floor, min_inliers=lc.min_inliers, seed=kf.kf_id)
+    if match is None:
+        return None
+    old = kmap.keyframes[match.keyframe_id]
+    T_pnp = match.pnp.T_w_c
+    own = kf.point_ids[match.query_index]
+    pair = (own >= 0) & (own != match.point_ids)
+    scale_change = 1.0
+    if pair.sum() >= _MIN_SIM3_PAIRS:
+        src = kmap.point_positions(own[pair])
+        dst = kmap.point_positions(match.point_ids[pair])
+        S_corr, rms = _robust_sim3(src, dst)
+        depth = float(np.mean(world_to_camera(T_pnp, dst)[:, 2]))
+        if rms > lc.max_sim3_rms_rel * depth:
+            return None
+        moved = S_corr.apply_pose(kf.T_w_c)
+        dc = float(np.linalg.norm(moved[:3, 3] - T_pnp[:3, 3]))
+        cos = (np.trace(moved[:3, :3].T @ T_pnp[:3, :3]) - 1) / 2
+        if dc > 0.1 * depth or np.degrees(np.arccos(np.clip(cos, -1, 1))) > 5.0:
+            return None
+        scale_change = S_corr.s
+    S_new = Sim3(kf.S_w_c.s * scale_change, T_pnp[:3, :3].copy(), T_pnp[:3, 3].copy())
+    Z = old.S_w_c.inverse().compose(S_new)
+    return LoopConstraint(old.kf_id, kf.kf_id, Z, int(match.pnp.inliers.size),
+                          scale_change), match
+
+
+def fuse(kmap: KeyframeMap, kf: MapKeyframe, match: PlaceMatch) -> int:
+    """Attach or merge the loop's matched points into the old ones; returns how many."""
+    n = 0
+    for qi, pid in zip(match.query_index, match.point_ids):
+        pid = int(pid)
+        if pid not in kmap.points:
+            continue
+        own = int(kf.point_ids[qi])
+        if own < 0:
+            n += kmap.attach(kf, int(qi), kmap.points[pid])
+        elif own != pid:
+            kmap.merge_points(keep=pid, drop=own)
+            n += 1
+    return n
+
+
+def correct(kmap: KeyframeMap, loops: list[LoopConstraint], segment: int,
+            min_frames_back: int) -> dict[int, Sim3]:
+    """Solve the segment's pose graph and move its keyframes and points; returns
+    {kf_id: correction S_new S_old^-1}."""
+    from .sim3_graph import optimise_pose_graph
+
+    ids = sorted(k for k, kf in kmap.keyframes.items() if kf.segment == segment)
+    if len(ids) < 3:
+        return {}
+    poses = {k: kmap.keyframes[k].S_w_c for k in ids}
+    edges = set(itertools.pairwise(ids))
+    for k in ids:
+        fk = kmap.keyframes[k].frame_index
+        for other, shared in kmap.covisibility(k).items():
+            if (other > k and other in poses and shared >= _COVISIBLE_EDGE_MIN
+                    and abs(kmap.keyframes[other].frame_index - fk) < min_frames_back):
+                edges.add((k, other))
+    loop_edges = [(c.old_kf, c.new_kf, c.Z) for c in loops]
+    corrected = optimise_pose_graph(poses, sorted(edges), loop_edges, fixed=ids[0])
+    corrections = {k: corrected[k].compose(poses[k].inverse()) for k in ids}
+    for point in kmap.points.values():
+        ref = min(point.observations, default=None)
+        if ref is not None and ref in corrections:
+            point.p_w = corrections[ref].apply(point.p_w)
+            point.sigma *= corrections[ref].s
+    for k in ids:
+        kmap.keyframes[k].set_pose(corrected[k])
+    return corrections

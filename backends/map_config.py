@@ -1,0 +1,119 @@
+"""Configuration of the keyframe map (the ``keyframe_map:`` section of the YAML file).
+
+    keyframe_map:
+      enabled: true           # feed a keyframe map and relocalise from it when lost
+      worker: process         # process | inline (in the caller's thread)
+      orb: {features: 600}
+      ...
+
+Nothing here imports gtsam or OpenCV: the tools read this section whether or not a map runs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from monoslam.filters.configuration import setting
+
+
+@dataclass(frozen=True)
+class OrbConfig:
+    """ORB corners and descriptors of a keyframe or a query (``keyframe_map.orb``)."""
+
+    features: int = setting(600, low=50, high=5000, doc="ORB keypoints per image at most")
+    levels: int = setting(4, low=1, high=12, doc="pyramid levels")
+    scale_factor: float = setting(1.2, low=1.05, high=2.0, doc="pyramid scale step")
+    fast_threshold: int = setting(12, low=1, high=100, doc="FAST corner threshold")
+
+
+@dataclass(frozen=True)
+class KeyframeSelectionConfig:
+    """When a tracked frame becomes a map keyframe (``keyframe_map.keyframes``).
+
+    A frame is a candidate while the filter tracks, measures ``min_measured`` features and
+    is ``min_frames_between`` frames after the last keyframe. It becomes a keyframe when the
+    camera moved by ``min_parallax`` of the median scene depth (the parallax a new point
+    needs to be triangulated), turned by ``min_rotation_deg``, or when fewer than
+    ``max_overlap`` of the last keyframe's EKF features are still measured.
+    """
+
+    min_frames_between: int = setting(4, low=1, high=10000)
+    min_measured: int = setting(8, low=3, high=1000)
+    min_parallax: float = setting(0.05, low=0.0, high=10.0,
+                                  doc="translation over median depth")
+    min_rotation_deg: float = setting(8.0, low=0.0, high=180.0)
+    max_overlap: float = setting(0.6, low=0.0, high=1.0,
+                                 doc="fraction of the last keyframe's features still seen")
+
+
+@dataclass(frozen=True)
+class TriangulationConfig:
+    """New map points from ORB matches between keyframes (``keyframe_map.triangulation``)."""
+
+    neighbours: int = setting(3, low=1, high=20, doc="covisible keyframes matched per new one")
+    max_hamming: int = setting(50, low=1, high=256, doc="descriptor distance of a match")
+    ratio: float = setting(0.8, low=0.1, high=1.0, doc="Lowe ratio of best to second")
+    min_parallax_deg: float = setting(1.5, low=0.0, high=90.0, doc="ray angle of a new point")
+    max_reprojection_px: float = setting(2.0, low=0.1, high=50.0)
+    ekf_max_rel_sigma: float = setting(0.05, low=0.0, high=10.0,
+                                       doc="EKF features enter the map when their position "
+                                           "std is below this fraction of their depth")
+
+
+@dataclass(frozen=True)
+class VerificationConfig:
+    """Geometric verification of a place candidate (``keyframe_map.verification``)."""
+
+    candidates: int = setting(4, low=1, high=50, doc="best-scoring keyframes tried")
+    min_score: float = setting(0.02, low=0.0, high=1.0, doc="BoW score a candidate needs")
+    max_hamming: int = setting(64, low=1, high=256)
+    ratio: float = setting(0.85, low=0.1, high=1.0)
+    ransac_px: float = setting(4.0, low=0.5, high=50.0, doc="PnP RANSAC inlier threshold")
+    ransac_iterations: int = setting(300, low=10, high=100000)
+    min_inliers: int = setting(30, low=6, high=10000, doc="inliers a fit needs")
+    min_inlier_ratio: float = setting(0.25, low=0.0, high=1.0)
+    max_rms_px: float = setting(2.0, low=0.1, high=50.0,
+                                doc="RMS reprojection error of the refined inliers")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Loop detection while tracking (``keyframe_map.loops``)."""
+
+    enabled: bool = setting(True)
+    min_frames_back: int = setting(150, low=1, high=10**7,
+                                   doc="a loop candidate is at least this many frames older")
+    min_inliers: int = setting(40, low=6, high=10000)
+    max_sim3_rms_rel: float = setting(0.05, low=0.0, high=10.0,
+                                      doc="RMS of the 3D-3D Sim(3) fit over the mean depth")
+    min_keyframes_between: int = setting(5, low=1, high=10**6,
+                                         doc="keyframes between two closures of one place")
+
+
+@dataclass(frozen=True)
+class KeyframeMapConfig:
+    """The keyframe map: place recognition, relocalisation, loop closure, saved maps."""
+
+    enabled: bool = setting(True, doc="run the keyframe map beside the front end")
+    worker: str = setting("process", choices=("process", "inline"),
+                          doc="where the map runs: its own process or the caller's thread")
+    queue_size: int = setting(16, low=1, high=10000, doc="keyframes waiting for the worker")
+    vocabulary_words: int = setting(500, low=16, high=100000,
+                                    doc="words of the k-majority vocabulary")
+    vocabulary_min_keyframes: int = setting(4, low=1, high=10000,
+                                            doc="keyframes before the first training")
+    vocabulary_retrain_growth: float = setting(2.0, low=1.1, high=100.0,
+                                               doc="retrain when the map grew by this factor")
+    vocabulary_max_keyframes: int = setting(120, low=1, high=100000,
+                                            doc="no retraining beyond this many keyframes")
+    max_keyframes: int = setting(400, low=2, high=100000, doc="hard bound on the keyframes")
+    cull_redundancy: float = setting(0.9, low=0.0, high=1.0,
+                                     doc="a keyframe whose points are this fraction seen by "
+                                         "3 other keyframes is culled (0: never)")
+    seed_sigma_rel: float = setting(0.02, low=0.0, high=1.0,
+                                    doc="seed point std floor over its depth")
+    orb: OrbConfig = field(default_factory=OrbConfig)
+    keyframes: KeyframeSelectionConfig = field(default_factory=KeyframeSelectionConfig)
+    triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
+    verification: VerificationConfig = field(default_factory=VerificationConfig)
+    loops: LoopConfig = field(default_factory=LoopConfig)

@@ -1,0 +1,189 @@
+"""The keyframe map's work: insert keyframes, close loops, relocalise. One per camera.
+
+This object runs wherever the map runs (in the caller's thread, or inside
+:class:`monoslam.backends.map_worker.MapWorker`'s process); the front end reaches it only
+through :class:`monoslam.backends.relocaliser.KeyframeRelocaliser`.
+
+Frames: the map has its own world frame. ``ekf_to_map`` (Sim(3)) takes the EKF's current
+frame into it: identity until a loop correction moves the keyframes, then the correction of
+the newest keyframe (the EKF itself is not re-anchored: its features and covariance would
+no longer agree with a moved pose, and the protocol has no call for it; instead every pose
+and point that crosses between the two passes through ``ekf_to_map``, so new keyframes land
+in the corrected frame and a relocalisation hands the EKF a pose in its own frame).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from monoslam.filters.camera import CameraModel
+from monoslam.filters.relocalisation import MapSeed, Relocalisation
+
+from .keyframe_map import KeyframeInput, KeyframeMap
+from .loop_closure import LoopConstraint, correct, detect_loop, fuse
+from .map_config import KeyframeMapConfig
+from .map_geometry import world_to_camera
+from .map_io import check_arrays, from_arrays, to_arrays
+from .orb_features import OrbExtractor
+from .place_recognition import recognise
+from .sim3 import Sim3
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class EngineStats:
+    """Counters and timings of one map (JSON-ready through :meth:`summary`)."""
+
+    keyframes_added: int = 0
+    relocalise_calls: int = 0
+    relocalisations: int = 0
+    loops_closed: int = 0
+    insert_ms: list[float] = field(default_factory=list)
+    query_ms: list[float] = field(default_factory=list)
+    loop_frames: list[tuple[int, int]] = field(default_factory=list)
+
+    def summary(self, kmap: KeyframeMap) -> dict[str, Any]:
+        def stat(v: list[float], q: float) -> float:
+            return float(np.percentile(v, q)) if v else 0.0
+
+        return {
+            "keyframes": len(kmap), "points": len(kmap.points),
+            "keyframes_added": self.keyframes_added, "keyframes_culled": kmap.n_culled,
+            "relocalise_calls": self.relocalise_calls, "relocalisations": self.relocalisations,
+            "loops_closed": self.loops_closed,
+            "loop_frames": [list(p) for p in self.loop_frames],
+            "insert_ms_median": stat(self.insert_ms, 50), "insert_ms_p99": stat(self.insert_ms, 99),
+            "query_ms_median": stat(self.query_ms, 50), "query_ms_p99": stat(self.query_ms, 99),
+        }
+
+
+class MapEngine:
+    """Keyframe map + loop closure + relocalisation (see the module docstring)."""
+
+    def __init__(self, camera: CameraModel, config: KeyframeMapConfig) -> None:
+        self.camera = camera
+        self.config = config
+        self.map = KeyframeMap(camera, config)
+        self.orb = OrbExtractor(camera, config.orb)
+        self.ekf_to_map = Sim3.identity()
+        self.loops: list[LoopConstraint] = []
+        self.stats = EngineStats()
+        self._segment = -1
+        self._reloc_segment: int | None = None
+        self._last_loop_kf: dict[int, int] = {}
+
+    # ------------------------------------------------------------------ keyframes
+    def add(self, inp: KeyframeInput) -> None:
+        t0 = time.perf_counter()
+        segment = self._segment_for(inp)
+        extra_uv = inp.ekf_uv_px if len(inp.ekf_ids) else None
+        features = self.orb.extract(inp.gray, extra_uv, inp.ekf_ids)
+        S_w_c = self.ekf_to_map.compose(Sim3.from_pose(inp.T_w_c))
+        kf = self.map.insert(inp, features, S_w_c, segment, self.ekf_to_map)
+        self._segment = segment
+        self.stats.keyframes_added += 1
+        if self.config.loops.enabled and not inp.restart:
+            self._try_loop(kf.kf_id)
+        self.stats.insert_ms.append((time.perf_counter() - t0) * 1e3)
+
+    def _segment_for(self, inp: KeyframeInput) -> int:
+        if self._reloc_segment is not None and inp.restart:
+            seg, self._reloc_segment = self._reloc_segment, None
+            return seg
+        if self._segment < 0 or inp.restart == "new_map":
+            return self.map.next_segment()
+        return self._segment
+
+    def _try_loop(self, kf_id: int) -> None:
+        kf = self.map.keyframes.get(kf_id)
+        if kf is None:
+            return
+        found = detect_loop(self.map, self.camera, kf, self.config)
+        if found is None:
+            return
+        constraint, match = found
+        last = self._last_loop_kf.get(constraint.old_kf)
+        if last is not None and kf_id - last < self.config.loops.min_keyframes_between:
+            return
+        fuse(self.map, kf, match)
+        self.loops.append(constraint)
+        self.map.protected.update({constraint.old_kf, constraint.new_kf})
+        corrections = correct(self.map, self.loops, kf.segment,
+                              self.config.loops.min_frames_back)
+        if kf_id in corrections:
+            self.ekf_to_map = corrections[kf_id].compose(self.ekf_to_map)
+        self._last_loop_kf[constraint.old_kf] = kf_id
+        self.stats.loops_closed += 1
+        self.stats.loop_frames.append((self.map.keyframes[constraint.old_kf].frame_index,
+                                       kf.frame_index))
+        log.info("loop closed: keyframe %d (frame %d) -> %d (frame %d), %d inliers, "
+                 "scale change %.3f", kf_id, kf.frame_index, constraint.old_kf,
+                 self.map.keyframes[constraint.old_kf].frame_index, constraint.n_inliers,
+                 constraint.scale_change)
+
+    # ------------------------------------------------------------------ relocalisation
+    def can_relocalise(self) -> bool:
+        return len(self.map) > 0
+
+    def relocalise(self, gray: np.ndarray, timestamp_s: float) -> Relocalisation | None:
+        """A verified pose of ``gray`` in the EKF's frame, with seeds (module docstring)."""
+        t0 = time.perf_counter()
+        self.stats.relocalise_calls += 1
+        try:
+            if not len(self.map):
+                return None
+            query = self.orb.extract(gray)
+            match = recognise(self.map, self.camera, query, self.config.verification,
+                              seed=self.stats.relocalise_calls)
+            if match is None:
+                return None
+            to_ekf = self.ekf_to_map.inverse()
+            T_map = match.pnp.T_w_c
+            T_ekf = to_ekf.apply_pose(T_map)
+            seeds = []
+            p_map = self.map.point_positions(match.point_ids)
+            p_ekf = to_ekf.apply(p_map)
+            depths = world_to_camera(T_map, p_map)[:, 2]
+            order = np.argsort([-len(self.map.points[int(p)].observations)
+                                for p in match.point_ids], kind="stable")
+            for n in order:
+                point = self.map.points[int(match.point_ids[n])]
+                sigma = max(point.sigma, self.config.seed_sigma_rel * float(depths[n]))
+                seeds.append(MapSeed(point_w=p_ekf[n],
+                                     uv_px=query.uv_px[match.query_index[n]].copy(),
+                                     sigma_w=sigma * to_ekf.s,
+                                     landmark_id=point.point_id))
+            self._reloc_segment = self.map.keyframes[match.keyframe_id].segment
+            self.stats.relocalisations += 1
+            log.info("relocalised at t=%.3f s on keyframe %d (frame %d): %d inliers, "
+                     "rms %.2f px", timestamp_s, match.keyframe_id,
+                     self.map.keyframes[match.keyframe_id].frame_index,
+                     match.pnp.inliers.size, match.pnp.rms_px)
+            return Relocalisation(T_w_c=T_ekf,
+                                  pose_sigma_m=match.pnp.sigma_position * to_ekf.s,
+                                  pose_sigma_rad=match.pnp.sigma_rotation_rad,
+                                  seeds=tuple(seeds), keyframe_id=match.keyframe_id,
+                                  n_inliers=int(match.pnp.inliers.size))
+        finally:
+            self.stats.query_ms.append((time.perf_counter() - t0) * 1e3)
+
+    def summary(self) -> dict[str, Any]:
+        return self.stats.summary(self.map)
+
+    # ------------------------------------------------------------------ files, results
+    def export(self) -> dict[str, np.ndarray]:
+        """The map as the arrays of a map file (:mod:`monoslam.backends.map_io`)."""
+        return to_arrays(self.map, self.loops, self.ekf_to_map)
+
+    def load(self, arrays: dict[str, np.ndarray]) -> None:
+        """Replace the map by a loaded file's (checked against this camera). The run
+        that loads it starts in the map's frame: ``ekf_to_map`` is the identity."""
+        check_arrays(arrays, self.camera)
+        self.loops, _ = from_arrays(arrays, self.map)
+        self.ekf_to_map = Sim3.identity()
+        self._segment = -1

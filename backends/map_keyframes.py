@@ -1,0 +1,97 @@
+"""Which tracked frames become map keyframes: :class:`KeyframeSelector` (cheap, numpy only).
+
+It runs on the front end's thread for every frame (``Relocaliser.observe``) so that only
+keyframes travel to the map's worker. The criteria are in
+:class:`monoslam.backends.map_config.KeyframeSelectionConfig`. It also notes what the
+front end did since the last keyframe: a fallback to a new map (``Estimate.reinitialised``)
+or a relocalisation (``Estimate.relocalised``, when the front end reports it), which the
+map needs to pick the keyframe's segment.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from monoslam.filters.estimate import Estimate, TrackingState
+
+from .keyframe_map import KeyframeInput
+from .keyframes import rotation_angle_deg
+from .map_config import KeyframeSelectionConfig
+
+
+def keyframe_input(estimate: Estimate, gray: np.ndarray, restart: str = "") -> KeyframeInput:
+    """The map's view of one estimate: pose, image and the matched EKF features."""
+    feats = [f for f in estimate.features if f.matched and f.uv_measured is not None]
+    ids = np.array([f.feature_id for f in feats], dtype=np.int64)
+    uv = np.array([f.uv_measured for f in feats], dtype=np.float64).reshape(-1, 2)
+    p_w = np.array([f.p_w for f in feats], dtype=np.float64).reshape(-1, 3)
+    sigma = np.array([np.sqrt(max(float(np.linalg.eigvalsh(f.cov_p_w).max()), 0.0))
+                      for f in feats]).reshape(-1)
+    return KeyframeInput(int(estimate.frame_index), float(estimate.timestamp),
+                         np.asarray(estimate.T_w_c, dtype=np.float64).copy(),
+                         np.ascontiguousarray(gray), ids, uv, p_w, sigma, restart)
+
+
+class KeyframeSelector:
+    """Decides per frame whether it is a keyframe (module docstring)."""
+
+    def __init__(self, config: KeyframeSelectionConfig) -> None:
+        self.config = config
+        self._last_frame: int | None = None
+        self._last_T: np.ndarray | None = None
+        self._last_ids: set[int] = set()
+        self._restart = ""
+        self._retry = False
+
+    def _note_restart(self, estimate: Estimate) -> None:
+        if getattr(estimate, "relocalised", False):
+            self._restart = "relocalised"
+        elif estimate.reinitialised and self._last_frame is not None \
+                and self._restart != "relocalised":
+            self._restart = "new_map"
+
+    def wants(self, estimate: Estimate) -> bool:
+        """Would ``estimate`` be a keyframe (without recording it)?"""
+        cfg = self.config
+        if estimate.state != TrackingState.TRACKING:
+            return False
+        obs = estimate.observations()
+        if len(obs) < cfg.min_measured:
+            return False
+        if self._last_frame is None or self._last_T is None or self._restart or self._retry:
+            return True
+        if int(estimate.frame_index) - self._last_frame < cfg.min_frames_between:
+            return False
+        T = np.asarray(estimate.T_w_c)
+        p_w = np.array([f.p_w for f in estimate.features if f.matched]).reshape(-1, 3)
+        depth = (p_w - T[:3, 3]) @ T[:3, 2]
+        median_depth = float(np.median(depth[depth > 0])) if np.any(depth > 0) else 1.0
+        moved = float(np.linalg.norm(T[:3, 3] - self._last_T[:3, 3]))
+        if cfg.min_parallax > 0 and moved >= cfg.min_parallax * median_depth:
+            return True
+        if cfg.min_rotation_deg > 0 and \
+                rotation_angle_deg(self._last_T[:3, :3], T[:3, :3]) >= cfg.min_rotation_deg:
+            return True
+        if self._last_ids:
+            kept = len(self._last_ids & set(obs)) / len(self._last_ids)
+            if kept < cfg.max_overlap:
+                return True
+        return False
+
+    def consider(self, estimate: Estimate, gray: np.ndarray) -> KeyframeInput | None:
+        """The keyframe input when ``estimate`` is a keyframe (recorded as the last one)."""
+        self._note_restart(estimate)
+        if not self.wants(estimate):
+            return None
+        inp = keyframe_input(estimate, gray, self._restart)
+        self._last_frame = int(estimate.frame_index)
+        self._last_T = np.asarray(estimate.T_w_c, dtype=np.float64).copy()
+        self._last_ids = set(int(i) for i in inp.ekf_ids)
+        self._restart = ""
+        self._retry = False
+        return inp
+
+    def forget(self, dropped: KeyframeInput) -> None:
+        """``dropped`` never reached the map (worker queue full): propose the next frame,
+        keeping what it had to say about a restart."""
+        self._retry = True
+        self._restart = self._restart or dropped.restart

@@ -1,0 +1,153 @@
+"""The keyframe map in its own process: :class:`MapWorker`, with the calls of
+:class:`monoslam.backends.map_engine.MapEngine`.
+
+Keyframe insertion (ORB extraction, matching, triangulation, loop detection and the Sim(3)
+pose graph) costs ~10-40 ms per keyframe, too much to run on the front end's thread, and
+gtsam holds the GIL (``backends/worker.py``). So the map runs in a spawned process fed by
+one bounded FIFO queue: ``add`` enqueues a keyframe without blocking (when the queue is
+full it is dropped and counted, unless ``lossless``, used offline for reproducible runs,
+where it waits); ``relocalise``, ``summary``, ``export`` and ``load`` are synchronous calls
+through the same queue, so they see every keyframe queued before them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import multiprocessing as mp
+import queue
+import time
+from typing import Any
+
+import numpy as np
+from monoslam.filters.camera import CameraModel
+from monoslam.filters.relocalisation import Relocalisation
+
+from .keyframe_map import KeyframeInput
+from .map_config import KeyframeMapConfig
+
+log = logging.getLogger(__name__)
+
+
+class MapWorkerError(RuntimeError):
+    """The map worker failed a call or is gone."""
+
+
+def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: Any) -> None:
+    from threadpoolctl import threadpool_limits
+
+    from .map_engine import MapEngine
+
+    threadpool_limits(1)
+    engine = MapEngine(camera, config)
+    add_errors = 0
+    outbox.put(("ready", None))
+    while True:
+        msg = inbox.get()
+        op = msg[0]
+        if op == "stop":
+            break
+        try:
+            if op == "add":
+                engine.add(msg[1])
+                continue
+            reply: Any = None
+            if op == "relocalise":
+                reply = engine.relocalise(msg[1], msg[2])
+            elif op == "summary":
+                reply = {**engine.summary(), "add_errors": add_errors}
+            elif op == "export":
+                reply = engine.export()
+            elif op == "load":
+                engine.load(msg[1])
+            else:
+                raise ValueError(f"unknown map worker call {op!r}")
+            outbox.put(("ok", reply))
+        except Exception as exc:  # a bug must not kill the worker silently
+            log.exception("map worker: %s", op)
+            if op == "add":
+                add_errors += 1
+            else:
+                outbox.put(("error", f"{type(exc).__name__}: {exc}"))
+    outbox.put(("closed", None))
+
+
+class MapWorker:
+    """A :class:`MapEngine` in a spawned process (module docstring)."""
+
+    def __init__(self, camera: CameraModel, config: KeyframeMapConfig,
+                 lossless: bool = False) -> None:
+        ctx = mp.get_context("spawn")
+        self.lossless = lossless
+        self._inbox: Any = ctx.Queue(maxsize=config.queue_size)
+        self._outbox: Any = ctx.Queue()
+        self._process = ctx.Process(target=_serve, args=(camera, config, self._inbox,
+                                                         self._outbox),
+                                    daemon=True, name="monoslam-keyframe-map")
+        self._process.start()
+        self._ready = False
+        self._closed = False
+
+    def add(self, inp: KeyframeInput) -> bool:
+        """Queue a keyframe; False when the queue was full and it was dropped."""
+        if self._closed:
+            raise MapWorkerError("MapWorker.add after close()")
+        if self.lossless:
+            self._inbox.put(("add", inp))
+            return True
+        try:
+            self._inbox.put_nowait(("add", inp))
+        except queue.Full:
+            return False
+        return True
+
+    def _call(self, op: str, *args: Any, timeout_s: float = 120.0) -> Any:
+        if self._closed:
+            raise MapWorkerError(f"MapWorker.{op} after close()")
+        self._inbox.put((op, *args))
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                kind, value = self._outbox.get(timeout=0.1)
+            except queue.Empty:
+                if not self._process.is_alive():
+                    raise MapWorkerError("the map worker process is gone") from None
+                if time.monotonic() > deadline:
+                    raise MapWorkerError(f"map worker: {op} timed out") from None
+                continue
+            if kind == "ready":
+                self._ready = True
+                continue
+            if kind == "error":
+                raise MapWorkerError(f"map worker: {op}: {value}")
+            return value
+
+    def relocalise(self, gray: np.ndarray, timestamp_s: float) -> Relocalisation | None:
+        result: Relocalisation | None = self._call("relocalise", np.ascontiguousarray(gray),
+                                                   float(timestamp_s))
+        return result
+
+    def summary(self) -> dict[str, Any]:
+        result: dict[str, Any] = self._call("summary")
+        return result
+
+    def export(self) -> dict[str, np.ndarray]:
+        result: dict[str, np.ndarray] = self._call("export")
+        return result
+
+    def load(self, arrays: dict[str, np.ndarray]) -> None:
+        self._call("load", arrays)
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(queue.Full):
+            self._inbox.put(("stop",), timeout=timeout_s)
+        self._process.join(timeout=timeout_s)
+        if self._process.is_alive():
+            log.warning("map worker did not stop in %.1f s; terminating", timeout_s)
+            self._process.terminate()
+            self._process.join(timeout=1.0)
+        self._inbox.close()
+        self._outbox.close()

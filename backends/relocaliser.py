@@ -1,0 +1,115 @@
+"""The front end's :class:`~monoslam.filters.relocalisation.Relocaliser`, backed by the
+keyframe map: :class:`KeyframeRelocaliser`.
+
+    relocaliser = KeyframeRelocaliser(camera, config.keyframe_map)         # or map_file=...
+    frontend = Frontend(camera, config.frontend, relocaliser=relocaliser)
+    ...
+    relocaliser.summary()          # keyframes, points, relocalisations, loops_closed, timings
+    relocaliser.save("room.map")   # the map file (backends/map_io.py)
+    relocaliser.close()
+
+``observe`` runs the keyframe selection on the caller's thread (numpy, ~0.1 ms) and hands
+a keyframe to the map (``keyframe_map.worker``: ``process``, a :class:`MapWorker`, or
+``inline``, the caller's thread); ``relocalise`` is a synchronous query (it runs only while
+the front end is lost).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from monoslam.filters.camera import CameraModel
+from monoslam.filters.estimate import Estimate
+from monoslam.filters.relocalisation import Relocalisation
+
+from .map_config import KeyframeMapConfig
+from .map_engine import MapEngine
+from .map_io import load_map, save_map
+from .map_keyframes import KeyframeSelector
+from .map_worker import MapWorker
+
+
+class KeyframeRelocaliser:
+    """See the module docstring.
+
+    Args:
+        camera: the camera of the frames.
+        config: the ``keyframe_map`` section.
+        map_file: a saved map to localise in (its frame becomes the run's frame).
+        lossless: with a worker, wait instead of dropping a keyframe when its queue is
+            full (offline runs, for reproducible results).
+    """
+
+    def __init__(self, camera: CameraModel, config: KeyframeMapConfig,
+                 map_file: str | Path | None = None, lossless: bool = False) -> None:
+        self.camera = camera
+        self.config = config
+        self.selector = KeyframeSelector(config.keyframes)
+        self._engine: MapEngine | MapWorker
+        if config.worker == "process":
+            self._engine = MapWorker(camera, config, lossless=lossless)
+        else:
+            self._engine = MapEngine(camera, config)
+        self._n_sent = 0
+        self._n_loaded = 0
+        self.n_dropped = 0
+        self.observe_ms: list[float] = []
+        if map_file is not None:
+            arrays = load_map(map_file, camera)
+            self._engine.load(arrays)
+            self._n_loaded = len(arrays["kf_id"])
+
+    @property
+    def mode(self) -> str:
+        return "process" if isinstance(self._engine, MapWorker) else "inline"
+
+    def observe(self, gray: np.ndarray, estimate: Estimate) -> None:
+        t0 = time.perf_counter()
+        inp = self.selector.consider(estimate, gray)
+        if inp is not None:
+            added = self._engine.add(inp)
+            if added is False:
+                self.selector.forget(inp)
+                self.n_dropped += 1
+            else:
+                self._n_sent += 1
+        self.observe_ms.append((time.perf_counter() - t0) * 1e3)
+
+    def can_relocalise(self) -> bool:
+        return self._n_sent + self._n_loaded > 0
+
+    def relocalise(self, gray: np.ndarray, timestamp_s: float) -> Relocalisation | None:
+        if not self.can_relocalise():
+            return None
+        return self._engine.relocalise(gray, timestamp_s)
+
+    def summary(self) -> dict[str, Any]:
+        """The map's counters and timings, with the caller-side ones (``observe_ms_*``,
+        ``keyframes_dropped``, ``mode``)."""
+        out = dict(self._engine.summary())
+        ms = np.asarray(self.observe_ms)
+        out.update(mode=self.mode, keyframes_dropped=self.n_dropped,
+                   keyframes_loaded=self._n_loaded,
+                   observe_ms_median=float(np.median(ms)) if ms.size else 0.0,
+                   observe_ms_p99=float(np.percentile(ms, 99)) if ms.size else 0.0)
+        return out
+
+    def export(self) -> dict[str, np.ndarray]:
+        """The map's arrays (see :mod:`monoslam.backends.map_io`)."""
+        return self._engine.export()
+
+    def save(self, path: str | Path) -> None:
+        save_map(path, self.export())
+
+    def close(self) -> None:
+        if isinstance(self._engine, MapWorker):
+            self._engine.close()
+
+    def __enter__(self) -> KeyframeRelocaliser:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,78 @@
+"""Similarity transforms in numpy: p' = s R p + t (no gtsam here).
+
+A keyframe of the map has a Sim(3) pose ``S_w_c`` (camera coordinates -> world): scale 1
+and ``T_w_c`` as the EKF gave it; a loop correction changes its scale where the
+targetless EKF drifted in scale (Strasdat, Montiel and Davison, RSS 2010). gtsam's
+``Similarity3(R, t_g, s)`` acts as s (R p + t_g), so t_g = t / s (converted only in
+:mod:`monoslam.backends.sim3_graph`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from monoslam.filters.geometry import quat_to_rotmat, quat_to_rotvec, rotmat_to_quat, rotvec_to_quat
+
+
+@dataclass(frozen=True)
+class Sim3:
+    """s: scale; R: (3, 3) rotation; t: (3,) translation."""
+
+    s: float
+    R: np.ndarray
+    t: np.ndarray
+
+    @classmethod
+    def identity(cls) -> Sim3:
+        return cls(1.0, np.eye(3), np.zeros(3))
+
+    @classmethod
+    def from_pose(cls, T: np.ndarray, s: float = 1.0) -> Sim3:
+        return cls(float(s), np.asarray(T[:3, :3], dtype=np.float64).copy(),
+                   np.asarray(T[:3, 3], dtype=np.float64).copy())
+
+    def compose(self, other: Sim3) -> Sim3:
+        """(self o other)(p) = self(other(p))."""
+        return Sim3(self.s * other.s, self.R @ other.R, self.s * self.R @ other.t + self.t)
+
+    def inverse(self) -> Sim3:
+        return Sim3(1.0 / self.s, self.R.T, -(self.R.T @ self.t) / self.s)
+
+    def apply(self, p: np.ndarray) -> np.ndarray:
+        """(N, 3) or (3,) points."""
+        p = np.asarray(p, dtype=np.float64)
+        return np.asarray(self.s * p @ self.R.T + self.t)
+
+    def apply_pose(self, T_w_c: np.ndarray) -> np.ndarray:
+        """The camera pose T_w_c moved by this transform: rotation R R_wc, centre s R c + t
+        (the camera's own frame keeps unit scale)."""
+        out = np.eye(4)
+        out[:3, :3] = self.R @ T_w_c[:3, :3]
+        out[:3, 3] = self.apply(T_w_c[:3, 3])
+        return out
+
+    def pose(self) -> np.ndarray:
+        """The (4, 4) rigid part [R t]."""
+        T = np.eye(4)
+        T[:3, :3] = self.R
+        T[:3, 3] = self.t
+        return T
+
+    def to_array(self) -> np.ndarray:
+        """(7,) s, rotation vector (3), t (3) (for files)."""
+        return np.r_[self.s, quat_to_rotvec(rotmat_to_quat(self.R)), self.t]
+
+    @classmethod
+    def from_array(cls, a: np.ndarray) -> Sim3:
+        a = np.asarray(a, dtype=np.float64)
+        return cls(float(a[0]), quat_to_rotmat(rotvec_to_quat(a[1:4])), a[4:7].copy())
+
+
+def interpolate(a: Sim3, b: Sim3, alpha: float) -> Sim3:
+    """Between a (alpha 0) and b (alpha 1): rotation on the geodesic, translation linear,
+    scale geometric."""
+    dq = rotmat_to_quat(a.R.T @ b.R)
+    R = a.R @ quat_to_rotmat(rotvec_to_quat(alpha * quat_to_rotvec(dq)))
+    s = float(np.exp((1 - alpha) * np.log(a.s) + alpha * np.log(b.s)))
+    return Sim3(s, R, (1 - alpha) * a.t + alpha * b.t)
