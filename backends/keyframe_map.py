@@ -230,14 +230,17 @@ class KeyframeMap:
         return kf
 
     def _neighbours_for(self, segment: int) -> list[int]:
-        last = self.latest(segment)
-        if last is None:
-            return []
-        out = [last.kf_id]
-        for k in self.best_covisible(last.kf_id, self.config.triangulation.neighbours):
-            if k not in out:
-                out.append(k)
-        return out[: self.config.triangulation.neighbours]
+        """Keyframes a new one is matched with: the segment's ``neighbours`` newest (the
+        older of them give the parallax) and the newest one's most covisible."""
+        n = self.config.triangulation.neighbours
+        recent = sorted((k for k, kf in self.keyframes.items() if kf.segment == segment),
+                        reverse=True)[:n]
+        out = list(recent)
+        if recent:
+            for k in self.best_covisible(recent[0], n):
+                if k not in out:
+                    out.append(k)
+        return out
 
     def _add_ekf_points(self, kf: MapKeyframe, inp: KeyframeInput, ekf_to_map: Sim3) -> None:
         cfg = self.config.triangulation

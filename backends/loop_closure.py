@@ -22,6 +22,7 @@ loop constraint so far), and each point moves with the keyframe that first obser
 from __future__ import annotations
 
 import itertools
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,6 +37,7 @@ from .sim3 import Sim3
 from .vocabulary import scores
 
 _MIN_SIM3_PAIRS = 10
+log = logging.getLogger(__name__)
 _COVISIBLE_EDGE_MIN = 30
 
 
@@ -91,6 +93,8 @@ def detect_loop(kmap: KeyframeMap, camera: CameraModel, kf: MapKeyframe,
     T_pnp = match.pnp.T_w_c
     own = kf.point_ids[match.query_index]
     pair = (own >= 0) & (own != match.point_ids)
+    log.debug("loop candidate %d: %d inliers, %d with a point of the new keyframe",
+              old.kf_id, match.pnp.inliers.size, int(pair.sum()))
     scale_change = 1.0
     if pair.sum() >= _MIN_SIM3_PAIRS:
         src = kmap.point_positions(own[pair])

@@ -50,7 +50,8 @@ class KeyframeSelectionConfig:
 class TriangulationConfig:
     """New map points from ORB matches between keyframes (``keyframe_map.triangulation``)."""
 
-    neighbours: int = setting(3, low=1, high=20, doc="covisible keyframes matched per new one")
+    neighbours: int = setting(3, low=1, high=20,
+                              doc="newest and most covisible keyframes matched per new one")
     max_hamming: int = setting(50, low=1, high=256, doc="descriptor distance of a match")
     ratio: float = setting(0.8, low=0.1, high=1.0, doc="Lowe ratio of best to second")
     min_parallax_deg: float = setting(1.5, low=0.0, high=90.0, doc="ray angle of a new point")
@@ -87,7 +88,7 @@ class LoopConfig:
     max_sim3_rms_rel: float = setting(0.05, low=0.0, high=10.0,
                                       doc="RMS of the 3D-3D Sim(3) fit over the mean depth")
     min_keyframes_between: int = setting(5, low=1, high=10**6,
-                                         doc="keyframes between two closures of one place")
+                                         doc="keyframes after a closure before the next")
 
 
 @dataclass(frozen=True)

@@ -75,7 +75,7 @@ class MapEngine:
         self.stats = EngineStats()
         self._segment = -1
         self._reloc_segment: int | None = None
-        self._last_loop_kf: dict[int, int] = {}
+        self._last_loop_kf = -(10**9)
 
     # ------------------------------------------------------------------ keyframes
     def add(self, inp: KeyframeInput) -> None:
@@ -101,15 +101,12 @@ class MapEngine:
 
     def _try_loop(self, kf_id: int) -> None:
         kf = self.map.keyframes.get(kf_id)
-        if kf is None:
-            return
+        if kf is None or kf_id - self._last_loop_kf < self.config.loops.min_keyframes_between:
+            return  # just closed: the next keyframes see the same revisit
         found = detect_loop(self.map, self.camera, kf, self.config)
         if found is None:
             return
         constraint, match = found
-        last = self._last_loop_kf.get(constraint.old_kf)
-        if last is not None and kf_id - last < self.config.loops.min_keyframes_between:
-            return
         fuse(self.map, kf, match)
         self.loops.append(constraint)
         self.map.protected.update({constraint.old_kf, constraint.new_kf})
@@ -117,7 +114,7 @@ class MapEngine:
                               self.config.loops.min_frames_back)
         if kf_id in corrections:
             self.ekf_to_map = corrections[kf_id].compose(self.ekf_to_map)
-        self._last_loop_kf[constraint.old_kf] = kf_id
+        self._last_loop_kf = kf_id
         self.stats.loops_closed += 1
         self.stats.loop_frames.append((self.map.keyframes[constraint.old_kf].frame_index,
                                        kf.frame_index))

@@ -5,7 +5,8 @@ unmaintained C++ builds; a vocabulary trained from the map's own keyframes needs
 beyond OpenCV and numpy, and its size fits a room-sized map.
 
 - Training (Grana et al. 2013, "k-majority"; the binary counterpart of k-means used by
-  Galvez-Lopez and Tardos 2012): words are 256-bit centroids; each iteration assigns every
+  Galvez-Lopez and Tardos 2012, seeded by k-means++ as DBoW2 does): words are 256-bit
+  centroids; each iteration assigns every
   descriptor to its nearest word in Hamming distance (OpenCV's brute-force matcher) and
   sets each word to the bitwise majority of its descriptors. One flat level of words
   (DBoW2 uses a tree of k^L words to make the assignment logarithmic; with a few hundred
@@ -25,6 +26,36 @@ import cv2
 import numpy as np
 
 _MATCHER = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=False)
+_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int32)
+_SEEDING_SAMPLE = 5000
+
+
+def hamming_to(descriptors: np.ndarray, word: np.ndarray) -> np.ndarray:
+    """(N,) Hamming distances of (N, 32) descriptors to one (32,) word."""
+    return np.asarray(_POPCOUNT[descriptors ^ word[None, :]].sum(axis=1))
+
+
+def seed_words(data: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """k initial words by k-means++ seeding (Arthur and Vassilvitskii 2007) in Hamming
+    distance over a random sample of the data: each next word is drawn with probability
+    proportional to the squared distance to the nearest word chosen so far."""
+    sample = data if len(data) <= _SEEDING_SAMPLE else \
+        data[rng.choice(len(data), _SEEDING_SAMPLE, replace=False)]
+    chosen = [int(rng.integers(len(sample)))]
+    nearest = hamming_to(sample, sample[chosen[0]]).astype(np.float64)
+    for _ in range(1, min(k, len(sample))):
+        w = nearest**2
+        total = w.sum()
+        if total <= 0:
+            break
+        n = int(rng.choice(len(sample), p=w / total))
+        chosen.append(n)
+        nearest = np.minimum(nearest, hamming_to(sample, sample[n]))
+    words = sample[chosen]
+    if len(words) < k:  # fewer distinct sample points than words: fill from the data
+        extra = data[rng.choice(len(data), k - len(words), replace=False)]
+        words = np.vstack([words, extra])
+    return np.ascontiguousarray(words)
 
 
 def nearest_words(descriptors: np.ndarray, words: np.ndarray) -> np.ndarray:
@@ -83,7 +114,7 @@ class Vocabulary:
             data = data[rng.choice(len(data), max_descriptors, replace=False)]
         data = np.unique(data, axis=0)
         k = min(n_words, len(data))
-        words = data[rng.choice(len(data), k, replace=False)].copy()
+        words = seed_words(data, k, rng)
         for _ in range(iterations):
             labels = nearest_words(data, words)
             new_words, counts = _majority(data, labels, k)
