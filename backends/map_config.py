@@ -39,9 +39,9 @@ class KeyframeSelectionConfig:
 
     min_frames_between: int = setting(4, low=1, high=10000)
     min_measured: int = setting(8, low=3, high=1000)
-    min_parallax: float = setting(0.05, low=0.0, high=10.0,
+    min_parallax: float = setting(0.03, low=0.0, high=10.0,
                                   doc="translation over median depth")
-    min_rotation_deg: float = setting(8.0, low=0.0, high=180.0)
+    min_rotation_deg: float = setting(5.0, low=0.0, high=180.0)
     max_overlap: float = setting(0.6, low=0.0, high=1.0,
                                  doc="fraction of the last keyframe's features still seen")
 

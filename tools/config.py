@@ -2,6 +2,7 @@
 
     frontend: {...}   # monoslam.filters.config.FrontendConfig
     backend:  {...}   # monoslam.backends.config.BackendConfig
+    keyframe_map: {...}  # monoslam.backends.map_config.KeyframeMapConfig
     service:  {...}   # monoslam.service.config.ServiceConfig
 
 Every section is optional; missing keys take their defaults; unknown keys and bad values
@@ -18,6 +19,7 @@ from typing import Any
 
 import yaml
 from monoslam.backends.config import BackendConfig
+from monoslam.backends.map_config import KeyframeMapConfig
 from monoslam.filters.config import FrontendConfig
 from monoslam.filters.configuration import ConfigError, section_from_mapping, section_to_mapping
 from monoslam.service.config import ServiceConfig
@@ -31,6 +33,7 @@ class Config:
 
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
+    keyframe_map: KeyframeMapConfig = field(default_factory=KeyframeMapConfig)
     service: ServiceConfig = field(default_factory=ServiceConfig)
 
 

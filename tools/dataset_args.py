@@ -1,13 +1,13 @@
 """Command-line arguments shared by the commands that run the front end over a dataset
 (``monoslam run``, ``monoslam compare``): the dataset, its camera and frame rate, and the
-start-up target."""
+start-up target, the keyframe map."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from monoslam.tools.config import add_config_arguments
+from monoslam.tools.config import Config, add_config_arguments
 
 
 def add_dataset_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,3 +35,26 @@ def find_target_file(args: argparse.Namespace) -> Path | None:
         return Path(args.target)
     beside = Path(args.dataset) / "target.yaml"
     return beside if beside.is_file() else None
+
+
+def add_keyframe_map_arguments(parser: argparse.ArgumentParser) -> None:
+    """--keyframe-map / --no-keyframe-map, --save-map FILE, --load-map FILE."""
+    parser.add_argument("--keyframe-map", action=argparse.BooleanOptionalAction, default=None,
+                        help="run the keyframe map (relocalisation, loop closure); default: "
+                             "keyframe_map.enabled of the configuration")
+    parser.add_argument("--save-map", metavar="FILE",
+                        help="write the keyframe map at the end (npz, backends/README.md)")
+    parser.add_argument("--load-map", metavar="FILE",
+                        help="start from a saved keyframe map and report poses in its frame")
+
+
+def keyframe_map_enabled(args: argparse.Namespace, config: Config) -> bool:
+    """--keyframe-map / --no-keyframe-map, else the configuration; --save-map and
+    --load-map need the map (an error with --no-keyframe-map)."""
+    wants_file = bool(getattr(args, "save_map", None) or getattr(args, "load_map", None))
+    if args.keyframe_map is False and wants_file:
+        raise ValueError("--save-map and --load-map need the keyframe map "
+                         "(drop --no-keyframe-map)")
+    if args.keyframe_map is not None:
+        return bool(args.keyframe_map)
+    return wants_file or config.keyframe_map.enabled

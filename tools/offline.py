@@ -2,27 +2,37 @@
 
 BLAS is pinned to one thread while the filter runs: OpenBLAS spreads EKF-sized products
 over threads and is several times slower for them on these machines (DESIGN.md).
+
+With a keyframe map (``open_keyframe_map``, the ``keyframe_map`` section) the front end
+feeds it and relocalises from it; ``finish_keyframe_map`` collects its counters, its
+arrays (for ``--save-map`` and the loop-corrected trajectory) and closes it.
 """
 
 from __future__ import annotations
 
+import inspect
 import logging
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
+from monoslam.backends.map_config import KeyframeMapConfig
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.config import FrontendConfig
 from monoslam.filters.estimate import Estimate, TrackingState
 from monoslam.filters.frontend import FrameRejected, Frontend
+from monoslam.filters.relocalisation import Relocaliser
 from monoslam.filters.target import TargetSpec
 from monoslam.tools.io.trajectory import Trajectory
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
+
+if TYPE_CHECKING:
+    from monoslam.backends.relocaliser import KeyframeRelocaliser
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +55,9 @@ class OfflineRun:
     skipped_frames: list[int] = field(default_factory=list)
     used_target: bool = False
     reinitialisations: int = 0
+    relocalisations: int = 0
+    keyframe_map: dict[str, Any] | None = None
+    map_arrays: dict[str, np.ndarray] | None = None
 
     @property
     def trajectory(self) -> Trajectory:
@@ -83,6 +96,7 @@ def run_frontend(
     seed: int = 0,
     progress: bool = True,
     on_estimate: Callable[[Estimate, np.ndarray], None] | None = None,
+    relocaliser: Relocaliser | None = None,
 ) -> OfflineRun:
     """Run the EKF front end over every frame of ``dataset``.
 
@@ -94,9 +108,10 @@ def run_frontend(
         seed: seed of the front end's random choices.
         progress: show a tqdm bar on stderr.
         on_estimate: called with (estimate, gray image) after every frame (videos, sinks).
+        relocaliser: a keyframe map the front end feeds and relocalises from.
     """
     camera: CameraModel = dataset.camera
-    frontend = Frontend(camera, config, seed=seed, target=target)
+    frontend, feeds_map = _make_frontend(camera, config, seed, target, relocaliser)
     run = OfflineRun(camera=camera, used_target=target is not None)
     times: list[float] = []
     frames: Iterable[Any] = dataset
@@ -111,15 +126,70 @@ def run_frontend(
                 log.warning("frame %d skipped: %s", frame.index, exc)
                 run.skipped_frames.append(frame.index)
                 continue
+            if relocaliser is not None and not feeds_map:
+                relocaliser.observe(frame.gray, estimate)
             times.append((time.perf_counter() - t0) * 1e3)
             run.estimates.append(estimate)
             if on_estimate is not None:
                 on_estimate(estimate, frame.gray)
     run.ms_per_frame = np.array(times)
     run.reinitialisations = frontend.n_reinitialisations
+    run.relocalisations = int(getattr(frontend, "n_relocalisations", 0))
     if target is not None and not any(e.n_features_in_state for e in run.estimates):
         log.warning("the start-up target was never found")
     return run
+
+
+def _make_frontend(camera: CameraModel, config: FrontendConfig, seed: int,
+                   target: TargetSpec | None, relocaliser: Relocaliser | None
+                   ) -> tuple[Frontend, bool]:
+    """The front end, and whether it feeds ``relocaliser`` itself. TRANSITIONAL: until the
+    front end takes a relocaliser (helper A's change), the runner feeds the map here (it
+    is built and closes loops, but cannot relocalise the filter)."""
+    if relocaliser is None:
+        return Frontend(camera, config, seed=seed, target=target), False
+    if "relocaliser" in inspect.signature(Frontend).parameters:
+        return Frontend(camera, config, seed=seed, target=target,  # type: ignore[call-arg]
+                        relocaliser=relocaliser), True
+    return Frontend(camera, config, seed=seed, target=target), False
+
+
+def open_keyframe_map(camera: CameraModel, config: KeyframeMapConfig,
+                      map_file: str | Path | None = None, lossless: bool = True
+                      ) -> KeyframeRelocaliser:
+    """A keyframe map for an offline run, optionally starting from a saved map. Lossless
+    by default: a full worker queue waits, so the run is reproducible."""
+    from monoslam.backends.relocaliser import KeyframeRelocaliser
+
+    return KeyframeRelocaliser(camera, config, map_file=map_file, lossless=lossless)
+
+
+def finish_keyframe_map(run: OfflineRun, relocaliser: Any,
+                        save_path: str | Path | None = None) -> None:
+    """Collect the map's summary and arrays into ``run``, save it, close it."""
+    try:
+        run.keyframe_map = relocaliser.summary()
+        run.map_arrays = relocaliser.export()
+        if save_path is not None:
+            from monoslam.backends.map_io import save_map
+
+            save_map(save_path, run.map_arrays)
+    finally:
+        relocaliser.close()
+
+
+def corrected_trajectory(run: OfflineRun) -> Trajectory | None:
+    """Every started frame's pose corrected by the map's loop-corrected keyframes
+    (interpolated), or None when no loop moved the map."""
+    if run.map_arrays is None or not len(run.map_arrays["loop_old"]):
+        return None
+    from monoslam.backends.map_offline import corrected_poses
+
+    started = [e for e in run.estimates if e.n_features_in_state > 0]
+    if not started:
+        return None
+    return Trajectory.from_poses(np.array([e.timestamp for e in started]),
+                                 corrected_poses(started, run.map_arrays))
 
 
 def summarise(run: OfflineRun, groundtruth: Trajectory | None) -> dict[str, Any]:
@@ -136,6 +206,9 @@ def summarise(run: OfflineRun, groundtruth: Trajectory | None) -> dict[str, Any]
                              if n else 0.0),
         "lost_frames": sum(e.state == TrackingState.LOST for e in est),
         "reinitialisations": run.reinitialisations,
+        "relocalisations": run.relocalisations,
+        "loops_closed": int(run.keyframe_map["loops_closed"]) if run.keyframe_map else 0,
+        "ate_corrected_rmse_m": None,
         "ms_per_frame_median": float(np.median(ms)) if n else None,
         "ms_per_frame_p99": float(np.percentile(ms, 99)) if n else None,
         "fps": float(1e3 / np.mean(ms)) if n else None,
@@ -166,4 +239,13 @@ def summarise(run: OfflineRun, groundtruth: Trajectory | None) -> dict[str, Any]
             )
             if run.used_target:
                 summary["ate_se3_rmse_m"] = evaluate(groundtruth, traj, align="se3").ate_rmse
+    corrected = corrected_trajectory(run)
+    if groundtruth is not None and corrected is not None and len(corrected) >= 3:
+        try:
+            summary["ate_corrected_rmse_m"] = evaluate(groundtruth, corrected,
+                                                       align="sim3").ate_rmse
+        except ValueError as exc:
+            log.warning("evaluation of the corrected trajectory failed: %s", exc)
+    if run.keyframe_map is not None:
+        summary["keyframe_map"] = run.keyframe_map
     return summary

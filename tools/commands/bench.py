@@ -11,11 +11,11 @@ from monoslam.tools.config import add_config_arguments, config_from_args
 
 NAME = "bench"
 HELP = ("benchmarks: frontend (ms per frame), consistency (NEES), service (latency, rate, "
-        "memory), backend (iSAM2 per keyframe)")
+        "memory), backend (iSAM2 per keyframe), keyframe-map (relocalisation query, cost)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from monoslam.tools.commands import _bench_backend, _bench_service
+    from monoslam.tools.commands import _bench_backend, _bench_keyframe_map, _bench_service
 
     sub = parser.add_subparsers(dest="what", metavar="WHAT")
     sub.required = True
@@ -33,7 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="pixel noise std of the consistency run")
         p.add_argument("--json", action="store_true", help="print JSON")
         p.set_defaults(_bench=_frontend_or_consistency)
-    for name, module in (("service", _bench_service), ("backend", _bench_backend)):
+    for name, module in (("service", _bench_service), ("backend", _bench_backend),
+                         ("keyframe-map", _bench_keyframe_map)):
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
         p.set_defaults(_bench=module.run)

@@ -9,7 +9,12 @@ from typing import Any
 
 import numpy as np
 from monoslam.tools.config import config_from_args
-from monoslam.tools.dataset_args import add_dataset_arguments, find_target_file
+from monoslam.tools.dataset_args import (
+    add_dataset_arguments,
+    add_keyframe_map_arguments,
+    find_target_file,
+    keyframe_map_enabled,
+)
 from monoslam.tools.io.trajectory import write_tum
 
 NAME = "run"
@@ -23,6 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--video", metavar="OUT.mp4", help="write an annotated video")
     parser.add_argument("--video-fps", type=float, default=30.0, help="frame rate of --video")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_keyframe_map_arguments(parser)
 
 
 def format_summary(summary: dict[str, Any]) -> str:
@@ -50,12 +56,27 @@ def format_summary(summary: dict[str, Any]) -> str:
         )
     if summary.get("ate_se3_rmse_m") is not None:
         lines.append(f"ATE se3 RMSE         {num('ate_se3_rmse_m', '.4f')} m (metric, no scale)")
+    kmap = summary.get("keyframe_map")
+    if kmap:
+        lines.append(
+            f"keyframe map         {kmap['keyframes']} keyframes, {kmap['points']} points;"
+            f" relocalisations {summary['relocalisations']}, loops closed "
+            f"{summary['loops_closed']}")
+    if summary.get("ate_corrected_rmse_m") is not None:
+        lines.append(f"ATE loop-corrected   {num('ate_corrected_rmse_m', '.4f')} m (sim3)")
     return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
     from monoslam.tools.io.datasets import open_dataset
-    from monoslam.tools.offline import OfflineRun, load_target, run_frontend, summarise
+    from monoslam.tools.offline import (
+        OfflineRun,
+        finish_keyframe_map,
+        load_target,
+        open_keyframe_map,
+        run_frontend,
+        summarise,
+    )
 
     config = config_from_args(args)
     if config is None:
@@ -76,13 +97,20 @@ def run(args: argparse.Namespace) -> int:
             history.append(estimate.T_w_c[:3, 3].copy())
             writer.write(render_annotated(gray, estimate, dataset.camera, np.array(history)))
 
+    relocaliser = (open_keyframe_map(dataset.camera, config.keyframe_map, args.load_map)
+                   if keyframe_map_enabled(args, config) else None)
     try:
         result: OfflineRun = run_frontend(dataset, config.frontend, target=target,
                                           seed=args.seed, progress=sys.stderr.isatty(),
-                                          on_estimate=on_estimate)
+                                          on_estimate=on_estimate, relocaliser=relocaliser)
+        if relocaliser is not None:
+            finish_keyframe_map(result, relocaliser, args.save_map)
+            relocaliser = None
     finally:
         if writer is not None:
             writer.close()
+        if relocaliser is not None:
+            relocaliser.close()
     if not result.estimates:
         raise ValueError("no frame was processed")
     if args.out:

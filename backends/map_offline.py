@@ -1,0 +1,91 @@
+"""A finished run's keyframe map, used offline: the loop-corrected trajectory of every
+frame, and keyframes with the map's points for bundle adjustment.
+
+Both read the arrays of a map (:func:`monoslam.backends.map_io.to_arrays`, the same as a
+map file). A keyframe's correction is C_k = S_w_c_k o inv(T_w_c_ekf_k): the Sim(3) that
+takes the EKF's pose of that frame to the map's (loop-corrected) one. Every frame's EKF
+pose is moved by the correction interpolated in time between the keyframes around it
+(rotation on the geodesic, translation linear, scale geometric; before the first keyframe
+the first correction, after the last the last), as ``backends/offline.py`` does for the
+SE(3) corrections of the GTSAM backend.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from monoslam.filters.estimate import Estimate
+
+from .keyframes import Keyframe
+from .sim3 import Sim3, interpolate
+
+# map point ids enter the bundle adjustment beside the EKF's feature ids: offset them
+MAP_POINT_ID_OFFSET = 1 << 40
+
+
+def keyframe_corrections(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, list[Sim3]]:
+    """(K,) timestamps (ascending) and the K corrections C_k of the map's keyframes."""
+    order = np.argsort(arrays["kf_timestamp_s"], kind="stable")
+    stamps = arrays["kf_timestamp_s"][order]
+    corr = [Sim3.from_array(arrays["kf_sim3"][n]).compose(
+        Sim3.from_pose(arrays["kf_T_w_c_ekf"][n]).inverse()) for n in order]
+    return stamps, corr
+
+
+def corrected_poses(estimates: Sequence[Estimate], arrays: dict[str, np.ndarray]
+                    ) -> np.ndarray:
+    """(N, 4, 4) every estimate's pose moved by the interpolated keyframe correction
+    (module docstring); the EKF poses unchanged when the map has no keyframe."""
+    stamps, corr = keyframe_corrections(arrays)
+    out = np.stack([np.asarray(e.T_w_c, dtype=np.float64) for e in estimates]) \
+        if estimates else np.zeros((0, 4, 4))
+    if not corr:
+        return out
+    for n, est in enumerate(estimates):
+        t = float(est.timestamp)
+        j = int(np.searchsorted(stamps, t, side="right"))
+        if j == 0:
+            C = corr[0]
+        elif j >= len(corr):
+            C = corr[-1]
+        else:
+            span = stamps[j] - stamps[j - 1]
+            alpha = (t - stamps[j - 1]) / span if span > 0 else 0.0
+            C = interpolate(corr[j - 1], corr[j], float(np.clip(alpha, 0.0, 1.0)))
+        out[n] = C.apply_pose(out[n])
+    return out
+
+
+def map_keyframes(arrays: dict[str, np.ndarray], estimates: Sequence[Estimate],
+                  pose_sigma_default: float = 1e-3) -> list[Keyframe]:
+    """The map's keyframes as backend :class:`Keyframe` records: the map pose (loop
+    corrected) as initial value and every map point the keyframe observes (id +
+    ``MAP_POINT_ID_OFFSET``, initial value the map position), so that batch BA optimises
+    the map's points: the EKF's converged features (which are map points observed where
+    the EKF measured them) and the triangulated ones, loop matches included. Poses are
+    rigid (the map's scale corrections are in the point positions and camera centres);
+    the pose covariance for the weak priors is the EKF's, scaled with the map."""
+    by_frame = {int(e.frame_index): e for e in estimates}
+    off = arrays["kf_offsets"]
+    p_w = {int(p): arrays["pt_p_w"][i] for i, p in enumerate(arrays["pt_id"])}
+    out: list[Keyframe] = []
+    order = np.argsort(arrays["kf_timestamp_s"], kind="stable")
+    for n in order:
+        frame = int(arrays["kf_frame_index"][n])
+        S = Sim3.from_array(arrays["kf_sim3"][n])
+        est = by_frame.get(frame)
+        obs: dict[int, np.ndarray] = {}
+        guess: dict[int, np.ndarray] = {}
+        cov = np.eye(6) * pose_sigma_default**2
+        if est is not None:
+            cov = np.asarray(est.pose_cov_w, dtype=np.float64) * S.s**2
+        s = slice(int(off[n]), int(off[n + 1]))
+        for uv, pid in zip(arrays["kp_uv_px"][s], arrays["kp_point_id"][s]):
+            if pid >= 0:
+                key = int(pid) + MAP_POINT_ID_OFFSET
+                obs[key] = np.asarray(uv, dtype=np.float64)
+                guess[key] = p_w[int(pid)]
+        out.append(Keyframe(len(out), frame, float(arrays["kf_timestamp_s"][n]), S.pose(),
+                            cov, obs, guess))
+    return out
