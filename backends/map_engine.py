@@ -58,6 +58,7 @@ class EngineStats:
             "loops_closed": self.loops_closed,
             "loop_frames": [list(p) for p in self.loop_frames],
             "insert_ms_median": stat(self.insert_ms, 50), "insert_ms_p99": stat(self.insert_ms, 99),
+            "insert_ms_total": float(sum(self.insert_ms)),
             "query_ms_median": stat(self.query_ms, 50), "query_ms_p99": stat(self.query_ms, 99),
         }
 

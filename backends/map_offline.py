@@ -12,11 +12,14 @@ SE(3) corrections of the GTSAM backend.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
+from monoslam.filters.camera import CameraModel
 from monoslam.filters.estimate import Estimate
 
+from .config import BackendConfig
 from .keyframes import Keyframe
 from .sim3 import Sim3, interpolate
 
@@ -89,3 +92,27 @@ def map_keyframes(arrays: dict[str, np.ndarray], estimates: Sequence[Estimate],
         out.append(Keyframe(len(out), frame, float(arrays["kf_timestamp_s"][n]), S.pose(),
                             cov, obs, guess))
     return out
+
+
+def bundle_adjusted_poses(estimates: Sequence[Estimate], arrays: dict[str, np.ndarray],
+                          camera: CameraModel, config: BackendConfig
+                          ) -> tuple[np.ndarray, str | None, int]:
+    """Batch BA over the map's keyframes and points (:func:`map_keyframes`), started from
+    the loop-corrected map; every frame then gets the loop correction and, on top, the
+    BA's correction of the keyframes interpolated in time (``backends/offline.py``).
+
+    Returns:
+        (N, 4, 4) poses, the BackendError message when BA failed (poses then only loop
+        corrected), and the number of map points in the graph.
+    """
+    from .offline import corrected_poses as se3_corrected
+    from .offline import smooth_keyframes
+
+    looped = corrected_poses(estimates, arrays)
+    keyframes = map_keyframes(arrays, estimates)
+    run = smooth_keyframes(keyframes, camera, config, "batch")
+    if not run.ok:
+        return looped, run.error or "no keyframe optimised", 0
+    moved = [dataclasses.replace(e, T_w_c=T) for e, T in zip(estimates, looped)]
+    # the keyframes' "EKF" poses for the BA correction are the loop-corrected map poses
+    return se3_corrected(moved, run, "interpolated"), None, len(run.landmarks)

@@ -34,7 +34,8 @@ from monoslam.tools.config import Config
 from monoslam.tools.io.trajectory import Trajectory
 
 METHODS = ("ekf", "isam2", "batch")
-ALL_METHODS = ("ekf", "isam2", "batch", "fixed_lag")
+MAP_METHODS = ("loop", "map_ba")  # need the keyframe map (monoslam.backends.map_offline)
+ALL_METHODS = ("ekf", "isam2", "batch", "fixed_lag", *MAP_METHODS)
 log = logging.getLogger(__name__)
 
 
@@ -100,6 +101,13 @@ def compare_run(run: Any, groundtruth: Trajectory | None, backend: BackendConfig
             trajectories["ekf"] = ekf_traj
             result["ekf"] = entry
             continue
+        if method in MAP_METHODS:
+            traj = _map_method(run, estimates, stamps, method, backend, entry, n_frames)
+            if traj is not None:
+                trajectories[method] = traj
+                entry.update(_evaluate(groundtruth, traj))
+            result[method] = entry
+            continue
         smoothed = smooth_estimates(estimates, run.camera, backend, method)
         timing = smoothed.timing.summary()
         entry.update(_evaluate(groundtruth, _trajectory(
@@ -135,6 +143,36 @@ def compare_run(run: Any, groundtruth: Trajectory | None, backend: BackendConfig
     return result
 
 
+def _map_method(run: Any, estimates: list[Any], stamps: np.ndarray, method: str,
+                backend: BackendConfig, entry: dict[str, Any], n_frames: int
+                ) -> Trajectory | None:
+    """``loop``: every frame corrected by the keyframe map's loop-corrected keyframes;
+    ``map_ba``: then batch BA over the map's keyframes and points. Fills ``entry``."""
+    import time
+
+    from monoslam.backends.map_offline import bundle_adjusted_poses, corrected_poses
+
+    arrays = getattr(run, "map_arrays", None)
+    summary = getattr(run, "keyframe_map", None) or {}
+    map_ms = float(summary.get("insert_ms_total", 0.0))
+    entry.update(keyframes=len(arrays["kf_id"]) if arrays is not None else 0,
+                 loops_closed=int(summary.get("loops_closed", 0)), error=None,
+                 backend_ms_total=map_ms, ms_per_frame=entry["frontend_ms_per_frame"]
+                 + map_ms / max(n_frames, 1))
+    if arrays is None:
+        entry.update(error="the keyframe map did not run (keyframe_map.enabled)")
+        return None
+    if method == "loop":
+        return _trajectory(stamps, corrected_poses(estimates, arrays))
+    t0 = time.perf_counter()
+    poses, error, n_points = bundle_adjusted_poses(estimates, arrays, run.camera, backend)
+    ba_ms = (time.perf_counter() - t0) * 1e3
+    entry.update(error=error, landmarks=n_points, backend_ms_total=map_ms + ba_ms,
+                 backend_optimise_ms=ba_ms,
+                 ms_per_frame=entry["frontend_ms_per_frame"] + (map_ms + ba_ms) / n_frames)
+    return _trajectory(stamps, poses)
+
+
 def compare_dataset(path: str, config: Config, *, camera_path: str | None = None,
                     max_frames: int | None = None, fps: float | None = None,
                     target_path: Path | None = None,
@@ -150,12 +188,22 @@ def compare_dataset(path: str, config: Config, *, camera_path: str | None = None
     are under the private key ``_trajectories`` (with ``_groundtruth``).
     """
     from monoslam.tools.io.datasets import open_dataset
-    from monoslam.tools.offline import load_target, run_frontend
+    from monoslam.tools.offline import (
+        finish_keyframe_map,
+        load_target,
+        open_keyframe_map,
+        run_frontend,
+    )
 
     dataset = open_dataset(path, camera_path=camera_path, max_frames=max_frames, fps=fps)
     target = load_target(target_path) if target_path else None
     progress = sys.stderr.isatty()
-    run = run_frontend(dataset, config.frontend, target=target, seed=seed, progress=progress)
+    use_map = bool(set(methods) & set(MAP_METHODS))
+    reloc = open_keyframe_map(dataset.camera, config.keyframe_map) if use_map else None
+    run = run_frontend(dataset, config.frontend, target=target, seed=seed, progress=progress,
+                       relocaliser=reloc)
+    if reloc is not None:
+        finish_keyframe_map(run, reloc)
     if not run.estimates:
         raise ValueError("no frame was processed")
     gt = dataset.groundtruth
