@@ -1,0 +1,111 @@
+"""The keyframe map beside the front end: offline runs, saved maps, the worker process."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import inspect
+from pathlib import Path
+
+import numpy as np
+import pytest
+from monoslam.backends.map_config import KeyframeMapConfig
+from monoslam.backends.relocaliser import KeyframeRelocaliser
+from monoslam.filters.config import FrontendConfig
+from monoslam.filters.frontend import Frontend
+from monoslam.tools.bench_frontend import InMemorySequence
+from monoslam.tools.config import Config
+from monoslam.tools.dataset_args import keyframe_map_enabled
+from monoslam.tools.io.dataset_base import Frame
+from monoslam.tools.io.synth import SynthOptions, generate
+from monoslam.tools.offline import (
+    finish_keyframe_map,
+    open_keyframe_map,
+    run_frontend,
+    summarise,
+)
+
+INLINE = KeyframeMapConfig(worker="inline")
+
+
+@pytest.fixture(scope="module")
+def smooth() -> InMemorySequence:
+    seq = generate(SynthOptions(width=320, height=240, frames=120, motion="smooth", seed=3))
+    frames = [Frame(i, float(t), g, None, f"synth:{i}") for i, (t, g) in enumerate(seq.frames())]
+    return InMemorySequence(seq.camera, seq.groundtruth, frames)
+
+
+def _subset(data: InMemorySequence, frames: list[Frame]) -> InMemorySequence:
+    return InMemorySequence(data.camera, data.groundtruth, frames)
+
+
+def test_run_builds_saves_and_reloads_a_map(smooth: InMemorySequence, tmp_path: Path) -> None:
+    reloc = open_keyframe_map(smooth.camera, INLINE)
+    run = run_frontend(smooth, FrontendConfig(), progress=False, relocaliser=reloc)
+    path = tmp_path / "room.map"
+    finish_keyframe_map(run, reloc, path)
+    summary = summarise(run, smooth.groundtruth)
+    assert summary["keyframe_map"]["keyframes"] >= 4
+    assert summary["keyframe_map"]["points"] > 100
+    assert summary["relocalisations"] == 0 and summary["loops_closed"] == 0
+    assert summary["ate_corrected_rmse_m"] is None  # no loop: nothing corrected
+    # the saved map relocalises a frame of the run near the EKF's own pose of it
+    loaded = KeyframeRelocaliser(smooth.camera, INLINE, map_file=path)
+    assert loaded.can_relocalise()
+    for i in (30, 75, 110):
+        f = smooth.frames[i]
+        result = loaded.relocalise(f.gray, f.timestamp_s)
+        assert result is not None
+        ekf = run.estimates[i].T_w_c
+        depth = np.median([np.linalg.norm(s.point_w - ekf[:3, 3]) for s in result.seeds])
+        # measured: 0.3-0.6 % of the scene depth (map units)
+        assert np.linalg.norm(result.T_w_c[:3, 3] - ekf[:3, 3]) < 0.02 * depth
+    loaded.close()
+
+
+def test_the_map_in_its_worker_process(smooth: InMemorySequence) -> None:
+    config = dataclasses.replace(INLINE, worker="process")
+    reloc = open_keyframe_map(smooth.camera, config)
+    assert reloc.mode == "process"
+    data = _subset(smooth, smooth.frames[:60])
+    run = run_frontend(data, FrontendConfig(), progress=False, relocaliser=reloc)
+    f = smooth.frames[45]
+    result = reloc.relocalise(f.gray, f.timestamp_s)
+    finish_keyframe_map(run, reloc)
+    assert result is not None
+    assert run.keyframe_map is not None and run.keyframe_map["mode"] == "process"
+    assert run.keyframe_map["keyframes_added"] >= 3 and run.keyframe_map["add_errors"] == 0
+    assert run.map_arrays is not None and len(run.map_arrays["kf_id"]) >= 3
+
+
+@pytest.mark.skipif("relocaliser" not in inspect.signature(Frontend).parameters,
+                    reason="the front end does not take a relocaliser yet")
+def test_blackout_is_relocalised_without_a_new_map(smooth: InMemorySequence) -> None:
+    black = np.zeros_like(smooth.frames[0].gray)
+    frames = [Frame(f.index, f.timestamp_s, black if 60 <= f.index < 75 else f.gray, None,
+                    f.source) for f in smooth.frames]
+    reloc = open_keyframe_map(smooth.camera, INLINE)
+    run = run_frontend(_subset(smooth, frames), FrontendConfig(), progress=False,
+                       relocaliser=reloc)
+    finish_keyframe_map(run, reloc)
+    assert run.relocalisations >= 1
+    assert run.reinitialisations == 0
+    relocalised = [e.frame_index for e in run.estimates if getattr(e, "relocalised", False)]
+    assert relocalised and relocalised[0] < 75 + 10
+
+
+def test_keyframe_map_switches() -> None:
+    def args(**kw: object) -> argparse.Namespace:
+        base = {"keyframe_map": None, "save_map": None, "load_map": None}
+        return argparse.Namespace(**{**base, **kw})
+
+    on = Config()
+    off = dataclasses.replace(on, keyframe_map=dataclasses.replace(on.keyframe_map,
+                                                                   enabled=False))
+    assert keyframe_map_enabled(args(), on) is on.keyframe_map.enabled
+    assert keyframe_map_enabled(args(), off) is False
+    assert keyframe_map_enabled(args(save_map="m.map"), off) is True
+    assert keyframe_map_enabled(args(keyframe_map=True), off) is True
+    assert keyframe_map_enabled(args(keyframe_map=False), on) is False
+    with pytest.raises(ValueError, match="need the keyframe map"):
+        keyframe_map_enabled(args(keyframe_map=False, load_map="m.map"), on)
