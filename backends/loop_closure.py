@@ -4,14 +4,13 @@ Detection (ORB-SLAM's recipe, simplified): the candidates are keyframes of the s
 segment at least ``loops.min_frames_back`` frames older and not covisible with the new
 keyframe; the bag-of-words floor is the lowest score of the new keyframe against its own
 covisible keyframes (a revisit must look at least as similar as the neighbours do).
-Verification: the place recognition's PnP fit with ``loops.min_inliers``, then a Sim(3)
-from the matched points' two positions (the new keyframe's own points, in the drifted
-frame, against the old ones; Umeyama, one re-fit without residuals over 3x the median),
-accepted when its RMS is below ``max_sim3_rms_rel`` of the mean depth and its rigid part
-agrees with the PnP pose (centre within 10 % of the depth, rotation within 5 degrees).
-The corrected pose of the new keyframe takes rotation and centre from PnP (against the
-old points) and the scale change from the Sim(3); with fewer than 10 point pairs the
-scale is left unchanged.
+Verification: the place recognition's PnP fit with ``loops.min_inliers``; then a
+plausibility gate against the EKF (relative rotation within ``max_rotation_drift_deg``,
+centre jump within ``max_drift_rel`` of the path travelled: see ``_plausible``). The
+corrected pose of the new keyframe takes rotation and centre from PnP (against the old
+points) and the scale change from the matched points' depths in the two maps (median
+ratio over the pairs whose depth std is under 5 % in both maps; left at 1 with fewer
+than 10 such pairs or when the ratios scatter by more than ``max_sim3_rms_rel``).
 
 Correction: the matched points are fused (the new keyframe's points merge into the old
 ones), the Sim(3) pose graph (:mod:`monoslam.backends.sim3_graph`) is solved over the
@@ -29,14 +28,14 @@ import numpy as np
 from monoslam.filters.camera import CameraModel
 
 from .keyframe_map import KeyframeMap, MapKeyframe
-from .map_config import KeyframeMapConfig
-from .map_geometry import umeyama_sim3 as umeyama
+from .map_config import KeyframeMapConfig, LoopConfig
 from .map_geometry import world_to_camera
 from .place_recognition import PlaceMatch, recognise
 from .sim3 import Sim3
 from .vocabulary import scores
 
 _MIN_SIM3_PAIRS = 10
+_SCALE_POINT_REL_SIGMA = 0.05  # only well-triangulated points estimate the scale change
 log = logging.getLogger(__name__)
 _COVISIBLE_EDGE_MIN = 30
 
@@ -52,16 +51,6 @@ class LoopConstraint:
     scale_change: float
 
 
-def _robust_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[Sim3, float]:
-    s, R, t = umeyama(src, dst)
-    res = np.linalg.norm(dst - (s * src @ R.T + t), axis=1)
-    keep = res <= 3 * max(np.median(res), 1e-12)
-    if keep.sum() >= _MIN_SIM3_PAIRS:
-        s, R, t = umeyama(src[keep], dst[keep])
-        res = np.linalg.norm(dst[keep] - (s * src[keep] @ R.T + t), axis=1)
-    return Sim3(s, R, t), float(np.sqrt(np.mean(res**2)))
-
-
 def _min_covisible_score(kmap: KeyframeMap, kf: MapKeyframe) -> float:
     if kf.bow is None:
         return 0.0
@@ -70,6 +59,28 @@ def _min_covisible_score(kmap: KeyframeMap, kf: MapKeyframe) -> float:
         return 0.0
     db = np.stack([kmap.keyframes[k].bow for k in cov])  # type: ignore[misc]
     return float(scores(kf.bow, db).min())
+
+
+def _plausible(kmap: KeyframeMap, old: MapKeyframe, new: MapKeyframe, T_pnp: np.ndarray,
+               lc: LoopConfig) -> bool:
+    """A loop's relative rotation must agree with the EKF's own (its rotation drift over a
+    loop is a few degrees; perceptual aliasing, e.g. the same photograph on two walls, gives
+    an arbitrary one), and the jump of the new keyframe's centre must be a fraction of the
+    path travelled since the old one (drift grows with the path). A departure from
+    ORB-SLAM, which has no odometry to compare with and checks consistency over 3
+    keyframes instead."""
+    rel_loop = old.T_w_c[:3, :3].T @ T_pnp[:3, :3]
+    rel_ekf = old.T_w_c_ekf[:3, :3].T @ new.T_w_c_ekf[:3, :3]
+    cos = (np.trace(rel_loop.T @ rel_ekf) - 1) / 2
+    if np.degrees(np.arccos(np.clip(cos, -1, 1))) > lc.max_rotation_drift_deg:
+        return False
+    path = 0.0
+    ids = sorted(k for k, o in kmap.keyframes.items()
+                 if o.segment == new.segment and old.kf_id <= k <= new.kf_id)
+    for a, b in itertools.pairwise(ids):
+        path += float(np.linalg.norm(kmap.keyframes[b].S_w_c.t - kmap.keyframes[a].S_w_c.t))
+    jump = float(np.linalg.norm(T_pnp[:3, 3] - new.T_w_c[:3, 3]))
+    return jump <= lc.max_drift_rel * path
 
 
 def detect_loop(kmap: KeyframeMap, camera: CameraModel, kf: MapKeyframe,
@@ -91,24 +102,30 @@ def detect_loop(kmap: KeyframeMap, camera: CameraModel, kf: MapKeyframe,
         return None
     old = kmap.keyframes[match.keyframe_id]
     T_pnp = match.pnp.T_w_c
+    if not _plausible(kmap, old, kf, T_pnp, lc):
+        log.info("loop candidate %d -> %d rejected: its relative pose is far from the "
+                 "EKF's (perceptual aliasing?)", kf.kf_id, old.kf_id)
+        return None
     own = kf.point_ids[match.query_index]
     pair = (own >= 0) & (own != match.point_ids)
-    log.debug("loop candidate %d: %d inliers, %d with a point of the new keyframe",
-              old.kf_id, match.pnp.inliers.size, int(pair.sum()))
     scale_change = 1.0
     if pair.sum() >= _MIN_SIM3_PAIRS:
-        src = kmap.point_positions(own[pair])
-        dst = kmap.point_positions(match.point_ids[pair])
-        S_corr, rms = _robust_sim3(src, dst)
-        depth = float(np.mean(world_to_camera(T_pnp, dst)[:, 2]))
-        if rms > lc.max_sim3_rms_rel * depth:
-            return None
-        moved = S_corr.apply_pose(kf.T_w_c)
-        dc = float(np.linalg.norm(moved[:3, 3] - T_pnp[:3, 3]))
-        cos = (np.trace(moved[:3, :3].T @ T_pnp[:3, :3]) - 1) / 2
-        if dc > 0.1 * depth or np.degrees(np.arccos(np.clip(cos, -1, 1))) > 5.0:
-            return None
-        scale_change = S_corr.s
+        # scale: the median ratio of each matched point's depth in the old map (seen from
+        # the PnP pose) to its depth in the new keyframe's own map (robust to the poorly
+        # triangulated few; a least-squares Sim(3) over all pairs was off by 10 % here)
+        d_old = world_to_camera(T_pnp, kmap.point_positions(match.point_ids[pair]))[:, 2]
+        d_own = world_to_camera(kf.T_w_c, kmap.point_positions(own[pair]))[:, 2]
+        rel_sigma = np.array([max(kmap.points[int(a)].sigma / max(da, 1e-9),
+                                  kmap.points[int(b)].sigma / max(db, 1e-9))
+                              for a, b, da, db in zip(match.point_ids[pair], own[pair],
+                                                      np.abs(d_old), np.abs(d_own))])
+        ok = (d_old > 0) & (d_own > 0) & (rel_sigma <= _SCALE_POINT_REL_SIGMA)
+        if ok.sum() >= _MIN_SIM3_PAIRS:
+            ratio = d_old[ok] / d_own[ok]
+            scale_change = float(np.median(ratio))
+            spread = float(np.median(np.abs(ratio - scale_change))) / scale_change
+            if spread > lc.max_sim3_rms_rel:
+                scale_change = 1.0  # the two maps disagree point by point: keep the scale
     S_new = Sim3(kf.S_w_c.s * scale_change, T_pnp[:3, :3].copy(), T_pnp[:3, 3].copy())
     Z = old.S_w_c.inverse().compose(S_new)
     return LoopConstraint(old.kf_id, kf.kf_id, Z, int(match.pnp.inliers.size),

@@ -84,9 +84,14 @@ class LoopConfig:
     enabled: bool = setting(True)
     min_frames_back: int = setting(150, low=1, high=10**7,
                                    doc="a loop candidate is at least this many frames older")
-    min_inliers: int = setting(40, low=6, high=10000)
+    min_inliers: int = setting(60, low=6, high=10000)
     max_sim3_rms_rel: float = setting(0.05, low=0.0, high=10.0,
-                                      doc="RMS of the 3D-3D Sim(3) fit over the mean depth")
+                                      doc="scatter of the depth ratios that estimate the "
+                                          "loop's scale change (median absolute deviation)")
+    max_rotation_drift_deg: float = setting(15.0, low=0.0, high=180.0,
+                                            doc="loop vs EKF relative rotation")
+    max_drift_rel: float = setting(0.3, low=0.0, high=10.0,
+                                   doc="loop correction of the position over the path since")
     min_keyframes_between: int = setting(5, low=1, high=10**6,
                                          doc="keyframes after a closure before the next")
 
