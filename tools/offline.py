@@ -178,18 +178,28 @@ def finish_keyframe_map(run: OfflineRun, relocaliser: Any,
         relocaliser.close()
 
 
-def corrected_trajectory(run: OfflineRun) -> Trajectory | None:
-    """Every started frame's pose corrected by the map's loop-corrected keyframes
-    (interpolated), or None when no loop moved the map."""
-    if run.map_arrays is None or not len(run.map_arrays["loop_old"]):
-        return None
-    from monoslam.backends.map_offline import corrected_poses
+def corrected_trajectories(run: OfflineRun) -> dict[str, Trajectory]:
+    """Every started frame corrected by the keyframe map when a loop moved it: ``loop``
+    (the map's Sim(3) pose graph, keyframe corrections interpolated) and ``map_ba`` (then
+    batch BA over the map's keyframes and points; left out when BA fails). Empty when no
+    loop was closed."""
+    if run.map_arrays is None or not len(run.map_arrays["loop_old"]) or run.camera is None:
+        return {}
+    from monoslam.backends.config import BackendConfig
+    from monoslam.backends.map_offline import bundle_adjusted_poses, corrected_poses
 
     started = [e for e in run.estimates if e.n_features_in_state > 0]
     if not started:
-        return None
-    return Trajectory.from_poses(np.array([e.timestamp for e in started]),
-                                 corrected_poses(started, run.map_arrays))
+        return {}
+    stamps = np.array([e.timestamp for e in started])
+    out = {"loop": Trajectory.from_poses(stamps, corrected_poses(started, run.map_arrays))}
+    poses, error, _ = bundle_adjusted_poses(started, run.map_arrays, run.camera,
+                                            BackendConfig())
+    if error is None:
+        out["map_ba"] = Trajectory.from_poses(stamps, poses)
+    else:
+        log.warning("bundle adjustment of the keyframe map failed: %s", error)
+    return out
 
 
 def summarise(run: OfflineRun, groundtruth: Trajectory | None) -> dict[str, Any]:
@@ -239,13 +249,17 @@ def summarise(run: OfflineRun, groundtruth: Trajectory | None) -> dict[str, Any]
             )
             if run.used_target:
                 summary["ate_se3_rmse_m"] = evaluate(groundtruth, traj, align="se3").ate_rmse
-    corrected = corrected_trajectory(run)
-    if groundtruth is not None and corrected is not None and len(corrected) >= 3:
-        try:
-            summary["ate_corrected_rmse_m"] = evaluate(groundtruth, corrected,
-                                                       align="sim3").ate_rmse
-        except ValueError as exc:
-            log.warning("evaluation of the corrected trajectory failed: %s", exc)
+    if groundtruth is not None:
+        for name, corrected in corrected_trajectories(run).items():
+            try:
+                ate = evaluate(groundtruth, corrected, align="sim3").ate_rmse
+            except ValueError as exc:
+                log.warning("evaluation of the %s trajectory failed: %s", name, exc)
+                continue
+            summary[f"ate_{name}_rmse_m"] = ate
+        # the best correction the run has: BA over the loop-closed map, else the pose graph
+        summary["ate_corrected_rmse_m"] = summary.get("ate_map_ba_rmse_m",
+                                                      summary.get("ate_loop_rmse_m"))
     if run.keyframe_map is not None:
         summary["keyframe_map"] = run.keyframe_map
     return summary

@@ -25,6 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_dataset_arguments(parser)
     parser.add_argument("--skip-bad", action="store_true", help="skip unreadable frames")
     parser.add_argument("--out", metavar="TRAJ.txt", help="write the trajectory (TUM)")
+    parser.add_argument("--out-corrected", metavar="TRAJ.txt",
+                        help="write the loop-corrected trajectory (TUM; keyframe map, when a "
+                             "loop was closed)")
     parser.add_argument("--video", metavar="OUT.mp4", help="write an annotated video")
     parser.add_argument("--video-fps", type=float, default=30.0, help="frame rate of --video")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -115,6 +118,14 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("no frame was processed")
     if args.out:
         write_tum(args.out, result.trajectory)
+    if args.out_corrected:
+        from monoslam.tools.offline import corrected_trajectories
+
+        corrected = corrected_trajectories(result)
+        best = corrected.get("map_ba", corrected.get("loop"))
+        if best is None:
+            raise ValueError("--out-corrected: no loop was closed, nothing was corrected")
+        write_tum(args.out_corrected, best)
     summary = summarise(result, dataset.groundtruth)
     summary["dataset"] = str(args.dataset)
     if args.json:
