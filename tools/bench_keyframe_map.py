@@ -8,6 +8,8 @@
 - ``bench_live``: the front end's ms per frame over a dataset with the map off, inline (in
   the front end's thread) and in its worker process, in one invocation (ratios matter:
   the machine is shared).
+- ``bench_saved_map``: a run that saves its map, then a run that loads it; the second run's
+  ATE in the first run's frame.
 """
 
 from __future__ import annotations
@@ -93,17 +95,7 @@ def bench_live(config: Config, dataset_path: str, max_frames: int | None = None
     from monoslam.tools.offline import finish_keyframe_map, open_keyframe_map, run_frontend
 
     dataset = open_dataset(dataset_path, max_frames=max_frames)
-    frames = list(dataset)
-
-    class Frames:
-        camera = dataset.camera
-
-        def __iter__(self):  # type: ignore[no-untyped-def]
-            return iter(frames)
-
-        def __len__(self) -> int:
-            return len(frames)
-
+    frames = dataset_frames(dataset)
     out: dict[str, Any] = {}
     for mode in ("off", "inline", "process", "off_again"):
         reloc = None
@@ -111,7 +103,8 @@ def bench_live(config: Config, dataset_path: str, max_frames: int | None = None
             cfg = dataclasses.replace(config.keyframe_map, worker=mode)
             # live behaviour: a full worker queue drops a keyframe rather than waiting
             reloc = open_keyframe_map(dataset.camera, cfg, lossless=False)
-        run = run_frontend(Frames(), config.frontend, progress=False, relocaliser=reloc)
+        run = run_frontend(_FrameList(dataset.camera, frames), config.frontend,
+                           progress=False, relocaliser=reloc)
         entry: dict[str, Any] = {
             "ms_median": float(np.median(run.ms_per_frame)),
             "ms_mean": float(np.mean(run.ms_per_frame)),
@@ -130,6 +123,58 @@ def bench_live(config: Config, dataset_path: str, max_frames: int | None = None
         out[mode]["ratio_median"] = out[mode]["ms_median"] / base
         out[mode]["ratio_mean"] = out[mode]["ms_mean"] / base_mean
     return out
+
+
+def bench_saved_map(config: Config, dataset_path: str, map_path: str,
+                    max_frames: int | None = None) -> dict[str, Any]:
+    """Two runs of one dataset: the first saves its map to ``map_path``, the second loads
+    it. The second run's ATE is measured in the first run's frame: the first run's Sim(3)
+    alignment to the ground truth is applied to it unchanged (no alignment of its own), so
+    a run that did not localise in the saved map's frame scores badly."""
+    from monoslam.tools.io.datasets import open_dataset
+    from monoslam.tools.io.evaluation import evaluate
+    from monoslam.tools.offline import finish_keyframe_map, open_keyframe_map, run_frontend
+
+    dataset = open_dataset(dataset_path, max_frames=max_frames)
+    gt = dataset.groundtruth
+    if gt is None:
+        raise ValueError(f"{dataset_path}: the saved-map benchmark needs ground truth")
+    frames = dataset_frames(dataset)
+    out: dict[str, Any] = {}
+    alignment = None
+    for name, load in (("first", None), ("second", map_path)):
+        reloc = open_keyframe_map(dataset.camera, config.keyframe_map, map_file=load)
+        run = run_frontend(_FrameList(dataset.camera, frames), config.frontend,
+                           progress=False, relocaliser=reloc)
+        finish_keyframe_map(run, reloc, map_path if load is None else None)
+        own = evaluate(gt, run.trajectory, align="sim3")
+        entry: dict[str, Any] = {"ate_own_alignment_m": own.ate_rmse_m,
+                                 "relocalisations": run.relocalisations,
+                                 "reinitialisations": run.reinitialisations}
+        if alignment is None:
+            alignment = own.alignment
+        entry["ate_in_first_run_frame_m"] = evaluate(
+            gt, alignment.apply(run.trajectory), align="none").ate_rmse_m
+        located = [n for n, e in enumerate(run.estimates) if getattr(e, "relocalised", False)]
+        entry["first_relocalised_frame"] = located[0] if located else None
+        out[name] = entry
+    out["ratio"] = (out["second"]["ate_in_first_run_frame_m"]
+                    / out["first"]["ate_in_first_run_frame_m"])
+    return out
+
+
+class _FrameList:
+    """Decoded frames with a camera: what ``run_frontend`` iterates."""
+
+    def __init__(self, camera: Any, frames: list[Any]) -> None:
+        self.camera = camera
+        self._frames = frames
+
+    def __iter__(self):  # type: ignore[no-untyped-def]
+        return iter(self._frames)
+
+    def __len__(self) -> int:
+        return len(self._frames)
 
 
 def format_bench(result: dict[str, Any]) -> str:
@@ -157,4 +202,13 @@ def format_bench(result: dict[str, Any]) -> str:
                          f"{e['ms_p99']:.2f} | {e.get('ratio_median', 1.0):.3f} | "
                          f"{e.get('ratio_mean', 1.0):.3f} | {e.get('keyframes', '-')} | "
                          f"{e.get('dropped', '-')}")
+    saved = result.get("saved_map")
+    if saved:
+        for name in ("first", "second"):
+            e = saved[name]
+            lines.append(f"saved map, {name} run: ATE {e['ate_in_first_run_frame_m']:.4f} m in "
+                         f"the first run's frame (own alignment {e['ate_own_alignment_m']:.4f}"
+                         f" m), relocalised first at frame {e['first_relocalised_frame']}, "
+                         f"re-initialisations {e['reinitialisations']}")
+        lines.append(f"  ratio second / first {saved['ratio']:.2f}")
     return "\n".join(lines)

@@ -1,6 +1,6 @@
 """``monoslam bench keyframe-map``: relocalisation query time with a map of K keyframes
-(``--query DATASET``), and the front end's ms per frame with the map off, inline and in
-its worker process (``--live DATASET``)."""
+(``--query DATASET``), the front end's ms per frame with the map off, inline and in its
+worker process (``--live DATASET``), a saved map reloaded (``--saved-map DATASET``)."""
 
 from __future__ import annotations
 
@@ -22,18 +22,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--queries", type=int, default=50, help="queries of --query")
     parser.add_argument("--live", metavar="DATASET",
                         help="front-end ms per frame on DATASET: map off / inline / process")
+    parser.add_argument("--saved-map", metavar="DATASET",
+                        help="run DATASET saving its map, run it again loading the map; ATE of "
+                             "the second run in the first run's frame")
+    parser.add_argument("--map-file", default="keyframe-map-bench.map",
+                        help="where --saved-map writes the map")
     parser.add_argument("--max-frames", type=int, help="frames read from the datasets")
     parser.add_argument("--json", action="store_true", help="print JSON")
 
 
 def run(args: argparse.Namespace) -> int:
-    from monoslam.tools.bench_keyframe_map import bench_live, bench_query, format_bench
+    from monoslam.tools.bench_keyframe_map import (
+        bench_live,
+        bench_query,
+        bench_saved_map,
+        format_bench,
+    )
 
     config = config_from_args(args)
     if config is None:
         return 0
-    if not args.query and not args.live:
-        raise ValueError("give --query DATASET and/or --live DATASET")
+    if not args.query and not args.live and not args.saved_map:
+        raise ValueError("give --query, --live and/or --saved-map DATASET")
     if args.keyframes < 2 or args.queries < 1:
         raise ValueError("--keyframes must be >= 2 and --queries >= 1")
     result: dict[str, Any] = {}
@@ -42,5 +52,8 @@ def run(args: argparse.Namespace) -> int:
                                       args.queries, args.max_frames)
     if args.live:
         result["live"] = bench_live(config, args.live, args.max_frames)
+    if args.saved_map:
+        result["saved_map"] = bench_saved_map(config, args.saved_map, args.map_file,
+                                              args.max_frames)
     print(json.dumps(result, indent=2) if args.json else format_bench(result))
     return 0
