@@ -4,13 +4,18 @@ Detection (ORB-SLAM's recipe, simplified): the candidates are keyframes of the s
 segment at least ``loops.min_frames_back`` frames older and not covisible with the new
 keyframe; the bag-of-words floor is the lowest score of the new keyframe against its own
 covisible keyframes (a revisit must look at least as similar as the neighbours do).
-Verification: the place recognition's PnP fit with ``loops.min_inliers``; then a
+Verification: the place recognition's PnP fit with ``loops.min_inliers`` and a position
+sigma under ``loops.max_sigma_rel`` of the depth; then a
 plausibility gate against the EKF (relative rotation within ``max_rotation_drift_deg``,
 centre jump within ``max_drift_rel`` of the path travelled: see ``_plausible``). The
 corrected pose of the new keyframe takes rotation and centre from PnP (against the old
 points) and the scale change from the matched points' depths in the two maps (median
 ratio over the pairs whose depth std is under 5 % in both maps; left at 1 with fewer
-than 10 such pairs or when the ratios scatter by more than ``max_sim3_rms_rel``).
+than 10 such pairs, when the ratios scatter by more than ``max_sim3_rms_rel``, or when it
+is under ``min_scale_change``). A loop whose pose agrees with the map (rotation within
+``min_correction_deg``, centre within 3 PnP sigmas or ``min_correction_rel`` of the path,
+no scale change) corrects nothing: on a drift-free map (ground-truth poses) a correction
+from the loop's own errors moved keyframes by 2-3 cm.
 
 Correction: the matched points are fused (the new keyframe's points merge into the old
 ones), the Sim(3) pose graph (:mod:`monoslam.backends.sim3_graph`) is solved over the
@@ -42,13 +47,16 @@ _COVISIBLE_EDGE_MIN = 30
 
 @dataclass(frozen=True)
 class LoopConstraint:
-    """A verified loop: ``Z`` is the measured relative pose S_old^-1 S_new (Sim(3))."""
+    """A verified loop: ``Z`` is the measured relative pose S_old^-1 S_new (Sim(3));
+    ``needs_correction``: the map disagrees with it by more than its accuracy (else the
+    loop is recorded and its points fused, and the pose graph is not run)."""
 
     old_kf: int
     new_kf: int
     Z: Sim3
     n_inliers: int
     scale_change: float
+    needs_correction: bool = True
 
 
 def _min_covisible_score(kmap: KeyframeMap, kf: MapKeyframe) -> float:
@@ -74,13 +82,16 @@ def _plausible(kmap: KeyframeMap, old: MapKeyframe, new: MapKeyframe, T_pnp: np.
     cos = (np.trace(rel_loop.T @ rel_ekf) - 1) / 2
     if np.degrees(np.arccos(np.clip(cos, -1, 1))) > lc.max_rotation_drift_deg:
         return False
-    path = 0.0
+    jump = float(np.linalg.norm(T_pnp[:3, 3] - new.T_w_c[:3, 3]))
+    return jump <= lc.max_drift_rel * _path(kmap, old, new)
+
+
+def _path(kmap: KeyframeMap, old: MapKeyframe, new: MapKeyframe) -> float:
+    """Length of the keyframe chain from ``old`` to ``new`` (map units)."""
     ids = sorted(k for k, o in kmap.keyframes.items()
                  if o.segment == new.segment and old.kf_id <= k <= new.kf_id)
-    for a, b in itertools.pairwise(ids):
-        path += float(np.linalg.norm(kmap.keyframes[b].S_w_c.t - kmap.keyframes[a].S_w_c.t))
-    jump = float(np.linalg.norm(T_pnp[:3, 3] - new.T_w_c[:3, 3]))
-    return jump <= lc.max_drift_rel * path
+    return float(sum(np.linalg.norm(kmap.keyframes[b].S_w_c.t - kmap.keyframes[a].S_w_c.t)
+                     for a, b in itertools.pairwise(ids)))
 
 
 def detect_loop(kmap: KeyframeMap, camera: CameraModel, kf: MapKeyframe,
@@ -97,7 +108,8 @@ def detect_loop(kmap: KeyframeMap, camera: CameraModel, kf: MapKeyframe,
         return None
     floor = max(config.verification.min_score, _min_covisible_score(kmap, kf))
     match = recognise(kmap, camera, kf.features, config.verification, allowed,
-                      min_score=floor, min_inliers=lc.min_inliers, seed=kf.kf_id)
+                      min_score=floor, min_inliers=lc.min_inliers, seed=kf.kf_id,
+                      max_sigma_rel=lc.max_sigma_rel)
     if match is None:
         return None
     old = kmap.keyframes[match.keyframe_id]
@@ -124,12 +136,20 @@ def detect_loop(kmap: KeyframeMap, camera: CameraModel, kf: MapKeyframe,
             ratio = d_old[ok] / d_own[ok]
             scale_change = float(np.median(ratio))
             spread = float(np.median(np.abs(ratio - scale_change))) / scale_change
-            if spread > lc.max_sim3_rms_rel:
-                scale_change = 1.0  # the two maps disagree point by point: keep the scale
+            if spread > lc.max_sim3_rms_rel or abs(np.log(scale_change)) < lc.min_scale_change:
+                # the maps disagree point by point, or the change is within what the
+                # points' depth errors give on a drift-free map (a few %): keep the scale
+                scale_change = 1.0
     S_new = Sim3(kf.S_w_c.s * scale_change, T_pnp[:3, :3].copy(), T_pnp[:3, 3].copy())
     Z = old.S_w_c.inverse().compose(S_new)
+    jump = float(np.linalg.norm(T_pnp[:3, 3] - kf.T_w_c[:3, 3]))
+    cos = (np.trace(T_pnp[:3, :3].T @ kf.T_w_c[:3, :3]) - 1) / 2
+    turn = float(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+    needs = (scale_change != 1.0 or turn > lc.min_correction_deg
+             or jump > max(3 * match.pnp.sigma_position,
+                           lc.min_correction_rel * _path(kmap, old, kf)))
     return LoopConstraint(old.kf_id, kf.kf_id, Z, int(match.pnp.inliers.size),
-                          scale_change), match
+                          scale_change, needs), match
 
 
 def fuse(kmap: KeyframeMap, kf: MapKeyframe, match: PlaceMatch) -> int:

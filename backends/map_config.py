@@ -75,6 +75,12 @@ class VerificationConfig:
     min_inlier_ratio: float = setting(0.25, low=0.0, high=1.0)
     max_rms_px: float = setting(2.0, low=0.1, high=50.0,
                                 doc="RMS reprojection error of the refined inliers")
+    max_sigma_rel: float = setting(0.01, low=0.0, high=10.0,
+                                   doc="position sigma of the fit over the median depth")
+    refine_max_rel_sigma: float = setting(0.05, low=0.0, high=10.0,
+                                          doc="the final pose is refined on the inliers whose "
+                                              "depth std is under this fraction of their "
+                                              "depth, when there are enough of them")
 
 
 @dataclass(frozen=True)
@@ -85,6 +91,8 @@ class LoopConfig:
     min_frames_back: int = setting(150, low=1, high=10**7,
                                    doc="a loop candidate is at least this many frames older")
     min_inliers: int = setting(60, low=6, high=10000)
+    max_sigma_rel: float = setting(0.005, low=0.0, high=10.0,
+                                   doc="position sigma of the loop's fit over the depth")
     max_sim3_rms_rel: float = setting(0.05, low=0.0, high=10.0,
                                       doc="scatter of the depth ratios that estimate the "
                                           "loop's scale change (median absolute deviation)")
@@ -92,6 +100,13 @@ class LoopConfig:
                                             doc="loop vs EKF relative rotation")
     max_drift_rel: float = setting(0.3, low=0.0, high=10.0,
                                    doc="loop correction of the position over the path since")
+    min_scale_change: float = setting(0.03, low=0.0, high=1.0,
+                                      doc="|log scale change| below which the scale is kept")
+    min_correction_deg: float = setting(1.0, low=0.0, high=180.0,
+                                        doc="rotation error that makes a loop correct the map")
+    min_correction_rel: float = setting(0.01, low=0.0, high=10.0,
+                                        doc="position error over the path since the old "
+                                            "keyframe that makes a loop correct the map")
     min_keyframes_between: int = setting(5, low=1, high=10**6,
                                          doc="keyframes after a closure before the next")
 

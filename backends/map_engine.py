@@ -43,6 +43,7 @@ class EngineStats:
     relocalise_calls: int = 0
     relocalisations: int = 0
     loops_closed: int = 0
+    loops_corrected: int = 0
     insert_ms: list[float] = field(default_factory=list)
     query_ms: list[float] = field(default_factory=list)
     loop_frames: list[tuple[int, int]] = field(default_factory=list)
@@ -55,7 +56,7 @@ class EngineStats:
             "keyframes": len(kmap), "points": len(kmap.points),
             "keyframes_added": self.keyframes_added, "keyframes_culled": kmap.n_culled,
             "relocalise_calls": self.relocalise_calls, "relocalisations": self.relocalisations,
-            "loops_closed": self.loops_closed,
+            "loops_closed": self.loops_closed, "loops_corrected": self.loops_corrected,
             "loop_frames": [list(p) for p in self.loop_frames],
             "insert_ms_median": stat(self.insert_ms, 50), "insert_ms_p99": stat(self.insert_ms, 99),
             "insert_ms_total": float(sum(self.insert_ms)),
@@ -111,10 +112,12 @@ class MapEngine:
         fuse(self.map, kf, match)
         self.loops.append(constraint)
         self.map.protected.update({constraint.old_kf, constraint.new_kf})
-        corrections = correct(self.map, self.loops, kf.segment,
-                              self.config.loops.min_frames_back)
-        if kf_id in corrections:
-            self.ekf_to_map = corrections[kf_id].compose(self.ekf_to_map)
+        if constraint.needs_correction:
+            corrections = correct(self.map, self.loops, kf.segment,
+                                  self.config.loops.min_frames_back)
+            if kf_id in corrections:
+                self.ekf_to_map = corrections[kf_id].compose(self.ekf_to_map)
+            self.stats.loops_corrected += 1
         self._last_loop_kf = kf_id
         self.stats.loops_closed += 1
         self.stats.loop_frames.append((self.map.keyframes[constraint.old_kf].frame_index,

@@ -118,11 +118,16 @@ def _pose_sigmas(K: np.ndarray, p_w: np.ndarray, rvec: np.ndarray, tvec: np.ndar
 
 
 def solve_pnp(camera: CameraModel, xy_n: np.ndarray, p_w: np.ndarray, ransac_px: float,
-              iterations: int, seed: int = 0) -> PnpResult | None:
+              iterations: int, seed: int = 0, good: np.ndarray | None = None,
+              min_good: int = 12) -> PnpResult | None:
     """Pose from (N, 2) normalised coordinates matched to (N, 3) world points: RANSAC
-    (AP3P minimal sets, OpenCV), then Levenberg-Marquardt on the inliers, one re-selection
-    of the inliers at the refined pose and a final refinement. None when there are fewer
-    than 6 matches or RANSAC finds no pose."""
+    (AP3P minimal sets, OpenCV), then Levenberg-Marquardt on the inliers, re-selection of
+    the inliers at the refined pose and a final refinement. With ``good`` ((N,) bool: the
+    points known well in depth), the refinements use only the good inliers when there are
+    at least ``min_good`` of them: a two-view point at small parallax is far off in depth,
+    and a few of them pull the pose by centimetres (measured on a circular walk: 16-60 mm
+    with every inlier, a few mm without the poor ones). None when there are fewer than 6
+    matches or RANSAC finds no pose."""
     if len(xy_n) < 6:
         return None
     K = pinhole_K(camera)
@@ -134,20 +139,55 @@ def solve_pnp(camera: CameraModel, xy_n: np.ndarray, p_w: np.ndarray, ransac_px:
         confidence=0.999, flags=cv2.SOLVEPNP_AP3P)
     if not ok or inl is None or len(inl) < 6:
         return None
-    inliers = inl.ravel()
-    for _ in range(2):
-        rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], uv[inliers], K, None, rvec, tvec)
+    return _refine(K, obj, uv, rvec, tvec, inl.ravel(), ransac_px, good, min_good)
+
+
+def refine_pose(camera: CameraModel, xy_n: np.ndarray, p_w: np.ndarray, T_w_c: np.ndarray,
+                gate_px: float, good: np.ndarray | None = None,
+                min_good: int = 12) -> PnpResult | None:
+    """Refine a pose on (N, 2) - (N, 3) matches from ``T_w_c`` (no RANSAC): the matches
+    within ``gate_px`` of their projection are the inliers (re-selected as in
+    :func:`solve_pnp`)."""
+    if len(xy_n) < 6:
+        return None
+    K = pinhole_K(camera)
+    uv = ideal_pixels(camera, xy_n)
+    obj = np.ascontiguousarray(p_w, dtype=np.float64)
+    R_c_w = T_w_c[:3, :3].T
+    rvec, _ = cv2.Rodrigues(R_c_w)
+    tvec = (-R_c_w @ T_w_c[:3, 3]).reshape(3, 1)
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, None)
+    inliers = np.flatnonzero(np.linalg.norm(proj.reshape(-1, 2) - uv, axis=1) < gate_px)
+    if len(inliers) < 6:
+        return None
+    return _refine(K, obj, uv, rvec, tvec, inliers, gate_px, good, min_good)
+
+
+def _refine(K: np.ndarray, obj: np.ndarray, uv: np.ndarray, rvec: np.ndarray,
+            tvec: np.ndarray, inliers: np.ndarray, gate_px: float,
+            good: np.ndarray | None, min_good: int) -> PnpResult | None:
+    """LM on the inliers (the good ones when there are enough), re-selection at the new
+    pose, up to three rounds; the fit's RMS and first-order sigmas."""
+    err = np.zeros(len(obj))
+    for _ in range(3):
+        use = inliers
+        if good is not None and int(good[inliers].sum()) >= min_good:
+            use = inliers[good[inliers]]
+        rvec, tvec = cv2.solvePnPRefineLM(obj[use], uv[use], K, None, rvec, tvec)
         proj, _ = cv2.projectPoints(obj, rvec, tvec, K, None)
         err = np.linalg.norm(proj.reshape(-1, 2) - uv, axis=1)
         depth = world_to_camera(pose_from_rt(rvec, tvec), obj)[:, 2]
-        new = np.flatnonzero((err < ransac_px) & (depth > 0))
+        new = np.flatnonzero((err < gate_px) & (depth > 0))
         if len(new) < 6:
             return None
         if np.array_equal(new, inliers):
             break
         inliers = new
     rms = float(np.sqrt(np.mean(err[inliers] ** 2)))
-    s_pos, s_rot = _pose_sigmas(K, obj[inliers], rvec, tvec, max(rms, 0.5))
+    use = inliers
+    if good is not None and int(good[inliers].sum()) >= min_good:
+        use = inliers[good[inliers]]
+    s_pos, s_rot = _pose_sigmas(K, obj[use], rvec, tvec, max(rms, 0.5))
     return PnpResult(pose_from_rt(rvec, tvec), inliers, rms, s_pos, s_rot)
 
 

@@ -162,7 +162,7 @@ def from_arrays(a: dict[str, np.ndarray], kmap: KeyframeMap
         vocab = Vocabulary(np.ascontiguousarray(a["vocab_words"]), a["vocab_idf"].copy())
         for kf in keyframes:
             kf.bow = vocab.transform(kf.features.descriptors)[0]
-    loops = [LoopConstraint(int(o), int(n), Sim3.from_array(z), int(i), 1.0)
+    loops = [LoopConstraint(int(o), int(n), Sim3.from_array(z), int(i), 1.0, False)
              for o, n, z, i in zip(a["loop_old"], a["loop_new"], a["loop_Z"],
                                    a["loop_inliers"])]
     protected = {c.old_kf for c in loops} | {c.new_kf for c in loops}

@@ -7,9 +7,15 @@
 2. Matches: the query's ORB descriptors against the keypoints with a map point in the
    candidate and its four most covisible keyframes (Lowe ratio, a second nearest of the
    same point does not count), one query keypoint per point.
-3. Verification: PnP RANSAC on those 2D-3D matches, refinement, then the acceptance test:
-   at least ``min_inliers`` inliers, an inlier ratio of ``min_inlier_ratio`` and an RMS
-   reprojection error of at most ``max_rms_px``. Nothing is accepted without that fit
+3. Verification: PnP RANSAC on those 2D-3D matches, refinement (on the inliers known well
+   in depth, ``refine_max_rel_sigma``, when there are enough), then the acceptance test
+   (below); a passing fit is then extended by guided matching (ORB-SLAM's search by
+   projection: the points of the candidate's 10 most covisible keyframes projected at the
+   fitted pose, matched within 8 px) and refined on those matches when they give at least
+   as many inliers. The acceptance test:
+   at least ``min_inliers`` inliers, an inlier ratio of ``min_inlier_ratio``, an RMS
+   reprojection error of at most ``max_rms_px`` and a position sigma (from the fit's
+   Jacobian) of at most ``max_sigma_rel`` of the median depth. Nothing is accepted without that fit
    (a random image or another room gives a handful of chance inliers at best).
 """
 
@@ -22,7 +28,14 @@ from monoslam.filters.camera import CameraModel
 
 from .keyframe_map import KeyframeMap
 from .map_config import VerificationConfig
-from .map_geometry import PnpResult, solve_pnp
+from .map_geometry import (
+    PnpResult,
+    ideal_pixels,
+    project_xy,
+    refine_pose,
+    solve_pnp,
+    world_to_camera,
+)
 from .orb_features import ImageFeatures, match_descriptors
 from .vocabulary import scores
 
@@ -78,9 +91,26 @@ def candidates(kmap: KeyframeMap, query: ImageFeatures, config: VerificationConf
 
 def verify(kmap: KeyframeMap, camera: CameraModel, query: ImageFeatures, kf_id: int,
            config: VerificationConfig, min_inliers: int | None = None,
-           seed: int = 0) -> tuple[PnpResult, np.ndarray, np.ndarray, int] | None:
+           seed: int = 0, max_sigma_rel: float | None = None
+           ) -> tuple[PnpResult, np.ndarray, np.ndarray, int] | None:
     """Match ``query`` to keyframe ``kf_id``'s neighbourhood and fit a pose (steps 2-3).
     Returns (fit, query indices, point ids, matches) or None when the test fails."""
+    found = _verify(kmap, camera, query, kf_id, config, min_inliers, seed)
+    if found is None:
+        return None
+    fit, _, pids, _ = found
+    # a fit that knows itself poorly (points on one side, nearly along the rays) is no
+    # evidence: 88 inliers at 1.7 px once gave 13 cm of error with a 6 cm sigma
+    depth = float(np.median(world_to_camera(fit.T_w_c, kmap.point_positions(pids))[:, 2]))
+    bound = config.max_sigma_rel if max_sigma_rel is None else max_sigma_rel
+    if fit.sigma_position > bound * depth:
+        return None
+    return found
+
+
+def _verify(kmap: KeyframeMap, camera: CameraModel, query: ImageFeatures, kf_id: int,
+            config: VerificationConfig, min_inliers: int | None,
+            seed: int) -> tuple[PnpResult, np.ndarray, np.ndarray, int] | None:
     need = config.min_inliers if min_inliers is None else min_inliers
     local = [kf_id, *kmap.best_covisible(kf_id, 4, same_segment=False)]
     desc, pids = kmap.local_rows(local)
@@ -97,26 +127,88 @@ def verify(kmap: KeyframeMap, camera: CameraModel, query: ImageFeatures, kf_id: 
     qi, point = qi[first], point[first]
     if qi.size < need:
         return None
-    fit = solve_pnp(camera, query.xy_n[qi], kmap.point_positions(point), config.ransac_px,
-                    config.ransac_iterations, seed)
+    p_w = kmap.point_positions(point)
+    centre = kmap.keyframes[kf_id].T_w_c[:3, 3]  # depth from the candidate: close enough
+    fit = solve_pnp(camera, query.xy_n[qi], p_w, config.ransac_px, config.ransac_iterations,
+                    seed, good=_good(kmap, point, p_w, centre, config))
     if fit is None:
         return None
     n_in = fit.inliers.size
     if (n_in < need or n_in < config.min_inlier_ratio * qi.size
             or fit.rms_px > config.max_rms_px):
         return None
+    # guided matching (ORB-SLAM's search by projection): every point of a wider
+    # neighbourhood projected at the fitted pose, matched in a small window, pose refined
+    wider = list(dict.fromkeys([*local, *kmap.best_covisible(kf_id, 10, same_segment=False)]))
+    gq, gp = _search_by_projection(kmap, camera, query, fit.T_w_c, wider, config)
+    if gq.size >= n_in:
+        g_w = kmap.point_positions(gp)
+        better = refine_pose(camera, query.xy_n[gq], g_w, fit.T_w_c, config.ransac_px,
+                             good=_good(kmap, gp, g_w, fit.T_w_c[:3, 3], config))
+        if (better is not None and better.inliers.size >= n_in
+                and better.rms_px <= config.max_rms_px):
+            return better, gq[better.inliers], gp[better.inliers], int(qi.size)
     return fit, qi[fit.inliers], point[fit.inliers], int(qi.size)
+
+
+def _good(kmap: KeyframeMap, point_ids: np.ndarray, p_w: np.ndarray, centre: np.ndarray,
+          config: VerificationConfig) -> np.ndarray:
+    """(N,) points whose depth std is under ``refine_max_rel_sigma`` of their depth."""
+    sigma = np.array([kmap.points[int(p)].sigma for p in point_ids])
+    return np.asarray(sigma <= config.refine_max_rel_sigma
+                      * np.linalg.norm(p_w - centre, axis=1))
+
+
+_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int32)
+_GUIDED_RADIUS_PX = 8.0
+
+
+def _search_by_projection(kmap: KeyframeMap, camera: CameraModel, query: ImageFeatures,
+                          T_w_c: np.ndarray, kf_ids: list[int], config: VerificationConfig
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Query keypoints matched to the points of ``kf_ids`` projected at ``T_w_c``: the
+    closest descriptor (Hamming <= ``max_hamming``) within 8 px, each keypoint once.
+    Returns (K,) query indices and (K,) point ids."""
+    desc, pids = kmap.local_rows(kf_ids)
+    if pids.size == 0 or len(query) == 0:
+        return np.zeros(0, int), np.zeros(0, np.int64)
+    xy, z = project_xy(T_w_c, kmap.point_positions(pids))
+    uv = ideal_pixels(camera, xy)
+    seen = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) \
+        & (uv[:, 1] < camera.height)
+    desc, pids, uv = desc[seen], pids[seen], uv[seen]
+    q_uv = ideal_pixels(camera, query.xy_n)
+    d2 = ((uv[:, None, :] - q_uv[None, :, :]) ** 2).sum(-1)
+    pi, qj = np.nonzero(d2 < _GUIDED_RADIUS_PX**2)
+    if pi.size == 0:
+        return np.zeros(0, int), np.zeros(0, np.int64)
+    ham = _POPCOUNT[desc[pi] ^ query.descriptors[qj]].sum(1)
+    ok = ham <= config.max_hamming
+    pi, qj, ham = pi[ok], qj[ok], ham[ok]
+    order = np.argsort(ham, kind="stable")
+    used_p: set[int] = set()
+    used_q: set[int] = set()
+    out_q, out_p = [], []
+    for n in order:
+        a, b = int(pi[n]), int(qj[n])
+        if a in used_p or b in used_q:
+            continue
+        used_p.add(a)
+        used_q.add(b)
+        out_q.append(b)
+        out_p.append(int(pids[a]))
+    return np.array(out_q, dtype=int), np.array(out_p, dtype=np.int64)
 
 
 def recognise(kmap: KeyframeMap, camera: CameraModel, query: ImageFeatures,
               config: VerificationConfig, allowed: set[int] | None = None,
               min_score: float | None = None, min_inliers: int | None = None,
-              seed: int = 0) -> PlaceMatch | None:
+              seed: int = 0, max_sigma_rel: float | None = None) -> PlaceMatch | None:
     """The first candidate that passes verification, or None."""
     if len(query) < config.min_inliers:
         return None
     for kf_id, score in candidates(kmap, query, config, allowed, min_score):
-        found = verify(kmap, camera, query, kf_id, config, min_inliers, seed)
+        found = verify(kmap, camera, query, kf_id, config, min_inliers, seed, max_sigma_rel)
         if found is not None:
             fit, qi, pids, n = found
             return PlaceMatch(kf_id, score, fit, qi, pids, n)

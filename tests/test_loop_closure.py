@@ -77,8 +77,16 @@ def test_loop_is_detected_and_corrects_a_drifted_walk() -> None:
         assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 5.0  # measured 0.3-2.6
 
 
-def test_no_loop_on_a_walk_that_never_returns() -> None:
+def test_no_false_loop_and_no_harm_on_a_walk_that_never_returns() -> None:
+    # hand-held in front of one wall: views do recur (true loops are allowed), but a loop
+    # must agree with the truth and must not move a drift-free map
     seq = smooth_sequence(90, seed=2)
     engine = engine_from_poses(seq, list(range(0, 90, 5)), inline_config(min_frames_back=30))
-    assert engine.stats.loops_closed == 0
     assert engine.map.vocabulary is not None
+    for c in engine.loops:
+        T_old = seq.pose(engine.map.keyframes[c.old_kf].frame_index)
+        T_new = seq.pose(engine.map.keyframes[c.new_kf].frame_index)
+        assert np.linalg.norm(c.Z.t - (np.linalg.inv(T_old) @ T_new)[:3, 3]) < 0.03
+    moved = max(np.linalg.norm(kf.T_w_c[:3, 3] - seq.pose(kf.frame_index)[:3, 3])
+                for kf in engine.map.keyframes.values())
+    assert moved < 0.01
