@@ -4,7 +4,7 @@ It runs on the front end's thread for every frame (``Relocaliser.observe``) so t
 keyframes travel to the map's worker. The criteria are in
 :class:`monoslam.backends.map_config.KeyframeSelectionConfig`. It also notes what the
 front end did since the last keyframe: a fallback to a new map (``Estimate.reinitialised``)
-or a relocalisation (``Estimate.relocalised``, when the front end reports it), which the
+or a relocalisation (``Estimate.relocalised``), which the
 map needs to pick the keyframe's segment.
 """
 
@@ -43,7 +43,7 @@ class KeyframeSelector:
         self._retry = False
 
     def _note_restart(self, estimate: Estimate) -> None:
-        if getattr(estimate, "relocalised", False):
+        if estimate.relocalised:
             self._restart = "relocalised"
         elif estimate.reinitialised and self._last_frame is not None \
                 and self._restart != "relocalised":

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import inspect
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +11,6 @@ import pytest
 from monoslam.backends.map_config import KeyframeMapConfig
 from monoslam.backends.relocaliser import KeyframeRelocaliser
 from monoslam.filters.config import FrontendConfig
-from monoslam.filters.frontend import Frontend
 from monoslam.tools.bench_frontend import InMemorySequence
 from monoslam.tools.config import Config
 from monoslam.tools.dataset_args import keyframe_map_enabled
@@ -78,8 +76,6 @@ def test_the_map_in_its_worker_process(smooth: InMemorySequence) -> None:
     assert run.map_arrays is not None and len(run.map_arrays["kf_id"]) >= 3
 
 
-@pytest.mark.skipif("relocaliser" not in inspect.signature(Frontend).parameters,
-                    reason="the front end does not take a relocaliser yet")
 def test_blackout_is_relocalised_without_a_new_map(smooth: InMemorySequence) -> None:
     black = np.zeros_like(smooth.frames[0].gray)
     frames = [Frame(f.index, f.timestamp_s, black if 60 <= f.index < 75 else f.gray, None,
@@ -90,7 +86,7 @@ def test_blackout_is_relocalised_without_a_new_map(smooth: InMemorySequence) -> 
     finish_keyframe_map(run, reloc)
     assert run.relocalisations >= 1
     assert run.reinitialisations == 0
-    relocalised = [e.frame_index for e in run.estimates if getattr(e, "relocalised", False)]
+    relocalised = [e.frame_index for e in run.estimates if e.relocalised]
     assert relocalised and relocalised[0] < 75 + 10
 
 

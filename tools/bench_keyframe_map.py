@@ -155,7 +155,7 @@ def bench_saved_map(config: Config, dataset_path: str, map_path: str,
             alignment = own.alignment
         entry["ate_in_first_run_frame_m"] = evaluate(
             gt, alignment.apply(run.trajectory), align="none").ate_rmse_m
-        located = [n for n, e in enumerate(run.estimates) if getattr(e, "relocalised", False)]
+        located = [n for n, e in enumerate(run.estimates) if e.relocalised]
         entry["first_relocalised_frame"] = located[0] if located else None
         out[name] = entry
     out["ratio"] = (out["second"]["ate_in_first_run_frame_m"]

@@ -10,7 +10,6 @@ arrays (for ``--save-map`` and the loop-corrected trajectory) and closes it.
 
 from __future__ import annotations
 
-import inspect
 import logging
 import time
 from collections.abc import Callable, Iterable
@@ -111,7 +110,7 @@ def run_frontend(
         relocaliser: a keyframe map the front end feeds and relocalises from.
     """
     camera: CameraModel = dataset.camera
-    frontend, feeds_map = _make_frontend(camera, config, seed, target, relocaliser)
+    frontend = Frontend(camera, config, seed=seed, target=target, relocaliser=relocaliser)
     run = OfflineRun(camera=camera, used_target=target is not None)
     times: list[float] = []
     frames: Iterable[Any] = dataset
@@ -126,32 +125,16 @@ def run_frontend(
                 log.warning("frame %d skipped: %s", frame.index, exc)
                 run.skipped_frames.append(frame.index)
                 continue
-            if relocaliser is not None and not feeds_map:
-                relocaliser.observe(frame.gray, estimate)
             times.append((time.perf_counter() - t0) * 1e3)
             run.estimates.append(estimate)
             if on_estimate is not None:
                 on_estimate(estimate, frame.gray)
     run.ms_per_frame = np.array(times)
     run.reinitialisations = frontend.n_reinitialisations
-    run.relocalisations = int(getattr(frontend, "n_relocalisations", 0))
+    run.relocalisations = frontend.n_relocalisations
     if target is not None and not any(e.n_features_in_state for e in run.estimates):
         log.warning("the start-up target was never found")
     return run
-
-
-def _make_frontend(camera: CameraModel, config: FrontendConfig, seed: int,
-                   target: TargetSpec | None, relocaliser: Relocaliser | None
-                   ) -> tuple[Frontend, bool]:
-    """The front end, and whether it feeds ``relocaliser`` itself. TRANSITIONAL: until the
-    front end takes a relocaliser (helper A's change), the runner feeds the map here (it
-    is built and closes loops, but cannot relocalise the filter)."""
-    if relocaliser is None:
-        return Frontend(camera, config, seed=seed, target=target), False
-    if "relocaliser" in inspect.signature(Frontend).parameters:
-        return Frontend(camera, config, seed=seed, target=target,  # type: ignore[call-arg]
-                        relocaliser=relocaliser), True
-    return Frontend(camera, config, seed=seed, target=target), False
 
 
 def open_keyframe_map(camera: CameraModel, config: KeyframeMapConfig,
