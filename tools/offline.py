@@ -200,6 +200,7 @@ def summarise(run: OfflineRun, groundtruth: Trajectory | None) -> dict[str, Any]
         "lost_frames": sum(e.state == TrackingState.LOST for e in est),
         "reinitialisations": run.reinitialisations,
         "relocalisations": run.relocalisations,
+        "relocalised_frames": [int(e.frame_index) for e in est if e.relocalised],
         "loops_closed": int(run.keyframe_map["loops_closed"]) if run.keyframe_map else 0,
         "ate_corrected_rmse_m": None,
         "ms_per_frame_median": float(np.median(ms)) if n else None,
