@@ -107,6 +107,7 @@ class LoopConfig:
     min_correction_rel: float = setting(0.01, low=0.0, high=10.0,
                                         doc="position error over the path since the old "
                                             "keyframe that makes a loop correct the map")
+    bundle_adjust: bool = setting(True, doc="batch BA over the map after a loop correction")
     min_keyframes_between: int = setting(5, low=1, high=10**6,
                                          doc="keyframes after a closure before the next")
 

@@ -46,6 +46,7 @@ class EngineStats:
     loops_corrected: int = 0
     insert_ms: list[float] = field(default_factory=list)
     query_ms: list[float] = field(default_factory=list)
+    ba_ms: list[float] = field(default_factory=list)
     loop_frames: list[tuple[int, int]] = field(default_factory=list)
 
     def summary(self, kmap: KeyframeMap) -> dict[str, Any]:
@@ -61,6 +62,7 @@ class EngineStats:
             "insert_ms_median": stat(self.insert_ms, 50), "insert_ms_p99": stat(self.insert_ms, 99),
             "insert_ms_total": float(sum(self.insert_ms)),
             "query_ms_median": stat(self.query_ms, 50), "query_ms_p99": stat(self.query_ms, 99),
+            "bundle_adjustments": len(self.ba_ms), "ba_ms_total": float(sum(self.ba_ms)),
         }
 
 
@@ -113,10 +115,12 @@ class MapEngine:
         self.loops.append(constraint)
         self.map.protected.update({constraint.old_kf, constraint.new_kf})
         if constraint.needs_correction:
-            corrections = correct(self.map, self.loops, kf.segment,
-                                  self.config.loops.min_frames_back)
-            if kf_id in corrections:
-                self.ekf_to_map = corrections[kf_id].compose(self.ekf_to_map)
+            before = self.map.keyframes[kf_id].S_w_c
+            correct(self.map, self.loops, kf.segment, self.config.loops.min_frames_back)
+            if self.config.loops.bundle_adjust:
+                self._bundle_adjust(kf.segment)
+            after = self.map.keyframes[kf_id].S_w_c
+            self.ekf_to_map = after.compose(before.inverse()).compose(self.ekf_to_map)
             self.stats.loops_corrected += 1
         self._last_loop_kf = kf_id
         self.stats.loops_closed += 1
@@ -126,6 +130,36 @@ class MapEngine:
                  "scale change %.3f", kf_id, kf.frame_index, constraint.old_kf,
                  self.map.keyframes[constraint.old_kf].frame_index, constraint.n_inliers,
                  constraint.scale_change)
+
+    def _bundle_adjust(self, segment: int) -> None:
+        """Batch BA (``backends/batch.py``) over the segment's keyframes and points after a
+        loop correction, started from the pose graph's result; keyframes and points take
+        the optimised values (a keyframe keeps its scale). A failed BA changes nothing."""
+        from .config import BackendConfig
+        from .map_offline import MAP_POINT_ID_OFFSET, map_keyframes
+        from .offline import smooth_keyframes
+
+        t0 = time.perf_counter()
+        arrays = to_arrays(self.map, self.loops, self.ekf_to_map)
+        keep = arrays["kf_segment"] == segment
+        kf_ids = arrays["kf_id"][np.argsort(arrays["kf_timestamp_s"], kind="stable")]
+        records = map_keyframes(arrays, [])
+        chosen = [r for r, k in zip(records, kf_ids) if keep[arrays["kf_id"] == k][0]]
+        run = smooth_keyframes(chosen, self.camera, BackendConfig(), "batch")
+        self.stats.ba_ms.append((time.perf_counter() - t0) * 1e3)
+        if not run.ok:
+            log.warning("map bundle adjustment failed: %s", run.error)
+            return
+        by_frame = {kf.frame_index: kf for kf in self.map.keyframes.values()
+                    if kf.segment == segment}
+        for frame, T in zip(run.frame_indices.tolist(), run.T_w_c):
+            kf = by_frame.get(int(frame))
+            if kf is not None:
+                kf.set_pose(Sim3(kf.S_w_c.s, T[:3, :3].copy(), T[:3, 3].copy()))
+        for key, p_w in run.landmarks.items():
+            point = self.map.points.get(int(key) - MAP_POINT_ID_OFFSET)
+            if point is not None:
+                point.p_w = np.asarray(p_w, dtype=np.float64).copy()
 
     # ------------------------------------------------------------------ relocalisation
     def can_relocalise(self) -> bool:

@@ -9,7 +9,7 @@
   the front end's thread) and in its worker process, in one invocation (ratios matter:
   the machine is shared).
 - ``bench_saved_map``: a run that saves its map, then a run that loads it; the second run's
-  ATE in the first run's frame.
+  ATE in the saved map's frame.
 """
 
 from __future__ import annotations
@@ -128,11 +128,14 @@ def bench_live(config: Config, dataset_path: str, max_frames: int | None = None
 def bench_saved_map(config: Config, dataset_path: str, map_path: str,
                     max_frames: int | None = None) -> dict[str, Any]:
     """Two runs of one dataset: the first saves its map to ``map_path``, the second loads
-    it. The second run's ATE is measured in the first run's frame: the first run's Sim(3)
-    alignment to the ground truth is applied to it unchanged (no alignment of its own), so
-    a run that did not localise in the saved map's frame scores badly."""
+    it. The saved map's frame is fixed by aligning the map's own keyframe poses to the
+    ground truth (Sim(3)); the second run's ATE is measured in that frame with that
+    alignment, unchanged (a run that did not localise in the map scores badly), against
+    the first run's ATE (its own alignment)."""
+    from monoslam.backends.sim3 import Sim3
     from monoslam.tools.io.datasets import open_dataset
     from monoslam.tools.io.evaluation import evaluate
+    from monoslam.tools.io.trajectory import Trajectory
     from monoslam.tools.offline import finish_keyframe_map, open_keyframe_map, run_frontend
 
     dataset = open_dataset(dataset_path, max_frames=max_frames)
@@ -152,14 +155,21 @@ def bench_saved_map(config: Config, dataset_path: str, map_path: str,
                                  "relocalisations": run.relocalisations,
                                  "reinitialisations": run.reinitialisations}
         if alignment is None:
-            alignment = own.alignment
-        entry["ate_in_first_run_frame_m"] = evaluate(
+            a = run.map_arrays
+            assert a is not None
+            order = np.argsort(a["kf_timestamp_s"])
+            kf_traj = Trajectory.from_poses(
+                a["kf_timestamp_s"][order],
+                np.stack([Sim3.from_array(a["kf_sim3"][n]).pose() for n in order]))
+            fit = evaluate(gt, kf_traj, align="sim3")
+            alignment = fit.alignment
+            entry["map_keyframes_ate_m"] = fit.ate_rmse_m
+        entry["ate_in_map_frame_m"] = evaluate(
             gt, alignment.apply(run.trajectory), align="none").ate_rmse_m
         located = [n for n, e in enumerate(run.estimates) if e.relocalised]
         entry["first_relocalised_frame"] = located[0] if located else None
         out[name] = entry
-    out["ratio"] = (out["second"]["ate_in_first_run_frame_m"]
-                    / out["first"]["ate_in_first_run_frame_m"])
+    out["ratio"] = out["second"]["ate_in_map_frame_m"] / out["first"]["ate_own_alignment_m"]
     return out
 
 
@@ -204,11 +214,14 @@ def format_bench(result: dict[str, Any]) -> str:
                          f"{e.get('dropped', '-')}")
     saved = result.get("saved_map")
     if saved:
+        first = saved["first"]
+        lines.append(f"saved map: first run ATE {first['ate_own_alignment_m']:.4f} m (its "
+                     f"keyframes in the map {first['map_keyframes_ate_m']:.4f} m)")
         for name in ("first", "second"):
             e = saved[name]
-            lines.append(f"saved map, {name} run: ATE {e['ate_in_first_run_frame_m']:.4f} m in "
-                         f"the first run's frame (own alignment {e['ate_own_alignment_m']:.4f}"
-                         f" m), relocalised first at frame {e['first_relocalised_frame']}, "
-                         f"re-initialisations {e['reinitialisations']}")
-        lines.append(f"  ratio second / first {saved['ratio']:.2f}")
+            lines.append(f"  {name} run: ATE in the map's frame {e['ate_in_map_frame_m']:.4f} "
+                         f"m (own alignment {e['ate_own_alignment_m']:.4f} m), relocalised "
+                         f"first at frame {e['first_relocalised_frame']}, re-initialisations "
+                         f"{e['reinitialisations']}")
+        lines.append(f"  ratio second (map frame) / first {saved['ratio']:.2f}")
     return "\n".join(lines)
