@@ -7,7 +7,9 @@ gtsam holds the GIL (``backends/worker.py``). So the map runs in a spawned proce
 one bounded FIFO queue: ``add`` enqueues a keyframe without blocking (when the queue is
 full it is dropped and counted, unless ``lossless``, used offline for reproducible runs,
 where it waits); ``relocalise``, ``summary``, ``export`` and ``load`` are synchronous calls
-through the same queue, so they see every keyframe queued before them.
+through the same queue, so they see every keyframe queued before them. The worker runs at
+a lower priority (nice 10) with one OpenCV and one BLAS thread: on a loaded machine the
+front end keeps the CPU and the map falls behind instead (its queue absorbs that).
 """
 
 from __future__ import annotations
@@ -15,10 +17,12 @@ from __future__ import annotations
 import contextlib
 import logging
 import multiprocessing as mp
+import os
 import queue
 import time
 from typing import Any
 
+import cv2
 import numpy as np
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.relocalisation import Relocalisation
@@ -27,6 +31,7 @@ from .keyframe_map import KeyframeInput
 from .map_config import KeyframeMapConfig
 
 log = logging.getLogger(__name__)
+_NICENESS = 10
 
 
 class MapWorkerError(RuntimeError):
@@ -39,6 +44,10 @@ def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: A
     from .map_engine import MapEngine
 
     threadpool_limits(1)
+    cv2.setNumThreads(1)
+    with contextlib.suppress(OSError, AttributeError):
+        # background work: on a busy machine the front end, not the map, gets the CPU
+        os.nice(_NICENESS)
     engine = MapEngine(camera, config)
     add_errors = 0
     outbox.put(("ready", None))

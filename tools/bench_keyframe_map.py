@@ -103,9 +103,12 @@ def bench_live(config: Config, dataset_path: str, max_frames: int | None = None
             cfg = dataclasses.replace(config.keyframe_map, worker=mode)
             # live behaviour: a full worker queue drops a keyframe rather than waiting
             reloc = open_keyframe_map(dataset.camera, cfg, lossless=False)
+        c0 = time.process_time()
         run = run_frontend(_FrameList(dataset.camera, frames), config.frontend,
                            progress=False, relocaliser=reloc)
+        cpu_ms = (time.process_time() - c0) * 1e3 / max(len(frames), 1)
         entry: dict[str, Any] = {
+            "cpu_ms_per_frame": cpu_ms,  # this process only: the worker's CPU is its own
             "ms_median": float(np.median(run.ms_per_frame)),
             "ms_mean": float(np.mean(run.ms_per_frame)),
             "ms_p99": float(np.percentile(run.ms_per_frame, 99)),
@@ -205,13 +208,14 @@ def format_bench(result: dict[str, Any]) -> str:
     live = result.get("live")
     if live:
         lines.append("front end with the keyframe map | median ms | mean ms | p99 ms | ratio "
-                     "median | ratio mean | keyframes | dropped")
+                     "median | ratio mean | CPU ms per frame (this process) | keyframes | "
+                     "dropped")
         for mode in ("off", "inline", "process", "off_again"):
             e = live[mode]
             lines.append(f"  {mode:9s} | {e['ms_median']:.2f} | {e['ms_mean']:.2f} | "
                          f"{e['ms_p99']:.2f} | {e.get('ratio_median', 1.0):.3f} | "
-                         f"{e.get('ratio_mean', 1.0):.3f} | {e.get('keyframes', '-')} | "
-                         f"{e.get('dropped', '-')}")
+                         f"{e.get('ratio_mean', 1.0):.3f} | {e['cpu_ms_per_frame']:.2f} | "
+                         f"{e.get('keyframes', '-')} | {e.get('dropped', '-')}")
     saved = result.get("saved_map")
     if saved:
         first = saved["first"]
