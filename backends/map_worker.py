@@ -102,8 +102,13 @@ class MapWorker:
         if self._closed:
             raise MapWorkerError("MapWorker.add after close()")
         if self.lossless:
-            self._inbox.put(("add", inp))
-            return True
+            while True:  # wait for room, but not for a worker that is gone
+                try:
+                    self._inbox.put(("add", inp), timeout=0.5)
+                    return True
+                except queue.Full:
+                    if not self._process.is_alive():
+                        raise MapWorkerError("the map worker process is gone") from None
         try:
             self._inbox.put_nowait(("add", inp))
         except queue.Full:

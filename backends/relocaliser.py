@@ -11,11 +11,13 @@ keyframe map: :class:`KeyframeRelocaliser`.
 ``observe`` runs the keyframe selection on the caller's thread (numpy, ~0.1 ms) and hands
 a keyframe to the map (``keyframe_map.worker``: ``process``, a :class:`MapWorker`, or
 ``inline``, the caller's thread); ``relocalise`` is a synchronous query (it runs only while
-the front end is lost).
+the front end is lost). A failure of the map (a bug, its worker gone) is logged once and
+switches the map off (``summary()["failed"]``); the front end is never stopped by it.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
 from typing import Any
@@ -30,6 +32,8 @@ from .map_engine import MapEngine
 from .map_io import load_map, save_map
 from .map_keyframes import KeyframeSelector
 from .map_worker import MapWorker
+
+log = logging.getLogger(__name__)
 
 
 class KeyframeRelocaliser:
@@ -56,6 +60,7 @@ class KeyframeRelocaliser:
         self._n_sent = 0
         self._n_loaded = 0
         self.n_dropped = 0
+        self.failed: str | None = None
         self.observe_ms: list[float] = []
         if map_file is not None:
             arrays = load_map(map_file, camera)
@@ -68,9 +73,13 @@ class KeyframeRelocaliser:
 
     def observe(self, gray: np.ndarray, estimate: Estimate) -> None:
         t0 = time.perf_counter()
-        inp = self.selector.consider(estimate, gray)
+        inp = self.selector.consider(estimate, gray) if self.failed is None else None
         if inp is not None:
-            added = self._engine.add(inp)
+            try:
+                added = self._engine.add(inp)
+            except Exception as exc:  # the map must never stop the front end
+                self._fail(exc)
+                added = False
             if added is False:
                 self.selector.forget(inp)
                 self.n_dropped += 1
@@ -79,19 +88,35 @@ class KeyframeRelocaliser:
         self.observe_ms.append((time.perf_counter() - t0) * 1e3)
 
     def can_relocalise(self) -> bool:
-        return self._n_sent + self._n_loaded > 0
+        return self.failed is None and self._n_sent + self._n_loaded > 0
 
     def relocalise(self, gray: np.ndarray, timestamp_s: float) -> Relocalisation | None:
         if not self.can_relocalise():
             return None
-        return self._engine.relocalise(gray, timestamp_s)
+        try:
+            return self._engine.relocalise(gray, timestamp_s)
+        except Exception as exc:  # the map must never stop the front end
+            self._fail(exc)
+            return None
+
+    def _fail(self, exc: Exception) -> None:
+        """The map broke (a bug, or its worker died): log it once and switch it off; the
+        front end goes on as without a map (lost means a new map)."""
+        if self.failed is None:
+            log.error("keyframe map switched off: %s: %s", type(exc).__name__, exc)
+            self.failed = f"{type(exc).__name__}: {exc}"
 
     def summary(self) -> dict[str, Any]:
         """The map's counters and timings, with the caller-side ones (``observe_ms_*``,
         ``keyframes_dropped``, ``mode``)."""
-        out = dict(self._engine.summary())
+        try:
+            out = dict(self._engine.summary())
+        except Exception as exc:  # a dead worker: what the caller side knows
+            self._fail(exc)
+            out = {"keyframes": 0, "points": 0, "relocalisations": 0, "loops_closed": 0,
+                   "loop_frames": []}
         ms = np.asarray(self.observe_ms)
-        out.update(mode=self.mode, keyframes_dropped=self.n_dropped,
+        out.update(mode=self.mode, keyframes_dropped=self.n_dropped, failed=self.failed,
                    keyframes_loaded=self._n_loaded,
                    observe_ms_median=float(np.median(ms)) if ms.size else 0.0,
                    observe_ms_p99=float(np.percentile(ms, 99)) if ms.size else 0.0)

@@ -105,3 +105,19 @@ def test_keyframe_map_switches() -> None:
     assert keyframe_map_enabled(args(keyframe_map=False), on) is False
     with pytest.raises(ValueError, match="need the keyframe map"):
         keyframe_map_enabled(args(keyframe_map=False, load_map="m.map"), on)
+
+
+def test_a_broken_map_never_stops_the_front_end(smooth: InMemorySequence) -> None:
+    reloc = open_keyframe_map(smooth.camera, INLINE)
+
+    def broken(*_: object) -> None:
+        raise RuntimeError("simulated bug in the map")
+
+    reloc._engine.add = broken  # type: ignore[method-assign]
+    run = run_frontend(_subset(smooth, smooth.frames[:30]), FrontendConfig(), progress=False,
+                       relocaliser=reloc)
+    assert len(run.estimates) == 30
+    assert reloc.failed is not None and "simulated bug" in reloc.failed
+    assert not reloc.can_relocalise()
+    finish_keyframe_map(run, reloc)
+    assert run.map_arrays is None

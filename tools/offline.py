@@ -152,6 +152,11 @@ def finish_keyframe_map(run: OfflineRun, relocaliser: Any,
     """Collect the map's summary and arrays into ``run``, save it, close it."""
     try:
         run.keyframe_map = relocaliser.summary()
+        if relocaliser.failed is not None:
+            if save_path is not None:
+                raise ValueError(f"the keyframe map failed, nothing to save: "
+                                 f"{relocaliser.failed}")
+            return
         run.map_arrays = relocaliser.export()
         if save_path is not None:
             from monoslam.backends.map_io import save_map
