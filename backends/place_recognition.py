@@ -112,7 +112,8 @@ def _verify(kmap: KeyframeMap, camera: CameraModel, query: ImageFeatures, kf_id:
             config: VerificationConfig, min_inliers: int | None,
             seed: int) -> tuple[PnpResult, np.ndarray, np.ndarray, int] | None:
     need = config.min_inliers if min_inliers is None else min_inliers
-    local = [kf_id, *kmap.best_covisible(kf_id, 4, same_segment=False)]
+    covisible = kmap.best_covisible(kf_id, 10, same_segment=False)
+    local = [kf_id, *covisible[:4]]
     desc, pids = kmap.local_rows(local)
     if len(pids) < need:
         return None
@@ -139,7 +140,7 @@ def _verify(kmap: KeyframeMap, camera: CameraModel, query: ImageFeatures, kf_id:
         return None
     # guided matching (ORB-SLAM's search by projection): every point of a wider
     # neighbourhood projected at the fitted pose, matched in a small window, pose refined
-    wider = list(dict.fromkeys([*local, *kmap.best_covisible(kf_id, 10, same_segment=False)]))
+    wider = [kf_id, *covisible]
     gq, gp = _search_by_projection(kmap, camera, query, fit.T_w_c, wider, config)
     if gq.size >= n_in:
         g_w = kmap.point_positions(gp)
@@ -163,6 +164,35 @@ _POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int32)
 _GUIDED_RADIUS_PX = 8.0
 
 
+def _pairs_within(a: np.ndarray, b: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """All (i, j) with |a_i - b_j| < radius for (N, 2) and (M, 2) pixels, through a grid of
+    radius-sized cells over b (vectorised per neighbouring cell; no N x M matrix)."""
+    cell_b = np.floor(b / radius).astype(np.int64)
+    width = int(cell_b[:, 0].max()) + 3 if len(b) else 1
+    key_b = (cell_b[:, 1] + 1) * width + (cell_b[:, 0] + 1)
+    order = np.argsort(key_b, kind="stable")
+    sorted_keys = key_b[order]
+    cell_a = np.floor(a / radius).astype(np.int64)
+    out_i, out_j = [], []
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            key = (cell_a[:, 1] + 1 + dy) * width + (cell_a[:, 0] + 1 + dx)
+            lo = np.searchsorted(sorted_keys, key, side="left")
+            hi = np.searchsorted(sorted_keys, key, side="right")
+            count = hi - lo
+            for k in range(int(count.max()) if count.size else 0):
+                has = count > k
+                i = np.flatnonzero(has)
+                j = order[lo[has] + k]
+                out_i.append(i)
+                out_j.append(j)
+    if not out_i:
+        return np.zeros(0, int), np.zeros(0, int)
+    i, j = np.concatenate(out_i), np.concatenate(out_j)
+    close = ((a[i] - b[j]) ** 2).sum(1) < radius**2
+    return i[close], j[close]
+
+
 def _search_by_projection(kmap: KeyframeMap, camera: CameraModel, query: ImageFeatures,
                           T_w_c: np.ndarray, kf_ids: list[int], config: VerificationConfig
                           ) -> tuple[np.ndarray, np.ndarray]:
@@ -177,9 +207,7 @@ def _search_by_projection(kmap: KeyframeMap, camera: CameraModel, query: ImageFe
     seen = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) \
         & (uv[:, 1] < camera.height)
     desc, pids, uv = desc[seen], pids[seen], uv[seen]
-    q_uv = ideal_pixels(camera, query.xy_n)
-    d2 = ((uv[:, None, :] - q_uv[None, :, :]) ** 2).sum(-1)
-    pi, qj = np.nonzero(d2 < _GUIDED_RADIUS_PX**2)
+    pi, qj = _pairs_within(uv, ideal_pixels(camera, query.xy_n), _GUIDED_RADIUS_PX)
     if pi.size == 0:
         return np.zeros(0, int), np.zeros(0, np.int64)
     ham = _POPCOUNT[desc[pi] ^ query.descriptors[qj]].sum(1)
