@@ -7,9 +7,11 @@ gtsam holds the GIL (``backends/worker.py``). So the map runs in a spawned proce
 one bounded FIFO queue: ``add`` enqueues a keyframe without blocking (when the queue is
 full it is dropped and counted, unless ``lossless``, used offline for reproducible runs,
 where it waits); ``relocalise``, ``summary``, ``export`` and ``load`` are synchronous calls
-through the same queue, so they see every keyframe queued before them. The worker runs at
-a lower priority (nice 10) with one OpenCV and one BLAS thread: on a loaded machine the
-front end keeps the CPU and the map falls behind instead (its queue absorbs that).
+through the same queue, so they see every keyframe queued before them. The worker has one
+OpenCV and one BLAS thread; live (not lossless) it runs at a lower priority (nice 10): on a
+loaded machine the front end keeps the CPU and the map falls behind instead (its queue
+absorbs that, then keyframes are dropped). A lossless worker keeps the normal priority: the
+front end waits for it when its queue is full, and a starved worker would stall the run.
 """
 
 from __future__ import annotations
@@ -38,16 +40,18 @@ class MapWorkerError(RuntimeError):
     """The map worker failed a call or is gone."""
 
 
-def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: Any) -> None:
+def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: Any,
+           background: bool) -> None:
     from threadpoolctl import threadpool_limits
 
     from .map_engine import MapEngine
 
     threadpool_limits(1)
     cv2.setNumThreads(1)
-    with contextlib.suppress(OSError, AttributeError):
-        # background work: on a busy machine the front end, not the map, gets the CPU
-        os.nice(_NICENESS)
+    if background:
+        with contextlib.suppress(OSError, AttributeError):
+            # live: on a busy machine the front end, not the map, gets the CPU
+            os.nice(_NICENESS)
     engine = MapEngine(camera, config)
     add_errors = 0
     outbox.put(("ready", None))
@@ -91,7 +95,7 @@ class MapWorker:
         self._inbox: Any = ctx.Queue(maxsize=config.queue_size)
         self._outbox: Any = ctx.Queue()
         self._process = ctx.Process(target=_serve, args=(camera, config, self._inbox,
-                                                         self._outbox),
+                                                         self._outbox, not lossless),
                                     daemon=True, name="monoslam-keyframe-map")
         self._process.start()
         self._ready = False
