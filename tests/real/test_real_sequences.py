@@ -2,7 +2,8 @@
 
 Each figure is pinned to what the front end measured at the commit that set it (main at
 7e30478, the figures of the README's real-sequence table), within 5 % of its value either
-way (the runs are deterministic: a change means the tracker changed). When the tracker is changed on purpose, re-measure with::
+way (the runs are deterministic: a change means the tracker changed). When the tracker
+is changed on purpose, re-measure with::
 
     monoslam run ../shared/data/tum_fr3_teddy --json
     monoslam run ../shared/data/kitti06_clip --config tools/configs/vehicle.yaml --json
