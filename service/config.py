@@ -102,6 +102,21 @@ class ServiceConfig:
     )
     log_every_s: float = setting(5.0, low=0.0, high=3600.0, doc="repeat a bad-input log")
     frontend_seed: int = setting(0, low=0, doc="seed of each camera's front end")
+    workers: str = setting(
+        "process", choices=("process", "thread"),
+        doc="where each camera's front end runs: its own worker process, or a thread",
+    )
+    spare_workers: int = setting(
+        1, low=0, high=8, doc="worker processes started in advance (fast take-over)"
+    )
+    claim_settle_s: float = setting(
+        0.25, low=0.0, high=10.0,
+        doc="wait after claiming a camera before serving it, while other instances exist",
+    )
+    ros2_graph: bool = setting(
+        True, doc="declare rmw_zenoh liveliness tokens (ros2 node/topic list see the node)"
+    )
+    ros2_node_name: str = setting("monoslam", doc="ROS 2 node name of the service")
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
 
     def validate(self) -> None:

@@ -21,6 +21,7 @@ class DropReason(enum.StrEnum):
     OUT_OF_ORDER = "out_of_order"
     FRONTEND_ERROR = "frontend_error"      # the front end raised on this frame
     UNKNOWN_CAMERA = "unknown_camera"      # not configured, or above max_cameras
+    WORKER_LOST = "worker_lost"            # the camera's worker process died holding it
 
 
 class InputError(ValueError):

@@ -1,5 +1,12 @@
 """The live service node: zenoh subscriptions, publishers and queryables around one
-:class:`~monoslam.service.pipeline.CameraPipeline` per camera name.
+pipeline per served camera.
+
+A camera's pipeline runs in its own worker process (:mod:`monoslam.service.workers`,
+``service.workers: process``, the default) or as threads of this process
+(:class:`~monoslam.service.pipeline.CameraPipeline`, ``workers: thread``). Which cameras
+this instance serves is decided with the other instances through liveliness tokens
+(:mod:`monoslam.service.claims`). Every zenoh callback is guarded
+(:mod:`monoslam.service.callbacks`): nothing a client sends raises inside one.
 
 Keys are listed in :mod:`monoslam.service.keys` and README.md. The node is
 ``with ServiceNode(session, config, factory) as node: ...``; closing undeclares the
@@ -12,14 +19,23 @@ import contextlib
 import logging
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from collections.abc import Mapping, Sequence
+from typing import Any, Protocol
 
 import zenoh
 from monoslam.filters.camera import CameraModel
-from monoslam.tools.io.trajectory import format_tum
+from monoslam.tools.io.trajectory import Trajectory, format_tum
 
+from .assembly import (
+    ROS2_POSE_TOPIC,
+    OutputPlan,
+    SinkFactory,
+    camera_outputs,
+    pipeline_settings,
+)
 from .calibration import calibration_from_json, load_calibration
+from .callbacks import CallbackFailures, guarded
+from .claims import CameraClaims
 from .codecs import DecodeLimits
 from .config import ServiceConfig
 from .frames import (
@@ -37,17 +53,34 @@ from .keys import (
     camera_key,
     ros2_key,
 )
-from .messages import map_message, safe_json, to_json
-from .outputs import AnnotatedPublisher, MapPublisher, PosePublisher
+from .messages import safe_json, to_json
 from .pipeline import CameraPipeline
-from .ros2 import POSE_STAMPED, Ros2Codec
-from .sinks import EstimateSink, QueuedSink
+from .ros2 import COMPRESSED_IMAGE, IMAGE, POSE_STAMPED, Ros2Codec
+from .ros2_graph import GraphEntity, graph_tokens
 from .status import ThrottledLog
+from .workers import WorkerPool, check_picklable, start_process_pipeline
 
 log = logging.getLogger(__name__)
 
-SinkFactory = Callable[[str], EstimateSink]
-"""camera name -> an estimate sink for that camera (e.g. the backend's keyframe consumer)."""
+__all__ = ["QUERY_TOPICS", "ServiceNode", "SinkFactory"]
+
+QUERY_TOPICS = ("trajectory", "map", "config", "reset")
+"""Topics with a queryable on ``<prefix>/*/<topic>``."""
+
+_FLEET_TICK_S = 0.1
+
+
+class Pipeline(Protocol):
+    """What the node needs of a camera pipeline (in-process or in a worker process)."""
+
+    camera: str
+
+    def submit(self, sample: RawSample) -> None: ...
+    def request_reset(self) -> None: ...
+    def status(self) -> dict[str, object]: ...
+    def trajectory(self) -> Trajectory: ...
+    def map_message(self) -> dict[str, object]: ...
+    def close(self, timeout_s: float = 5.0) -> Any: ...
 
 
 def _attachment_bytes(sample: zenoh.Sample) -> bytes | None:
@@ -55,25 +88,83 @@ def _attachment_bytes(sample: zenoh.Sample) -> bytes | None:
     return attachment.to_bytes() if attachment is not None else None
 
 
-def _matching_of(publisher: zenoh.Publisher) -> Callable[[], bool]:
-    def matching() -> bool:
-        return bool(publisher.matching_status)
+def _is_exact(key_expr: zenoh.KeyExpr) -> bool:
+    """A key expression without wildcards (``*``, ``**``, ``$*``)."""
+    return "*" not in str(key_expr)
 
-    return matching
+
+class CameraPublishers:
+    """The zenoh publishers of one served camera, addressed by topic (pose, map, status,
+    annotated, backend/trajectory, the ROS 2 pose). ``mute`` stops every put at once
+    (a camera given up to another instance must not publish a single pose more)."""
+
+    def __init__(self, session: zenoh.Session, config: ServiceConfig, camera: str,
+                 plan: OutputPlan, ros2: Ros2Codec) -> None:
+        self._muted = False
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._warn = ThrottledLog(log, config.log_every_s)
+        prefix = config.key_prefix
+
+        def declare(topic: str, key: str, encoding: str, express: bool = False) -> None:
+            self._pubs[topic] = session.declare_publisher(
+                key, encoding=encoding, congestion_control=zenoh.CongestionControl.DROP,
+                express=express)
+
+        declare("pose", camera_key(prefix, camera, "pose"), "application/json", True)
+        declare("status", camera_key(prefix, camera, "status"), "application/json")
+        if plan.map:
+            declare("map", camera_key(prefix, camera, "map"), "application/json")
+        if plan.annotated:
+            declare("annotated", camera_key(prefix, camera, "annotated"), "image/jpeg")
+        if plan.backend:
+            declare("backend/trajectory", camera_key(prefix, camera, "backend/trajectory"),
+                    "application/json")
+        if plan.ros2_pose:
+            declare(ROS2_POSE_TOPIC,
+                    ros2_key(config.ros2_domain, f"{prefix}/{camera}/pose", ROS2_POSE_TYPE,
+                             ros2.type_hash(POSE_STAMPED)), "application/cdr", True)
+
+    def put(self, topic: str, payload: bytes, attachment: bytes | None = None) -> None:
+        if self._muted:
+            return
+        pub = self._pubs.get(topic)
+        if pub is None:
+            self._warn.warning(f"topic-{topic}", f"no publisher for topic {topic!r}")
+            return
+        try:
+            if attachment is None:
+                pub.put(payload)
+            else:
+                pub.put(payload, attachment=attachment)
+        except zenoh.ZError as exc:
+            self._warn.warning(f"put-{topic}", f"{topic} publish failed: {exc}")
+
+    def mute(self) -> None:
+        self._muted = True
+
+    def close(self) -> None:
+        self._muted = True
+        for pub in self._pubs.values():
+            with contextlib.suppress(zenoh.ZError):
+                pub.undeclare()
+        self._pubs.clear()
 
 
 class ServiceNode:
-    """Serves every configured camera (or any camera seen on ``<prefix>/*/image``).
+    """Serves the cameras this instance owns (any camera seen on ``<prefix>/*/image``,
+    or the configured ones), up to ``max_cameras``, sharing them with other instances.
 
     Args:
         session: an open zenoh session (the caller owns and closes it).
         config: the ``service:`` section.
-        frontend_factory: builds one front end per camera calibration.
+        frontend_factory: builds one front end per camera calibration; with worker
+            processes it must be picklable (a class or a module-level callable object).
         effective_config: the text replied on ``<prefix>/<camera>/config``.
-        sink_factories: extra estimate sinks per camera (the backend's place).
+        sink_factories: extra estimate sinks per camera (picklable with processes).
         calibrations: camera models by name; they take precedence over the config's
             calibration files and the publishers' calibration replies.
         calibration_timeout_s: how long to wait for a publisher's calibration reply.
+        backend: a ``monoslam.backends.config.BackendConfig`` (None: no backend).
     """
 
     def __init__(
@@ -86,28 +177,38 @@ class ServiceNode:
         sink_factories: Sequence[SinkFactory] = (),
         calibrations: Mapping[str, CameraModel] | None = None,
         calibration_timeout_s: float = 1.0,
+        backend: Any = None,
     ) -> None:
         self._session = session
         self._config = config
         self._factory = frontend_factory
         self._effective_config = effective_config
         self._sink_factories = list(sink_factories)
+        self._backend = backend
+        self._plan = OutputPlan.of(config, backend)
         self._calibration_timeout_s = calibration_timeout_s
         self._limits = DecodeLimits(config.max_payload_bytes, config.max_image_pixels)
         self._ros2 = Ros2Codec()
         self._warn = ThrottledLog(log, config.log_every_s)
+        self.failures = CallbackFailures(log, config.log_every_s)
         self._lock = threading.Lock()
-        self._pipelines: dict[str, CameraPipeline] = {}
-        self._publishers: list[zenoh.Publisher] = []
+        self._pipelines: dict[str, Pipeline] = {}
+        self._outputs: dict[str, CameraPublishers] = {}
         self._declared: list[Any] = []
         self._stop = threading.Event()
-        self._status_thread: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []
         self._calibrations: dict[str, CameraModel] = {}
         for entry in config.cameras:
             if entry.calibration:
                 self._calibrations[entry.name] = load_calibration(entry.calibration)
         self._calibrations.update(calibrations or {})
-        self._status_publishers: dict[str, zenoh.Publisher] = {}
+        if config.workers == "process":
+            check_picklable(frontend_factory, "the front-end factory")
+            for factory in self._sink_factories:
+                check_picklable(factory, "a sink factory")
+        self._pool: WorkerPool | None = None
+        self._claims: CameraClaims | None = None
+        self.final_trajectories: dict[str, Trajectory] = {}
         self.unknown_camera_samples = 0
 
     # ------------------------------------------------------------------ lifecycle
@@ -118,120 +219,150 @@ class ServiceNode:
     def __exit__(self, *_exc: object) -> None:
         self.close()
 
+    @property
+    def zid(self) -> str:
+        return str(self._session.zid())
+
+    def _guard(self, name: str, callback: Any) -> Any:
+        return guarded(name, self.failures, callback)
+
     def start(self) -> None:
-        """Declare subscriptions and queryables; start the status timer."""
-        prefix = self._config.key_prefix
+        """Start the worker pool, join the fleet, declare subscriptions and queryables;
+        start the status and fleet timers."""
+        cfg = self._config
+        prefix = cfg.key_prefix
         s = self._session
-        for entry in self._config.cameras:
-            self._pipeline(entry.name)
-        image_keys = ([camera_key(prefix, c.name, "image") for c in self._config.cameras]
+        if cfg.workers == "process":
+            self._pool = WorkerPool(spare=cfg.spare_workers)
+            # subscribe only once a worker can take the first camera's first frame
+            if not self._pool.wait_spare(60.0):
+                log.warning("the spare worker process has not started after 60 s")
+        self._claims = CameraClaims(
+            s, prefix, cfg.max_cameras, self._acquire, self._release,
+            configured=tuple(c.name for c in cfg.cameras), settle_s=cfg.claim_settle_s,
+            seen_timeout_s=cfg.publisher_timeout_s, failures=self.failures)
+        self._claims.start()
+        for entry in cfg.cameras:
+            self._claims.offer(entry.name)
+        image_keys = ([camera_key(prefix, c.name, "image") for c in cfg.cameras]
                       or [camera_key(prefix, "*", "image")])
         for key in image_keys:
-            self._declared.append(s.declare_subscriber(key, self._on_image))
-        for ros_input in self._config.ros2_inputs:
+            self._declared.append(s.declare_subscriber(key, self._guard("image",
+                                                                        self._on_image)))
+        for ros_input in cfg.ros2_inputs:
             for type_name, kind in ((ROS2_IMAGE_TYPE, SAMPLE_ROS2_IMAGE),
                                     (ROS2_COMPRESSED_TYPE, SAMPLE_ROS2_COMPRESSED)):
-                key = ros2_key(self._config.ros2_domain, ros_input.topic, type_name, "*")
-                self._declared.append(s.declare_subscriber(
-                    key, self._ros2_callback(ros_input.camera, kind)))
+                key = ros2_key(cfg.ros2_domain, ros_input.topic, type_name, "*")
+                self._declared.append(s.declare_subscriber(key, self._guard(
+                    "ros2-image", self._ros2_callback(ros_input.camera, kind))))
         self._declared.append(s.declare_subscriber(camera_key(prefix, "*", "reset"),
-                                                   self._on_reset_put))
-        for topic in ("trajectory", "map", "config", "reset"):
-            self._declared.append(s.declare_queryable(camera_key(prefix, "*", topic),
-                                                      self._on_query))
-        self._status_thread = threading.Thread(target=self._status_loop, name="status",
-                                               daemon=True)
-        self._status_thread.start()
-        log.info("serving %s on %s/*/... (ROS 2 inputs: %s)",
-                 [c.name for c in self._config.cameras] or "any camera", prefix,
-                 [r.topic for r in self._config.ros2_inputs] or "none")
+                                                   self._guard("reset", self._on_reset_put)))
+        for topic in QUERY_TOPICS:
+            self._declared.append(s.declare_queryable(
+                camera_key(prefix, "*", topic), self._guard(f"query-{topic}",
+                                                            self._query_handler(topic))))
+        if cfg.ros2_graph:
+            self._declare_ros2_graph()
+        for name, target in (("status", self._status_loop), ("fleet", self._fleet_loop)):
+            thread = threading.Thread(target=target, name=name, daemon=True)
+            thread.start()
+            self._threads.append(thread)
+        log.info("instance %s serving %s on %s/*/... (ROS 2 inputs: %s; %s workers)",
+                 self.zid, [c.name for c in cfg.cameras] or "any camera", prefix,
+                 [r.topic for r in cfg.ros2_inputs] or "none", cfg.workers)
 
     def close(self) -> None:
-        """Undeclare everything, then stop the pipelines and the status timer."""
+        """Undeclare everything, then stop the pipelines and the timers. Each camera's
+        trajectory is kept in :attr:`final_trajectories`."""
         self._stop.set()
         for entity in self._declared:
             with contextlib.suppress(zenoh.ZError):
                 entity.undeclare()
         self._declared.clear()
+        for thread in self._threads:
+            thread.join(5.0)
+        self._threads.clear()
         with self._lock:
-            pipelines = list(self._pipelines.values())
-        for p in pipelines:
-            p.close()
-        if self._status_thread is not None:
-            self._status_thread.join(5.0)
-        for pub in self._publishers:
-            with contextlib.suppress(zenoh.ZError):
-                pub.undeclare()
-        self._publishers.clear()
+            cameras = list(self._pipelines)
+            for outputs in self._outputs.values():
+                outputs.mute()  # not one pose more once the others may take over
+        if self._claims is not None:
+            self._claims.close()  # the others take over at once
+        for camera in cameras:
+            self._stop_camera(camera, keep_trajectory=True)
+        if self._pool is not None:
+            self._pool.close()
 
-    # ------------------------------------------------------------------ pipelines
+    # ------------------------------------------------------------------ cameras
     @property
     def cameras(self) -> list[str]:
         with self._lock:
             return sorted(self._pipelines)
 
-    def pipeline(self, camera: str) -> CameraPipeline | None:
+    def pipeline(self, camera: str) -> Any:
+        """The camera's pipeline (CameraPipeline or ProcessPipeline), or None."""
         with self._lock:
             return self._pipelines.get(camera)
 
-    def _declare(self, camera: str, topic: str, encoding: str,
-                 express: bool = False) -> zenoh.Publisher:
-        pub = self._session.declare_publisher(
-            camera_key(self._config.key_prefix, camera, topic), encoding=encoding,
-            congestion_control=zenoh.CongestionControl.DROP, express=express,
-        )
-        self._publishers.append(pub)
-        return pub
+    @property
+    def claims(self) -> CameraClaims | None:
+        return self._claims
 
-    def _pipeline(self, camera: str) -> CameraPipeline | None:
-        """The pipeline of ``camera``, created on first use (None when not served)."""
+    def _acquire(self, camera: str) -> bool:
+        """Start serving ``camera`` (called by the claims once this instance owns it)."""
         with self._lock:
-            existing = self._pipelines.get(camera)
-            if existing is not None or self._stop.is_set():
-                return existing  # a callback in flight during close() starts nothing new
-            configured = {c.name for c in self._config.cameras}
-            if configured and camera not in configured:
-                return None
-            if len(self._pipelines) >= self._config.max_cameras:
-                return None
-            cfg = self._config
-            pose_pub = self._declare(camera, "pose", "application/json", express=True)
-            ros2_put = None
-            if cfg.publish_ros2_pose:
-                ros_pub = self._session.declare_publisher(
-                    ros2_key(cfg.ros2_domain, f"{cfg.key_prefix}/{camera}/pose",
-                             ROS2_POSE_TYPE, self._ros2.type_hash(POSE_STAMPED)),
-                    encoding="application/cdr", express=True)
-                self._publishers.append(ros_pub)
-
-                def ros2_put(cdr: bytes, attachment: bytes, pub: Any = ros_pub) -> None:
-                    pub.put(cdr, attachment=attachment)
-
-            sinks: list[EstimateSink] = []
-            if cfg.map_rate_hz > 0:
-                map_pub = self._declare(camera, "map", "application/json")
-                sinks.append(MapPublisher(map_pub.put, cfg.map_rate_hz))
-            if cfg.annotated_rate_hz > 0:
-                ann_pub = self._declare(camera, "annotated", "image/jpeg")
-                sinks.append(AnnotatedPublisher(ann_pub.put, cfg.annotated_rate_hz))
-            all_sinks: list[EstimateSink] = [*sinks, *(f(camera) for f in self._sink_factories)]
-            pipeline = CameraPipeline(
-                camera, self._factory, limits=self._limits,
-                calibration=self._calibrations.get(camera),
-                calibration_provider=self._query_calibration,
-                result_handlers=[PosePublisher(pose_pub.put, ros2_put, self._ros2,
-                                               matching=_matching_of(pose_pub))],
-                sinks=[QueuedSink(s, cfg.sink_queue_frames) for s in all_sinks],
-                latency_window=cfg.latency_window,
-                publisher_timeout_s=cfg.publisher_timeout_s,
-                restart_backjump_s=cfg.restart_backjump_s,
-                log_every_s=cfg.log_every_s,
-                ros2_codec=self._ros2,
-            )
-            self._status_publishers[camera] = self._declare(camera, "status", "application/json")
+            if camera in self._pipelines or self._stop.is_set():
+                return camera in self._pipelines
+        cfg = self._config
+        outputs = CameraPublishers(self._session, cfg, camera, self._plan, self._ros2)
+        try:
+            pipeline: Pipeline
+            if self._pool is not None:
+                pipeline = start_process_pipeline(
+                    camera, self._pool, outputs.put, frontend=self._factory, config=cfg,
+                    backend=self._backend, sink_factories=self._sink_factories,
+                    calibration=self._calibrations.get(camera),
+                    calibration_provider=self._query_calibration)
+            else:
+                handlers, sinks = camera_outputs(
+                    camera, cfg, outputs.put, backend=self._backend,
+                    sink_factories=self._sink_factories, ros2_codec=self._ros2)
+                pipeline = CameraPipeline(
+                    camera, self._factory, limits=self._limits,
+                    calibration=self._calibrations.get(camera),
+                    calibration_provider=self._query_calibration, result_handlers=handlers,
+                    sinks=sinks, ros2_codec=self._ros2, **pipeline_settings(cfg))
+        except Exception:
+            outputs.close()
+            raise
+        with self._lock:
             self._pipelines[camera] = pipeline
-            log.info("camera %s: pipeline started", camera)
-            return pipeline
+            self._outputs[camera] = outputs
+        log.info("camera %s: pipeline started (%s)", camera, cfg.workers)
+        return True
+
+    def _release(self, camera: str) -> None:
+        """Another instance serves ``camera`` now: mute and stop it (in the background:
+        a worker process takes a moment to stop)."""
+        with self._lock:
+            outputs = self._outputs.get(camera)
+        if outputs is not None:
+            outputs.mute()
+        threading.Thread(target=self._stop_camera, args=(camera, False),
+                         name=f"release-{camera}", daemon=True).start()
+
+    def _stop_camera(self, camera: str, keep_trajectory: bool) -> None:
+        with self._lock:
+            pipeline = self._pipelines.pop(camera, None)
+            outputs = self._outputs.pop(camera, None)
+        if outputs is not None:
+            outputs.mute()
+        if pipeline is not None:
+            if keep_trajectory:
+                self.final_trajectories[camera] = pipeline.trajectory()
+            pipeline.close()
+        if outputs is not None:
+            outputs.close()
 
     def _query_calibration(self, camera: str) -> CameraModel | None:
         key = camera_key(self._config.key_prefix, camera, "calibration")
@@ -252,27 +383,36 @@ class ServiceNode:
         return None
 
     # ------------------------------------------------------------------ callbacks
+    def _route(self, camera: str) -> Pipeline | None:
+        """The pipeline for a frame of ``camera``, claiming the camera if it is free."""
+        with self._lock:
+            pipeline = self._pipelines.get(camera)
+        if pipeline is not None or self._stop.is_set() or self._claims is None:
+            return pipeline
+        if self._claims.offer(camera):
+            with self._lock:
+                return self._pipelines.get(camera)
+        return None
+
     def _unknown(self, camera: str) -> None:
         self.unknown_camera_samples += 1
-        self._warn.warning("unknown-camera", f"ignoring frames of camera {camera!r} (not "
-                           "configured or more than max_cameras)")
 
     def _on_image(self, sample: zenoh.Sample) -> None:
         received_ns = time.monotonic_ns()
         camera = camera_from_key(self._config.key_prefix, str(sample.key_expr), "image")
         if camera is None:
             return
-        pipeline = self._pipeline(camera)
+        pipeline = self._route(camera)
         if pipeline is None:
             self._unknown(camera)
             return
         pipeline.submit(RawSample(camera, SAMPLE_MONOSLAM, sample.payload.to_bytes(),
                                   _attachment_bytes(sample), received_ns))
 
-    def _ros2_callback(self, camera: str, kind: str) -> Callable[[zenoh.Sample], None]:
+    def _ros2_callback(self, camera: str, kind: str) -> Any:
         def on_sample(sample: zenoh.Sample) -> None:
             received_ns = time.monotonic_ns()
-            pipeline = self._pipeline(camera)
+            pipeline = self._route(camera)
             if pipeline is None:
                 self._unknown(camera)
                 return
@@ -288,42 +428,88 @@ class ServiceNode:
             log.info("camera %s: reset requested", camera)
             pipeline.request_reset()
 
-    def _on_query(self, query: zenoh.Query) -> None:
-        topic = str(query.key_expr).rsplit("/", 1)[-1]
-        with self._lock:
-            pipelines = dict(self._pipelines)
-        for camera, pipeline in pipelines.items():
-            key = camera_key(self._config.key_prefix, camera, topic)
-            if not query.key_expr.intersects(zenoh.KeyExpr(key)):
-                continue
-            if topic == "trajectory":
-                query.reply(key, format_tum(pipeline.trajectory()), encoding="text/plain")
-            elif topic == "config":
-                query.reply(key, self._effective_config, encoding="text/yaml")
-            elif topic == "map":
-                latest = pipeline.latest()
-                message = (map_message(camera, latest.estimate, latest.seq)
-                           if latest is not None else {"camera": camera, "features": []})
-                query.reply(key, safe_json(message), encoding="application/json")
-            elif topic == "reset":
-                pipeline.request_reset()
-                log.info("camera %s: reset requested (query)", camera)
-                query.reply(key, to_json({"camera": camera, "reset": True}),
-                            encoding="application/json")
+    def _query_handler(self, topic: str) -> Any:
+        """The callback of the ``<prefix>/*/<topic>`` queryable: one reply per served
+        camera whose key the query's selector intersects (``monoslam/**`` included)."""
 
-    # ------------------------------------------------------------------ status
+        def on_query(query: zenoh.Query) -> None:
+            with self._lock:
+                pipelines = sorted(self._pipelines.items())
+            for camera, pipeline in pipelines:
+                key = camera_key(self._config.key_prefix, camera, topic)
+                if query.key_expr.intersects(zenoh.KeyExpr(key)):
+                    self._reply(query, topic, key, camera, pipeline)
+
+        return on_query
+
+    def _reply(self, query: zenoh.Query, topic: str, key: str, camera: str,
+               pipeline: Pipeline) -> None:
+        if topic == "trajectory":
+            query.reply(key, format_tum(pipeline.trajectory()), encoding="text/plain")
+        elif topic == "config":
+            query.reply(key, self._effective_config, encoding="text/yaml")
+        elif topic == "map":
+            query.reply(key, safe_json(pipeline.map_message()), encoding="application/json")
+        elif topic == "reset":
+            if not _is_exact(query.key_expr):
+                # a wildcard selector (``monoslam/**``) is answered, but resets nothing:
+                # a reset names its camera
+                query.reply(key, to_json({"camera": camera, "reset": False,
+                                          "reason": "a reset query needs the exact key"}),
+                            encoding="application/json")
+                return
+            pipeline.request_reset()
+            log.info("camera %s: reset requested (query)", camera)
+            query.reply(key, to_json({"camera": camera, "reset": True}),
+                        encoding="application/json")
+
+    # ------------------------------------------------------------------ ROS 2 graph
+    def _declare_ros2_graph(self) -> None:
+        """rmw_zenoh liveliness tokens of the service's node, its image subscriptions
+        and its pose publishers (:mod:`monoslam.service.ros2_graph`)."""
+        cfg = self._config
+        entities = []
+        for ros_input in cfg.ros2_inputs:
+            entities.append(GraphEntity("MS", ros_input.topic, ROS2_IMAGE_TYPE,
+                                        self._ros2.type_hash(IMAGE)))
+            entities.append(GraphEntity("MS", ros_input.topic, ROS2_COMPRESSED_TYPE,
+                                        self._ros2.type_hash(COMPRESSED_IMAGE)))
+        if cfg.publish_ros2_pose:
+            for entry in cfg.cameras:
+                entities.append(GraphEntity("MP", f"/{cfg.key_prefix}/{entry.name}/pose",
+                                            ROS2_POSE_TYPE, self._ros2.type_hash(POSE_STAMPED)))
+        lv = self._session.liveliness()
+        for key in graph_tokens(cfg.ros2_domain, self.zid, cfg.ros2_node_name, entities):
+            self._declared.append(lv.declare_token(key))
+
+    # ------------------------------------------------------------------ timers
+    def _fleet_loop(self) -> None:
+        claims = self._claims
+        assert claims is not None
+        while not self._stop.is_set():
+            claims.wake.wait(_FLEET_TICK_S)
+            claims.wake.clear()
+            if self._stop.is_set():
+                return
+            try:
+                claims.tick()
+            except Exception as exc:  # the fleet logic must keep running
+                self.failures.record("fleet-tick", exc)
+
     def _status_loop(self) -> None:
         while not self._stop.wait(self._config.status_period_s):
             self.publish_status()
 
     def publish_status(self) -> None:
-        """Publish one status message per camera now."""
+        """Publish one status message per served camera now."""
         with self._lock:
-            items = [(c, p, self._status_publishers.get(c)) for c, p in self._pipelines.items()]
-        for _camera, pipeline, pub in items:
-            if pub is None:
+            items = [(p, self._outputs.get(c)) for c, p in self._pipelines.items()]
+        for pipeline, outputs in items:
+            if outputs is None:
                 continue
             try:
-                pub.put(safe_json(pipeline.status()))
-            except zenoh.ZError as exc:
-                self._warn.warning("status", f"status publish failed: {exc}")
+                message = pipeline.status()
+                message["instance"] = self.zid
+                outputs.put("status", safe_json(message))
+            except Exception as exc:
+                self._warn.warning("status", f"status failed: {type(exc).__name__}: {exc}")

@@ -38,6 +38,7 @@ from .frames import (
     RawSample,
 )
 from .ingest import LatestSlot, SequenceTracker, StreamGate
+from .messages import map_message
 from .ros2 import COMPRESSED_IMAGE, IMAGE, Ros2Codec, unpack_rmw_attachment
 from .sinks import QueuedSink
 from .status import StreamStats, ThrottledLog
@@ -144,17 +145,25 @@ class CameraPipeline:
             t.start()
 
     # ------------------------------------------------------------------ inputs
-    def submit(self, sample: RawSample) -> None:
+    def submit(self, sample: RawSample, count_arrival: bool = True) -> None:
         """Called from the transport's thread; never blocks. Sequence numbers are looked
         at here, before any frame can be superseded, so that ``sequence_gaps`` counts only
-        frames that never reached the service."""
-        self.stats.received()
-        seq = sequence_number(sample)
-        if seq is not None:
-            gap = self._sequence.missing(seq)
-            if gap:
-                self.stats.sequence_gap(gap)
+        frames that never reached the service. ``count_arrival=False``: the sample was
+        already counted (received, sequence gaps) where it arrived (a worker process's
+        parent, :mod:`monoslam.service.workers`)."""
+        if count_arrival:
+            self.stats.received()
+            seq = sequence_number(sample)
+            if seq is not None:
+                gap = self._sequence.missing(seq)
+                if gap:
+                    self.stats.sequence_gap(gap)
         self._raw.put(sample)
+
+    def set_calibration(self, camera_model: CameraModel) -> None:
+        """Use this calibration from the next frame on (a worker process receives it from
+        its parent, which queried the publisher)."""
+        self._calibration = camera_model
 
     def request_reset(self) -> None:
         """Reset the filter (and the recorded trajectory) before the next frame."""
@@ -298,6 +307,13 @@ class CameraPipeline:
     def latest(self) -> ProcessedFrame | None:
         with self._lock:
             return self._latest
+
+    def map_message(self) -> dict[str, object]:
+        """The current map (the reply of a ``.../map`` query)."""
+        latest = self.latest()
+        if latest is None:
+            return {"camera": self.camera, "features": []}
+        return map_message(self.camera, latest.estimate, latest.seq)
 
     def status(self) -> dict[str, object]:
         """The status message of this camera (rates since the previous call)."""

@@ -7,8 +7,8 @@ import gc
 import logging
 import threading
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from monoslam.backends.config import BackendConfig
 from monoslam.filters.camera import CameraModel
@@ -16,11 +16,9 @@ from monoslam.filters.config import FrontendConfig
 from monoslam.tools.io.trajectory import Trajectory, write_tum
 from threadpoolctl import threadpool_limits
 
-from .backend_link import BackendLink
 from .calibration import load_calibration
 from .config import ServiceConfig, ZenohSettings
 from .frames import FrontendFactory, FrontendLike
-from .keys import camera_key
 from .node import ServiceNode, SinkFactory
 from .passthrough import PassThroughFrontend
 from .session import open_session
@@ -30,19 +28,28 @@ log = logging.getLogger(__name__)
 FRONTENDS = ("ekf", "none")
 
 
+@dataclass(frozen=True)
+class EkfFrontendSpec:
+    """A picklable front-end factory (it travels to the camera worker processes):
+    monoslam's EKF front end with this configuration and seed."""
+
+    config: FrontendConfig
+    seed: int = 0
+
+    def __call__(self, camera: CameraModel) -> FrontendLike:
+        from monoslam.filters.frontend import Frontend
+
+        return Frontend(camera, self.config, seed=self.seed)
+
+
 def frontend_factory(kind: str, config: FrontendConfig, seed: int = 0) -> FrontendFactory:
     """``ekf``: monoslam's EKF front end; ``none``: :class:`PassThroughFrontend` (measures
-    the service alone)."""
+    the service alone). Both are picklable."""
     if kind == "none":
         return PassThroughFrontend
     if kind != "ekf":
         raise ValueError(f"--frontend {kind!r}: choose one of {list(FRONTENDS)}")
-    from monoslam.filters.frontend import Frontend
-
-    def make(camera: CameraModel) -> FrontendLike:
-        return Frontend(camera, config, seed=seed)
-
-    return make
+    return EkfFrontendSpec(config, seed)
 
 
 def freeze_startup_objects() -> None:
@@ -91,34 +98,17 @@ def serve(
         log.info("zenoh session %s: mode %s, listen %s, connect %s, multicast %s",
                  session.zid(), settings.mode, list(settings.listen), list(settings.connect),
                  settings.multicast_scouting)
-        factories = list(sink_factories)
-        if backend is not None and backend.kind != "none":
-            factories.append(_backend_factory(session, config.key_prefix, backend))
         node = ServiceNode(session, config, frontend, effective_config=effective_config,
-                           sink_factories=factories, calibrations=calibrations)
+                           sink_factories=sink_factories, calibrations=calibrations,
+                           backend=backend)
         with node:
             freeze_startup_objects()
             stop.wait()
             log.info("stopping")
-        trajectories = {}
-        for camera in node.cameras:
-            pipeline = node.pipeline(camera)
-            if pipeline is not None:
-                trajectories[camera] = pipeline.trajectory()
+        trajectories = dict(node.final_trajectories)
     if save_trajectory:
         for camera, traj in trajectories.items():
             path = trajectory_path(save_trajectory, camera, len(trajectories))
             write_tum(path, traj)
             log.info("camera %s: %d poses saved to %s", camera, len(traj), path)
     return trajectories
-
-
-def _backend_factory(session: Any, prefix: str, backend: BackendConfig) -> SinkFactory:
-    """camera -> a BackendLink publishing on ``<prefix>/<camera>/backend/trajectory``."""
-
-    def make(camera: str) -> BackendLink:
-        pub = session.declare_publisher(camera_key(prefix, camera, "backend/trajectory"),
-                                        encoding="application/json")
-        return BackendLink(camera, backend, pub.put, release=pub.undeclare)
-
-    return make

@@ -14,7 +14,7 @@ from monoslam.service.client import PoseWatcher
 from monoslam.service.config import ServiceConfig
 from monoslam.service.node import ServiceNode
 from monoslam.service.publisher import CameraPublisher, PublishOptions
-from monoslam.service.serve import _backend_factory
+from monoslam.service.serve import EkfFrontendSpec
 from monoslam.service.session import loopback_settings, open_session
 from test_service_doubles import wait_until
 from test_service_net import free_port
@@ -23,16 +23,13 @@ from test_service_net import free_port
 @pytest.mark.timeout(120)
 def test_backend_trajectory_is_streamed_beside_the_poses() -> None:
     from monoslam.filters.config import FrontendConfig
-    from monoslam.filters.frontend import Frontend
     from monoslam.tools.io.synth import SynthOptions, generate
     from threadpoolctl import threadpool_limits
 
     seq = generate(SynthOptions(width=320, height=240, frames=90, seed=2, supersample=1))
     frames = list(seq.frames())
 
-    def factory(camera):  # type: ignore[no-untyped-def]
-        return Frontend(camera, FrontendConfig(), seed=0)
-
+    factory = EkfFrontendSpec(FrontendConfig(), seed=0)  # runs in the camera's worker process
     messages: list[dict] = []
     port = free_port()
     backend = BackendConfig(kind="isam2")
@@ -43,8 +40,7 @@ def test_backend_trajectory_is_streamed_beside_the_poses() -> None:
         sub = client.declare_subscriber(
             "monoslam/cam0/backend/trajectory",
             lambda sample: messages.append(json.loads(sample.payload.to_bytes())))
-        node = ServiceNode(service, ServiceConfig(), factory,
-                           sink_factories=[_backend_factory(service, "monoslam", backend)])
+        node = ServiceNode(service, ServiceConfig(), factory, backend=backend)
         with node:
             watcher = PoseWatcher(client, "cam0")
             publisher = CameraPublisher(client, PublishOptions(camera="cam0"), seq.camera)

@@ -35,10 +35,10 @@ def test_streamed_trajectory_matches_offline_and_ground_truth() -> None:
 
     seq = generate(SynthOptions(width=320, height=240, frames=120, seed=1, supersample=1))
     frames = list(seq.frames())
-    config = FrontendConfig()
+    from monoslam.service.serve import EkfFrontendSpec
 
-    def factory(camera):  # type: ignore[no-untyped-def]
-        return frontend_module.Frontend(camera, config, seed=0)
+    config = FrontendConfig()
+    factory = EkfFrontendSpec(config, seed=0)  # in the camera's worker process
 
     port = free_port()
     with threadpool_limits(limits=1), \
@@ -62,7 +62,9 @@ def test_streamed_trajectory_matches_offline_and_ground_truth() -> None:
     assert streamed.stamps_s == pytest.approx(reference.stamps_s)
     assert np.abs(streamed.positions_w - reference.positions_w).max() < 1e-6
     result = evaluate(seq.groundtruth, streamed, align="sim3")
-    assert result.ate_rmse < 0.2 * seq.groundtruth.path_length()
+    # measured 6.4 % of the 0.73 m path at this commit (320x240, 120 frames, seed 1);
+    # the bound is 2x that
+    assert result.ate_rmse < 0.13 * seq.groundtruth.path_length()
 
 
 def _cli(*args: str) -> list[str]:

@@ -85,8 +85,11 @@ def fake_factory(delay_s: float = 0.0, made: list[FakeFrontend] | None = None): 
     return make
 
 
+# thread workers: these tests look inside the test front ends (resets, frames seen);
+# tests/test_service_workers.py runs the same paths with worker processes
 CONFIG = ServiceConfig(status_period_s=0.2, map_rate_hz=20.0, annotated_rate_hz=5.0,
-                       max_payload_bytes=200_000, max_image_pixels=1_000_000)
+                       max_payload_bytes=200_000, max_image_pixels=1_000_000,
+                       workers="thread")
 
 
 def test_end_to_end_poses_status_queryables_reset(net: Net) -> None:

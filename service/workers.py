@@ -1,0 +1,541 @@
+"""Each camera's decoder and front end in its own worker process, so that N cameras use N
+cores (the front end is Python: threads of one process share one interpreter lock).
+
+    zenoh callback ─▶ [raw slot, 1] ─▶ feeder thread ─▶ shared memory + pipe ─▶ worker process
+     (service process) newest wins      calibration,     (one buffer; the       CameraPipeline:
+                                        one frame in      worker copies the      decode, front end,
+                                        flight            frame out, acks)       sinks
+    zenoh publishers ◀─ reader thread ◀─ pipe: ("put", topic, payload, attachment) ◀─┘
+
+The service process keeps the zenoh session: the worker has none (it sends every output
+to its parent, which puts it on the camera's publishers). Frames travel through
+:mod:`multiprocessing.shared_memory`: the feeder writes the newest frame into the camera's
+buffer, sends its length and header over the pipe and waits for the worker's ack (sent
+as soon as the bytes are copied out) before it reuses the buffer; frames arriving
+meanwhile replace each other in the raw slot (counted ``busy``), so newest-frame-wins
+holds end to end. Workers are started with the ``spawn`` method (the zenoh runtime's
+threads must not be forked) and pin BLAS to one thread (DESIGN.md). A :class:`WorkerPool`
+keeps one started, idle worker in reserve so that a camera taken over from another
+instance does not wait for a process start (~1-2 s of imports on a loaded machine).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import itertools
+import logging
+import multiprocessing as mp
+import os
+import pickle
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from multiprocessing import shared_memory
+from multiprocessing.connection import Connection
+from multiprocessing.process import BaseProcess
+from typing import Any
+
+import numpy as np
+from monoslam.filters.camera import CameraModel
+from monoslam.tools.io.trajectory import Trajectory
+
+from .assembly import SinkFactory, TopicPut, camera_outputs, pipeline_settings
+from .codecs import DecodeLimits
+from .config import ServiceConfig
+from .errors import DropReason
+from .frames import FrontendFactory, RawSample
+from .ingest import LatestSlot, SequenceTracker
+from .pipeline import CalibrationProvider, CameraPipeline, sequence_number
+from .status import StreamStats, ThrottledLog
+
+log = logging.getLogger(__name__)
+
+_ACK_TIMEOUT_S = 5.0
+_REQUEST_TIMEOUT_S = 2.0
+
+
+@dataclass(frozen=True)
+class WorkerJob:
+    """What a worker process needs to serve one camera (pickled to it).
+
+    Attributes:
+        frontend: a picklable front-end factory (``monoslam.service.serve.FrontendSpec``,
+            a class such as ``PassThroughFrontend``).
+        backend: a ``BackendConfig`` or None.
+        sink_factories: picklable extra sink factories.
+        calibration: ``CameraModel.to_mapping()`` if already known.
+    """
+
+    camera: str
+    frontend: FrontendFactory
+    config: ServiceConfig
+    backend: Any = None
+    sink_factories: tuple[SinkFactory, ...] = ()
+    calibration: dict[str, Any] | None = None
+
+
+def check_picklable(obj: object, what: str) -> None:
+    """Worker processes receive the front-end and sink factories pickled: fail at once,
+    with a clear message, for a closure or a lambda."""
+    try:
+        pickle.dumps(obj)
+    except Exception as exc:
+        raise ValueError(
+            f"{what} {obj!r} cannot be sent to a camera worker process ({exc}); use a "
+            "class or a module-level callable object, or service.workers: thread") from exc
+
+
+# ---------------------------------------------------------------------------- child side
+def _attach(name: str) -> shared_memory.SharedMemory:
+    # The parent creates and unlinks the segment. Attaching registers it with the
+    # resource tracker again (Python < 3.13), but a spawned child shares its parent's
+    # tracker, where the name is already registered: nothing to undo here.
+    return shared_memory.SharedMemory(name=name)
+
+
+def _answer(pipeline: CameraPipeline, what: str) -> Any:
+    if what == "status":
+        return pipeline.status()
+    if what == "map":
+        return pipeline.map_message()
+    if what == "trajectory":
+        traj = pipeline.trajectory()
+        return (traj.stamps_s, traj.positions_w, traj.quats_wxyz)
+    raise ValueError(f"unknown request {what!r}")
+
+
+def worker_main(conn: Connection) -> None:
+    """Entry point of a worker process: announce readiness, wait for a :class:`WorkerJob`,
+    then serve frames until ``close`` or until the parent goes away (EOF)."""
+    from threadpoolctl import threadpool_limits
+
+    send_lock = threading.Lock()
+
+    def send(message: tuple[Any, ...]) -> None:
+        with send_lock:
+            conn.send(message)
+
+    send(("ready", os.getpid()))
+    try:
+        first = conn.recv()
+    except (EOFError, OSError):
+        return
+    if first[0] != "job":
+        return
+    job: WorkerJob = first[1]
+    cfg = job.config
+
+    def put(topic: str, payload: bytes, attachment: bytes | None) -> None:
+        send(("put", topic, payload, attachment))
+
+    with threadpool_limits(limits=1):
+        handlers, sinks = camera_outputs(job.camera, cfg, put, backend=job.backend,
+                                         sink_factories=job.sink_factories)
+        calibration = (CameraModel.from_mapping(job.calibration)
+                       if job.calibration is not None else None)
+        pipeline = CameraPipeline(
+            job.camera, job.frontend,
+            limits=DecodeLimits(cfg.max_payload_bytes, cfg.max_image_pixels),
+            calibration=calibration, result_handlers=handlers, sinks=sinks,
+            **pipeline_settings(cfg))
+        gc.collect()
+        gc.freeze()  # as in the service process: no full collections over library objects
+        shm: shared_memory.SharedMemory | None = None
+        try:
+            while True:
+                try:
+                    message = conn.recv()
+                except (EOFError, OSError):
+                    break
+                kind = message[0]
+                if kind == "frame":
+                    _, name, n, sample_kind, attachment, received_ns = message
+                    if shm is None or shm.name != name:
+                        if shm is not None:
+                            shm.close()
+                        shm = _attach(name)
+                    payload = bytes(shm.buf[:n])  # type: ignore[index]
+                    send(("ack",))
+                    pipeline.submit(RawSample(job.camera, sample_kind, payload, attachment,
+                                              received_ns), count_arrival=False)
+                elif kind == "calibration":
+                    pipeline.set_calibration(CameraModel.from_mapping(message[1]))
+                elif kind == "reset":
+                    pipeline.request_reset()
+                elif kind == "request":
+                    _, request_id, what = message
+                    try:
+                        send(("reply", request_id, _answer(pipeline, what)))
+                    except Exception as exc:  # a reply must never end the worker
+                        send(("reply", request_id, {"error": f"{type(exc).__name__}: {exc}"}))
+                elif kind == "close":
+                    break
+        finally:
+            pipeline.close()
+            if shm is not None:
+                shm.close()
+            with contextlib.suppress(Exception):
+                send(("closed",))
+
+
+# ---------------------------------------------------------------------------- parent side
+class WorkerHandle:
+    """A started worker process and the parent's end of its pipe."""
+
+    def __init__(self, context: Any) -> None:
+        parent, child = context.Pipe(duplex=True)
+        self.conn: Connection = parent
+        self.process: BaseProcess = context.Process(target=worker_main, args=(child,),
+                                                    name="monoslam-worker", daemon=False)
+        self.process.start()
+        child.close()
+        self.pid = self.process.pid
+
+    def wait_ready(self, timeout_s: float) -> bool:
+        """True once the worker has started (its first message)."""
+        if not self.conn.poll(timeout_s):
+            return False
+        try:
+            message = self.conn.recv()
+        except (EOFError, OSError):
+            return False
+        return bool(message and message[0] == "ready")
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        with contextlib.suppress(Exception):
+            self.conn.send(("close",))
+        self.process.join(timeout_s)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join(1.0)
+        self.conn.close()
+
+
+class WorkerPool:
+    """Starts worker processes, keeping ``spare`` of them started in advance."""
+
+    def __init__(self, spare: int = 1, start_timeout_s: float = 60.0) -> None:
+        self._context = mp.get_context("spawn")
+        self._spare = spare
+        self._start_timeout_s = start_timeout_s
+        self._lock = threading.Lock()
+        self._ready: list[WorkerHandle] = []
+        self._closed = False
+        self._refill = threading.Thread(target=self._fill, name="worker-pool", daemon=True)
+        self._refill.start()
+
+    def _fill(self) -> None:
+        while True:
+            with self._lock:
+                if self._closed or len(self._ready) >= self._spare:
+                    return
+            handle = WorkerHandle(self._context)
+            ok = handle.wait_ready(self._start_timeout_s)
+            with self._lock:
+                if self._closed or not ok:
+                    handle.stop(1.0)
+                    return
+                self._ready.append(handle)
+
+    def take(self) -> WorkerHandle:
+        """A started worker (the spare one if ready, else a new one); refills the spare."""
+        with self._lock:
+            handle = self._ready.pop(0) if self._ready else None
+            closed = self._closed
+        if handle is None:
+            if closed:
+                raise RuntimeError("worker pool is closed")
+            handle = WorkerHandle(self._context)
+            if not handle.wait_ready(self._start_timeout_s):
+                handle.stop(1.0)
+                raise RuntimeError("a camera worker process did not start")
+        if self._spare and not self._refill.is_alive():
+            self._refill = threading.Thread(target=self._fill, name="worker-pool",
+                                            daemon=True)
+            self._refill.start()
+        return handle
+
+    def wait_spare(self, timeout_s: float) -> bool:
+        """Block until the spare workers have started (True) or the timeout."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._lock:
+                if len(self._ready) >= self._spare or self._closed:
+                    return True
+            time.sleep(0.02)
+        return False
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            ready, self._ready = self._ready, []
+        for handle in ready:
+            handle.stop(2.0)
+
+
+def merge_status(worker: dict[str, Any], parent: dict[str, Any]) -> dict[str, Any]:
+    """One status message from the worker's (processing, its drops) and the parent's
+    (arrival: received, sequence gaps, frames superseded before the handover, no
+    calibration) counters."""
+    out = dict(worker)
+    for key in ("uptime_s", "fps_in", "frames_received", "sequence_gaps"):
+        out[key] = parent[key]
+    dropped: Counter[str] = Counter(worker.get("dropped") or {})
+    dropped.update(parent.get("dropped") or {})
+    out["dropped"] = dict(sorted(dropped.items()))
+    out["frames_dropped"] = int(sum(dropped.values()))
+    return out
+
+
+class ProcessPipeline:
+    """The service process's side of one camera served by a worker process; the same
+    interface the node uses for an in-process :class:`CameraPipeline` (``submit``,
+    ``request_reset``, ``status``, ``trajectory``, ``map_message``, ``close``).
+
+    Args:
+        job: what the worker runs (its calibration is filled in here).
+        pool: where worker processes come from (also after a worker died).
+        put: publishes a worker's output (the camera's zenoh publishers).
+        calibration: known calibration, else ``calibration_provider`` is asked (at most
+            every ``calibration_retry_s``) before frames are handed over.
+    """
+
+    def __init__(self, job: WorkerJob, pool: WorkerPool, put: TopicPut, *,
+                 calibration: CameraModel | None = None,
+                 calibration_provider: CalibrationProvider | None = None,
+                 calibration_retry_s: float = 2.0) -> None:
+        self.camera = job.camera
+        self._job = job
+        self._pool = pool
+        self._put = put
+        self._calibration = calibration
+        self._calibration_provider = calibration_provider
+        self._calibration_retry_s = calibration_retry_s
+        self._next_calibration_try_s = 0.0
+        self.stats = StreamStats(job.camera, job.config.latency_window)
+        self._warn = ThrottledLog(log, job.config.log_every_s)
+        self._sequence = SequenceTracker()
+        self._raw: LatestSlot[RawSample] = LatestSlot(self._on_busy)
+        self._ack = threading.Event()
+        self._send_lock = threading.Lock()
+        self._replies: dict[int, Any] = {}
+        self._reply_events: dict[int, threading.Event] = {}
+        self._request_ids = itertools.count()
+        self._closing = threading.Event()
+        self._shm: shared_memory.SharedMemory | None = None
+        self.worker_restarts = 0
+        self._last_worker_status: dict[str, Any] | None = None
+        self._worker: WorkerHandle | None = None
+        self._worker_ready = threading.Event()
+        self._reader = threading.Thread(target=self._read_loop, name=f"reader-{job.camera}",
+                                        daemon=True)
+        self._feeder = threading.Thread(target=self._feed_loop, name=f"feeder-{job.camera}",
+                                        daemon=True)
+        self._feeder.start()  # it starts the worker (never in the caller's zenoh thread)
+
+    # ------------------------------------------------------------------ worker
+    def _start_worker(self) -> WorkerHandle:
+        handle = self._pool.take()
+        calibration = self._calibration.to_mapping() if self._calibration else None
+        job = WorkerJob(self._job.camera, self._job.frontend, self._job.config,
+                        self._job.backend, self._job.sink_factories, calibration)
+        try:
+            handle.conn.send(("job", job))
+        except Exception:
+            handle.stop(1.0)
+            raise
+        self._ack.set()  # the (new) worker holds no buffer
+        log.info("camera %s: worker process %s", self.camera, handle.pid)
+        return handle
+
+    def _send(self, message: tuple[Any, ...]) -> bool:
+        worker = self._worker
+        if worker is None:
+            return False
+        try:
+            with self._send_lock:
+                worker.conn.send(message)
+            return True
+        except (OSError, ValueError, EOFError):
+            return False
+
+    def _read_loop(self) -> None:
+        while not self._closing.is_set():
+            assert self._worker is not None
+            try:
+                message = self._worker.conn.recv()
+            except (EOFError, OSError):
+                if self._closing.is_set():
+                    return
+                self._restart_worker()
+                continue
+            try:
+                self._dispatch(message)
+            except Exception as exc:  # a bad output must not stop the camera
+                self._warn.warning("reader", f"camera {self.camera}: {type(exc).__name__}: "
+                                   f"{exc}")
+
+    def _dispatch(self, message: tuple[Any, ...]) -> None:
+        kind = message[0]
+        if kind == "put":
+            _, topic, payload, attachment = message
+            self._put(topic, payload, attachment)
+        elif kind == "ack":
+            self._ack.set()
+        elif kind == "reply":
+            _, request_id, value = message
+            event = self._reply_events.get(request_id)
+            if event is not None:
+                self._replies[request_id] = value
+                event.set()
+
+    def _restart_worker(self) -> None:
+        """The worker died (killed, crashed): count it, start another one."""
+        self.worker_restarts += 1
+        self.stats.dropped(DropReason.WORKER_LOST)  # the frame it may have held
+        dead = self._worker
+        assert dead is not None
+        log.error("camera %s: worker process %s ended unexpectedly (exit code %s); "
+                  "starting another", self.camera, dead.pid, dead.process.exitcode)
+        with contextlib.suppress(Exception):
+            dead.stop(1.0)
+        while not self._closing.is_set():
+            try:
+                self._worker = self._start_worker()
+                return
+            except Exception as exc:
+                self._warn.warning("restart", f"camera {self.camera}: no worker: {exc}")
+                time.sleep(0.5)
+
+    def _request(self, what: str, timeout_s: float = _REQUEST_TIMEOUT_S) -> Any:
+        request_id = next(self._request_ids)
+        event = threading.Event()
+        self._reply_events[request_id] = event
+        try:
+            if not self._send(("request", request_id, what)) or not event.wait(timeout_s):
+                return None
+            return self._replies.pop(request_id, None)
+        finally:
+            self._reply_events.pop(request_id, None)
+
+    # ------------------------------------------------------------------ frames
+    def submit(self, sample: RawSample) -> None:
+        """Called from the transport's thread; never blocks (as CameraPipeline.submit)."""
+        self.stats.received()
+        seq = sequence_number(sample)
+        if seq is not None:
+            gap = self._sequence.missing(seq)
+            if gap:
+                self.stats.sequence_gap(gap)
+        self._raw.put(sample)
+
+    def _on_busy(self, _item: object) -> None:
+        self.stats.dropped(DropReason.BUSY)
+
+    def _camera_model(self) -> CameraModel | None:
+        if self._calibration is None and self._calibration_provider is not None:
+            now = time.monotonic()
+            if now >= self._next_calibration_try_s:
+                self._next_calibration_try_s = now + self._calibration_retry_s
+                model = self._calibration_provider(self.camera)
+                if model is not None:
+                    self._calibration = model
+                    self._send(("calibration", model.to_mapping()))
+        return self._calibration
+
+    def _buffer(self, n: int) -> shared_memory.SharedMemory:
+        if self._shm is None or self._shm.size < n:
+            old = self._shm
+            self._shm = shared_memory.SharedMemory(create=True, size=max(n, 1 << 20))
+            if old is not None:  # the worker acked the last frame in it
+                old.close()
+                old.unlink()
+        return self._shm
+
+    def _feed_loop(self) -> None:
+        while self._worker is None and not self._raw.closed:
+            try:
+                self._worker = self._start_worker()
+            except Exception as exc:
+                self._warn.warning("start", f"camera {self.camera}: no worker: {exc}")
+                time.sleep(0.5)
+        self._reader.start()
+        while not self._raw.closed:
+            sample = self._raw.take(0.25)
+            if sample is None:
+                continue
+            if self._camera_model() is None:
+                self.stats.dropped(DropReason.NO_CALIBRATION)
+                self._warn.warning("no-calibration", f"camera {self.camera}: dropped a "
+                                   "frame: no calibration for this camera yet")
+                continue
+            if not self._ack.wait(_ACK_TIMEOUT_S):
+                self.stats.dropped(DropReason.WORKER_LOST)
+                continue
+            n = len(sample.payload)
+            shm = self._buffer(n)
+            shm.buf[:n] = sample.payload  # type: ignore[index]
+            self._ack.clear()
+            if not self._send(("frame", shm.name, n, sample.kind, sample.attachment,
+                               sample.received_ns)):
+                self._ack.set()
+                self.stats.dropped(DropReason.WORKER_LOST)
+
+    # ------------------------------------------------------------------ interface
+    def request_reset(self) -> None:
+        self._send(("reset",))
+
+    def status(self) -> dict[str, object]:
+        parent = self.stats.snapshot()
+        worker = self._request("status")
+        if isinstance(worker, dict) and "schema" in worker:
+            self._last_worker_status = worker
+        base = self._last_worker_status or parent
+        message = merge_status(base, parent)
+        message["worker"] = {"pid": self._worker.pid if self._worker else None,
+                             "restarts": self.worker_restarts,
+                             "responsive": worker is not None}
+        return message
+
+    def trajectory(self) -> Trajectory:
+        reply = self._request("trajectory")
+        if not isinstance(reply, tuple):
+            return Trajectory(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 4)))
+        return Trajectory(*reply)
+
+    def map_message(self) -> dict[str, object]:
+        reply = self._request("map")
+        return reply if isinstance(reply, dict) else {"camera": self.camera, "features": []}
+
+    def close(self, timeout_s: float = 5.0) -> Trajectory:
+        """Stop the feeder, let the worker finish its frame and sinks, stop it; returns
+        the camera's trajectory (fetched before the worker stops)."""
+        self._raw.close()
+        self._feeder.join(timeout_s)
+        traj = self.trajectory()
+        self._closing.set()
+        if self._worker is not None:
+            self._worker.stop(timeout_s)
+        if self._reader.is_alive():
+            self._reader.join(timeout_s)
+        if self._shm is not None:
+            self._shm.close()
+            with contextlib.suppress(FileNotFoundError):
+                self._shm.unlink()
+            self._shm = None
+        return traj
+
+
+def start_process_pipeline(camera: str, pool: WorkerPool, put: TopicPut, *,
+                           frontend: FrontendFactory, config: ServiceConfig,
+                           backend: Any = None, sink_factories: Sequence[SinkFactory] = (),
+                           calibration: CameraModel | None = None,
+                           calibration_provider: Callable[[str], CameraModel | None]
+                           | None = None) -> ProcessPipeline:
+    """A :class:`ProcessPipeline` for ``camera``."""
+    job = WorkerJob(camera, frontend, config, backend, tuple(sink_factories))
+    return ProcessPipeline(job, pool, put, calibration=calibration,
+                           calibration_provider=calibration_provider)

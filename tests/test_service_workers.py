@@ -1,0 +1,104 @@
+"""The service with each camera in its own worker process (the default), over loopback
+zenoh: poses, merged status, queryables, reset, a worker killed mid-run; and wildcard
+queries (``monoslam/**`` and friends) answered without a callback raising."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from monoslam.service.client import PoseWatcher, query
+from monoslam.service.messages import from_json
+from monoslam.service.node import ServiceNode
+from monoslam.service.publisher import CameraPublisher, PublishOptions
+from test_service_doubles import CAMERA, FakeFrontend, frame_image, wait_until
+from test_service_net import CONFIG, ListSource, Net, fake_factory, net  # noqa: F401
+
+pytestmark = pytest.mark.timeout(90)
+
+PROCESS = replace(CONFIG, workers="process", annotated_rate_hz=0.0)
+
+
+def test_worker_process_serves_poses_status_and_queries(net: Net) -> None:  # noqa: F811
+    with ServiceNode(net.service, PROCESS, FakeFrontend, effective_config="x: 1\n") as node:
+        watcher = PoseWatcher(net.client, "cam0")
+        publisher = CameraPublisher(net.client, PublishOptions(camera="cam0", rate_hz=50.0),
+                                    CAMERA)  # answers the calibration query
+        assert publisher.wait_for_subscriber(5.0, threading.Event())
+        publisher.run(ListSource(20, fps=30.0))
+        assert wait_until(lambda: watcher.pose_count("cam0") >= 15, 30.0)
+
+        def settled() -> bool:
+            st = watcher.status("cam0") or {}
+            return (st.get("frames_received") == 20 and st["frames_processed"]
+                    + st["frames_dropped"] == 20 and st["frames_processed"]
+                    == watcher.pose_count("cam0"))
+
+        assert wait_until(settled, 10.0), watcher.status("cam0")
+        status = watcher.status("cam0")
+        assert status is not None
+        assert status["worker"]["pid"] != os.getpid() and status["worker"]["restarts"] == 0
+        assert set(status["dropped"]) <= {"busy"}
+        traj = watcher.trajectory("cam0")
+        assert traj.positions_w[:, 0] == pytest.approx(0.01 * traj.stamps_s)
+        lines = [ln for ln in query(net.client, "monoslam/cam0/trajectory")[0][1]
+                 .decode().splitlines() if not ln.startswith("#")]
+        assert len(lines) == status["frames_processed"]
+        assert from_json(query(net.client, "monoslam/cam0/map")[0][1])["features"][0]["id"] == 1
+        assert from_json(query(net.client, "monoslam/cam0/reset")[0][1])["reset"] is True
+
+        # the worker dies: another one takes over the camera, frames keep becoming poses
+        pipeline = node.pipeline("cam0")
+        os.kill(status["worker"]["pid"], signal.SIGKILL)
+        assert wait_until(lambda: pipeline.worker_restarts == 1, 10.0)
+        before = watcher.pose_count("cam0")
+        for i in range(200):
+            publisher.publish(frame_image(i), 10.0 + i / 30.0)
+            if watcher.pose_count("cam0") >= before + 5:
+                break
+            threading.Event().wait(0.03)
+        assert watcher.pose_count("cam0") >= before + 5
+        assert node.failures.counts() == {}
+        publisher.close()
+        watcher.close()
+
+
+@pytest.mark.parametrize("workers", ["thread", "process"])
+def test_wildcard_queries_are_answered(net: Net, workers: str) -> None:  # noqa: F811
+    config = replace(CONFIG, workers=workers, annotated_rate_hz=0.0)
+    factory = fake_factory() if workers == "thread" else FakeFrontend
+    made_resets = []
+    with ServiceNode(net.service, config, factory, effective_config="x: 1\n",
+                     calibrations={"cam0": CAMERA, "cam1": CAMERA}) as node:
+        watcher = PoseWatcher(net.client, "*")
+        pubs = [CameraPublisher(net.client, PublishOptions(camera=c)) for c in ("cam0", "cam1")]
+        for p in pubs:
+            assert p.wait_for_subscriber(5.0, threading.Event())
+        for i in range(3):
+            for p in pubs:
+                p.publish(frame_image(i), 1.0 + i)
+        assert wait_until(lambda: watcher.pose_count("cam0") >= 1
+                          and watcher.pose_count("cam1") >= 1, 30.0)
+        everything = query(net.client, "monoslam/**")
+        keys = sorted(k for k, _ in everything)
+        assert keys == sorted(f"monoslam/{c}/{t}" for c in ("cam0", "cam1")
+                              for t in ("config", "map", "reset", "trajectory"))
+        resets = [from_json(v) for k, v in everything if k.endswith("/reset")]
+        assert all(r["reset"] is False for r in resets)  # a wildcard resets nothing
+        assert {k for k, _ in query(net.client, "monoslam/cam0/*")} == {
+            f"monoslam/cam0/{t}" for t in ("config", "map", "reset", "trajectory")}
+        assert len(query(net.client, "**")) == 8
+        assert len(query(net.client, "monoslam/*/tra$*")) == 2
+        assert len(query(net.client, "monoslam/$*0/map")) == 1
+        assert query(net.client, "monoslam/nocam/map") == []
+        assert query(net.client, "monoslam/cam0/map?x=1;y") != []
+        assert node.failures.counts() == {}
+        made_resets.append(True)
+        for p in pubs:
+            p.close()
+        watcher.close()
+    assert np.asarray(made_resets).all()
