@@ -8,7 +8,8 @@ import signal
 import threading
 from types import FrameType
 
-from monoslam.service.config import CameraEntry, Ros2Input
+from monoslam.filters.configuration import section_from_mapping, section_to_mapping
+from monoslam.service.config import CameraEntry, Ros2Input, ServiceConfig
 from monoslam.service.serve import FRONTENDS, frontend_factory, serve
 from monoslam.service.session import add_session_arguments, settings_from_args
 from monoslam.tools.config import add_config_arguments, config_from_args, config_to_yaml
@@ -29,6 +30,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="ekf (default) or none (identity poses: measures the service)")
     parser.add_argument("--save-trajectory", metavar="FILE",
                         help="write the TUM trajectory on exit ({camera} is replaced)")
+    parser.add_argument("--max-cameras", type=int, metavar="N",
+                        help="serve at most N cameras (service.max_cameras; other instances "
+                             "on the network take the rest)")
+    parser.add_argument("--workers", choices=("process", "thread"),
+                        help="each camera's front end in its own process (default) or thread")
     parser.add_argument("--duration", type=float, metavar="S",
                         help="stop after S seconds (default: until SIGINT/SIGTERM)")
     add_session_arguments(parser)
@@ -50,6 +56,13 @@ def run(args: argparse.Namespace) -> int:
     if args.ros2_topic:
         changes["ros2_inputs"] = tuple(Ros2Input(*_split(t, "cam0")) for t in args.ros2_topic)
     service = dataclasses.replace(service, **changes)  # type: ignore[arg-type]
+    flags = {k: v for k, v in (("max_cameras", args.max_cameras), ("workers", args.workers))
+             if v is not None}
+    if flags:  # through the section's own checks: a bad value names the key and range
+        mapping = {**section_to_mapping(service), **flags}
+        service = dataclasses.replace(
+            section_from_mapping(ServiceConfig, mapping, "service"),
+            cameras=service.cameras, ros2_inputs=service.ros2_inputs, zenoh=service.zenoh)
     service.validate()
     for entry in service.cameras:
         entry.validate()
