@@ -26,30 +26,15 @@ class PosePublisher:
 
     def __init__(self, put: Put, ros2_put: PutWithAttachment | None = None,
                  ros2_codec: Ros2Codec | None = None, frame_id: str = "world",
-                 gid: bytes = b"\x00" * 16, matching: Callable[[], bool] | None = None,
-                 first_wait_s: float = 0.5) -> None:
+                 gid: bytes = b"\x00" * 16) -> None:
         self._put = put
-        self._matching = matching
-        self._first_wait_s = first_wait_s
         self._ros2_put = ros2_put
         self._ros2 = ros2_codec or Ros2Codec()
         self._frame_id = frame_id
         self._gid = gid
         self._ros2_seq = 0
 
-    def _wait_for_subscribers(self) -> None:
-        """Before the first pose only: zenoh routes a new publisher's samples once the
-        peers have answered its interest, so poses put right after the declaration were
-        lost in our tests. Wait (at most ``first_wait_s``) until a subscriber matches."""
-        matching, self._matching = self._matching, None
-        if matching is None:
-            return
-        deadline = time.monotonic() + self._first_wait_s
-        while not matching() and time.monotonic() < deadline:
-            time.sleep(0.005)
-
     def __call__(self, frame: ProcessedFrame) -> None:
-        self._wait_for_subscribers()
         message = pose_message(frame.camera, frame.estimate, frame.seq, frame.latency_ms,
                                frame.sent_ns)
         self._put(safe_json(message))

@@ -13,6 +13,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -191,19 +192,26 @@ class CameraPublisher:
         stats.elapsed_s = time.monotonic() - t0
         return stats
 
-    def wait_for_subscriber(self, timeout_s: float, stop: threading.Event,
-                            settle_s: float = 0.5) -> bool:
-        """Wait until some subscriber matches the image key (True) or the timeout, then
-        ``settle_s`` more: in our runs against a freshly started ``monoslam serve``, frames
-        put in the first ~0.5 s after the match was reported never arrived (15 of 15 at
-        30 Hz), and none were lost with this pause."""
+    def has_subscriber(self) -> bool:
+        """True when a subscriber matches the image key. (``Publisher.matching_status``
+        is a ``MatchingStatus`` object, always truthy: its ``matching`` field is the
+        answer. Testing the object itself made the old wait return at once, and the
+        frames sent before the service had subscribed were lost: the "first 0.5 s".)"""
+        status: Any = self._publisher.matching_status  # the stubs say bool; it is not
+        return bool(status.matching)
+
+    def wait_for_subscriber(self, timeout_s: float, stop: threading.Event) -> bool:
+        """Wait until some subscriber matches the image key (True) or the timeout.
+
+        zenoh reports the match once the subscriber's declaration has reached this
+        session, i.e. once its samples are routed to that subscriber: no pause after it
+        is needed (``tests/test_service_publisher.py`` checks that frame 0 arrives)."""
         deadline = time.monotonic() + timeout_s
         while not stop.is_set() and time.monotonic() < deadline:
-            if self._publisher.matching_status:
-                stop.wait(settle_s)
+            if self.has_subscriber():
                 return True
-            stop.wait(0.05)
-        return bool(self._publisher.matching_status)
+            stop.wait(0.005)
+        return self.has_subscriber()
 
     def close(self) -> None:
         for entity in self._declared:

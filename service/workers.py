@@ -118,6 +118,12 @@ def worker_main(conn: Connection) -> None:
         with send_lock:
             conn.send(message)
 
+    # Warm up before announcing readiness, so that a camera's first frames are not
+    # superseded while its worker is still importing or collecting garbage.
+    import monoslam.filters.frontend  # noqa: F401  (the EKF front end's modules)
+
+    gc.collect()
+    gc.freeze()  # as in the service process: no full collections over library objects
     send(("ready", os.getpid()))
     try:
         first = conn.recv()
@@ -141,8 +147,6 @@ def worker_main(conn: Connection) -> None:
             limits=DecodeLimits(cfg.max_payload_bytes, cfg.max_image_pixels),
             calibration=calibration, result_handlers=handlers, sinks=sinks,
             **pipeline_settings(cfg))
-        gc.collect()
-        gc.freeze()  # as in the service process: no full collections over library objects
         shm: shared_memory.SharedMemory | None = None
         try:
             while True:

@@ -167,7 +167,7 @@ def test_bad_input_is_counted_and_other_cameras_keep_running(net: Net) -> None:
         good = CameraPublisher(net.client, PublishOptions(camera="cam1"))
         bad = net.client.declare_publisher("monoslam/cam0/image")
         assert good.wait_for_subscriber(5.0, threading.Event())
-        assert wait_until(lambda: bad.matching_status)
+        assert wait_until(lambda: bad.matching_status.matching)
         img = frame_image(1)
         jpeg = encode_image(img, "jpeg")
 
@@ -256,12 +256,12 @@ def test_overload_latency_stays_bounded(net: Net) -> None:
         # (the publisher's congestion control may drop a few frames before the service)
         assert processed + busy >= 0.8 * 300
         assert busy > 4 * processed
-        latency = watcher.latencies_ms("cam0")[1:]  # the first pose waits for the pipeline
-        assert latency.size >= processed - 3
-        # end to end (publish -> pose received): one decode + one front-end step + transport,
-        # never a backlog (a queue would reach seconds here)
-        assert np.median(latency) < 2.5 * delay_s * 1e3
-        assert latency.max() < 5 * delay_s * 1e3
+        assert wait_until(lambda: watcher.pose_count("cam0") == processed)
+        # never a backlog: the newest frame wins, so the poses skip ahead through the
+        # sequence numbers and the last pose is of (nearly) the last frame sent
+        seqs = [int(m) for m in watcher.trajectory("cam0").stamps_s * 200.0 + 0.5]
+        assert seqs == sorted(seqs) and max(np.diff(seqs)) > 3
+        assert seqs[-1] >= 300 - 3
         publisher.close()
         watcher.close()
 
@@ -301,7 +301,7 @@ def test_ros2_cdr_path(net: Net) -> None:
         assert rcam is not None
         garbage = net.client.declare_publisher(
             "0/camera/image_raw/sensor_msgs::msg::dds_::Image_/RIHS01_x")
-        assert wait_until(lambda: garbage.matching_status)
+        assert wait_until(lambda: garbage.matching_status.matching)
         garbage.put(b"\x00" * 7)
         assert wait_until(lambda: rcam.stats.drop_count(DropReason.DECODE_FAILED) == 1)
         raw.publish(frame_image(9), 5.0)

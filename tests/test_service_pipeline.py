@@ -67,9 +67,7 @@ def test_latest_slot_newest_wins() -> None:
 def test_latest_slot_take_wakes_on_put() -> None:
     slot: LatestSlot[str] = LatestSlot()
     threading.Timer(0.05, slot.put, args=("x",)).start()
-    t0 = time.monotonic()
-    assert slot.take(2.0) == "x"
-    assert time.monotonic() - t0 < 1.0
+    assert slot.take(None) == "x"  # no timeout: only the put can end the wait
 
 
 def test_stream_gate_order_duplicates_restarts() -> None:
@@ -227,31 +225,32 @@ def test_overload_drops_instead_of_queueing() -> None:
         assert wait_until(lambda: pipe.status()["frames_processed"]
                           + pipe.stats.drop_count(DropReason.BUSY) == n)
         processed = pipe.stats.processed_count
-        assert processed <= sent_s / delay_s + 2
-        assert processed >= 0.3 * sent_s / delay_s
+        assert processed <= sent_s / delay_s + 2  # (load can only lower it)
         assert processed < n / 2
         assert pipe.stats.drop_count(DropReason.BUSY) == n - processed
         assert pipe.status()["sequence_gaps"] == 0  # superseded is not lost
-        totals = [r.latency_ms["total"] for r in results]
-        # bounded by a front-end step plus a decode, never by a backlog (which would reach
-        # (n - processed) * delay_s, seconds, by the end); slack for a loaded machine
-        assert np.median(totals) < 2.5 * delay_s * 1e3
-        assert max(totals) < 20 * delay_s * 1e3  # a backlog would be ~4 s
-        assert results[-1].seq >= n - 3  # the newest frame was the last one processed
+        # no backlog: frames are taken newest first, so the processed sequence numbers
+        # skip ahead, and the last frame sent is (nearly) the last one processed
+        seqs = [r.seq for r in results]
+        assert seqs == sorted(seqs) and max(np.diff(seqs)) > 3
+        assert results[-1].seq >= n - 3
     finally:
         pipe.close()
 
 
 # ---------------------------------------------------------------------------- sinks, log
 class SlowSink:
+    """Blocks on every frame until ``gate`` is set."""
+
     name = "slow"
 
     def __init__(self) -> None:
         self.seen: list[int] = []
         self.closed = False
+        self.gate = threading.Event()
 
     def handle(self, frame) -> None:  # type: ignore[no-untyped-def]
-        time.sleep(0.1)
+        self.gate.wait(30.0)
         self.seen.append(frame.seq)
 
     def close(self) -> None:
@@ -263,13 +262,13 @@ def test_slow_sink_does_not_slow_the_worker() -> None:
     queued = QueuedSink(sink, max_frames=2)
     pipe, _ = make_pipeline(sinks=[queued])
     try:
-        t0 = time.monotonic()
         for i in range(20):
             pipe.submit(raw_sample(i, 1.0 + i * 0.01))
             assert wait_until(lambda i=i: pipe.stats.processed_count == i + 1)
-        # 20 frames through the worker in far less than the sink's 2 s of work (slack
-        # for a loaded machine): the worker never waits for the sink
-        assert time.monotonic() - t0 < 20 * 0.1 / 2
+        # all 20 frames went through the worker while the sink was blocked on its first:
+        # the worker never waits for a sink
+        assert sink.seen == []
+        sink.gate.set()
     finally:
         pipe.close()
     assert sink.closed

@@ -5,7 +5,6 @@ from __future__ import annotations
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -36,14 +35,41 @@ def test_loop_keeps_timestamps_increasing() -> None:
     assert out == pytest.approx([5.0, 5.1, 5.2, 5.3, 5.4, 5.5, 5.6])
 
 
+class FakeTime:
+    """An injected clock and a stop event whose ``wait`` advances it (no sleeping)."""
+
+    def __init__(self) -> None:
+        self.t = 100.0
+        self.waits: list[float] = []
+
+    def __call__(self) -> float:
+        return self.t
+
+    def is_set(self) -> bool:
+        return False
+
+    def wait(self, dt: float) -> bool:
+        self.waits.append(dt)
+        self.t += dt
+        return False
+
+
 def test_pacing_by_timestamps_and_by_rate() -> None:
-    t0 = time.monotonic()
-    assert len(stamps(PublishOptions(), Frames([0.0, 0.05, 0.1, 0.15]))) == 4
-    assert 0.13 < time.monotonic() - t0 < 2.0  # paced; generous for a loaded machine
-    t0 = time.monotonic()
-    out = stamps(PublishOptions(rate_hz=50.0), Frames([0.0, 10.0, 20.0, 30.0, 40.0]))
+    fake = FakeTime()
+    out = [f.stamp_s for f in paced_frames(Frames([0.0, 0.05, 0.1, 0.15]), PublishOptions(),
+                                           fake, clock=fake)]  # type: ignore[arg-type]
+    assert out == [0.0, 0.05, 0.1, 0.15]
+    assert fake.waits == pytest.approx([0.05, 0.05, 0.05])  # paced by the timestamps
+    fake = FakeTime()
+    out = [f.stamp_s for f in paced_frames(Frames([0.0, 10.0, 20.0, 30.0, 40.0]),
+                                           PublishOptions(rate_hz=50.0), fake,  # type: ignore[arg-type]
+                                           clock=fake)]
     assert out == [0.0, 10.0, 20.0, 30.0, 40.0]  # the rate does not change the stamps
-    assert 0.07 < time.monotonic() - t0 < 2.0
+    assert fake.waits == pytest.approx([0.02] * 4)
+    fake = FakeTime()
+    list(paced_frames(Frames([0.0, 1.0, 2.0]), PublishOptions(max_rate=True), fake,  # type: ignore[arg-type]
+                      clock=fake))
+    assert fake.waits == []
 
 
 def test_stop_ends_the_stream() -> None:

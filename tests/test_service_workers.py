@@ -102,3 +102,19 @@ def test_wildcard_queries_are_answered(net: Net, workers: str) -> None:  # noqa:
             p.close()
         watcher.close()
     assert np.asarray(made_resets).all()
+
+
+def test_first_frame_after_the_match_becomes_a_pose(net: Net) -> None:  # noqa: F811
+    """The publisher exists before the service: ``wait_for_subscriber`` returns once the
+    service's subscriber has matched, and the very first frame, sent alone right then,
+    is received and becomes a pose (no pause after the match)."""
+    publisher = CameraPublisher(net.client, PublishOptions(camera="cam0"), CAMERA)
+    watcher = PoseWatcher(net.client, "cam0")
+    assert not publisher.has_subscriber()
+    with ServiceNode(net.service, PROCESS, FakeFrontend):
+        assert publisher.wait_for_subscriber(30.0, threading.Event())
+        publisher.publish(frame_image(0), 0.0)
+        assert wait_until(lambda: watcher.pose_count("cam0") == 1, 20.0)
+        assert watcher.last_pose("cam0")["seq"] == 0  # type: ignore[index]
+    publisher.close()
+    watcher.close()
