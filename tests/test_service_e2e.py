@@ -93,7 +93,17 @@ def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(
             for i in range(10):
                 publisher.publish(frame_image(i), 1.0 + 0.05 * i)
                 time.sleep(0.05)
-            assert wait_until(lambda: watcher.pose_count("cam0") >= 9, 5.0)
+            # every frame is a pose or a counted drop (the first ones may be superseded
+            # while the camera's pipeline starts on a loaded machine)
+            def settled() -> bool:
+                st = watcher.status("cam0") or {}
+                return (st.get("frames_received") == 10 and st["frames_processed"]
+                        + st["frames_dropped"] == 10
+                        and watcher.pose_count("cam0") == st["frames_processed"])
+
+            assert wait_until(settled, 10.0), watcher.status("cam0")
+            n_poses = watcher.pose_count("cam0")
+            assert n_poses >= 5
             publisher.close()
             watcher.close()
         proc.send_signal(signum)
@@ -102,7 +112,7 @@ def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, output.decode()
-    assert len(read_tum(traj)) >= 9
+    assert len(read_tum(traj)) == n_poses
 
 
 @pytest.mark.timeout(120)
