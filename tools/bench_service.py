@@ -14,6 +14,7 @@ pre-rendered synthetic frames and receives the poses. Three measurements:
 
 from __future__ import annotations
 
+import itertools
 import logging
 import signal
 import subprocess
@@ -22,6 +23,7 @@ import tempfile
 import threading
 import time
 from dataclasses import asdict, dataclass, field
+from dataclasses import replace as dataclasses_replace
 from pathlib import Path
 from typing import Any
 
@@ -270,4 +272,201 @@ def format_bench(r: BenchResult) -> str:
         f"({r.rss_end_mib - r.rss_start_mib:+.1f} MiB)",
         "    RSS by frames received: " + ", ".join(f"{n}: {m} MiB" for n, m in r.rss_series_mib),
     ]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- cameras
+@dataclass(frozen=True)
+class CamerasOptions:
+    """Several cameras at once: ``cameras`` publisher processes (synthetic sequences with
+    seeds 1, 2, ...) into one ``monoslam serve``; each camera alone first when
+    ``alone_first``."""
+
+    cameras: int = 3
+    frames: int = 300
+    width: int = 320
+    height: int = 240
+    fps: float = 30.0
+    frontend: str = "ekf"
+    workers: str = "process"
+    alone_first: bool = False
+    timeout_s: float = 300.0
+
+
+@dataclass
+class CameraRun:
+    """One camera of one run: frames published, poses, losses, ATE streamed and offline."""
+
+    camera: str
+    seed: int
+    published: int = 0
+    received: int = 0
+    poses: int = 0
+    dropped: dict[str, int] = field(default_factory=dict)
+    losses: int = 0
+    ate_streamed_m: float = float("nan")
+    ate_offline_m: float = float("nan")
+    path_m: float = float("nan")
+    frontend_ms_median: float = float("nan")
+
+    @property
+    def kept(self) -> float:
+        return self.poses / self.published if self.published else 0.0
+
+
+@dataclass
+class CamerasResult:
+    options: dict[str, Any]
+    together: list[CameraRun] = field(default_factory=list)
+    alone: list[CameraRun] = field(default_factory=list)
+    load_before: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    load_after: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "monoslam.tools.cli", *args]
+
+
+def _synth_spec(o: CamerasOptions, seed: int) -> str:
+    return (f"synthetic:frames={o.frames},width={o.width},height={o.height},fps={o.fps},"
+            f"seed={seed}")
+
+
+def _stream_cameras(o: CamerasOptions, seeds: list[int], workdir: Path) -> list[CameraRun]:
+    """One run: serve + one publisher process per seed; poses and losses per camera."""
+    port = free_loopback_port()
+    runs = {f"cam{s}": CameraRun(f"cam{s}", s) for s in seeds}
+    states: dict[str, list[str]] = {c: [] for c in runs}
+    lock = threading.Lock()
+
+    def on_pose(message: dict[str, Any]) -> None:
+        with lock:
+            states.setdefault(str(message.get("camera")), []).append(str(message.get("state")))
+
+    config = workdir / "service.yaml"
+    config.write_text("service:\n  status_period_s: 0.5\n  map_rate_hz: 0.0\n"
+                      f"  workers: {o.workers}\n  spare_workers: {len(seeds)}\n")
+    logs = [(workdir / f"{name}.log").open("wb") for name in ("serve", *runs)]
+    serve = subprocess.Popen(_cli("serve", "--config", str(config), "--frontend", o.frontend,
+                                  "-l", f"tcp/127.0.0.1:{port}", "--no-multicast"),
+                             stdout=logs[0], stderr=subprocess.STDOUT)
+    publishers: list[subprocess.Popen[bytes]] = []
+    try:
+        with open_session(loopback_settings(port, listen=False)) as session:
+            watcher = PoseWatcher(session, "*", on_pose=on_pose)
+            for (camera, run), log_file in zip(runs.items(), logs[1:], strict=True):
+                publishers.append(subprocess.Popen(
+                    _cli("publish", _synth_spec(o, run.seed), "-e", f"tcp/127.0.0.1:{port}",
+                         "--no-multicast", "--camera", camera, "--wait-subscriber", "120"),
+                    stdout=log_file, stderr=subprocess.STDOUT))
+            deadline = time.monotonic() + o.timeout_s
+            while any(p.poll() is None for p in publishers) and time.monotonic() < deadline:
+                time.sleep(0.2)
+            for camera in runs:
+                _settle(watcher, camera, quiet_s=1.0)
+            for camera, run in runs.items():
+                status = watcher.status(camera) or {}
+                run.received = int(status.get("frames_received", 0))
+                run.poses = watcher.pose_count(camera)
+                run.dropped = dict(status.get("dropped") or {})
+                fe = (status.get("latency_ms") or {}).get("frontend_median")
+                run.frontend_ms_median = float(fe) if fe is not None else float("nan")
+                seen = states.get(camera, [])
+                run.losses = sum(1 for a, b in itertools.pairwise(seen)
+                                 if b == "lost" and a != "lost")
+                run.published = o.frames
+                traj = watcher.trajectory(camera)
+                np.savez(workdir / f"{camera}.npz", stamps=traj.stamps_s,
+                         positions=traj.positions_w, quats=traj.quats_wxyz)
+            watcher.close()
+    finally:
+        for proc in [*publishers, serve]:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        for f in logs:
+            f.close()
+    return list(runs.values())
+
+
+def _score(o: CamerasOptions, runs: list[CameraRun], workdir: Path) -> None:
+    """ATE of the streamed poses and of the same front end run offline (after streaming,
+    so that it does not compete for the cores)."""
+    from monoslam.filters.config import FrontendConfig
+    from monoslam.service.serve import frontend_factory
+    from monoslam.tools.io.evaluation import evaluate
+    from monoslam.tools.io.trajectory import Trajectory
+    from threadpoolctl import threadpool_limits
+
+    for run in runs:
+        source = SyntheticSource(default_synthetic_options(
+            frames=o.frames, width=o.width, height=o.height, fps=o.fps, seed=run.seed))
+        gt = source.groundtruth
+        run.path_m = gt.path_length()
+        data = np.load(workdir / f"{run.camera}.npz")
+        if len(data["stamps"]) >= 3:
+            streamed = Trajectory(data["stamps"], data["positions"], data["quats"])
+            run.ate_streamed_m = float(evaluate(gt, streamed, align="sim3").ate_rmse)
+        if o.frontend != "ekf":
+            continue
+        with threadpool_limits(limits=1):
+            assert source.camera is not None
+            fe = frontend_factory("ekf", FrontendConfig())(source.camera)
+            frames = list(source.frames())
+            poses = [fe.process(f.image, f.stamp_s, i).T_w_c for i, f in enumerate(frames)]
+        offline = Trajectory.from_poses(np.array([f.stamp_s for f in frames]), np.array(poses))
+        run.ate_offline_m = float(evaluate(gt, offline, align="sim3").ate_rmse)
+
+
+def run_cameras(options: CamerasOptions, progress: bool = True) -> CamerasResult:
+    """Each camera alone (optional), then all cameras together (see CamerasOptions)."""
+    import os
+
+    result = CamerasResult(options=asdict(options), load_before=os.getloadavg())
+    seeds = list(range(1, options.cameras + 1))
+    workdir = Path(tempfile.mkdtemp(prefix="monoslam-cameras-"))
+
+    def say(text: str) -> None:
+        if progress:
+            print(text, file=sys.stderr, flush=True)
+
+    if options.alone_first:
+        for seed in seeds:
+            say(f"camera cam{seed} alone")
+            sub = workdir / f"alone{seed}"
+            sub.mkdir()
+            runs = _stream_cameras(options, [seed], sub)
+            _score(dataclasses_replace(options, frontend="none"), runs, sub)
+            result.alone.extend(runs)
+    say(f"{options.cameras} cameras together")
+    sub = workdir / "together"
+    sub.mkdir()
+    result.together = _stream_cameras(options, seeds, sub)
+    result.load_after = os.getloadavg()
+    _score(options, result.together, sub)
+    return result
+
+
+def format_cameras(r: CamerasResult) -> str:
+    o = r.options
+    alone = {run.camera: run for run in r.alone}
+    lines = [f"monoslam bench service --cameras {o['cameras']}: {o['frames']} synthetic "
+             f"{o['width']}x{o['height']} frames per camera at {o['fps']:g} Hz, one publisher "
+             f"process each, front end {o['frontend']} in {o['workers']} workers; load "
+             f"average {r.load_before[0]:.1f} before, {r.load_after[0]:.1f} after"]
+    for run in r.together:
+        ratio = run.ate_streamed_m / run.ate_offline_m if run.ate_offline_m else float("nan")
+        line = (f"  {run.camera}: {run.poses}/{run.published} frames became poses "
+                f"({100 * run.kept:.1f} %), received {run.received}, dropped {run.dropped}, "
+                f"tracking losses {run.losses}, front end median {run.frontend_ms_median:.2f} "
+                f"ms; ATE streamed {1000 * run.ate_streamed_m:.1f} mm, offline "
+                f"{1000 * run.ate_offline_m:.1f} mm (x{ratio:.2f}) over {run.path_m:.2f} m")
+        if run.camera in alone and alone[run.camera].kept > 0:
+            a = alone[run.camera]
+            line += (f"; alone {a.poses}/{a.published} ({100 * a.kept:.1f} %): together "
+                     f"keeps {100 * run.kept / a.kept:.1f} % of it")
+        lines.append(line)
     return "\n".join(lines)

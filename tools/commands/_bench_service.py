@@ -8,7 +8,14 @@ import json
 from dataclasses import asdict
 
 from monoslam.service.serve import FRONTENDS
-from monoslam.tools.bench_service import BenchOptions, format_bench, run_bench
+from monoslam.tools.bench_service import (
+    BenchOptions,
+    CamerasOptions,
+    format_bench,
+    format_cameras,
+    run_bench,
+    run_cameras,
+)
 
 NAME = "service"  # a subcommand of ``monoslam bench``
 HELP = "benchmark the live service: latency at 30 Hz, highest sustained rate, memory"
@@ -30,10 +37,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=("isam2", "batch", "fixed_lag"),
                         help="instead: front-end time at 30 Hz with this backend off, then on "
                              "(latency phase only, same frames, one invocation)")
+    parser.add_argument("--cameras", type=int, metavar="N",
+                        help="instead: N cameras at once from N publisher processes (poses "
+                             "kept, tracking losses, ATE streamed vs offline per camera)")
+    parser.add_argument("--alone-first", action="store_true",
+                        help="with --cameras: run each camera alone first (kept-frames ratio)")
+    parser.add_argument("--frames", type=int, default=300,
+                        help="with --cameras: frames per camera (default 300)")
+    parser.add_argument("--workers", choices=("process", "thread"), default="process",
+                        help="with --cameras: where the front ends run (default process)")
     parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.cameras:
+        cams = run_cameras(CamerasOptions(
+            cameras=args.cameras, frames=args.frames, width=args.width, height=args.height,
+            frontend=args.frontend, workers=args.workers, alone_first=args.alone_first))
+        print(format_cameras(cams))
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(asdict(cams), f, indent=2)
+        return 0
     if args.backend:
         return _backend_on_off(args)
     result = run_bench(BenchOptions(
