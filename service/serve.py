@@ -71,6 +71,14 @@ def trajectory_path(pattern: str, camera: str, n_cameras: int) -> Path:
     return path
 
 
+def route(settings: ZenohSettings, stop: threading.Event) -> None:
+    """Only a zenoh session (``--mode router``: a router) until ``stop``: the meeting
+    point of a small deployment, without cameras of its own."""
+    with open_session(settings) as session:
+        log.info("zenoh %s %s on %s", settings.mode, session.zid(), list(settings.listen))
+        stop.wait()
+
+
 def serve(
     config: ServiceConfig,
     frontend: FrontendFactory,

@@ -75,12 +75,33 @@ class BenchResult:
     memory_frames_received: int = 0
 
 
-def rss_mib(pid: int) -> float:
-    """Resident set size of a process (Linux /proc), MiB."""
+def _own_rss_mib(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024.0
     return float("nan")
+
+
+def _children(pid: int) -> list[int]:
+    out: list[int] = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        text = (task / "children").read_text().split()
+        out.extend(int(c) for c in text)
+    return out
+
+
+def rss_mib(pid: int) -> float:
+    """Resident set size of a process and all its descendants (the service and its
+    camera worker processes; Linux /proc), MiB."""
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            total += _own_rss_mib(p)
+            todo.extend(_children(p))
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+    return total
 
 
 class _Looper:
@@ -469,4 +490,204 @@ def format_cameras(r: CamerasResult) -> str:
             line += (f"; alone {a.poses}/{a.published} ({100 * a.kept:.1f} %): together "
                      f"keeps {100 * run.kept / a.kept:.1f} % of it")
         lines.append(line)
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- faults
+@dataclass(frozen=True)
+class FaultsOptions:
+    """A small deployment on loopback: a router process, two service instances
+    (clients of it, ``--frontend none`` unless changed), two looping synthetic publishers
+    (64x48 at 30 Hz). Faults, one after the other: a publisher SIGKILLed (and started
+    again), the instance serving a camera SIGKILLed (and started again), the router
+    SIGKILLed and started again."""
+
+    frontend: str = "none"
+    width: int = 64
+    height: int = 48
+    fps: float = 30.0
+    steady_s: float = 3.0
+    timeout_s: float = 20.0
+
+
+@dataclass
+class FaultsResult:
+    options: dict[str, Any]
+    recovery_s: dict[str, dict[str, float]] = field(default_factory=dict)
+    accounting: dict[str, dict[str, int]] = field(default_factory=dict)
+    instance_exit_codes: dict[str, int | None] = field(default_factory=dict)
+
+
+class _Deployment:
+    """The processes of the fault bench, addressable by name."""
+
+    def __init__(self, o: FaultsOptions, workdir: Path) -> None:
+        self.o = o
+        self.port = free_loopback_port()
+        self.workdir = workdir
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._logs: list[Any] = []
+
+    def _spawn(self, name: str, args: list[str]) -> None:
+        log_file = (self.workdir / f"{name}.log").open("ab")
+        self._logs.append(log_file)
+        self.procs[name] = subprocess.Popen(_cli(*args), stdout=log_file,
+                                            stderr=subprocess.STDOUT)
+
+    def router(self) -> None:
+        self._spawn("router", ["serve", "--route-only", "--mode", "router", "-l",
+                               f"tcp/127.0.0.1:{self.port}", "--no-multicast"])
+
+    def _client_args(self, name: str) -> list[str]:
+        conf = self.workdir / f"{name}.json5"
+        # a fixed zenoh id per instance (to tell them apart in the status), fast retries
+        zid = {"serveA": "aaaa", "serveB": "bbbb"}.get(name)
+        conf.write_text("{" + (f'id: "{zid}", ' if zid else "")
+                        + "connect: {retry: {period_init_ms: 100, period_max_ms: 500}}}\n")
+        return ["--mode", "client", "-e", f"tcp/127.0.0.1:{self.port}", "--no-multicast",
+                "--zenoh-config", str(conf)]
+
+    def instance(self, name: str) -> None:
+        self._spawn(name, ["serve", "--frontend", self.o.frontend, *self._client_args(name)])
+
+    def publisher(self, camera: str) -> None:
+        o = self.o
+        spec = (f"synthetic:frames=60,width={o.width},height={o.height},fps={o.fps},"
+                "supersample=1")
+        self._spawn(camera, ["publish", spec, "--camera", camera, "--loop",
+                             *self._client_args(camera)])
+
+    def kill(self, name: str) -> None:
+        proc = self.procs[name]
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+
+    def close(self) -> dict[str, int | None]:
+        codes: dict[str, int | None] = {}
+        for name, proc in self.procs.items():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+            try:
+                codes[name] = proc.wait(20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                codes[name] = None
+        for f in self._logs:
+            f.close()
+        return codes
+
+
+def _time_to_poses(watcher: PoseWatcher, cameras: list[str], t0: float,
+                   timeout_s: float, n: int = 3) -> dict[str, float]:
+    """Seconds from ``t0`` until each camera has ``n`` more poses (nan: never)."""
+    start = {c: watcher.pose_count(c) for c in cameras}
+    out = {c: float("nan") for c in cameras}
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and any(np.isnan(v) for v in out.values()):
+        for c in cameras:
+            if np.isnan(out[c]) and watcher.pose_count(c) >= start[c] + n:
+                out[c] = time.monotonic() - t0
+        time.sleep(0.01)
+    return out
+
+
+def run_faults(options: FaultsOptions, progress: bool = True) -> FaultsResult:
+    """Run the fault sequence (see FaultsOptions); recovery times in seconds from the
+    fault (or from the restart of what was killed) to the next poses."""
+    result = FaultsResult(options=asdict(options))
+    workdir = Path(tempfile.mkdtemp(prefix="monoslam-faults-"))
+    dep = _Deployment(options, workdir)
+    cams = ["cam1", "cam2"]
+    statuses: dict[tuple[str, str], dict[str, Any]] = {}
+    lock = threading.Lock()
+
+    def on_status(m: dict[str, Any]) -> None:
+        with lock:
+            statuses[(str(m.get("instance")), str(m.get("camera")))] = m
+
+    def say(text: str) -> None:
+        if progress:
+            print(text, file=sys.stderr, flush=True)
+
+    def owner(camera: str) -> str | None:
+        s = watcher.status(camera) or {}
+        return s.get("instance")
+
+    try:
+        dep.router()
+        dep.instance("serveA")
+        dep.instance("serveB")
+        for c in cams:
+            dep.publisher(c)
+        settings = dataclasses_replace(loopback_settings(dep.port, listen=False),
+                                       mode="client")
+        with open_session(settings) as session:
+            watcher = PoseWatcher(session, "*", on_status=on_status)
+            if any(np.isnan(v) for v in _time_to_poses(watcher, cams, time.monotonic(),
+                                                        120.0, n=30).values()):
+                raise RuntimeError(f"the deployment did not start (logs in {workdir})")
+            time.sleep(options.steady_s)
+
+            say("fault: publisher cam1 SIGKILLed")
+            t0 = time.monotonic()
+            dep.kill("cam1")
+            others = _time_to_poses(watcher, ["cam2"], t0, options.timeout_s, n=10)
+            t1 = time.monotonic()
+            dep.publisher("cam1")
+            back = _time_to_poses(watcher, ["cam1"], t1, options.timeout_s + 60.0)
+            result.recovery_s["publisher_killed"] = {
+                "other camera, 10 poses after the kill": others["cam2"],
+                "killed camera, from its publisher's restart": back["cam1"]}
+            time.sleep(options.steady_s)
+
+            victim = owner("cam2") or "aaaa"
+            name = "serveA" if victim == "aaaa" else "serveB"
+            say(f"fault: instance {name} (serving cam2) SIGKILLed")
+            orphaned = [c for c in cams if owner(c) == victim]
+            t0 = time.monotonic()
+            dep.kill(name)
+            taken = _time_to_poses(watcher, orphaned, t0, options.timeout_s, n=1)
+            result.recovery_s["instance_killed"] = {
+                f"{c}: next pose (taken over)": taken[c] for c in orphaned}
+            dep.instance(name)
+            time.sleep(options.steady_s + 3.0)
+
+            say("fault: router SIGKILLed and started again")
+            dep.kill("router")
+            time.sleep(0.5)
+            t0 = time.monotonic()
+            dep.router()
+            again = _time_to_poses(watcher, cams, t0, options.timeout_s + 10.0)
+            result.recovery_s["router_restarted"] = {
+                f"{c}: from the router's restart": again[c] for c in cams}
+            time.sleep(options.steady_s)
+            with lock:
+                last = dict(statuses)
+            watcher.close()
+        for (instance, camera), st in sorted(last.items()):
+            result.accounting[f"{instance}/{camera}"] = {
+                "received": int(st.get("frames_received", 0)),
+                "processed": int(st.get("frames_processed", 0)),
+                "dropped": int(st.get("frames_dropped", 0)),
+                "sequence_gaps": int(st.get("sequence_gaps", 0)),
+                "stream_restarts": int(st.get("stream_restarts", 0)),
+                "in_flight": int(st.get("frames_received", 0)) - int(
+                    st.get("frames_processed", 0)) - int(st.get("frames_dropped", 0)),
+                **{f"dropped_{k}": int(v) for k, v in (st.get("dropped") or {}).items()},
+            }
+    finally:
+        result.instance_exit_codes = dep.close()
+    return result
+
+
+def format_faults(r: FaultsResult) -> str:
+    lines = ["monoslam bench service --faults: router + 2 instances + 2 publishers "
+             "(loopback, zenoh clients of the router)"]
+    for fault, times in r.recovery_s.items():
+        lines.append(f"  {fault}: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()))
+    lines.append("  last status of each instance and camera (received = processed + dropped "
+                 "+ in flight; sequence gaps = frames that never arrived):")
+    for key, counts in r.accounting.items():
+        lines.append(f"    {key}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    lines.append(f"  exit codes at the end (SIGINT): {r.instance_exit_codes}")
     return "\n".join(lines)

@@ -11,10 +11,13 @@ from monoslam.service.serve import FRONTENDS
 from monoslam.tools.bench_service import (
     BenchOptions,
     CamerasOptions,
+    FaultsOptions,
     format_bench,
     format_cameras,
+    format_faults,
     run_bench,
     run_cameras,
+    run_faults,
 )
 
 NAME = "service"  # a subcommand of ``monoslam bench``
@@ -46,10 +49,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --cameras: frames per camera (default 300)")
     parser.add_argument("--workers", choices=("process", "thread"), default="process",
                         help="with --cameras: where the front ends run (default process)")
+    parser.add_argument("--faults", action="store_true",
+                        help="instead: publisher / instance / router killed in a small "
+                             "deployment; recovery times and frame accounting")
     parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.faults:
+        faults = run_faults(FaultsOptions(frontend=args.frontend if args.frontend != "ekf"
+                                          else "none"))
+        print(format_faults(faults))
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(asdict(faults), f, indent=2)
+        return 0
     if args.cameras:
         cams = run_cameras(CamerasOptions(
             cameras=args.cameras, frames=args.frames, width=args.width, height=args.height,

@@ -10,7 +10,7 @@ from types import FrameType
 
 from monoslam.filters.configuration import section_from_mapping, section_to_mapping
 from monoslam.service.config import CameraEntry, Ros2Input, ServiceConfig
-from monoslam.service.serve import FRONTENDS, frontend_factory, serve
+from monoslam.service.serve import FRONTENDS, frontend_factory, route, serve
 from monoslam.service.session import add_session_arguments, settings_from_args
 from monoslam.tools.config import add_config_arguments, config_from_args, config_to_yaml
 
@@ -35,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "on the network take the rest)")
     parser.add_argument("--workers", choices=("process", "thread"),
                         help="each camera's front end in its own process (default) or thread")
+    parser.add_argument("--route-only", action="store_true",
+                        help="serve no camera: only route (with --mode router, the router of "
+                             "a small deployment whose instances and cameras are its clients)")
     parser.add_argument("--duration", type=float, metavar="S",
                         help="stop after S seconds (default: until SIGINT/SIGTERM)")
     add_session_arguments(parser)
@@ -80,6 +83,9 @@ def run(args: argparse.Namespace) -> int:
         timer.daemon = True
         timer.start()
     try:
+        if args.route_only:
+            route(service.zenoh, stop)
+            return 0
         serve(service, frontend_factory(args.frontend, config.frontend, service.frontend_seed),
               stop, effective_config=config_to_yaml(config),
               save_trajectory=args.save_trajectory, backend=config.backend)
