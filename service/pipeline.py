@@ -318,6 +318,9 @@ class CameraPipeline:
     def status(self) -> dict[str, object]:
         """The status message of this camera (rates since the previous call)."""
         message = self.stats.snapshot()
+        relocalisations = getattr(self._frontend, "n_relocalisations", None)
+        if relocalisations is not None:  # front ends with a relocalisation map
+            message["relocalisations"] = int(relocalisations)
         if self.sinks:
             message["sinks"] = {s.sink.name: s.counts() for s in self.sinks}
         return message

@@ -23,6 +23,7 @@ class FakeFrontend:
         self.camera = camera
         self.delay_s = delay_s
         self.resets = 0
+        self.n_relocalisations = 0  # as monoslam's Frontend counts them
         self.frames: list[int] = []
         self.lock = threading.Lock()
 

@@ -342,3 +342,28 @@ def test_any_sample_is_decoded_or_rejected_with_a_reason(
         assert isinstance(exc.reason, DropReason)
     else:
         assert frame.gray.shape == (CAMERA.height, CAMERA.width)
+
+
+def test_relocalisations_are_reported() -> None:
+    from monoslam.service.messages import pose_message
+    from monoslam.service.passthrough import PassThroughFrontend
+
+    results = []
+    pipe, frontends = make_pipeline(result_handlers=[results.append])
+    try:
+        pipe.submit(raw_sample(0, 1.0))
+        assert wait_until(lambda: pipe.stats.processed_count == 1)
+        assert pipe.status()["relocalisations"] == 0
+        frontends[0].n_relocalisations = 2
+        assert pipe.status()["relocalisations"] == 2
+        message = pose_message("cam0", results[0].estimate, 0, {}, 0)
+        assert message["relocalised"] is False
+    finally:
+        pipe.close()
+    plain = CameraPipeline("cam0", PassThroughFrontend, limits=LIMITS, calibration=CAMERA)
+    try:
+        plain.submit(raw_sample(0, 1.0))
+        assert wait_until(lambda: plain.stats.processed_count == 1)
+        assert "relocalisations" not in plain.status()
+    finally:
+        plain.close()
