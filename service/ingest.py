@@ -50,6 +50,10 @@ class LatestSlot(Generic[T]):
             item, self._item = self._item, None
             return item if not self._closed else None
 
+    def empty(self) -> bool:
+        with self._cond:
+            return self._item is None
+
     def close(self) -> None:
         with self._cond:
             self._closed = True

@@ -26,6 +26,7 @@ from monoslam.filters.camera import CameraModel
 from monoslam.filters.geometry import rotmat_to_quat
 from monoslam.tools.io.trajectory import Trajectory
 
+from .arrival import ArrivalCounter, CalibrationCache, CalibrationProvider
 from .codecs import DecodeLimits, decode_gray
 from .errors import DropReason, InputError
 from .frames import (
@@ -37,31 +38,16 @@ from .frames import (
     ProcessedFrame,
     RawSample,
 )
-from .ingest import LatestSlot, SequenceTracker, StreamGate
+from .ingest import LatestSlot, StreamGate
 from .messages import map_message
 from .ros2 import COMPRESSED_IMAGE, IMAGE, Ros2Codec, unpack_rmw_attachment
 from .sinks import QueuedSink
 from .status import StreamStats, ThrottledLog
-from .wire import HEADER_FIXED_BYTES, MAGIC, unpack_header
+from .wire import unpack_header
 
 log = logging.getLogger(__name__)
 
-CalibrationProvider = Callable[[str], CameraModel | None]
-"""camera name -> its calibration, or None when not (yet) known."""
-
 ResultHandler = Callable[[ProcessedFrame], None]
-
-
-def sequence_number(sample: RawSample) -> int | None:
-    """The publisher's sequence number of a raw sample without decoding it (monoslam
-    header or rmw_zenoh attachment), or None."""
-    if sample.kind == SAMPLE_MONOSLAM:
-        a = sample.attachment
-        if a is None or len(a) < HEADER_FIXED_BYTES or a[:4] != MAGIC:
-            return None
-        return int.from_bytes(a[8:16], "little")
-    rmw = unpack_rmw_attachment(sample.attachment)
-    return rmw[0] if rmw is not None else None
 
 
 class PoseTrack:
@@ -116,14 +102,12 @@ class CameraPipeline:
         self.stats = StreamStats(camera, latency_window)
         self._factory = frontend_factory
         self._limits = limits
-        self._calibration = calibration
-        self._calibration_provider = calibration_provider
-        self._calibration_retry_s = calibration_retry_s
-        self._next_calibration_try_s = 0.0
+        self._calibration = CalibrationCache(camera, calibration, calibration_provider,
+                                             calibration_retry_s)
         self._handlers = list(result_handlers)
         self.sinks = list(sinks)
         self._gate = StreamGate(publisher_timeout_s, restart_backjump_s)
-        self._sequence = SequenceTracker()
+        self._arrival = ArrivalCounter(self.stats)
         self._local_seq = 0
         self._ros2 = ros2_codec or Ros2Codec()
         self._warn = ThrottledLog(log, log_every_s)
@@ -152,18 +136,13 @@ class CameraPipeline:
         already counted (received, sequence gaps) where it arrived (a worker process's
         parent, :mod:`monoslam.service.workers`)."""
         if count_arrival:
-            self.stats.received()
-            seq = sequence_number(sample)
-            if seq is not None:
-                gap = self._sequence.missing(seq)
-                if gap:
-                    self.stats.sequence_gap(gap)
+            self._arrival.count(sample)
         self._raw.put(sample)
 
     def set_calibration(self, camera_model: CameraModel) -> None:
         """Use this calibration from the next frame on (a worker process receives it from
         its parent, which queried the publisher)."""
-        self._calibration = camera_model
+        self._calibration.model = camera_model
 
     def request_reset(self) -> None:
         """Reset the filter (and the recorded trajectory) before the next frame."""
@@ -178,17 +157,6 @@ class CameraPipeline:
         self.stats.dropped(DropReason.BUSY)
 
     # ------------------------------------------------------------------ decoding
-    def _camera_model(self) -> CameraModel | None:
-        if self._calibration is None and self._calibration_provider is not None:
-            now = time.monotonic()
-            if now >= self._next_calibration_try_s:
-                self._next_calibration_try_s = now + self._calibration_retry_s
-                self._calibration = self._calibration_provider(self.camera)
-                if self._calibration is not None:
-                    log.info("camera %s: calibration %s", self.camera,
-                             self._calibration.to_mapping())
-        return self._calibration
-
     def decode(self, sample: RawSample) -> DecodedFrame:
         """Validate and decode one sample (raises InputError with the drop reason)."""
         if not sample.payload:
@@ -206,7 +174,7 @@ class CameraPipeline:
             seq = rmw[0] if rmw is not None else self._local_seq
             sent_ns = 0
         self._local_seq += 1
-        model = self._camera_model()
+        model = self._calibration.get()
         if model is None:
             raise InputError(DropReason.NO_CALIBRATION, "no calibration for this camera yet")
         if gray.shape != (model.height, model.width):
@@ -229,17 +197,22 @@ class CameraPipeline:
     def _decode_loop(self) -> None:
         while not self._raw.closed:
             sample = self._raw.take(0.25)
-            if sample is None:
-                continue
-            try:
-                frame = self.decode(sample)
-            except InputError as exc:
-                self.drop(exc.reason, exc.detail)
-                continue
-            except Exception as exc:  # a codec bug must not stop the camera
-                self.drop(DropReason.DECODE_FAILED, f"unexpected {type(exc).__name__}: {exc}")
-                continue
-            self._decoded.put(frame)
+            if sample is not None:
+                self.decode_and_offer(sample)
+
+    def decode_and_offer(self, sample: RawSample) -> None:
+        """Decode a sample on the caller's thread and hand it to the front end (a worker
+        process does this on the thread that receives its frames: one thread hop less
+        than :meth:`submit`; its sender hands over one frame at a time)."""
+        try:
+            frame = self.decode(sample)
+        except InputError as exc:
+            self.drop(exc.reason, exc.detail)
+            return
+        except Exception as exc:  # a codec bug must not stop the camera
+            self.drop(DropReason.DECODE_FAILED, f"unexpected {type(exc).__name__}: {exc}")
+            return
+        self._decoded.put(frame)
 
     # ------------------------------------------------------------------ front end
     def _work_loop(self) -> None:
@@ -277,7 +250,7 @@ class CameraPipeline:
             "total": (end_ns - frame.received_ns) * 1e-6,
         }
         result = ProcessedFrame(self.camera, frame.seq, frame.sent_ns, estimate, frame.gray,
-                                latency, self._calibration, self._run)
+                                latency, self._calibration.model, self._run)
         T = np.asarray(estimate.T_w_c, dtype=np.float64)
         with self._lock:
             self._track.append(frame.stamp_ns * 1e-9, T[:3, 3], rotmat_to_quat(T[:3, :3]))

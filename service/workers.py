@@ -42,13 +42,14 @@ import numpy as np
 from monoslam.filters.camera import CameraModel
 from monoslam.tools.io.trajectory import Trajectory
 
+from .arrival import ArrivalCounter, CalibrationCache, CalibrationProvider
 from .assembly import SinkFactory, TopicPut, camera_outputs, pipeline_settings
 from .codecs import DecodeLimits
 from .config import ServiceConfig
 from .errors import DropReason
 from .frames import FrontendFactory, RawSample
-from .ingest import LatestSlot, SequenceTracker
-from .pipeline import CalibrationProvider, CameraPipeline, sequence_number
+from .ingest import LatestSlot
+from .pipeline import CameraPipeline
 from .status import StreamStats, ThrottledLog
 
 log = logging.getLogger(__name__)
@@ -163,8 +164,8 @@ def worker_main(conn: Connection) -> None:
                         shm = _attach(name)
                     payload = bytes(shm.buf[:n])  # type: ignore[index]
                     send(("ack",))
-                    pipeline.submit(RawSample(job.camera, sample_kind, payload, attachment,
-                                              received_ns), count_arrival=False)
+                    pipeline.decode_and_offer(RawSample(job.camera, sample_kind, payload,
+                                                        attachment, received_ns))
                 elif kind == "calibration":
                     pipeline.set_calibration(CameraModel.from_mapping(message[1]))
                 elif kind == "reset":
@@ -315,15 +316,15 @@ class ProcessPipeline:
         self._job = job
         self._pool = pool
         self._put = put
-        self._calibration = calibration
-        self._calibration_provider = calibration_provider
-        self._calibration_retry_s = calibration_retry_s
-        self._next_calibration_try_s = 0.0
+        self._calibration = CalibrationCache(job.camera, calibration, calibration_provider,
+                                             calibration_retry_s)
         self.stats = StreamStats(job.camera, job.config.latency_window)
         self._warn = ThrottledLog(log, job.config.log_every_s)
-        self._sequence = SequenceTracker()
+        self._arrival = ArrivalCounter(self.stats)
         self._raw: LatestSlot[RawSample] = LatestSlot(self._on_busy)
         self._ack = threading.Event()
+        self._handover_lock = threading.Lock()
+        self._calibration_sent = threading.Event()
         self._send_lock = threading.Lock()
         self._replies: dict[int, Any] = {}
         self._reply_events: dict[int, threading.Event] = {}
@@ -343,7 +344,8 @@ class ProcessPipeline:
     # ------------------------------------------------------------------ worker
     def _start_worker(self) -> WorkerHandle:
         handle = self._pool.take()
-        calibration = self._calibration.to_mapping() if self._calibration else None
+        model = self._calibration.model
+        calibration = model.to_mapping() if model is not None else None
         job = WorkerJob(self._job.camera, self._job.frontend, self._job.config,
                         self._job.backend, self._job.sink_factories, calibration)
         try:
@@ -427,28 +429,32 @@ class ProcessPipeline:
 
     # ------------------------------------------------------------------ frames
     def submit(self, sample: RawSample) -> None:
-        """Called from the transport's thread; never blocks (as CameraPipeline.submit)."""
-        self.stats.received()
-        seq = sequence_number(sample)
-        if seq is not None:
-            gap = self._sequence.missing(seq)
-            if gap:
-                self.stats.sequence_gap(gap)
+        """Called from the transport's thread; never blocks (as CameraPipeline.submit).
+        When the worker is idle the frame is handed over right here (one copy into
+        shared memory), else it waits in the slot for the feeder thread."""
+        self._arrival.count(sample)
+        if (self._worker_ready.is_set() and self._ack.is_set()
+                and self._calibration_sent.is_set()
+                and self._handover_lock.acquire(blocking=False)):
+            try:
+                if self._ack.is_set() and self._raw.empty():
+                    self._hand_over(sample)
+                    return
+            finally:
+                self._handover_lock.release()
         self._raw.put(sample)
 
     def _on_busy(self, _item: object) -> None:
         self.stats.dropped(DropReason.BUSY)
 
     def _camera_model(self) -> CameraModel | None:
-        if self._calibration is None and self._calibration_provider is not None:
-            now = time.monotonic()
-            if now >= self._next_calibration_try_s:
-                self._next_calibration_try_s = now + self._calibration_retry_s
-                model = self._calibration_provider(self.camera)
-                if model is not None:
-                    self._calibration = model
-                    self._send(("calibration", model.to_mapping()))
-        return self._calibration
+        known = self._calibration.model
+        model = self._calibration.get()
+        if model is not None and known is None:
+            self._send(("calibration", model.to_mapping()))
+        if model is not None:
+            self._calibration_sent.set()  # the worker has it (in its job or sent now)
+        return model
 
     def _buffer(self, n: int) -> shared_memory.SharedMemory:
         if self._shm is None or self._shm.size < n:
@@ -467,6 +473,7 @@ class ProcessPipeline:
                 self._warn.warning("start", f"camera {self.camera}: no worker: {exc}")
                 time.sleep(0.5)
         self._reader.start()
+        self._worker_ready.set()
         while not self._raw.closed:
             sample = self._raw.take(0.25)
             if sample is None:
@@ -479,14 +486,20 @@ class ProcessPipeline:
             if not self._ack.wait(_ACK_TIMEOUT_S):
                 self.stats.dropped(DropReason.WORKER_LOST)
                 continue
-            n = len(sample.payload)
-            shm = self._buffer(n)
-            shm.buf[:n] = sample.payload  # type: ignore[index]
-            self._ack.clear()
-            if not self._send(("frame", shm.name, n, sample.kind, sample.attachment,
-                               sample.received_ns)):
-                self._ack.set()
-                self.stats.dropped(DropReason.WORKER_LOST)
+            with self._handover_lock:
+                self._hand_over(sample)
+
+    def _hand_over(self, sample: RawSample) -> None:
+        """Copy the frame into shared memory and tell the worker (the caller holds the
+        hand-over lock and has seen the previous frame acked)."""
+        n = len(sample.payload)
+        shm = self._buffer(n)
+        shm.buf[:n] = sample.payload  # type: ignore[index]
+        self._ack.clear()
+        if not self._send(("frame", shm.name, n, sample.kind, sample.attachment,
+                           sample.received_ns)):
+            self._ack.set()
+            self.stats.dropped(DropReason.WORKER_LOST)
 
     # ------------------------------------------------------------------ interface
     def request_reset(self) -> None:

@@ -53,6 +53,7 @@ class BenchOptions:
     encoding: str = "mono8"
     backend: str = "none"
     latency_only: bool = False
+    workers: str = "process"
 
 
 @dataclass
@@ -164,6 +165,7 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
     workdir = Path(tempfile.mkdtemp(prefix="monoslam-bench-"))
     config = workdir / "service.yaml"
     config.write_text("service:\n  status_period_s: 0.2\n  map_rate_hz: 0.0\n"
+                      f"  workers: {options.workers}\n"
                       f"backend:\n  kind: {options.backend}\n")
     service_log = (workdir / "serve.log").open("wb")
     log.info("service log: %s", workdir / "serve.log")
@@ -271,14 +273,14 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
 def format_bench(r: BenchResult) -> str:
     o = r.options
     lines = [
-        f"monoslam bench service: front end {o['frontend']}, {o['width']}x{o['height']} "
-        f"{o['encoding']} frames, loopback tcp",
+        f"monoslam bench service: front end {o['frontend']} in {o['workers']} workers, "
+        f"{o['width']}x{o['height']} {o['encoding']} frames, loopback tcp",
         f"  latency at {o['latency_rate_hz']:g} Hz (publish -> pose received): median "
         f"{r.latency_ms_median:.2f} ms, p99 {r.latency_ms_p99:.2f} ms over {r.latency_poses} "
         f"poses; front end alone: median {r.frontend_ms_median:.2f} ms, p99 "
         f"{r.frontend_ms_p99:.2f} ms (last {o['latency_frames']} frames or fewer)",
         f"  overhead over the front end (median): "
-        f"{r.latency_ms_median - r.frontend_ms_median:.2f} ms (target <= 3 ms)",
+        f"{r.latency_ms_median - r.frontend_ms_median:.2f} ms (target <= 2 ms)",
         f"  highest sustained rate (>= {100 * o['keep_fraction']:.0f} % of frames become poses): "
         f"{r.sustained_fps:.0f} fps",
     ]

@@ -48,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=300,
                         help="with --cameras: frames per camera (default 300)")
     parser.add_argument("--workers", choices=("process", "thread"), default="process",
-                        help="with --cameras: where the front ends run (default process)")
+                        help="where the front ends run (default process)")
     parser.add_argument("--faults", action="store_true",
                         help="instead: publisher / instance / router killed in a small "
                              "deployment; recovery times and frame accounting")
@@ -78,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
     result = run_bench(BenchOptions(
         frontend=args.frontend, width=args.width, height=args.height, encoding=args.encoding,
         latency_frames=args.latency_frames, memory_frames=args.memory_frames,
+        workers=args.workers,
     ))
     print(format_bench(result))
     if args.json:
