@@ -22,6 +22,7 @@ from monoslam.service.config import ServiceConfig, ZenohSettings
 from monoslam.service.node import ServiceNode
 from monoslam.service.publisher import CameraPublisher, PublishOptions
 from monoslam.service.session import open_session
+from monoslam.tools.demo import stop_process
 from test_service_doubles import CAMERA, FakeFrontend, frame_image, wait_until
 from test_service_net import free_port
 
@@ -173,12 +174,7 @@ def test_sigkilled_instance_cameras_are_taken_over(port: int, tmp_path: Path) ->
             watcher.close()
         finally:
             for proc in procs.values():
-                if proc.poll() is None:
-                    proc.send_signal(signal.SIGINT)
-                    try:
-                        proc.wait(15)
-                    except subprocess.TimeoutExpired:
-                        proc.kill()
+                stop_process(proc, 15.0)
             watcher_session.close()
             pub_session.close()
         del hub

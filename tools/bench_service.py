@@ -32,6 +32,7 @@ from monoslam.service.client import PoseWatcher
 from monoslam.service.publisher import CameraPublisher, PublishOptions
 from monoslam.service.session import free_loopback_port, loopback_settings, open_session
 from monoslam.service.sources import SourceFrame, SyntheticSource, default_synthetic_options
+from monoslam.tools.demo import stop_process
 
 log = logging.getLogger(__name__)
 
@@ -260,12 +261,7 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
             publisher.close()
             watcher.close()
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process(proc, 15.0)
         service_log.close()
     return result
 
@@ -404,12 +400,7 @@ def _stream_cameras(o: CamerasOptions, seeds: list[int], workdir: Path) -> list[
             watcher.close()
     finally:
         for proc in [*publishers, serve]:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            stop_process(proc, 20.0)
         for f in logs:
             f.close()
     return list(runs.values())
@@ -565,15 +556,7 @@ class _Deployment:
         proc.wait(10)
 
     def close(self) -> dict[str, int | None]:
-        codes: dict[str, int | None] = {}
-        for name, proc in self.procs.items():
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-            try:
-                codes[name] = proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                codes[name] = None
+        codes = {name: stop_process(proc, 20.0) for name, proc in self.procs.items()}
         for f in self._logs:
             f.close()
         return codes

@@ -67,7 +67,8 @@ def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "monoslam.tools.cli", *args]
 
 
-def _stop(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> int | None:
+def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> int | None:
+    """SIGINT, wait ``timeout_s``, then SIGKILL; the exit code (None when killed)."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
     try:
@@ -118,7 +119,7 @@ def run_demo(options: DemoOptions, out: TextIO = sys.stdout) -> DemoResult:
             deadline = t_start + options.timeout_s
             while procs["publish"].poll() is None and time.monotonic() < deadline:
                 time.sleep(0.2)
-            result.exit_codes["publish"] = _stop(procs["publish"])
+            result.exit_codes["publish"] = stop_process(procs["publish"])
             # let the last frames through and one more status arrive
             last, stable_since = -1, time.monotonic()
             while time.monotonic() - stable_since < 1.5 and time.monotonic() < deadline:
@@ -129,8 +130,8 @@ def run_demo(options: DemoOptions, out: TextIO = sys.stdout) -> DemoResult:
             result.status = watcher.status(options.camera) or {}
             result.e2e_latency_ms = watcher.latencies_ms(options.camera)
             watcher.close()
-        result.exit_codes["watch"] = _stop(procs["watch"])
-        result.exit_codes["serve"] = _stop(procs["serve"])
+        result.exit_codes["watch"] = stop_process(procs["watch"])
+        result.exit_codes["serve"] = stop_process(procs["serve"])
     finally:
         for proc in procs.values():
             if proc.poll() is None:

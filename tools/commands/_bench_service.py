@@ -55,24 +55,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
 
 
+def _report(text: str, numbers: object, json_path: str | None) -> int:
+    """Print the summary; also write the numbers as JSON when asked."""
+    print(text)
+    if json_path:
+        with open(json_path, "w") as f:
+            json.dump(numbers, f, indent=2)
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     if args.faults:
         faults = run_faults(FaultsOptions(frontend=args.frontend if args.frontend != "ekf"
                                           else "none"))
-        print(format_faults(faults))
-        if args.json:
-            with open(args.json, "w") as f:
-                json.dump(asdict(faults), f, indent=2)
-        return 0
+        return _report(format_faults(faults), asdict(faults), args.json)
     if args.cameras:
         cams = run_cameras(CamerasOptions(
             cameras=args.cameras, frames=args.frames, width=args.width, height=args.height,
             frontend=args.frontend, workers=args.workers, alone_first=args.alone_first))
-        print(format_cameras(cams))
-        if args.json:
-            with open(args.json, "w") as f:
-                json.dump(asdict(cams), f, indent=2)
-        return 0
+        return _report(format_cameras(cams), asdict(cams), args.json)
     if args.backend:
         return _backend_on_off(args)
     result = run_bench(BenchOptions(
