@@ -92,4 +92,5 @@ def pipeline_settings(config: ServiceConfig) -> dict[str, Any]:
     return {"latency_window": config.latency_window,
             "publisher_timeout_s": config.publisher_timeout_s,
             "restart_backjump_s": config.restart_backjump_s,
-            "log_every_s": config.log_every_s}
+            "log_every_s": config.log_every_s,
+            "trajectory_max_poses": config.trajectory_max_poses}

@@ -97,6 +97,10 @@ class ServiceConfig:
         1.0, low=0.0, high=3600.0,
         doc="a timestamp this far back restarts the stream (smaller: out of order)",
     )
+    trajectory_max_poses: int = setting(
+        36_000, low=10, high=10_000_000,
+        doc="poses kept per camera for the trajectory query (the newest; 64 bytes each)",
+    )
     sink_queue_frames: int = setting(
         8, low=1, high=1024, doc="bounded queue of each estimate sink (map, backend)"
     )

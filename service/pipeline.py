@@ -51,30 +51,42 @@ ResultHandler = Callable[[ProcessedFrame], None]
 
 
 class PoseTrack:
-    """The processed poses, 64 bytes each in one growing (N, 8) array: stamp (s), position
-    (3), q_wc (w, x, y, z). Not thread-safe; the pipeline holds its lock."""
+    """The processed poses, 64 bytes each in one (N, 8) array: stamp (s), position (3),
+    q_wc (w, x, y, z). It grows up to ``max_poses``, then keeps the newest ``max_poses``
+    (a ring: memory stays bounded however long the service runs; ``dropped`` counts the
+    oldest poses forgotten). Not thread-safe; the pipeline holds its lock."""
 
-    def __init__(self, capacity: int = 1024) -> None:
-        self._rows = np.empty((capacity, 8))
+    def __init__(self, max_poses: int = 36_000, capacity: int = 1024) -> None:
+        self._max = max_poses
+        self._rows = np.empty((min(capacity, max_poses), 8))
+        self._start = 0  # index of the oldest pose once the ring is full
         self._n = 0
+        self.dropped = 0
 
     def append(self, stamp_s: float, position_w: np.ndarray, q_wc_wxyz: np.ndarray) -> None:
-        if self._n == len(self._rows):
-            self._rows = np.concatenate([self._rows, np.empty_like(self._rows)])
-        row = self._rows[self._n]
+        if self._n == len(self._rows) and self._n < self._max:
+            grown = min(2 * len(self._rows), self._max)
+            self._rows = np.concatenate([self._rows, np.empty((grown - self._n, 8))])
+        if self._n < len(self._rows):
+            row = self._rows[self._n]
+            self._n += 1
+        else:  # full: overwrite the oldest
+            row = self._rows[self._start]
+            self._start = (self._start + 1) % self._n
+            self.dropped += 1
         row[0] = stamp_s
         row[1:4] = position_w
         row[4:8] = q_wc_wxyz
-        self._n += 1
 
     def clear(self) -> None:
         self._n = 0
+        self._start = 0
 
     def __len__(self) -> int:
         return self._n
 
     def trajectory(self) -> Trajectory:
-        rows = self._rows[: self._n]
+        rows = np.roll(self._rows[: self._n], -self._start, axis=0)
         return Trajectory(rows[:, 0].copy(), rows[:, 1:4].copy(), rows[:, 4:8].copy())
 
 
@@ -96,6 +108,7 @@ class CameraPipeline:
         restart_backjump_s: float = 1.0,
         log_every_s: float = 5.0,
         calibration_retry_s: float = 2.0,
+        trajectory_max_poses: int = 36_000,
         ros2_codec: Ros2Codec | None = None,
     ) -> None:
         self.camera = camera
@@ -116,7 +129,7 @@ class CameraPipeline:
         self._reset_requested = threading.Event()
         self._run = 0  # bumped whenever the front end starts over (new map and world frame)
         self._lock = threading.Lock()
-        self._track = PoseTrack()
+        self._track = PoseTrack(trajectory_max_poses)
         self._latest: ProcessedFrame | None = None
         self._frontend: FrontendLike | None = None
         self._frontend_model: CameraModel | None = None
@@ -291,6 +304,9 @@ class CameraPipeline:
     def status(self) -> dict[str, object]:
         """The status message of this camera (rates since the previous call)."""
         message = self.stats.snapshot()
+        with self._lock:
+            message["trajectory_poses"] = len(self._track)
+            message["trajectory_dropped"] = self._track.dropped
         relocalisations = getattr(self._frontend, "n_relocalisations", None)
         if relocalisations is not None:  # front ends with a relocalisation map
             message["relocalisations"] = int(relocalisations)

@@ -367,3 +367,22 @@ def test_relocalisations_are_reported() -> None:
         assert "relocalisations" not in plain.status()
     finally:
         plain.close()
+
+
+def test_pose_track_keeps_the_newest_poses_in_bounded_memory() -> None:
+    from monoslam.service.pipeline import PoseTrack
+
+    track = PoseTrack(max_poses=5, capacity=2)
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    for i in range(4):
+        track.append(float(i), np.array([i, 0.0, 0.0]), q)
+    assert track.trajectory().stamps_s.tolist() == [0.0, 1.0, 2.0, 3.0]
+    for i in range(4, 12):
+        track.append(float(i), np.array([i, 0.0, 0.0]), q)
+    traj = track.trajectory()
+    assert traj.stamps_s.tolist() == [7.0, 8.0, 9.0, 10.0, 11.0]  # the newest, in order
+    assert traj.positions_w[:, 0].tolist() == [7.0, 8.0, 9.0, 10.0, 11.0]
+    assert len(track) == 5 and track.dropped == 7
+    track.clear()
+    track.append(20.0, np.zeros(3), q)
+    assert track.trajectory().stamps_s.tolist() == [20.0]

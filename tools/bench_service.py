@@ -528,8 +528,19 @@ class _Deployment:
                                             stderr=subprocess.STDOUT)
 
     def router(self) -> None:
+        """Start the router and wait until it listens (a zenoh client that cannot reach
+        its router at start-up fails to open; once connected it retries on its own)."""
+        import socket
+
         self._spawn("router", ["serve", "--route-only", "--mode", "router", "-l",
                                f"tcp/127.0.0.1:{self.port}", "--no-multicast"])
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:
+            with socket.socket() as sock:
+                if sock.connect_ex(("127.0.0.1", self.port)) == 0:
+                    return
+            time.sleep(0.05)
+        raise RuntimeError("the router did not start listening")
 
     def _client_args(self, name: str) -> list[str]:
         conf = self.workdir / f"{name}.json5"

@@ -49,6 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --cameras: frames per camera (default 300)")
     parser.add_argument("--workers", choices=("process", "thread"), default="process",
                         help="where the front ends run (default process)")
+    parser.add_argument("--latency-only", action="store_true",
+                        help="only the 30 Hz latency phase")
     parser.add_argument("--faults", action="store_true",
                         help="instead: publisher / instance / router killed in a small "
                              "deployment; recovery times and frame accounting")
@@ -79,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     result = run_bench(BenchOptions(
         frontend=args.frontend, width=args.width, height=args.height, encoding=args.encoding,
         latency_frames=args.latency_frames, memory_frames=args.memory_frames,
-        workers=args.workers,
+        workers=args.workers, latency_only=args.latency_only,
     ))
     print(format_bench(result))
     if args.json:
