@@ -15,9 +15,11 @@ Rules, applied by every instance to the tokens it sees:
 1. An instance claims a camera it has seen (frames within ``seen_timeout_s``) or was
    configured with, when nobody owns it, nobody with a lower zenoh id claims it, and it
    serves fewer than ``max_cameras``.
-2. If other instances are alive, it waits ``settle_s`` after declaring the claim; then,
-   if still nobody owns the camera and no lower zenoh id claims it, it declares the owner
-   token, drops the claim and starts serving. Alone, it serves at once.
+2. If another instance was ever seen, it waits ``settle_s`` after declaring the claim;
+   then, if still nobody owns the camera and no lower zenoh id claims it, it declares the
+   owner token, drops the claim and starts serving. Alone, it serves at once. An instance
+   that has seen others but has no zenoh link at the moment (its router is gone) claims
+   nothing: the owner may well be alive on the other side.
 3. An owner that sees another owner of its camera with a lower zenoh id stops serving
    it (this resolves two instances that started at the same moment, or a healed
    network partition).
@@ -109,6 +111,7 @@ class CameraClaims:
         self.acquired = 0
         self.released = 0
         self.wake = threading.Event()
+        self._ever_others = False  # another instance was seen at some point
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, initial_timeout_s: float = 0.5) -> None:
@@ -166,6 +169,8 @@ class CameraClaims:
         with self._lock:
             if kind == "instance":
                 (self._instances.add if alive else self._instances.discard)(zid)
+                if alive and zid != self.zid:
+                    self._ever_others = True
                 return None
             assert camera is not None
             table = self._owners if kind == "owner" else self._claims
@@ -208,11 +213,23 @@ class CameraClaims:
             mine = zid_rank(self.zid)
             if any(zid_rank(z) < mine for z in self._others(self._claims, camera)):
                 return
+            if self._ever_others and not self._connected():
+                return  # cut off (e.g. the router is gone): the owner may be alive
             token = self._session.liveliness().declare_token(
                 f"{self._prefix}/{FLEET}/claim/{camera}/{self.zid}")
-            alone = not (self._instances - {self.zid})
+            # serve at once only if no other instance was ever seen; after a network
+            # outage the others' tokens come back a moment after the connection
+            alone = not self._ever_others and not (self._instances - {self.zid})
             self._pending[camera] = (token, now if alone else now + self._settle_s)
         self._resolve(now)
+
+    def _connected(self) -> bool:
+        """This session has a zenoh link to some router or peer."""
+        info = self._session.info
+        try:
+            return bool(list(info.routers_zid()) or list(info.peers_zid()))
+        except zenoh.ZError:
+            return False
 
     def _resolve(self, now: float) -> None:
         """Pending claims that are due become ownership, or are withdrawn."""

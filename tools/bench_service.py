@@ -542,14 +542,18 @@ class _Deployment:
             time.sleep(0.05)
         raise RuntimeError("the router did not start listening")
 
-    def _client_args(self, name: str) -> list[str]:
+    def client_config(self, name: str) -> Path:
+        """A zenoh config file: a fixed zenoh id per instance (to tell them apart in the
+        status), reconnection retries every 100-500 ms (zenoh's default starts at 1 s)."""
         conf = self.workdir / f"{name}.json5"
-        # a fixed zenoh id per instance (to tell them apart in the status), fast retries
         zid = {"serveA": "aaaa", "serveB": "bbbb"}.get(name)
         conf.write_text("{" + (f'id: "{zid}", ' if zid else "")
                         + "connect: {retry: {period_init_ms: 100, period_max_ms: 500}}}\n")
+        return conf
+
+    def _client_args(self, name: str) -> list[str]:
         return ["--mode", "client", "-e", f"tcp/127.0.0.1:{self.port}", "--no-multicast",
-                "--zenoh-config", str(conf)]
+                "--zenoh-config", str(self.client_config(name))]
 
     def instance(self, name: str) -> None:
         self._spawn(name, ["serve", "--frontend", self.o.frontend, *self._client_args(name)])
@@ -616,7 +620,8 @@ def run_faults(options: FaultsOptions, progress: bool = True) -> FaultsResult:
         for c in cams:
             dep.publisher(c)
         settings = dataclasses_replace(loopback_settings(dep.port, listen=False),
-                                       mode="client")
+                                       mode="client",
+                                       config_file=str(dep.client_config("watcher")))
         with open_session(settings) as session:
             watcher = PoseWatcher(session, "*", on_status=on_status)
             if any(np.isnan(v) for v in _time_to_poses(watcher, cams, time.monotonic(),
