@@ -201,6 +201,15 @@ class CameraClaims:
         with self._lock:
             return camera in self._mine
 
+    def starting(self, camera: str) -> bool:
+        """This instance owns ``camera`` or is about to (an immediate claim that another
+        thread is resolving)."""
+        with self._lock:
+            if camera in self._mine:
+                return True
+            pending = self._pending.get(camera)
+            return pending is not None and pending[1] <= self._clock()
+
     def _others(self, table: dict[str, set[str]], camera: str) -> set[str]:
         return table.get(camera, set()) - {self.zid}
 

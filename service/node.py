@@ -192,6 +192,7 @@ class ServiceNode:
         self._warn = ThrottledLog(log, config.log_every_s)
         self.failures = CallbackFailures(log, config.log_every_s)
         self._lock = threading.Lock()
+        self._started = threading.Condition(self._lock)  # a pipeline was added
         self._pipelines: dict[str, Pipeline] = {}
         self._outputs: dict[str, CameraPublishers] = {}
         self._declared: list[Any] = []
@@ -338,6 +339,8 @@ class ServiceNode:
         with self._lock:
             self._pipelines[camera] = pipeline
             self._outputs[camera] = outputs
+        with self._started:
+            self._started.notify_all()
         log.info("camera %s: pipeline started (%s)", camera, cfg.workers)
         return True
 
@@ -389,8 +392,11 @@ class ServiceNode:
             pipeline = self._pipelines.get(camera)
         if pipeline is not None or self._stop.is_set() or self._claims is None:
             return pipeline
-        if self._claims.offer(camera):
-            with self._lock:
+        if self._claims.offer(camera) or self._claims.starting(camera):
+            # owned; another callback thread may be creating the pipeline right now
+            with self._started:
+                self._started.wait_for(lambda: camera in self._pipelines
+                                       or self._stop.is_set(), timeout=2.0)
                 return self._pipelines.get(camera)
         return None
 
