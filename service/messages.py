@@ -60,7 +60,7 @@ def pose_message(
         "reinitialised": bool(estimate.reinitialised),
         # the front end re-found its pose in its map (Williams et al. 2007) on this frame;
         # False for front ends that cannot relocalise
-        "relocalised": bool(getattr(estimate, "relocalised", False)),
+        "relocalised": bool(estimate.relocalised),
         "latency_ms": {k: round(float(v), 3) for k, v in latency_ms.items()},
         "sent_ns": int(sent_ns),
     }
