@@ -9,6 +9,11 @@ Modules, one job each:
 - ``ingest``: newest-frame-wins slot and the stream gate; ``pipeline``: one camera's
   decoder and front-end threads; ``sinks``: EstimateSink (the backend's place) behind a
   bounded queue; ``outputs``: pose, map and annotated publishers; ``status``: counters.
+- ``arrival``: counting arriving samples, a camera's calibration; ``assembly``: a
+  camera's outputs (pose, map, annotated, backend) from the configuration; ``workers``:
+  each camera's pipeline in its own process (shared-memory hand-over, warm spare);
+  ``claims``: cameras divided among instances by liveliness tokens; ``callbacks``:
+  zenoh callbacks that never raise; ``ros2_graph``: rmw_zenoh graph tokens.
 - ``session``: zenoh sessions and flags; ``node``: ServiceNode (subscriptions, publishers,
   queryables); ``serve``: ``monoslam serve``; ``sources`` / ``publisher``: ``monoslam
   publish``; ``client`` / ``watch``: ``monoslam watch``; ``demo``; ``bench``.
