@@ -16,6 +16,7 @@ subscriptions first, then stops every pipeline after its current frame.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import logging
 import threading
 import time
@@ -56,7 +57,7 @@ from .keys import (
 from .messages import safe_json, to_json
 from .pipeline import CameraPipeline
 from .ros2 import COMPRESSED_IMAGE, IMAGE, POSE_STAMPED, Ros2Codec
-from .ros2_graph import GraphEntity, graph_tokens
+from .ros2_graph import GraphEntity, entity_token, graph_tokens
 from .status import ThrottledLog
 from .workers import WorkerPool, check_picklable, start_process_pipeline
 
@@ -99,9 +100,10 @@ class CameraPublishers:
     (a camera given up to another instance must not publish a single pose more)."""
 
     def __init__(self, session: zenoh.Session, config: ServiceConfig, camera: str,
-                 plan: OutputPlan, ros2: Ros2Codec) -> None:
+                 plan: OutputPlan, ros2: Ros2Codec, graph_token: str | None = None) -> None:
         self._muted = False
         self._pubs: dict[str, zenoh.Publisher] = {}
+        self._tokens: list[Any] = []
         self._warn = ThrottledLog(log, config.log_every_s)
         prefix = config.key_prefix
 
@@ -123,6 +125,8 @@ class CameraPublishers:
             declare(ROS2_POSE_TOPIC,
                     ros2_key(config.ros2_domain, f"{prefix}/{camera}/pose", ROS2_POSE_TYPE,
                              ros2.type_hash(POSE_STAMPED)), "application/cdr", True)
+            if graph_token is not None:  # rmw_zenoh's MP token: ROS 2 tools see the topic
+                self._tokens.append(session.liveliness().declare_token(graph_token))
 
     def put(self, topic: str, payload: bytes, attachment: bytes | None = None) -> None:
         if self._muted:
@@ -144,10 +148,11 @@ class CameraPublishers:
 
     def close(self) -> None:
         self._muted = True
-        for pub in self._pubs.values():
+        for entity in [*self._tokens, *self._pubs.values()]:
             with contextlib.suppress(zenoh.ZError):
-                pub.undeclare()
+                entity.undeclare()
         self._pubs.clear()
+        self._tokens.clear()
 
 
 class ServiceNode:
@@ -210,6 +215,7 @@ class ServiceNode:
         self._pool: WorkerPool | None = None
         self._claims: CameraClaims | None = None
         self.final_trajectories: dict[str, Trajectory] = {}
+        self._graph_entity_ids = itertools.count(1)
         self.unknown_camera_samples = 0
 
     # ------------------------------------------------------------------ lifecycle
@@ -238,6 +244,8 @@ class ServiceNode:
             # subscribe only once a worker can take the first camera's first frame
             if not self._pool.wait_spare(60.0):
                 log.warning("the spare worker process has not started after 60 s")
+        if cfg.ros2_graph:  # first: the cameras' pose tokens take the next entity ids
+            self._declare_ros2_graph()
         self._claims = CameraClaims(
             s, prefix, cfg.max_cameras, self._acquire, self._release,
             configured=tuple(c.name for c in cfg.cameras), settle_s=cfg.claim_settle_s,
@@ -262,8 +270,6 @@ class ServiceNode:
             self._declared.append(s.declare_queryable(
                 camera_key(prefix, "*", topic), self._guard(f"query-{topic}",
                                                             self._query_handler(topic))))
-        if cfg.ros2_graph:
-            self._declare_ros2_graph()
         for name, target in (("status", self._status_loop), ("fleet", self._fleet_loop)):
             thread = threading.Thread(target=target, name=name, daemon=True)
             thread.start()
@@ -315,7 +321,8 @@ class ServiceNode:
             if camera in self._pipelines or self._stop.is_set():
                 return camera in self._pipelines
         cfg = self._config
-        outputs = CameraPublishers(self._session, cfg, camera, self._plan, self._ros2)
+        outputs = CameraPublishers(self._session, cfg, camera, self._plan, self._ros2,
+                                   self._pose_graph_token(camera))
         try:
             pipeline: Pipeline
             if self._pool is not None:
@@ -471,8 +478,9 @@ class ServiceNode:
 
     # ------------------------------------------------------------------ ROS 2 graph
     def _declare_ros2_graph(self) -> None:
-        """rmw_zenoh liveliness tokens of the service's node, its image subscriptions
-        and its pose publishers (:mod:`monoslam.service.ros2_graph`)."""
+        """rmw_zenoh liveliness tokens of the service's node and its image subscriptions
+        (:mod:`monoslam.service.ros2_graph`); each camera's pose publisher declares its
+        own with its publishers (:meth:`_pose_graph_token`)."""
         cfg = self._config
         entities = []
         for ros_input in cfg.ros2_inputs:
@@ -480,13 +488,20 @@ class ServiceNode:
                                         self._ros2.type_hash(IMAGE)))
             entities.append(GraphEntity("MS", ros_input.topic, ROS2_COMPRESSED_TYPE,
                                         self._ros2.type_hash(COMPRESSED_IMAGE)))
-        if cfg.publish_ros2_pose:
-            for entry in cfg.cameras:
-                entities.append(GraphEntity("MP", f"/{cfg.key_prefix}/{entry.name}/pose",
-                                            ROS2_POSE_TYPE, self._ros2.type_hash(POSE_STAMPED)))
         lv = self._session.liveliness()
         for key in graph_tokens(cfg.ros2_domain, self.zid, cfg.ros2_node_name, entities):
             self._declared.append(lv.declare_token(key))
+        self._graph_entity_ids = itertools.count(len(entities) + 1)
+
+    def _pose_graph_token(self, camera: str) -> str | None:
+        """The ``MP`` token of ``camera``'s ROS 2 pose publisher (a new entity id)."""
+        cfg = self._config
+        if not (cfg.ros2_graph and cfg.publish_ros2_pose):
+            return None
+        entity = GraphEntity("MP", f"/{cfg.key_prefix}/{camera}/pose", ROS2_POSE_TYPE,
+                             self._ros2.type_hash(POSE_STAMPED))
+        return entity_token(cfg.ros2_domain, self.zid, cfg.ros2_node_name,
+                            next(self._graph_entity_ids), entity)
 
     # ------------------------------------------------------------------ timers
     def _fleet_loop(self) -> None:

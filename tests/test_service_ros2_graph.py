@@ -102,3 +102,24 @@ def test_service_declares_its_node_subscriptions_and_publishers(net: Net) -> Non
     # the tokens vanish with the node
     assert wait_until(lambda: not list(net.client.liveliness().get("@ros2_lv/**",
                                                                    timeout=1.0)), 10.0)
+
+
+def test_a_camera_seen_later_gets_its_pose_publisher_token(net: Net) -> None:  # noqa: F811
+    import threading
+
+    from monoslam.service.publisher import CameraPublisher, PublishOptions
+    from test_service_doubles import frame_image
+
+    config = replace(CONFIG, publish_ros2_pose=True)
+    with ServiceNode(net.service, config, FakeFrontend, calibrations={"camX": CAMERA}):
+        def publishers() -> list[str | None]:
+            replies = net.client.liveliness().get("@ros2_lv/**", timeout=2.0)
+            return [t.topic for t in (read_token(str(r.ok.key_expr)) for r in replies
+                                      if r.ok is not None) if t.kind == "MP"]
+
+        assert publishers() == []
+        pub = CameraPublisher(net.client, PublishOptions(camera="camX"))
+        assert pub.wait_for_subscriber(10.0, threading.Event())
+        pub.publish(frame_image(0), 0.0)
+        assert wait_until(lambda: publishers() == ["/monoslam/camX/pose"], 10.0)
+        pub.close()
