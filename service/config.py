@@ -97,11 +97,30 @@ class ServiceConfig:
         1.0, low=0.0, high=3600.0,
         doc="a timestamp this far back restarts the stream (smaller: out of order)",
     )
+    trajectory_max_poses: int = setting(
+        36_000, low=10, high=10_000_000,
+        doc="poses kept per camera for the trajectory query (the newest; 64 bytes each)",
+    )
     sink_queue_frames: int = setting(
         8, low=1, high=1024, doc="bounded queue of each estimate sink (map, backend)"
     )
     log_every_s: float = setting(5.0, low=0.0, high=3600.0, doc="repeat a bad-input log")
     frontend_seed: int = setting(0, low=0, doc="seed of each camera's front end")
+    workers: str = setting(
+        "process", choices=("process", "thread"),
+        doc="where each camera's front end runs: its own worker process, or a thread",
+    )
+    spare_workers: int = setting(
+        1, low=0, high=8, doc="worker processes started in advance (fast take-over)"
+    )
+    claim_settle_s: float = setting(
+        0.25, low=0.0, high=10.0,
+        doc="wait after claiming a camera before serving it, while other instances exist",
+    )
+    ros2_graph: bool = setting(
+        True, doc="declare rmw_zenoh liveliness tokens (ros2 node/topic list see the node)"
+    )
+    ros2_node_name: str = setting("monoslam", doc="ROS 2 node name of the service")
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
 
     def validate(self) -> None:

@@ -10,7 +10,17 @@ from typing import Any
 
 import numpy as np
 from monoslam.service.serve import FRONTENDS
-from monoslam.tools.bench_service import BenchOptions, format_bench, run_bench
+from monoslam.tools.bench_service import (
+    BenchOptions,
+    CamerasOptions,
+    FaultsOptions,
+    format_bench,
+    format_cameras,
+    format_faults,
+    run_bench,
+    run_cameras,
+    run_faults,
+)
 
 NAME = "service"  # a subcommand of ``monoslam bench``
 HELP = "benchmark the live service: latency at 30 Hz, highest sustained rate, memory"
@@ -32,6 +42,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=("isam2", "batch", "fixed_lag"),
                         help="instead: front-end time at 30 Hz with this backend off, then on "
                              "(latency phase only, same frames, one invocation)")
+    parser.add_argument("--cameras", type=int, metavar="N",
+                        help="instead: N cameras at once from N publisher processes (poses "
+                             "kept, tracking losses, ATE streamed vs offline per camera)")
+    parser.add_argument("--alone-first", action="store_true",
+                        help="with --cameras: run each camera alone first (kept-frames ratio)")
+    parser.add_argument("--frames", type=int, default=300,
+                        help="with --cameras: frames per camera (default 300)")
+    parser.add_argument("--workers", choices=("process", "thread"), default="process",
+                        help="where the front ends run (default process)")
+    parser.add_argument("--latency-only", action="store_true",
+                        help="only the 30 Hz latency phase")
+    parser.add_argument("--faults", action="store_true",
+                        help="instead: publisher / instance / router killed in a small "
+                             "deployment; recovery times and frame accounting")
     parser.add_argument("--viewer", action="store_true",
                         help="instead: latency at 30 Hz without, then with a `monoslam view` "
                              "client (map 2 Hz and annotated 5 Hz published in both runs)")
@@ -40,7 +64,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
 
 
+def _report(text: str, numbers: object, json_path: str | None) -> int:
+    """Print the summary; also write the numbers as JSON when asked."""
+    print(text)
+    if json_path:
+        with open(json_path, "w") as f:
+            json.dump(numbers, f, indent=2)
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.faults:
+        faults = run_faults(FaultsOptions(frontend=args.frontend if args.frontend != "ekf"
+                                          else "none"))
+        return _report(format_faults(faults), asdict(faults), args.json)
+    if args.cameras:
+        cams = run_cameras(CamerasOptions(
+            cameras=args.cameras, frames=args.frames, width=args.width, height=args.height,
+            frontend=args.frontend, workers=args.workers, alone_first=args.alone_first))
+        return _report(format_cameras(cams), asdict(cams), args.json)
     if args.backend:
         return _backend_on_off(args)
     if args.viewer:
@@ -48,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
     result = run_bench(BenchOptions(
         frontend=args.frontend, width=args.width, height=args.height, encoding=args.encoding,
         latency_frames=args.latency_frames, memory_frames=args.memory_frames,
+        workers=args.workers, latency_only=args.latency_only,
     ))
     print(format_bench(result))
     if args.json:
