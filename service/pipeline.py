@@ -26,6 +26,7 @@ from monoslam.filters.camera import CameraModel
 from monoslam.filters.geometry import rotmat_to_quat
 from monoslam.tools.io.trajectory import Trajectory
 
+from .arrival import ArrivalCounter, CalibrationCache, CalibrationProvider
 from .codecs import DecodeLimits, decode_gray
 from .errors import DropReason, InputError
 from .frames import (
@@ -37,57 +38,55 @@ from .frames import (
     ProcessedFrame,
     RawSample,
 )
-from .ingest import LatestSlot, SequenceTracker, StreamGate
+from .ingest import LatestSlot, StreamGate
+from .messages import map_message
 from .ros2 import COMPRESSED_IMAGE, IMAGE, Ros2Codec, unpack_rmw_attachment
 from .sinks import QueuedSink
 from .status import StreamStats, ThrottledLog
-from .wire import HEADER_FIXED_BYTES, MAGIC, unpack_header
+from .wire import unpack_header
 
 log = logging.getLogger(__name__)
-
-CalibrationProvider = Callable[[str], CameraModel | None]
-"""camera name -> its calibration, or None when not (yet) known."""
 
 ResultHandler = Callable[[ProcessedFrame], None]
 
 
-def sequence_number(sample: RawSample) -> int | None:
-    """The publisher's sequence number of a raw sample without decoding it (monoslam
-    header or rmw_zenoh attachment), or None."""
-    if sample.kind == SAMPLE_MONOSLAM:
-        a = sample.attachment
-        if a is None or len(a) < HEADER_FIXED_BYTES or a[:4] != MAGIC:
-            return None
-        return int.from_bytes(a[8:16], "little")
-    rmw = unpack_rmw_attachment(sample.attachment)
-    return rmw[0] if rmw is not None else None
-
-
 class PoseTrack:
-    """The processed poses, 64 bytes each in one growing (N, 8) array: stamp (s), position
-    (3), q_wc (w, x, y, z). Not thread-safe; the pipeline holds its lock."""
+    """The processed poses, 64 bytes each in one (N, 8) array: stamp (s), position (3),
+    q_wc (w, x, y, z). It grows up to ``max_poses``, then keeps the newest ``max_poses``
+    (a ring: memory stays bounded however long the service runs; ``dropped`` counts the
+    oldest poses forgotten). Not thread-safe; the pipeline holds its lock."""
 
-    def __init__(self, capacity: int = 1024) -> None:
-        self._rows = np.empty((capacity, 8))
+    def __init__(self, max_poses: int = 36_000, capacity: int = 1024) -> None:
+        self._max = max_poses
+        self._rows = np.empty((min(capacity, max_poses), 8))
+        self._start = 0  # index of the oldest pose once the ring is full
         self._n = 0
+        self.dropped = 0
 
     def append(self, stamp_s: float, position_w: np.ndarray, q_wc_wxyz: np.ndarray) -> None:
-        if self._n == len(self._rows):
-            self._rows = np.concatenate([self._rows, np.empty_like(self._rows)])
-        row = self._rows[self._n]
+        if self._n == len(self._rows) and self._n < self._max:
+            grown = min(2 * len(self._rows), self._max)
+            self._rows = np.concatenate([self._rows, np.empty((grown - self._n, 8))])
+        if self._n < len(self._rows):
+            row = self._rows[self._n]
+            self._n += 1
+        else:  # full: overwrite the oldest
+            row = self._rows[self._start]
+            self._start = (self._start + 1) % self._n
+            self.dropped += 1
         row[0] = stamp_s
         row[1:4] = position_w
         row[4:8] = q_wc_wxyz
-        self._n += 1
 
     def clear(self) -> None:
         self._n = 0
+        self._start = 0
 
     def __len__(self) -> int:
         return self._n
 
     def trajectory(self) -> Trajectory:
-        rows = self._rows[: self._n]
+        rows = np.roll(self._rows[: self._n], -self._start, axis=0)
         return Trajectory(rows[:, 0].copy(), rows[:, 1:4].copy(), rows[:, 4:8].copy())
 
 
@@ -109,20 +108,19 @@ class CameraPipeline:
         restart_backjump_s: float = 1.0,
         log_every_s: float = 5.0,
         calibration_retry_s: float = 2.0,
+        trajectory_max_poses: int = 36_000,
         ros2_codec: Ros2Codec | None = None,
     ) -> None:
         self.camera = camera
         self.stats = StreamStats(camera, latency_window)
         self._factory = frontend_factory
         self._limits = limits
-        self._calibration = calibration
-        self._calibration_provider = calibration_provider
-        self._calibration_retry_s = calibration_retry_s
-        self._next_calibration_try_s = 0.0
+        self._calibration = CalibrationCache(camera, calibration, calibration_provider,
+                                             calibration_retry_s)
         self._handlers = list(result_handlers)
         self.sinks = list(sinks)
         self._gate = StreamGate(publisher_timeout_s, restart_backjump_s)
-        self._sequence = SequenceTracker()
+        self._arrival = ArrivalCounter(self.stats)
         self._local_seq = 0
         self._ros2 = ros2_codec or Ros2Codec()
         self._warn = ThrottledLog(log, log_every_s)
@@ -131,7 +129,7 @@ class CameraPipeline:
         self._reset_requested = threading.Event()
         self._run = 0  # bumped whenever the front end starts over (new map and world frame)
         self._lock = threading.Lock()
-        self._track = PoseTrack()
+        self._track = PoseTrack(trajectory_max_poses)
         self._latest: ProcessedFrame | None = None
         self._frontend: FrontendLike | None = None
         self._frontend_model: CameraModel | None = None
@@ -144,17 +142,20 @@ class CameraPipeline:
             t.start()
 
     # ------------------------------------------------------------------ inputs
-    def submit(self, sample: RawSample) -> None:
+    def submit(self, sample: RawSample, count_arrival: bool = True) -> None:
         """Called from the transport's thread; never blocks. Sequence numbers are looked
         at here, before any frame can be superseded, so that ``sequence_gaps`` counts only
-        frames that never reached the service."""
-        self.stats.received()
-        seq = sequence_number(sample)
-        if seq is not None:
-            gap = self._sequence.missing(seq)
-            if gap:
-                self.stats.sequence_gap(gap)
+        frames that never reached the service. ``count_arrival=False``: the sample was
+        already counted (received, sequence gaps) where it arrived (a worker process's
+        parent, :mod:`monoslam.service.workers`)."""
+        if count_arrival:
+            self._arrival.count(sample)
         self._raw.put(sample)
+
+    def set_calibration(self, camera_model: CameraModel) -> None:
+        """Use this calibration from the next frame on (a worker process receives it from
+        its parent, which queried the publisher)."""
+        self._calibration.model = camera_model
 
     def request_reset(self) -> None:
         """Reset the filter (and the recorded trajectory) before the next frame."""
@@ -169,17 +170,6 @@ class CameraPipeline:
         self.stats.dropped(DropReason.BUSY)
 
     # ------------------------------------------------------------------ decoding
-    def _camera_model(self) -> CameraModel | None:
-        if self._calibration is None and self._calibration_provider is not None:
-            now = time.monotonic()
-            if now >= self._next_calibration_try_s:
-                self._next_calibration_try_s = now + self._calibration_retry_s
-                self._calibration = self._calibration_provider(self.camera)
-                if self._calibration is not None:
-                    log.info("camera %s: calibration %s", self.camera,
-                             self._calibration.to_mapping())
-        return self._calibration
-
     def decode(self, sample: RawSample) -> DecodedFrame:
         """Validate and decode one sample (raises InputError with the drop reason)."""
         if not sample.payload:
@@ -197,7 +187,7 @@ class CameraPipeline:
             seq = rmw[0] if rmw is not None else self._local_seq
             sent_ns = 0
         self._local_seq += 1
-        model = self._camera_model()
+        model = self._calibration.get()
         if model is None:
             raise InputError(DropReason.NO_CALIBRATION, "no calibration for this camera yet")
         if gray.shape != (model.height, model.width):
@@ -220,17 +210,22 @@ class CameraPipeline:
     def _decode_loop(self) -> None:
         while not self._raw.closed:
             sample = self._raw.take(0.25)
-            if sample is None:
-                continue
-            try:
-                frame = self.decode(sample)
-            except InputError as exc:
-                self.drop(exc.reason, exc.detail)
-                continue
-            except Exception as exc:  # a codec bug must not stop the camera
-                self.drop(DropReason.DECODE_FAILED, f"unexpected {type(exc).__name__}: {exc}")
-                continue
-            self._decoded.put(frame)
+            if sample is not None:
+                self.decode_and_offer(sample)
+
+    def decode_and_offer(self, sample: RawSample) -> None:
+        """Decode a sample on the caller's thread and hand it to the front end (a worker
+        process does this on the thread that receives its frames: one thread hop less
+        than :meth:`submit`; its sender hands over one frame at a time)."""
+        try:
+            frame = self.decode(sample)
+        except InputError as exc:
+            self.drop(exc.reason, exc.detail)
+            return
+        except Exception as exc:  # a codec bug must not stop the camera
+            self.drop(DropReason.DECODE_FAILED, f"unexpected {type(exc).__name__}: {exc}")
+            return
+        self._decoded.put(frame)
 
     # ------------------------------------------------------------------ front end
     def _work_loop(self) -> None:
@@ -268,7 +263,7 @@ class CameraPipeline:
             "total": (end_ns - frame.received_ns) * 1e-6,
         }
         result = ProcessedFrame(self.camera, frame.seq, frame.sent_ns, estimate, frame.gray,
-                                latency, self._calibration, self._run)
+                                latency, self._calibration.model, self._run)
         T = np.asarray(estimate.T_w_c, dtype=np.float64)
         with self._lock:
             self._track.append(frame.stamp_ns * 1e-9, T[:3, 3], rotmat_to_quat(T[:3, :3]))
@@ -299,9 +294,22 @@ class CameraPipeline:
         with self._lock:
             return self._latest
 
+    def map_message(self) -> dict[str, object]:
+        """The current map (the reply of a ``.../map`` query)."""
+        latest = self.latest()
+        if latest is None:
+            return {"camera": self.camera, "features": []}
+        return map_message(self.camera, latest.estimate, latest.seq)
+
     def status(self) -> dict[str, object]:
         """The status message of this camera (rates since the previous call)."""
         message = self.stats.snapshot()
+        with self._lock:
+            message["trajectory_poses"] = len(self._track)
+            message["trajectory_dropped"] = self._track.dropped
+        relocalisations = getattr(self._frontend, "n_relocalisations", None)
+        if relocalisations is not None:  # front ends with a relocalisation map
+            message["relocalisations"] = int(relocalisations)
         if self.sinks:
             message["sinks"] = {s.sink.name: s.counts() for s in self.sinks}
         return message

@@ -35,10 +35,10 @@ def test_streamed_trajectory_matches_offline_and_ground_truth() -> None:
 
     seq = generate(SynthOptions(width=320, height=240, frames=120, seed=1, supersample=1))
     frames = list(seq.frames())
-    config = FrontendConfig()
+    from monoslam.service.serve import EkfFrontendSpec
 
-    def factory(camera):  # type: ignore[no-untyped-def]
-        return frontend_module.Frontend(camera, config, seed=0)
+    config = FrontendConfig()
+    factory = EkfFrontendSpec(config, seed=0)  # in the camera's worker process
 
     port = free_port()
     with threadpool_limits(limits=1), \
@@ -62,7 +62,9 @@ def test_streamed_trajectory_matches_offline_and_ground_truth() -> None:
     assert streamed.stamps_s == pytest.approx(reference.stamps_s)
     assert np.abs(streamed.positions_w - reference.positions_w).max() < 1e-6
     result = evaluate(seq.groundtruth, streamed, align="sim3")
-    assert result.ate_rmse < 0.2 * seq.groundtruth.path_length()
+    # measured 6.4 % of the 0.73 m path at this commit (320x240, 120 frames, seed 1);
+    # the bound is 2x that
+    assert result.ate_rmse < 0.13 * seq.groundtruth.path_length()
 
 
 def _cli(*args: str) -> list[str]:
@@ -91,7 +93,17 @@ def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(
             for i in range(10):
                 publisher.publish(frame_image(i), 1.0 + 0.05 * i)
                 time.sleep(0.05)
-            assert wait_until(lambda: watcher.pose_count("cam0") >= 9, 5.0)
+            # every frame is a pose or a counted drop (the first ones may be superseded
+            # while the camera's pipeline starts on a loaded machine)
+            def settled() -> bool:
+                st = watcher.status("cam0") or {}
+                return (st.get("frames_received") == 10 and st["frames_processed"]
+                        + st["frames_dropped"] == 10
+                        and watcher.pose_count("cam0") == st["frames_processed"])
+
+            assert wait_until(settled, 10.0), watcher.status("cam0")
+            n_poses = watcher.pose_count("cam0")
+            assert n_poses >= 5
             publisher.close()
             watcher.close()
         proc.send_signal(signum)
@@ -100,7 +112,7 @@ def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, output.decode()
-    assert len(read_tum(traj)) >= 9
+    assert len(read_tum(traj)) == n_poses
 
 
 @pytest.mark.timeout(120)

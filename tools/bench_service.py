@@ -14,6 +14,7 @@ pre-rendered synthetic frames and receives the poses. Three measurements:
 
 from __future__ import annotations
 
+import itertools
 import logging
 import signal
 import subprocess
@@ -22,6 +23,7 @@ import tempfile
 import threading
 import time
 from dataclasses import asdict, dataclass, field
+from dataclasses import replace as dataclasses_replace
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +32,7 @@ from monoslam.service.client import PoseWatcher
 from monoslam.service.publisher import CameraPublisher, PublishOptions
 from monoslam.service.session import free_loopback_port, loopback_settings, open_session
 from monoslam.service.sources import SourceFrame, SyntheticSource, default_synthetic_options
+from monoslam.tools.demo import stop_process
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +54,7 @@ class BenchOptions:
     encoding: str = "mono8"
     backend: str = "none"
     latency_only: bool = False
+    workers: str = "process"
     # "off" / "on": the service publishes map (2 Hz) and annotated frames (5 Hz) as for a
     # viewer, and with "on" a ``monoslam view --save`` child subscribes to all its topics.
     viewer: str = ""
@@ -78,12 +82,33 @@ class BenchResult:
     viewer_cpu_s: float = 0.0
 
 
-def rss_mib(pid: int) -> float:
-    """Resident set size of a process (Linux /proc), MiB."""
+def _own_rss_mib(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024.0
     return float("nan")
+
+
+def _children(pid: int) -> list[int]:
+    out: list[int] = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        text = (task / "children").read_text().split()
+        out.extend(int(c) for c in text)
+    return out
+
+
+def rss_mib(pid: int) -> float:
+    """Resident set size of a process and all its descendants (the service and its
+    camera worker processes; Linux /proc), MiB."""
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            total += _own_rss_mib(p)
+            todo.extend(_children(p))
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+    return total
 
 
 class _Looper:
@@ -148,6 +173,7 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
     outputs = ("  map_rate_hz: 2.0\n  annotated_rate_hz: 5.0\n" if options.viewer
                else "  map_rate_hz: 0.0\n")
     config.write_text("service:\n  status_period_s: 0.2\n" + outputs +
+                      f"  workers: {options.workers}\n"
                       f"backend:\n  kind: {options.backend}\n")
     service_log = (workdir / "serve.log").open("wb")
     log.info("service log: %s", workdir / "serve.log")
@@ -247,14 +273,8 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
             watcher.close()
     finally:
         for child in (proc, viewer):
-            if child is None:
-                continue
-            if child.poll() is None:
-                child.send_signal(signal.SIGINT)
-            try:
-                child.wait(15)
-            except subprocess.TimeoutExpired:
-                child.kill()
+            if child is not None:
+                stop_process(child, 15.0)
         service_log.close()
         if viewer is not None:
             lines = (workdir / "view.log").read_text().splitlines()
@@ -293,14 +313,14 @@ def _start_viewer(workdir: Path, port: int, camera: str) -> subprocess.Popen[byt
 def format_bench(r: BenchResult) -> str:
     o = r.options
     lines = [
-        f"monoslam bench service: front end {o['frontend']}, {o['width']}x{o['height']} "
-        f"{o['encoding']} frames, loopback tcp",
+        f"monoslam bench service: front end {o['frontend']} in {o['workers']} workers, "
+        f"{o['width']}x{o['height']} {o['encoding']} frames, loopback tcp",
         f"  latency at {o['latency_rate_hz']:g} Hz (publish -> pose received): median "
         f"{r.latency_ms_median:.2f} ms, p99 {r.latency_ms_p99:.2f} ms over {r.latency_poses} "
         f"poses; front end alone: median {r.frontend_ms_median:.2f} ms, p99 "
         f"{r.frontend_ms_p99:.2f} ms (last {o['latency_frames']} frames or fewer)",
         f"  overhead over the front end (median): "
-        f"{r.latency_ms_median - r.frontend_ms_median:.2f} ms (target <= 3 ms)",
+        f"{r.latency_ms_median - r.frontend_ms_median:.2f} ms (target <= 2 ms)",
         f"  highest sustained rate (>= {100 * o['keep_fraction']:.0f} % of frames become poses): "
         f"{r.sustained_fps:.0f} fps",
     ]
@@ -315,4 +335,404 @@ def format_bench(r: BenchResult) -> str:
         f"({r.rss_end_mib - r.rss_start_mib:+.1f} MiB)",
         "    RSS by frames received: " + ", ".join(f"{n}: {m} MiB" for n, m in r.rss_series_mib),
     ]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- cameras
+@dataclass(frozen=True)
+class CamerasOptions:
+    """Several cameras at once: ``cameras`` publisher processes (synthetic sequences with
+    seeds 1, 2, ...) into one ``monoslam serve``; each camera alone first when
+    ``alone_first``."""
+
+    cameras: int = 3
+    frames: int = 300
+    width: int = 320
+    height: int = 240
+    fps: float = 30.0
+    frontend: str = "ekf"
+    workers: str = "process"
+    alone_first: bool = False
+    timeout_s: float = 300.0
+
+
+@dataclass
+class CameraRun:
+    """One camera of one run: frames published, poses, losses, ATE streamed and offline."""
+
+    camera: str
+    seed: int
+    published: int = 0
+    received: int = 0
+    poses: int = 0
+    dropped: dict[str, int] = field(default_factory=dict)
+    losses: int = 0
+    ate_streamed_m: float = float("nan")
+    ate_offline_m: float = float("nan")
+    path_m: float = float("nan")
+    frontend_ms_median: float = float("nan")
+
+    @property
+    def kept(self) -> float:
+        return self.poses / self.published if self.published else 0.0
+
+
+@dataclass
+class CamerasResult:
+    options: dict[str, Any]
+    together: list[CameraRun] = field(default_factory=list)
+    alone: list[CameraRun] = field(default_factory=list)
+    load_before: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    load_after: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "monoslam.tools.cli", *args]
+
+
+def _synth_spec(o: CamerasOptions, seed: int) -> str:
+    return (f"synthetic:frames={o.frames},width={o.width},height={o.height},fps={o.fps},"
+            f"seed={seed}")
+
+
+def _stream_cameras(o: CamerasOptions, seeds: list[int], workdir: Path) -> list[CameraRun]:
+    """One run: serve + one publisher process per seed; poses and losses per camera."""
+    port = free_loopback_port()
+    runs = {f"cam{s}": CameraRun(f"cam{s}", s) for s in seeds}
+    states: dict[str, list[str]] = {c: [] for c in runs}
+    lock = threading.Lock()
+
+    def on_pose(message: dict[str, Any]) -> None:
+        with lock:
+            states.setdefault(str(message.get("camera")), []).append(str(message.get("state")))
+
+    config = workdir / "service.yaml"
+    config.write_text("service:\n  status_period_s: 0.5\n  map_rate_hz: 0.0\n"
+                      f"  workers: {o.workers}\n  spare_workers: {len(seeds)}\n")
+    logs = [(workdir / f"{name}.log").open("wb") for name in ("serve", *runs)]
+    serve = subprocess.Popen(_cli("serve", "--config", str(config), "--frontend", o.frontend,
+                                  "-l", f"tcp/127.0.0.1:{port}", "--no-multicast"),
+                             stdout=logs[0], stderr=subprocess.STDOUT)
+    publishers: list[subprocess.Popen[bytes]] = []
+    try:
+        with open_session(loopback_settings(port, listen=False)) as session:
+            watcher = PoseWatcher(session, "*", on_pose=on_pose)
+            for (camera, run), log_file in zip(runs.items(), logs[1:], strict=True):
+                publishers.append(subprocess.Popen(
+                    _cli("publish", _synth_spec(o, run.seed), "-e", f"tcp/127.0.0.1:{port}",
+                         "--no-multicast", "--camera", camera, "--wait-subscriber", "120"),
+                    stdout=log_file, stderr=subprocess.STDOUT))
+            deadline = time.monotonic() + o.timeout_s
+            while any(p.poll() is None for p in publishers) and time.monotonic() < deadline:
+                time.sleep(0.2)
+            for camera in runs:
+                _settle(watcher, camera, quiet_s=1.0)
+            for camera, run in runs.items():
+                status = watcher.status(camera) or {}
+                run.received = int(status.get("frames_received", 0))
+                run.poses = watcher.pose_count(camera)
+                run.dropped = dict(status.get("dropped") or {})
+                fe = (status.get("latency_ms") or {}).get("frontend_median")
+                run.frontend_ms_median = float(fe) if fe is not None else float("nan")
+                seen = states.get(camera, [])
+                run.losses = sum(1 for a, b in itertools.pairwise(seen)
+                                 if b == "lost" and a != "lost")
+                run.published = o.frames
+                traj = watcher.trajectory(camera)
+                np.savez(workdir / f"{camera}.npz", stamps=traj.stamps_s,
+                         positions=traj.positions_w, quats=traj.quats_wxyz)
+            watcher.close()
+    finally:
+        for proc in [*publishers, serve]:
+            stop_process(proc, 20.0)
+        for f in logs:
+            f.close()
+    return list(runs.values())
+
+
+def _score(o: CamerasOptions, runs: list[CameraRun], workdir: Path) -> None:
+    """ATE of the streamed poses and of the same front end run offline (after streaming,
+    so that it does not compete for the cores)."""
+    from monoslam.filters.config import FrontendConfig
+    from monoslam.service.serve import frontend_factory
+    from monoslam.tools.io.evaluation import evaluate
+    from monoslam.tools.io.trajectory import Trajectory
+    from threadpoolctl import threadpool_limits
+
+    for run in runs:
+        source = SyntheticSource(default_synthetic_options(
+            frames=o.frames, width=o.width, height=o.height, fps=o.fps, seed=run.seed))
+        gt = source.groundtruth
+        run.path_m = gt.path_length()
+        data = np.load(workdir / f"{run.camera}.npz")
+        if len(data["stamps"]) >= 3:
+            streamed = Trajectory(data["stamps"], data["positions"], data["quats"])
+            run.ate_streamed_m = float(evaluate(gt, streamed, align="sim3").ate_rmse)
+        if o.frontend != "ekf":
+            continue
+        with threadpool_limits(limits=1):
+            assert source.camera is not None
+            fe = frontend_factory("ekf", FrontendConfig())(source.camera)
+            frames = list(source.frames())
+            poses = [fe.process(f.image, f.stamp_s, i).T_w_c for i, f in enumerate(frames)]
+        offline = Trajectory.from_poses(np.array([f.stamp_s for f in frames]), np.array(poses))
+        run.ate_offline_m = float(evaluate(gt, offline, align="sim3").ate_rmse)
+
+
+def run_cameras(options: CamerasOptions, progress: bool = True) -> CamerasResult:
+    """Each camera alone (optional), then all cameras together (see CamerasOptions)."""
+    import os
+
+    result = CamerasResult(options=asdict(options), load_before=os.getloadavg())
+    seeds = list(range(1, options.cameras + 1))
+    workdir = Path(tempfile.mkdtemp(prefix="monoslam-cameras-"))
+
+    def say(text: str) -> None:
+        if progress:
+            print(text, file=sys.stderr, flush=True)
+
+    if options.alone_first:
+        for seed in seeds:
+            say(f"camera cam{seed} alone")
+            sub = workdir / f"alone{seed}"
+            sub.mkdir()
+            runs = _stream_cameras(options, [seed], sub)
+            _score(dataclasses_replace(options, frontend="none"), runs, sub)
+            result.alone.extend(runs)
+    say(f"{options.cameras} cameras together")
+    sub = workdir / "together"
+    sub.mkdir()
+    result.together = _stream_cameras(options, seeds, sub)
+    result.load_after = os.getloadavg()
+    _score(options, result.together, sub)
+    return result
+
+
+def format_cameras(r: CamerasResult) -> str:
+    o = r.options
+    alone = {run.camera: run for run in r.alone}
+    lines = [f"monoslam bench service --cameras {o['cameras']}: {o['frames']} synthetic "
+             f"{o['width']}x{o['height']} frames per camera at {o['fps']:g} Hz, one publisher "
+             f"process each, front end {o['frontend']} in {o['workers']} workers; load "
+             f"average {r.load_before[0]:.1f} before, {r.load_after[0]:.1f} after"]
+    for run in r.together:
+        ratio = run.ate_streamed_m / run.ate_offline_m if run.ate_offline_m else float("nan")
+        line = (f"  {run.camera}: {run.poses}/{run.published} frames became poses "
+                f"({100 * run.kept:.1f} %), received {run.received}, dropped {run.dropped}, "
+                f"tracking losses {run.losses}, front end median {run.frontend_ms_median:.2f} "
+                f"ms; ATE streamed {1000 * run.ate_streamed_m:.1f} mm, offline "
+                f"{1000 * run.ate_offline_m:.1f} mm (x{ratio:.2f}) over {run.path_m:.2f} m")
+        if run.camera in alone and alone[run.camera].kept > 0:
+            a = alone[run.camera]
+            line += (f"; alone {a.poses}/{a.published} ({100 * a.kept:.1f} %): together "
+                     f"keeps {100 * run.kept / a.kept:.1f} % of it")
+        lines.append(line)
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- faults
+@dataclass(frozen=True)
+class FaultsOptions:
+    """A small deployment on loopback: a router process, two service instances
+    (clients of it, ``--frontend none`` unless changed), two looping synthetic publishers
+    (64x48 at 30 Hz). Faults, one after the other: a publisher SIGKILLed (and started
+    again), the instance serving a camera SIGKILLed (and started again), the router
+    SIGKILLed and started again."""
+
+    frontend: str = "none"
+    width: int = 64
+    height: int = 48
+    fps: float = 30.0
+    steady_s: float = 3.0
+    timeout_s: float = 20.0
+
+
+@dataclass
+class FaultsResult:
+    options: dict[str, Any]
+    recovery_s: dict[str, dict[str, float]] = field(default_factory=dict)
+    accounting: dict[str, dict[str, int]] = field(default_factory=dict)
+    instance_exit_codes: dict[str, int | None] = field(default_factory=dict)
+
+
+class _Deployment:
+    """The processes of the fault bench, addressable by name."""
+
+    def __init__(self, o: FaultsOptions, workdir: Path) -> None:
+        self.o = o
+        self.port = free_loopback_port()
+        self.workdir = workdir
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._logs: list[Any] = []
+
+    def _spawn(self, name: str, args: list[str]) -> None:
+        log_file = (self.workdir / f"{name}.log").open("ab")
+        self._logs.append(log_file)
+        self.procs[name] = subprocess.Popen(_cli(*args), stdout=log_file,
+                                            stderr=subprocess.STDOUT)
+
+    def router(self) -> None:
+        """Start the router and wait until it listens (a zenoh client that cannot reach
+        its router at start-up fails to open; once connected it retries on its own)."""
+        import socket
+
+        self._spawn("router", ["serve", "--route-only", "--mode", "router", "-l",
+                               f"tcp/127.0.0.1:{self.port}", "--no-multicast"])
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:
+            with socket.socket() as sock:
+                if sock.connect_ex(("127.0.0.1", self.port)) == 0:
+                    return
+            time.sleep(0.05)
+        raise RuntimeError("the router did not start listening")
+
+    def client_config(self, name: str) -> Path:
+        """A zenoh config file: a fixed zenoh id per instance (to tell them apart in the
+        status), reconnection retries every 100-500 ms (zenoh's default starts at 1 s)."""
+        conf = self.workdir / f"{name}.json5"
+        zid = {"serveA": "aaaa", "serveB": "bbbb"}.get(name)
+        conf.write_text("{" + (f'id: "{zid}", ' if zid else "")
+                        + "connect: {retry: {period_init_ms: 100, period_max_ms: 500}}}\n")
+        return conf
+
+    def _client_args(self, name: str) -> list[str]:
+        return ["--mode", "client", "-e", f"tcp/127.0.0.1:{self.port}", "--no-multicast",
+                "--zenoh-config", str(self.client_config(name))]
+
+    def instance(self, name: str) -> None:
+        self._spawn(name, ["serve", "--frontend", self.o.frontend, *self._client_args(name)])
+
+    def publisher(self, camera: str) -> None:
+        o = self.o
+        spec = (f"synthetic:frames=60,width={o.width},height={o.height},fps={o.fps},"
+                "supersample=1")
+        self._spawn(camera, ["publish", spec, "--camera", camera, "--loop",
+                             *self._client_args(camera)])
+
+    def kill(self, name: str) -> None:
+        proc = self.procs[name]
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+
+    def close(self) -> dict[str, int | None]:
+        codes = {name: stop_process(proc, 20.0) for name, proc in self.procs.items()}
+        for f in self._logs:
+            f.close()
+        return codes
+
+
+def _time_to_poses(watcher: PoseWatcher, cameras: list[str], t0: float,
+                   timeout_s: float, n: int = 3) -> dict[str, float]:
+    """Seconds from ``t0`` until each camera has ``n`` more poses (nan: never)."""
+    start = {c: watcher.pose_count(c) for c in cameras}
+    out = {c: float("nan") for c in cameras}
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and any(np.isnan(v) for v in out.values()):
+        for c in cameras:
+            if np.isnan(out[c]) and watcher.pose_count(c) >= start[c] + n:
+                out[c] = time.monotonic() - t0
+        time.sleep(0.01)
+    return out
+
+
+def run_faults(options: FaultsOptions, progress: bool = True) -> FaultsResult:
+    """Run the fault sequence (see FaultsOptions); recovery times in seconds from the
+    fault (or from the restart of what was killed) to the next poses."""
+    result = FaultsResult(options=asdict(options))
+    workdir = Path(tempfile.mkdtemp(prefix="monoslam-faults-"))
+    dep = _Deployment(options, workdir)
+    cams = ["cam1", "cam2"]
+    statuses: dict[tuple[str, str], dict[str, Any]] = {}
+    lock = threading.Lock()
+
+    def on_status(m: dict[str, Any]) -> None:
+        with lock:
+            statuses[(str(m.get("instance")), str(m.get("camera")))] = m
+
+    def say(text: str) -> None:
+        if progress:
+            print(text, file=sys.stderr, flush=True)
+
+    def owner(camera: str) -> str | None:
+        s = watcher.status(camera) or {}
+        return s.get("instance")
+
+    try:
+        dep.router()
+        dep.instance("serveA")
+        dep.instance("serveB")
+        for c in cams:
+            dep.publisher(c)
+        settings = dataclasses_replace(loopback_settings(dep.port, listen=False),
+                                       mode="client",
+                                       config_file=str(dep.client_config("watcher")))
+        with open_session(settings) as session:
+            watcher = PoseWatcher(session, "*", on_status=on_status)
+            if any(np.isnan(v) for v in _time_to_poses(watcher, cams, time.monotonic(),
+                                                        120.0, n=30).values()):
+                raise RuntimeError(f"the deployment did not start (logs in {workdir})")
+            time.sleep(options.steady_s)
+
+            say("fault: publisher cam1 SIGKILLed")
+            t0 = time.monotonic()
+            dep.kill("cam1")
+            others = _time_to_poses(watcher, ["cam2"], t0, options.timeout_s, n=10)
+            t1 = time.monotonic()
+            dep.publisher("cam1")
+            back = _time_to_poses(watcher, ["cam1"], t1, options.timeout_s + 60.0)
+            result.recovery_s["publisher_killed"] = {
+                "other camera, 10 poses after the kill": others["cam2"],
+                "killed camera, from its publisher's restart": back["cam1"]}
+            time.sleep(options.steady_s)
+
+            victim = owner("cam2") or "aaaa"
+            name = "serveA" if victim == "aaaa" else "serveB"
+            say(f"fault: instance {name} (serving cam2) SIGKILLed")
+            orphaned = [c for c in cams if owner(c) == victim]
+            t0 = time.monotonic()
+            dep.kill(name)
+            taken = _time_to_poses(watcher, orphaned, t0, options.timeout_s, n=1)
+            result.recovery_s["instance_killed"] = {
+                f"{c}: next pose (taken over)": taken[c] for c in orphaned}
+            dep.instance(name)
+            time.sleep(options.steady_s + 3.0)
+
+            say("fault: router SIGKILLed and started again")
+            dep.kill("router")
+            time.sleep(0.5)
+            t0 = time.monotonic()
+            dep.router()
+            again = _time_to_poses(watcher, cams, t0, options.timeout_s + 10.0)
+            result.recovery_s["router_restarted"] = {
+                f"{c}: from the router's restart": again[c] for c in cams}
+            time.sleep(options.steady_s)
+            with lock:
+                last = dict(statuses)
+            watcher.close()
+        for (instance, camera), st in sorted(last.items()):
+            result.accounting[f"{instance}/{camera}"] = {
+                "received": int(st.get("frames_received", 0)),
+                "processed": int(st.get("frames_processed", 0)),
+                "dropped": int(st.get("frames_dropped", 0)),
+                "sequence_gaps": int(st.get("sequence_gaps", 0)),
+                "stream_restarts": int(st.get("stream_restarts", 0)),
+                "in_flight": int(st.get("frames_received", 0)) - int(
+                    st.get("frames_processed", 0)) - int(st.get("frames_dropped", 0)),
+                **{f"dropped_{k}": int(v) for k, v in (st.get("dropped") or {}).items()},
+            }
+    finally:
+        result.instance_exit_codes = dep.close()
+    return result
+
+
+def format_faults(r: FaultsResult) -> str:
+    lines = ["monoslam bench service --faults: router + 2 instances + 2 publishers "
+             "(loopback, zenoh clients of the router)"]
+    for fault, times in r.recovery_s.items():
+        lines.append(f"  {fault}: " + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()))
+    lines.append("  last status of each instance and camera (received = processed + dropped "
+                 "+ in flight; sequence gaps = frames that never arrived):")
+    for key, counts in r.accounting.items():
+        lines.append(f"    {key}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    lines.append(f"  exit codes at the end (SIGINT): {r.instance_exit_codes}")
     return "\n".join(lines)

@@ -2,6 +2,10 @@
 
 BLAS is pinned to one thread while the filter runs: OpenBLAS spreads EKF-sized products
 over threads and is several times slower for them on these machines (DESIGN.md).
+
+With a keyframe map (``open_keyframe_map``, the ``keyframe_map`` section) the front end
+feeds it and relocalises from it; ``finish_keyframe_map`` collects its counters, its
+arrays (for ``--save-map`` and the loop-corrected trajectory) and closes it.
 """
 
 from __future__ import annotations
@@ -11,18 +15,23 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
+from monoslam.backends.map_config import KeyframeMapConfig
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.config import FrontendConfig
 from monoslam.filters.estimate import Estimate, TrackingState
 from monoslam.filters.frontend import FrameRejected, Frontend
+from monoslam.filters.relocalisation import Relocaliser
 from monoslam.filters.target import TargetSpec
 from monoslam.tools.io.trajectory import Trajectory
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
+
+if TYPE_CHECKING:
+    from monoslam.backends.relocaliser import KeyframeRelocaliser
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +54,9 @@ class OfflineRun:
     skipped_frames: list[int] = field(default_factory=list)
     used_target: bool = False
     reinitialisations: int = 0
+    relocalisations: int = 0
+    keyframe_map: dict[str, Any] | None = None
+    map_arrays: dict[str, np.ndarray] | None = None
 
     @property
     def trajectory(self) -> Trajectory:
@@ -83,6 +95,7 @@ def run_frontend(
     seed: int = 0,
     progress: bool = True,
     on_estimate: Callable[[Estimate, np.ndarray], None] | None = None,
+    relocaliser: Relocaliser | None = None,
 ) -> OfflineRun:
     """Run the EKF front end over every frame of ``dataset``.
 
@@ -94,9 +107,10 @@ def run_frontend(
         seed: seed of the front end's random choices.
         progress: show a tqdm bar on stderr.
         on_estimate: called with (estimate, gray image) after every frame (videos, sinks).
+        relocaliser: a keyframe map the front end feeds and relocalises from.
     """
     camera: CameraModel = dataset.camera
-    frontend = Frontend(camera, config, seed=seed, target=target)
+    frontend = Frontend(camera, config, seed=seed, target=target, relocaliser=relocaliser)
     run = OfflineRun(camera=camera, used_target=target is not None)
     times: list[float] = []
     frames: Iterable[Any] = dataset
@@ -117,9 +131,63 @@ def run_frontend(
                 on_estimate(estimate, frame.gray)
     run.ms_per_frame = np.array(times)
     run.reinitialisations = frontend.n_reinitialisations
+    run.relocalisations = frontend.n_relocalisations
     if target is not None and not any(e.n_features_in_state for e in run.estimates):
         log.warning("the start-up target was never found")
     return run
+
+
+def open_keyframe_map(camera: CameraModel, config: KeyframeMapConfig,
+                      map_file: str | Path | None = None, lossless: bool = True
+                      ) -> KeyframeRelocaliser:
+    """A keyframe map for an offline run, optionally starting from a saved map. Lossless
+    by default: a full worker queue waits, so the run is reproducible."""
+    from monoslam.backends.relocaliser import KeyframeRelocaliser
+
+    return KeyframeRelocaliser(camera, config, map_file=map_file, lossless=lossless)
+
+
+def finish_keyframe_map(run: OfflineRun, relocaliser: Any,
+                        save_path: str | Path | None = None) -> None:
+    """Collect the map's summary and arrays into ``run``, save it, close it."""
+    try:
+        run.keyframe_map = relocaliser.summary()
+        if relocaliser.failed is not None:
+            if save_path is not None:
+                raise ValueError(f"the keyframe map failed, nothing to save: "
+                                 f"{relocaliser.failed}")
+            return
+        run.map_arrays = relocaliser.export()
+        if save_path is not None:
+            from monoslam.backends.map_io import save_map
+
+            save_map(save_path, run.map_arrays)
+    finally:
+        relocaliser.close()
+
+
+def corrected_trajectories(run: OfflineRun) -> dict[str, Trajectory]:
+    """Every started frame corrected by the keyframe map when a loop moved it: ``loop``
+    (the map's Sim(3) pose graph, keyframe corrections interpolated) and ``map_ba`` (then
+    batch BA over the map's keyframes and points; left out when BA fails). Empty when no
+    loop was closed."""
+    if run.map_arrays is None or not len(run.map_arrays["loop_old"]) or run.camera is None:
+        return {}
+    from monoslam.backends.config import BackendConfig
+    from monoslam.backends.map_offline import bundle_adjusted_poses, corrected_poses
+
+    started = [e for e in run.estimates if e.n_features_in_state > 0]
+    if not started:
+        return {}
+    stamps = np.array([e.timestamp for e in started])
+    out = {"loop": Trajectory.from_poses(stamps, corrected_poses(started, run.map_arrays))}
+    poses, error, _ = bundle_adjusted_poses(started, run.map_arrays, run.camera,
+                                            BackendConfig())
+    if error is None:
+        out["map_ba"] = Trajectory.from_poses(stamps, poses)
+    else:
+        log.warning("bundle adjustment of the keyframe map failed: %s", error)
+    return out
 
 
 def summarise(run: OfflineRun, groundtruth: Trajectory | None) -> dict[str, Any]:
@@ -136,6 +204,10 @@ def summarise(run: OfflineRun, groundtruth: Trajectory | None) -> dict[str, Any]
                              if n else 0.0),
         "lost_frames": sum(e.state == TrackingState.LOST for e in est),
         "reinitialisations": run.reinitialisations,
+        "relocalisations": run.relocalisations,
+        "relocalised_frames": [int(e.frame_index) for e in est if e.relocalised],
+        "loops_closed": int(run.keyframe_map["loops_closed"]) if run.keyframe_map else 0,
+        "ate_corrected_rmse_m": None,
         "ms_per_frame_median": float(np.median(ms)) if n else None,
         "ms_per_frame_p99": float(np.percentile(ms, 99)) if n else None,
         "fps": float(1e3 / np.mean(ms)) if n else None,
@@ -166,4 +238,17 @@ def summarise(run: OfflineRun, groundtruth: Trajectory | None) -> dict[str, Any]
             )
             if run.used_target:
                 summary["ate_se3_rmse_m"] = evaluate(groundtruth, traj, align="se3").ate_rmse
+    if groundtruth is not None:
+        for name, corrected in corrected_trajectories(run).items():
+            try:
+                ate = evaluate(groundtruth, corrected, align="sim3").ate_rmse
+            except ValueError as exc:
+                log.warning("evaluation of the %s trajectory failed: %s", name, exc)
+                continue
+            summary[f"ate_{name}_rmse_m"] = ate
+        # the best correction the run has: BA over the loop-closed map, else the pose graph
+        summary["ate_corrected_rmse_m"] = summary.get("ate_map_ba_rmse_m",
+                                                      summary.get("ate_loop_rmse_m"))
+    if run.keyframe_map is not None:
+        summary["keyframe_map"] = run.keyframe_map
     return summary

@@ -12,13 +12,14 @@ from monoslam.tools.config import add_config_arguments, config_from_args
 
 NAME = "bench"
 HELP = ("benchmarks: frontend (ms per frame), consistency (NEES), robustness (frame rates, "
-        "jolts, datasets), service (latency, rate, memory), backend (iSAM2 per keyframe)")
+        "jolts, datasets), service (latency, rate, memory), backend (iSAM2 per keyframe), "
+        "keyframe-map (relocalisation query, cost)")
 ROBUSTNESS_HELP = ("tracked fraction, re-initialisations, ATE and ms per frame over frame "
                    "rates (every Nth frame), jolt magnitudes and --dataset sequences")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from monoslam.tools.commands import _bench_backend, _bench_service
+    from monoslam.tools.commands import _bench_backend, _bench_keyframe_map, _bench_service
 
     sub = parser.add_subparsers(dest="what", metavar="WHAT")
     sub.required = True
@@ -39,7 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("robustness", help=ROBUSTNESS_HELP, description=ROBUSTNESS_HELP)
     add_robustness_arguments(p)
     p.set_defaults(_bench=_robustness)
-    for name, module in (("service", _bench_service), ("backend", _bench_backend)):
+    for name, module in (("service", _bench_service), ("backend", _bench_backend),
+                         ("keyframe-map", _bench_keyframe_map)):
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
         p.set_defaults(_bench=module.run)

@@ -9,7 +9,12 @@ from typing import Any
 
 import numpy as np
 from monoslam.tools.config import config_from_args
-from monoslam.tools.dataset_args import add_dataset_arguments, find_target_file
+from monoslam.tools.dataset_args import (
+    add_dataset_arguments,
+    add_keyframe_map_arguments,
+    find_target_file,
+    keyframe_map_enabled,
+)
 from monoslam.tools.io.trajectory import write_tum
 
 NAME = "run"
@@ -20,12 +25,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_dataset_arguments(parser)
     parser.add_argument("--skip-bad", action="store_true", help="skip unreadable frames")
     parser.add_argument("--out", metavar="TRAJ.txt", help="write the trajectory (TUM)")
+    parser.add_argument("--out-corrected", metavar="TRAJ.txt",
+                        help="write the loop-corrected trajectory (TUM; keyframe map, when a "
+                             "loop was closed)")
     parser.add_argument("--video", metavar="OUT.mp4", help="write an annotated video")
     parser.add_argument("--video-fps", type=float, default=30.0, help="frame rate of --video")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.add_argument("--rerun", metavar="FILE.rrd",
                         help="record the run for Rerun (image, features, map, trajectory, "
                              "ground truth aligned as eval does, error); needs monoslam[viewer]")
+    add_keyframe_map_arguments(parser)
 
 
 def format_summary(summary: dict[str, Any]) -> str:
@@ -53,12 +62,27 @@ def format_summary(summary: dict[str, Any]) -> str:
         )
     if summary.get("ate_se3_rmse_m") is not None:
         lines.append(f"ATE se3 RMSE         {num('ate_se3_rmse_m', '.4f')} m (metric, no scale)")
+    kmap = summary.get("keyframe_map")
+    if kmap:
+        lines.append(
+            f"keyframe map         {kmap['keyframes']} keyframes, {kmap['points']} points;"
+            f" relocalisations {summary['relocalisations']}, loops closed "
+            f"{summary['loops_closed']}")
+    if summary.get("ate_corrected_rmse_m") is not None:
+        lines.append(f"ATE loop-corrected   {num('ate_corrected_rmse_m', '.4f')} m (sim3)")
     return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
     from monoslam.tools.io.datasets import open_dataset
-    from monoslam.tools.offline import OfflineRun, load_target, run_frontend, summarise
+    from monoslam.tools.offline import (
+        OfflineRun,
+        finish_keyframe_map,
+        load_target,
+        open_keyframe_map,
+        run_frontend,
+        summarise,
+    )
 
     config = config_from_args(args)
     if config is None:
@@ -91,19 +115,35 @@ def run(args: argparse.Namespace) -> int:
         for callback in callbacks:
             callback(estimate, gray)
 
+    relocaliser = (open_keyframe_map(dataset.camera, config.keyframe_map, args.load_map)
+                   if keyframe_map_enabled(args, config) else None)
     try:
         result: OfflineRun = run_frontend(dataset, config.frontend, target=target,
                                           seed=args.seed, progress=sys.stderr.isatty(),
-                                          on_estimate=on_estimate if callbacks else None)
+                                          on_estimate=on_estimate if callbacks else None,
+                                          relocaliser=relocaliser)
+        if relocaliser is not None:
+            finish_keyframe_map(result, relocaliser, args.save_map)
+            relocaliser = None
     finally:
         if writer is not None:
             writer.close()
         if recorder is not None:
             recorder.finish(dataset.groundtruth, align="se3" if target is not None else "sim3")
+        if relocaliser is not None:
+            relocaliser.close()
     if not result.estimates:
         raise ValueError("no frame was processed")
     if args.out:
         write_tum(args.out, result.trajectory)
+    if args.out_corrected:
+        from monoslam.tools.offline import corrected_trajectories
+
+        corrected = corrected_trajectories(result)
+        best = corrected.get("map_ba", corrected.get("loop"))
+        if best is None:
+            raise ValueError("--out-corrected: no loop was closed, nothing was corrected")
+        write_tum(args.out_corrected, best)
     summary = summarise(result, dataset.groundtruth)
     summary["dataset"] = str(args.dataset)
     if args.json:
