@@ -46,7 +46,13 @@ from .map_points import map_points
 from .matching import search_frame
 from .motion_models import MotionModelMixture
 from .patches import make_appearance
-from .recovery import gates_are_wide, klt_recover, klt_search_prior, needs_recovery
+from .recovery import (
+    KltContext,
+    gates_are_wide,
+    klt_recover,
+    klt_search_prior,
+    needs_recovery,
+)
 from .rejection import make_rejection, reject_and_update
 from .relocalisation import Relocalisation, Relocaliser
 from .state import CAMERA_DIM, FeatureKind, FilterState
@@ -363,23 +369,22 @@ class Frontend:
 
         t = time.perf_counter()
         frame = predict_frame(store, self.camera, cfg.sigma_pixel)
-        guided = False
-        if (before_predict is not None and cfg.klt.search_prior
-                and gates_are_wide(frame, cfg.search.gate_chi2, cfg.klt.prior_box_px)):
+        klt = None
+        if before_predict is not None:
             assert self._prev_gray is not None
-            guided = klt_search_prior(frame, gray, self._prev_gray, store, self.camera,
-                                      dt_s, before_predict, frame_no - 1, cfg, self._rng)
+            klt = KltContext(gray, self._prev_gray, store, self.camera, dt_s,
+                             before_predict, frame_no - 1, cfg, self._rng)
+        guided = (klt is not None and cfg.klt.search_prior
+                  and gates_are_wide(frame, cfg.search.gate_chi2, cfg.klt.prior_box_px)
+                  and klt_search_prior(frame, klt))
         if guided:
             self.n_klt_priors += 1
         else:
             search_frame(frame, gray, store, self.camera, cfg.search, cfg.patches,
                          cfg.max_searched_per_frame)
-        if (not guided and before_predict is not None
+        if (not guided and klt is not None
                 and needs_recovery(frame, cfg.health.min_measured, cfg.klt_trigger_ratio)):
-            assert self._prev_gray is not None
-            recovered = klt_recover(gray, self._prev_gray, store, self.camera, dt_s,
-                                    before_predict, frame_no - 1, cfg, motion_cfg,
-                                    self._rng)
+            recovered = klt_recover(klt, motion_cfg)
             if recovered is not None:
                 log.debug("frame %d: KLT recovery", frame_no)
                 frame = recovered

@@ -1,18 +1,30 @@
 """The camera motion of one frame measured from KLT tracks (Liu et al. 2014, sec. III).
 
-Under a sudden motion the constant-velocity prediction is so wrong that active search
-fails. KLT tracks from the previous frame do not depend on the prediction; a camera-only
-update from them measures where the camera went. The difference between that pose and the
-nominal prediction, as an impulse (V_w, Omega_c), becomes the mean of the process noise
-of a second prediction, after which active search runs again.
+KLT tracks from the previous processed frame do not depend on the prediction; a
+camera-only update of a throw-away copy of the filter from them (the probe,
+:func:`klt_probe`) measures where the camera went. It serves twice (tracks from the
+previous *processed* frame, whatever the caller's frame numbers):
 
-:func:`needs_recovery` is the trigger, :func:`klt_recover` the stage over the working set
-(tracks from the previous *processed* frame, whatever the caller's frame numbers).
+- :func:`klt_recover`, Liu's recovery, after active search failed
+  (:func:`needs_recovery`): the difference between the probe's pose and the nominal
+  prediction, as an impulse (V_w, Omega_c), becomes the mean of the process noise of a
+  second prediction, after which active search runs again;
+- :func:`klt_search_prior`, before searching, when the prediction's gates are wide
+  (:func:`gates_are_wide`: a low frame rate, a dropped frame, a jolt, a fast vehicle).
+  Active search looks around the probe's predicted pixels inside the probe's innovation
+  covariances (plus ``klt.prior_floor_px`` of slack) instead of the wide gates, which
+  would not fit the search box; the filter keeps its ordinary prediction and the update
+  weighs the matches with its own prior S, so the tracks only say where to look and are
+  not counted as measurements (the same image would count twice). In the spirit of
+  PTAM's whole-image motion prior before the point search (Klein and Murray 2008).
+  Shifting the prior by the probe's mean impulse, as the recovery does, was measured
+  worse on the KITTI clip by helper R (the probe's gates are then too confident).
 """
 
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -33,34 +45,6 @@ if TYPE_CHECKING:
     from .config import FrontendConfig
 
 
-def klt_motion_impulse(
-    state: FilterState,
-    camera: CameraModel,
-    feature_ids: list[int],
-    uv_klt_px: np.ndarray,
-    ok: np.ndarray,
-    dt_s: float,
-    config: FrontendConfig,
-    rng: np.random.Generator,
-) -> np.ndarray | None:
-    """The mean impulse (6,) that explains the KLT tracks, or None when too few tracks
-    are usable.
-
-    Args:
-        state: the filter *before* this frame's prediction (not modified: the estimate
-            runs on a copy, predicted with the process noise inflated by
-            ``config.klt_noise_scale`` so that the jolt fits inside the gates, and updated
-            by the tracks with 1-point RANSAC).
-        feature_ids: (N,) features tracked from the previous frame.
-        uv_klt_px: (N, 2) their KLT positions in this frame.
-        ok: (N,) bool, which tracks converged.
-    """
-    probe = klt_probe(state, camera, feature_ids, uv_klt_px, ok, dt_s, config, rng)
-    if probe is None:
-        return None
-    return motion.impulse_between(state.x_v, probe.x_v, dt_s)
-
-
 def klt_probe(
     state: FilterState,
     camera: CameraModel,
@@ -71,10 +55,18 @@ def klt_probe(
     config: FrontendConfig,
     rng: np.random.Generator,
 ) -> FilterState | None:
-    """A throw-away copy of ``state`` (before prediction) predicted with the process
-    noise inflated by ``config.klt_noise_scale`` and updated by the KLT tracks with
-    1-point RANSAC, or None when too few tracks are usable or accepted (arguments as
-    :func:`klt_motion_impulse`)."""
+    """A throw-away copy of ``state`` predicted with the process noise of the widest
+    motion model inflated by ``config.klt_noise_scale`` (so that a jolt fits inside the
+    gates) and updated by the KLT tracks with 1-point RANSAC, or None when fewer than
+    ``health.min_measured`` tracks are usable or accepted. The camera motion it implies
+    is ``motion.impulse_between(state.x_v, probe.x_v, dt_s)`` (Liu et al. 2014).
+
+    Args:
+        state: the filter *before* this frame's prediction (not modified).
+        feature_ids: (N,) features tracked from the previous frame.
+        uv_klt_px: (N, 2) their KLT positions in this frame.
+        ok: (N,) bool, which tracks converged.
+    """
     probe = state.copy()
     # the widest of the motion models, inflated: a jolt must fit inside the probe's gates
     s_a, s_alpha = model_sigmas(config.motion).max(axis=0) * config.klt_noise_scale
@@ -110,17 +102,41 @@ def gates_are_wide(frame: FrameFeatures, gate_chi2: float, box_px: float) -> boo
     return bool(np.median(sides) > box_px)
 
 
-def _probe_from_tracks(
-    gray: np.ndarray, prev_gray: np.ndarray, store: FeatureStore, camera: CameraModel,
-    dt_s: float, before_predict: tuple[np.ndarray, np.ndarray], previous_frame: int,
-    config: FrontendConfig, rng: np.random.Generator,
-) -> FilterState | None:
+@dataclass(frozen=True)
+class KltContext:
+    """What both KLT stages of one frame need.
+
+    Attributes:
+        gray, prev_gray: (H, W) uint8 current and previous processed images.
+        store: the feature store (its state holds this frame's ordinary prediction).
+        camera: the camera model.
+        dt_s: time since the previous processed frame.
+        before_predict: ``state.camera_rows()`` taken before this frame's prediction.
+        previous_frame: processed-frame count of the previous frame.
+        config: the front-end configuration.
+        rng: the front end's generator (RANSAC on the probe).
+    """
+
+    gray: np.ndarray
+    prev_gray: np.ndarray
+    store: FeatureStore
+    camera: CameraModel
+    dt_s: float
+    before_predict: tuple[np.ndarray, np.ndarray]
+    previous_frame: int
+    config: FrontendConfig
+    rng: np.random.Generator
+
+
+def _probe_from_tracks(ctx: KltContext) -> FilterState | None:
     """KLT tracks of the features seen in ``previous_frame`` (started at the current,
     predicted pixels), then the probe from the state before prediction. The state keeps
     its ordinary prediction."""
+    store, camera, config = ctx.store, ctx.camera, ctx.config
+    gray, prev_gray = ctx.gray, ctx.prev_gray
     state = store.state
     min_measured = config.health.min_measured
-    ids, uv_prev = store.pixels_in(previous_frame)
+    ids, uv_prev = store.pixels_in(ctx.previous_frame)
     if len(ids) < min_measured:
         return None
     guess = measurement.predict_measurements(state, camera, feature_ids=ids,
@@ -136,8 +152,8 @@ def _probe_from_tracks(
     if ok.sum() < min_measured:
         return None
     predicted = state.camera_rows()
-    state.restore_camera_rows(*before_predict)
-    probe = klt_probe(state, camera, ids, uv_klt, ok, dt_s, config, rng)
+    state.restore_camera_rows(*ctx.before_predict)
+    probe = klt_probe(state, camera, ids, uv_klt, ok, ctx.dt_s, config, ctx.rng)
     state.restore_camera_rows(*predicted)
     return probe
 
@@ -155,62 +171,39 @@ def _repredict(store: FeatureStore, camera: CameraModel, dt_s: float, probe: Fil
     return frame
 
 
-def klt_recover(
-    gray: np.ndarray,
-    prev_gray: np.ndarray,
-    store: FeatureStore,
-    camera: CameraModel,
-    dt_s: float,
-    before_predict: tuple[np.ndarray, np.ndarray],
-    previous_frame: int,
-    config: FrontendConfig,
-    motion_config: MotionConfig,
-    rng: np.random.Generator,
-) -> FrameFeatures | None:
+def klt_recover(ctx: KltContext, motion_config: MotionConfig) -> FrameFeatures | None:
     """Liu et al. 2014: estimate the sudden velocity change from KLT tracks of the
-    features seen in the previous processed frame (``previous_frame``), use it as the
-    mean of the process noise, predict again and search again.
+    features seen in the previous processed frame, use it as the mean of the process
+    noise, predict again (with ``motion_config``, this frame's motion model,
+    ``motion_models``) and search again.
 
-    Args:
-        before_predict: ``state.camera_rows()`` taken before this frame's prediction.
-        motion_config: the motion model of this frame's prediction (``motion_models``).
     Returns:
         the new, searched working set, or None (the state then holds the ordinary
         prediction).
     """
-    probe = _probe_from_tracks(gray, prev_gray, store, camera, dt_s, before_predict,
-                               previous_frame, config, rng)
+    probe = _probe_from_tracks(ctx)
     if probe is None:
         return None
-    store.state.restore_camera_rows(*before_predict)
-    frame = _repredict(store, camera, dt_s, probe, motion_config, config.sigma_pixel)
-    search_frame(frame, gray, store, camera, config.search, config.patches,
+    config = ctx.config
+    ctx.store.state.restore_camera_rows(*ctx.before_predict)
+    frame = _repredict(ctx.store, ctx.camera, ctx.dt_s, probe, motion_config,
+                       config.sigma_pixel)
+    search_frame(frame, ctx.gray, ctx.store, ctx.camera, config.search, config.patches,
                  config.max_searched_per_frame)
     return frame
 
 
-def klt_search_prior(
-    frame: FrameFeatures,
-    gray: np.ndarray,
-    prev_gray: np.ndarray,
-    store: FeatureStore,
-    camera: CameraModel,
-    dt_s: float,
-    before_predict: tuple[np.ndarray, np.ndarray],
-    previous_frame: int,
-    config: FrontendConfig,
-    rng: np.random.Generator,
-) -> bool:
+def klt_search_prior(frame: FrameFeatures, ctx: KltContext) -> bool:
     """The KLT search prior (module docstring) on this frame's working set ``frame``
     (the ordinary prediction, which stays the filter's prior): search centred on the
     probe's predicted pixels inside the probe's gates, S_probe + ``klt.prior_floor_px``^2
     I (the prediction and S where the probe has none). Returns False, with ``frame``
     untouched and unsearched, when the probe failed."""
-    probe = _probe_from_tracks(gray, prev_gray, store, camera, dt_s, before_predict,
-                               previous_frame, config, rng)
+    probe = _probe_from_tracks(ctx)
     if probe is None:
         return False
-    p_pred = measurement.predict_measurements(probe, camera)
+    config = ctx.config
+    p_pred = measurement.predict_measurements(probe, ctx.camera)
     S_probe = measurement.innovation_covariances(probe, p_pred, config.sigma_pixel)
     S_probe = S_probe + np.eye(2) * config.klt.prior_floor_px**2
     usable = (np.asarray(p_pred.visible, bool) & np.all(np.isfinite(p_pred.uv_px), axis=1)
@@ -218,6 +211,6 @@ def klt_search_prior(
     frame.S_search = np.where(usable[:, None, None], S_probe, frame.S)
     frame.uv_search = np.where(usable[:, None], p_pred.uv_px, frame.pred.uv_px)
     frame.klt_recovered = True
-    search_frame(frame, gray, store, camera, config.search, config.patches,
+    search_frame(frame, ctx.gray, ctx.store, ctx.camera, config.search, config.patches,
                  config.max_searched_per_frame)
     return True

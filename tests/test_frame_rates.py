@@ -9,9 +9,13 @@ the clipped search and the model mixture it keeps one map in every cell.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from monoslam.filters.config import FrontendConfig
+from monoslam.filters.klt import KltConfig
+from monoslam.filters.search import SearchConfig
 from monoslam.tools.bench_frontend import InMemorySequence
 from monoslam.tools.io.dataset_base import Frame
 from monoslam.tools.io.synth import SynthOptions, generate
@@ -67,3 +71,14 @@ def test_random_frame_drops_keep_one_map(renders: dict[int, InMemorySequence],
     assert s["tracked_fraction"] >= 0.95
     # measured 0.70-0.71 % (44 and 52 of 150 frames kept)
     assert s["ate_percent_of_path"] <= 2.0
+
+
+def test_the_old_search_loses_every_4th_frame(renders: dict[int, InMemorySequence]) -> None:
+    """The control: without the KLT search prior and skipping oversize gates (the old
+    front end) the same 7.5 Hz sequence re-initialises."""
+    data = _subset(renders[SYNTH_SEEDS[0]], np.arange(0, 150, 4))
+    old = dataclasses.replace(FrontendConfig(),
+                              klt=dataclasses.replace(KltConfig(), search_prior=False),
+                              search=dataclasses.replace(SearchConfig(), oversize="skip"))
+    s = summarise(run_frontend(data, old, progress=False), data.groundtruth)
+    assert s["reinitialisations"] >= 1
