@@ -27,6 +27,7 @@ It does no I/O.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 
@@ -105,7 +106,7 @@ class Frontend:
         self._next_feature_id = 0
         self.store: FeatureStore | None = None
         self.health = HealthMonitor(config.health)
-        self.motion_models = MotionModelMixture(config.motion)
+        self.motion_models = MotionModelMixture(config.motion, config.sigma_pixel)
         self.n_reinitialisations = 0
         self.n_relocalisations = 0
         self.n_klt_priors = 0  # frames searched with the KLT search prior
@@ -365,6 +366,12 @@ class Frontend:
         before_predict = state.camera_rows() if cfg.klt_recovery else None
         motion_cfg = self.motion_models.predict(state.x_v, dt_s)
         motion.predict(state, dt_s, motion_cfg)
+        sigma_px = self.motion_models.sigma_pixel
+        if sigma_px != cfg.sigma_pixel:  # adaptive measurement noise this frame
+            cfg = dataclasses.replace(cfg, sigma_pixel=sigma_px)
+            rejection = make_rejection(cfg)
+        else:
+            rejection = self.rejection
         timing["predict"] = (time.perf_counter() - t) * 1e3
 
         t = time.perf_counter()
@@ -395,7 +402,7 @@ class Frontend:
         found = np.flatnonzero(frame.search.found & frame.pred.visible)
         S_found = (joint_innovation_covariance(state, frame.pred, found, cfg.sigma_pixel)
                    if self.motion_models.n_models > 1 and found.size >= 2 else None)
-        reject_and_update(frame, state, self.camera, self.rejection, self._rng)
+        reject_and_update(frame, state, self.camera, rejection, self._rng)
         if S_found is not None:
             keep = frame.accepted[found]
             kept = np.flatnonzero(np.repeat(keep, 2))

@@ -49,6 +49,11 @@ class MotionConfig:
     vehicle_sigma_alpha_radps2: float = setting(
         1.0, low=1e-6, high=100.0,
         doc="vehicle model: angular acceleration noise std, rad/s^2")
+    adaptive_pixel_noise: bool = setting(
+        False, doc="also weigh a low measurement noise level (frontend.sigma_pixel "
+                   "times pixel_noise_low_ratio) by the images (motion_models)")
+    pixel_noise_low_ratio: float = setting(
+        0.3, low=0.01, high=1.0, doc="the low measurement noise level / sigma_pixel")
     model_switch_time_s: float = setting(
         1.0, low=1e-3, high=1e4,
         doc="mean time between model switches of the Markov chain, s (motion_models)")

@@ -68,12 +68,20 @@ def noise_jacobian(x_v: np.ndarray, dt_s: float) -> np.ndarray:
 class MotionModelMixture:
     """Probabilities of the motion models of ``config`` and the mixed prior they give.
 
-    ``probabilities`` (K,) sums to 1; ``reset`` returns to ``initial_probabilities``.
+    ``probabilities`` (K,) sums to 1; ``reset`` returns to equal probabilities. With
+    ``adaptive_pixel_noise`` every motion model comes twice, with the measurement noise
+    ``sigma_pixel`` and ``sigma_pixel * pixel_noise_low_ratio`` (``pixel_sigmas``).
     """
 
-    def __init__(self, config: MotionConfig) -> None:
+    def __init__(self, config: MotionConfig, sigma_pixel: float = 1.0) -> None:
         self.config = config
-        self.sigmas = model_sigmas(config)
+        sig = model_sigmas(config)
+        levels = [sigma_pixel]
+        if config.adaptive_pixel_noise:
+            levels.append(sigma_pixel * config.pixel_noise_low_ratio)
+        self.sigmas = np.tile(sig, (len(levels), 1))
+        self.pixel_sigmas = np.repeat(np.array(levels), len(sig))
+        self.sigma_pixel = sigma_pixel
         self.reset()
 
     def reset(self) -> None:
@@ -102,6 +110,7 @@ class MotionModelMixture:
         mu = self.probabilities
         k = self.n_models
         if k == 1:
+            self.sigma_pixel = float(self.pixel_sigmas[0])
             return self.config
         # continuous-time chain leaving each model at rate 1 / tau towards the others
         # equally: Pi(dt) = 1/K + (I - 1/K) exp(-K dt / ((K - 1) tau)), exactly
@@ -111,6 +120,7 @@ class MotionModelMixture:
         self._predicted = mu
         self._G = noise_jacobian(x_v, dt_s)
         self._dt_s = dt_s
+        self.sigma_pixel = float(np.sqrt(mu @ self.pixel_sigmas**2))
         s_a, s_alpha = self.mixed_sigmas(mu)
         return dataclasses.replace(self.config, sigma_a_mps2=float(s_a),
                                    sigma_alpha_radps2=float(s_alpha))
@@ -122,6 +132,8 @@ class MotionModelMixture:
         assert self._G is not None
         var = impulse_variances(self.sigmas, self._dt_s)  # (K, 6)
         var_mix = self._predicted @ var
+        r2 = self.pixel_sigmas**2
+        r2_mix = self._predicted @ r2
         nu = (frame.search.uv_px[rows] - frame.pred.uv_px[rows]).reshape(-1)
         HG = frame.pred.dh_dxv[rows].reshape(-1, CAMERA_DIM) @ self._G  # (2M, 6)
         if mean_impulse is not None:
@@ -130,6 +142,7 @@ class MotionModelMixture:
         out = np.empty(self.n_models)
         for k in range(self.n_models):
             S_k = S_joint + (HG * (var[k] - var_mix)) @ HG.T
+            S_k[np.diag_indices_from(S_k)] += r2[k] - r2_mix
             try:
                 L = np.linalg.cholesky(S_k)
             except np.linalg.LinAlgError:
