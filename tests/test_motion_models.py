@@ -128,3 +128,9 @@ def test_configuration_names_the_models() -> None:
     cfg = dataclasses.replace(MotionConfig(multiple_model=True), vehicle_sigma_alpha_radps2=0.5)
     mix = MotionModelMixture(cfg)
     np.testing.assert_array_equal(mix.sigmas, [[4.0, 6.0], [8.0, 0.5]])
+    both = MotionModelMixture(MotionConfig(multiple_model=True, adaptive_pixel_noise=True,
+                                           pixel_noise_low_ratio=0.3), sigma_pixel=1.0)
+    assert both.n_models == 4
+    np.testing.assert_allclose(both.pixel_sigmas, [1.0, 1.0, 0.3, 0.3])
+    both.predict(np.r_[np.zeros(3), 1.0, np.zeros(9)], 1 / 30)
+    assert both.sigma_pixel == pytest.approx(np.sqrt((2 * 1.0 + 2 * 0.09) / 4))
