@@ -3,8 +3,8 @@
 Policy from Davison et al. 2007 (sec. 3.7): a feature is deleted when, after more than a
 minimum number of attempted measurements, it was matched in fewer than half of them; new
 features are added while fewer than a target number are measured (Civera et al. 2010 keep
-about 25). The state size is bounded: when full, the least useful feature (lowest match
-ratio among those not seen recently) is evicted to make room.
+about 25). The state size is bounded: when full, features out of view and features not seen
+recently are evicted to make room, the longest unseen first.
 
 The policy functions read the feature store's records; :func:`manage_map` is the
 front end's map stage over the store and the frame's working set, and
@@ -14,7 +14,7 @@ the front end's processed-frame counts.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -68,18 +68,29 @@ def features_to_delete(tracks: Mapping[int, FeatureRecord], config: MapConfig) -
 
 
 def features_to_evict(
-    tracks: Mapping[int, FeatureRecord], n_needed: int, frame_index: int, config: MapConfig
+    tracks: Mapping[int, FeatureRecord], n_needed: int, frame_index: int, config: MapConfig,
+    in_view: Collection[int] | None = None,
 ) -> list[int]:
-    """Up to ``n_needed`` ids to evict to make room: features unseen for
-    ``unseen_frames_evictable`` processed frames (``frame_index`` is the current
-    processed-frame count), the longest unseen first."""
+    """Up to ``n_needed`` ids to evict to make room, the longest unseen first: features
+    predicted outside the image (or behind the camera) this frame, i.e. not in ``in_view``
+    (when given), and features unseen for ``unseen_frames_evictable`` processed frames
+    (``frame_index`` is the current processed-frame count).
+
+    Departure from a pure age rule: the state is full and fewer than the target are
+    measured, so the camera needs features where it looks now; a feature out of view
+    cannot be measured at all. Under forward motion (a vehicle) features leave the image
+    for good within a few frames, and with the age rule alone the state filled up with
+    them while the features in view ran out (KITTI 06 clip, front-end seed 0: 120 in
+    the state from frame 21, 0-2 of them in view from frame 40 on)."""
     if n_needed <= 0:
         return []
     stale = [
         (frame_index - t.last_seen_frame, fid)
         for fid, t in tracks.items()
-        if not t.known and frame_index - max(t.last_seen_frame, t.frame_init)
-        >= config.unseen_frames_evictable
+        if not t.known and (
+            (in_view is not None and fid not in in_view)
+            or frame_index - max(t.last_seen_frame, t.frame_init)
+            >= config.unseen_frames_evictable)
     ]
     stale.sort(reverse=True)
     return [fid for _, fid in stale[:n_needed]]
@@ -203,7 +214,8 @@ def manage_map(store: FeatureStore, frame: FrameFeatures, gray: np.ndarray,
     n_add = n_features_to_add(n_measured, len(store), cfg)
     wanted = cfg.target_measured - n_measured
     if wanted > n_add and len(store) >= cfg.max_features:
-        store.remove(features_to_evict(store.records, wanted - n_add, frame_no, cfg))
+        in_view = {int(fid) for fid, v in zip(frame.pred.feature_ids, frame.pred.visible) if v}
+        store.remove(features_to_evict(store.records, wanted - n_add, frame_no, cfg, in_view))
         n_add = n_features_to_add(n_measured, len(store), cfg)
     if store.delayed is not None:
         n_add -= store.step_partials(gray, frame_no, cfg.max_features - len(store))

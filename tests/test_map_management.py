@@ -125,3 +125,21 @@ def test_manage_map_deletes_unreliable_features(image: np.ndarray) -> None:
     frame.accepted[:] = True  # 6 measured: nothing to add
     manage_map(store, frame, image, CAMERA, config, np.random.default_rng(1), frame_no=10)
     assert bad not in store.records and len(store) == 5
+
+
+def test_features_out_of_view_are_evicted_first_when_given(image: np.ndarray) -> None:
+    """With the ids in view, a feature out of view is evictable however recently it was
+    seen (forward motion: it has left the image); known ones never; longest unseen first."""
+    cfg = MapConfig(unseen_frames_evictable=30)
+    store = _filled(image, FrontendConfig(), 5)
+    ids = list(store)
+    for fid, seen in zip(ids, [68, 69, 60, 20, 69]):
+        store[fid].last_seen_frame = seen
+    store[ids[4]].known = True
+    in_view = {ids[1], ids[3]}
+    # out of view: 0 (2 frames unseen), 2 (10), 4 (known); in view but stale: 3 (50)
+    assert features_to_evict(store.records, 9, 70, cfg, in_view) == [ids[3], ids[2], ids[0]]
+    assert features_to_evict(store.records, 1, 70, cfg, in_view) == [ids[3]]
+    # without the view the age rule alone holds
+    assert features_to_evict(store.records, 9, 70, cfg) == [ids[3]]
+
