@@ -81,7 +81,8 @@ def features_to_evict(
     cannot be measured at all. Under forward motion (a vehicle) features leave the image
     for good within a few frames, and with the age rule alone the state filled up with
     them while the features in view ran out (KITTI 06 clip, front-end seed 0: 120 in
-    the state from frame 21, 0-2 of them in view from frame 40 on)."""
+    the state from frame 22 on, 16-28 of them in view by frames 44-50; with the
+    depth-prior fix below, 0-2 in view from frame 40 on and a re-initialisation)."""
     if n_needed <= 0:
         return []
     stale = [
