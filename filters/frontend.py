@@ -192,8 +192,10 @@ class Frontend:
         return estimate
 
     def _lose(self, timestamp_s: float, frame_index: int) -> None:
-        """Tracking lost on this frame: drop the map; relocalise or start anew next frame."""
-        if self.relocaliser is None:
+        """Tracking lost on this frame: drop the map; relocalise or start anew next frame.
+        A relocaliser with nothing to relocalise against (no keyframes yet) is not waited
+        for: that would only add ``timeout_s`` of lost frames."""
+        if self.relocaliser is None or not self.relocaliser.can_relocalise():
             log.warning("frame %d: tracking lost; re-initialising at the last pose",
                         frame_index)
             self.n_reinitialisations += 1
@@ -259,7 +261,7 @@ class Frontend:
             self._relocalise_until_s = timestamp_s + self.config.relocalisation.timeout_s
         if timestamp_s > self._relocalise_until_s:
             return False
-        return self._started or self.relocaliser.can_relocalise()
+        return self.relocaliser.can_relocalise()
 
     def _initial_camera(self, T_w_c: np.ndarray, sigma_position: float,
                         sigma_quaternion: float) -> FilterState:

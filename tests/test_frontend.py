@@ -376,3 +376,35 @@ def test_relocalisation_gives_up_after_its_timeout(smooth: InMemorySequence) -> 
     assert fake.queries[16:] == [f.timestamp_s for f in frames[50:65]]
     assert [e.frame_index for e in lost if e.reinitialised] == [65]
     assert fe.n_reinitialisations == 1 and fe.n_relocalisations == 0
+
+
+class EmptyMap(NeverRecognises):
+    """A map with no keyframes yet: nothing to relocalise against."""
+
+    def can_relocalise(self) -> bool:
+        return False
+
+
+def test_an_empty_map_is_not_waited_for(smooth: InMemorySequence) -> None:
+    """Lost with a relocaliser that holds no keyframes: a new map on the same frame as
+    without a relocaliser, not ``timeout_s`` later (the KITTI symptom: 33 lost frames with
+    the map vs 5 without it)."""
+    frames = smooth.frames
+    blank = np.full_like(frames[0].gray, 128)
+
+    def run(relocaliser: NeverRecognises | None) -> tuple[Frontend, list[Estimate]]:
+        fe = Frontend(smooth.camera, FrontendConfig(), relocaliser=relocaliser)
+        out = [fe.process(blank if 40 <= f.index < 70 else f.gray, f.timestamp_s, f.index)
+               for f in frames[:70]]
+        return fe, out
+
+    fake = EmptyMap()
+    fe_map, with_map = run(fake)
+    fe_none, without = run(None)
+    restarts = [e.frame_index for e in with_map if e.reinitialised]
+    assert restarts == [e.frame_index for e in without if e.reinitialised]
+    # lost on the 10th blank frame (49), a new map on the next one (with the 0.5 s
+    # timeout and a map that never answers it would be frame 65)
+    assert restarts[:2] == [0, 50]
+    assert [e.state for e in with_map] == [e.state for e in without]
+    assert fake.queries == [] and fe_map.n_reinitialisations == fe_none.n_reinitialisations
