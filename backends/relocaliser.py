@@ -59,6 +59,7 @@ class KeyframeRelocaliser:
             self._engine = MapEngine(camera, config)
         self._n_sent = 0
         self._n_loaded = 0
+        self._first_run_kf_id = 0  # keyframes of this run have ids from here on
         self.n_dropped = 0
         self.failed: str | None = None
         self.observe_ms: list[float] = []
@@ -66,6 +67,7 @@ class KeyframeRelocaliser:
             arrays = load_map(map_file, camera)
             self._engine.load(arrays)
             self._n_loaded = len(arrays["kf_id"])
+            self._first_run_kf_id = 1 + int(max(arrays["kf_id"], default=-1))
 
     @property
     def mode(self) -> str:
@@ -117,7 +119,7 @@ class KeyframeRelocaliser:
                    "loop_frames": []}
         ms = np.asarray(self.observe_ms)
         out.update(mode=self.mode, keyframes_dropped=self.n_dropped, failed=self.failed,
-                   keyframes_loaded=self._n_loaded,
+                   keyframes_loaded=self._n_loaded, first_run_kf_id=self._first_run_kf_id,
                    observe_ms_median=float(np.median(ms)) if ms.size else 0.0,
                    observe_ms_p99=float(np.percentile(ms, 99)) if ms.size else 0.0)
         return out

@@ -121,3 +121,40 @@ def test_a_broken_map_never_stops_the_front_end(smooth: InMemorySequence) -> Non
     assert not reloc.can_relocalise()
     finish_keyframe_map(run, reloc)
     assert run.map_arrays is None
+
+
+def test_loops_of_a_loaded_map_do_not_correct_this_run() -> None:
+    """``--load-map``: the loaded map's keyframes carry corrections (here +1 m in x) from
+    the run that built it; they must not move this run's frames. Without a loop closed in
+    this run nothing is corrected; with one, only this run's keyframes (identity
+    corrections here) are used."""
+    from types import SimpleNamespace
+
+    from monoslam.backends.sim3 import Sim3
+    from monoslam.tools.offline import OfflineRun, corrected_trajectories
+
+    camera = generate(SynthOptions(width=64, height=48, frames=2, seed=0)).camera
+    estimates = [SimpleNamespace(timestamp=float(t), T_w_c=np.eye(4), n_features_in_state=5)
+                 for t in range(3)]
+    moved = np.eye(4)
+    moved[0, 3] = 1.0
+    arrays = {
+        "kf_id": np.array([0, 1, 2, 3]),
+        "kf_timestamp_s": np.array([0.0, 2.0, 0.5, 1.5]),
+        "kf_sim3": np.array([Sim3.from_pose(T).to_array() for T in (moved, moved,
+                                                                      np.eye(4), np.eye(4))]),
+        "kf_T_w_c_ekf": np.stack([np.eye(4)] * 4),
+        "loop_old": np.array([0]),
+    }
+    summary = {"loops_closed": 0, "keyframes_loaded": 2, "first_run_kf_id": 2}
+    run = OfflineRun(estimates=estimates, camera=camera,  # type: ignore[arg-type]
+                     keyframe_map=summary, map_arrays=arrays)
+    assert corrected_trajectories(run) == {}
+    run.keyframe_map = dict(summary, loops_closed=1)
+    out = corrected_trajectories(run)
+    assert set(out) == {"loop"}
+    np.testing.assert_allclose(out["loop"].positions_w, 0.0, atol=1e-12)
+    # all the map's keyframes would move the frames by up to 1 m (what was reported)
+    from monoslam.backends.map_offline import corrected_poses
+
+    assert np.abs(corrected_poses(estimates, arrays)[:, 0, 3]).max() > 0.5  # type: ignore[arg-type]

@@ -170,8 +170,12 @@ def corrected_trajectories(run: OfflineRun) -> dict[str, Trajectory]:
     """Every started frame corrected by the keyframe map when a loop moved it: ``loop``
     (the map's Sim(3) pose graph, keyframe corrections interpolated) and ``map_ba`` (then
     batch BA over the map's keyframes and points; left out when BA fails). Empty when no
-    loop was closed."""
-    if run.map_arrays is None or not len(run.map_arrays["loop_old"]) or run.camera is None:
+    loop was closed in this run: the loops and keyframes of a loaded map (``--load-map``)
+    belong to another run's frames. After a load only this run's keyframes correct the
+    frames, and ``map_ba`` is left out (the map's keyframes are matched to estimates by
+    frame index, which the loaded ones share with this run's)."""
+    kmap = run.keyframe_map or {}
+    if run.map_arrays is None or not kmap.get("loops_closed") or run.camera is None:
         return {}
     from monoslam.backends.config import BackendConfig
     from monoslam.backends.map_offline import bundle_adjusted_poses, corrected_poses
@@ -180,7 +184,15 @@ def corrected_trajectories(run: OfflineRun) -> dict[str, Trajectory]:
     if not started:
         return {}
     stamps = np.array([e.timestamp for e in started])
-    out = {"loop": Trajectory.from_poses(stamps, corrected_poses(started, run.map_arrays))}
+    loaded = bool(kmap.get("keyframes_loaded"))
+    arrays = run.map_arrays
+    if loaded:
+        mine = arrays["kf_id"] >= int(kmap.get("first_run_kf_id", 0))
+        arrays = {k: arrays[k][mine] for k in ("kf_id", "kf_timestamp_s", "kf_sim3",
+                                               "kf_T_w_c_ekf")}
+    out = {"loop": Trajectory.from_poses(stamps, corrected_poses(started, arrays))}
+    if loaded:
+        return out
     poses, error, _ = bundle_adjusted_poses(started, run.map_arrays, run.camera,
                                             BackendConfig())
     if error is None:
