@@ -10,6 +10,7 @@ allowed. Nothing here reads files: that is the caller's job (``monoslam.tools.co
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from collections.abc import Mapping, Sequence
@@ -106,6 +107,8 @@ def _check_range(key: str, value: Any, meta: Mapping[str, Any]) -> None:
     for v in values:
         if not isinstance(v, (int, float)) or isinstance(v, bool):
             continue
+        if isinstance(v, float) and not math.isfinite(v):  # NaN passes every comparison
+            raise ConfigError(f"{key}: {v!r} is not a finite number")
         if (low is not None and v < low) or (high is not None and v > high):
             lo = "-inf" if low is None else low
             hi = "inf" if high is None else high

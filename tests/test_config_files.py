@@ -29,7 +29,33 @@ def test_shipped_config_loads(path: Path) -> None:
     ({"frontend": {"sigma_pixel": "one"}}, "frontend.sigma_pixel"),
     ({"frontend": {"nonsense": 1}}, "frontend.nonsense"),
     ({"backend": {"kind": "g2o"}}, "backend.kind"),
+    ({"frontend": {"sigma_pixel": float("nan")}}, "frontend.sigma_pixel: nan is not a finite"),
+    ({"frontend": {"sigma_pixel": float("inf")}}, "frontend.sigma_pixel: inf is not a finite"),
 ])
 def test_bad_values_name_their_key(bad: dict, key: str) -> None:
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         config_from_mapping(bad)
+
+
+def test_nan_from_yaml_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "nan.yaml"
+    path.write_text("frontend:\n  sigma_pixel: .nan\n")
+    with pytest.raises(ConfigError, match=r"nan\.yaml: frontend\.sigma_pixel: nan is not a finite"):
+        load_config(path)
+
+
+def test_a_binary_file_is_named(tmp_path: Path) -> None:
+    path = tmp_path / "photo.yaml"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe\x00")
+    with pytest.raises(ConfigError, match=r"photo\.yaml: not a text \(UTF-8\) YAML file"):
+        load_config(path)
+
+
+def test_a_yaml_syntax_error_is_one_line_with_its_place(tmp_path: Path) -> None:
+    path = tmp_path / "broken.yaml"
+    path.write_text("frontend:\n  sigma_pixel: 1.0\n  map: [1, 2\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    message = str(info.value)
+    assert "\n" not in message
+    assert message.startswith(f"{path}: not valid YAML: line 4, column 1: ")
