@@ -176,8 +176,18 @@ def save_map(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
         np.savez_compressed(fh, **arrays)  # type: ignore[arg-type]
 
 
+_ZIP_SIGNATURE = b"PK\x03\x04"  # a zip's first local file header (npz is a zip)
+
+
 def load_map(path: str | Path, camera: CameraModel | None = None) -> dict[str, np.ndarray]:
     """Read and check a map file (pickled objects are refused)."""
+    try:
+        with open(path, "rb") as fh:
+            signature = fh.read(4)
+    except OSError as exc:
+        raise MapFileError(f"{path}: cannot read map file: {exc}") from exc
+    if signature != _ZIP_SIGNATURE:  # else numpy guesses "pickled data" for any bytes
+        raise MapFileError(f"{path} is not a monoslam map (not an npz archive)")
     try:
         data = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:

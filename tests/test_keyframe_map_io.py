@@ -61,13 +61,20 @@ def _input(seq, i):  # type: ignore[no-untyped-def]
 def test_bad_files_are_rejected_with_a_clear_error(seq, engine,  # type: ignore[no-untyped-def]
                                                    tmp_path: Path) -> None:
     junk = tmp_path / "junk.map"
-    junk.write_bytes(b"not a map at all")
-    with pytest.raises(MapFileError, match="cannot read"):
-        load_map(junk)
+    for content in (b"not a map at all", bytes(range(256)) * 4, b""):
+        junk.write_bytes(content)
+        with pytest.raises(MapFileError, match=r"junk\.map is not a monoslam map \(not an npz"):
+            load_map(junk)
     single = tmp_path / "single.npy"
     np.save(single, np.zeros(3))
-    with pytest.raises(MapFileError, match="not a map file"):
+    with pytest.raises(MapFileError, match="not a monoslam map"):
         load_map(single)
+    with pytest.raises(MapFileError, match="cannot read map file"):
+        load_map(tmp_path / "missing.map")
+    truncated = tmp_path / "truncated.map"
+    truncated.write_bytes(b"PK\x03\x04" + bytes(20))
+    with pytest.raises(MapFileError, match="cannot read map file"):
+        load_map(truncated)
     arrays = engine.export()
     for change, message in [({"version": np.array(99)}, "version 99"),
                             ({"format": np.array("other")}, "not a monoslam keyframe map"),
