@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -16,6 +18,8 @@ from monoslam.tools.dataset_args import (
     keyframe_map_enabled,
 )
 from monoslam.tools.io.trajectory import write_tum
+
+log = logging.getLogger(__name__)
 
 NAME = "run"
 HELP = "run the EKF MonoSLAM front end over a dataset and summarise (ATE where GT exists)"
@@ -73,6 +77,19 @@ def format_summary(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def check_output_paths(args: argparse.Namespace) -> None:
+    """Refuse an output whose directory does not exist before the run, not after it
+    (when the results would be lost)."""
+    for flag in ("out", "out_corrected", "video", "rerun", "save_map"):
+        value = getattr(args, flag, None)
+        if value is None:
+            continue
+        folder = Path(value).parent
+        if not folder.is_dir():
+            raise ValueError(f"--{flag.replace('_', '-')} {value}: directory {folder} "
+                             f"does not exist")
+
+
 def run(args: argparse.Namespace) -> int:
     from monoslam.tools.io.datasets import open_dataset
     from monoslam.tools.offline import (
@@ -87,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     if config is None:
         return 0
+    check_output_paths(args)
     dataset = open_dataset(args.dataset, camera_path=args.camera, fps=args.fps,
                            skip_bad=args.skip_bad, max_frames=args.max_frames)
     found = find_target_file(args)
@@ -142,8 +160,10 @@ def run(args: argparse.Namespace) -> int:
         corrected = corrected_trajectories(result)
         best = corrected.get("map_ba", corrected.get("loop"))
         if best is None:
-            raise ValueError("--out-corrected: no loop was closed, nothing was corrected")
-        write_tum(args.out_corrected, best)
+            log.warning("--out-corrected: no loop was closed, nothing corrected; %s not "
+                        "written", args.out_corrected)
+        else:
+            write_tum(args.out_corrected, best)
     summary = summarise(result, dataset.groundtruth)
     summary["dataset"] = str(args.dataset)
     if args.json:

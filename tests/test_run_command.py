@@ -1,0 +1,46 @@
+"""``monoslam run``: output paths are checked before the run, and a missing loop
+correction does not lose the run's results."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from monoslam.tools.cli import main
+from monoslam.tools.io.synth import SynthOptions, generate, write_sequence
+
+
+@pytest.fixture(scope="module")
+def short_sequence(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("short")
+    seq = generate(SynthOptions(width=160, height=120, frames=30, motion="smooth",
+                                supersample=1, seed=0))
+    write_sequence(seq, out, progress=False)
+    return out
+
+
+@pytest.mark.parametrize("flag", ["--save-map", "--out", "--out-corrected", "--video"])
+def test_a_missing_output_directory_fails_before_the_run(
+        short_sequence: Path, tmp_path: Path, flag: str,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    missing = tmp_path / "nonexistent" / "x.out"
+    args = ["run", str(short_sequence), "--max-frames", "5", flag, str(missing)]
+    if flag == "--save-map":
+        args.append("--keyframe-map")
+    assert main(args) == 1
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert err[-1] == (f"monoslam run: error: {flag} {missing}: directory "
+                       f"{missing.parent} does not exist")
+    assert "frames" not in captured.out  # nothing was run
+
+
+def test_out_corrected_without_a_loop_warns_and_keeps_the_results(
+        short_sequence: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out, corrected = tmp_path / "traj.txt", tmp_path / "corrected.txt"
+    assert main(["run", str(short_sequence), "--keyframe-map", "--json", "--out", str(out),
+                 "--out-corrected", str(corrected)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["frames"] == 30 and summary["loops_closed"] == 0
+    assert out.is_file() and not corrected.exists()
