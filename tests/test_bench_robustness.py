@@ -56,3 +56,14 @@ def test_bench_robustness_prints_one_row_per_cell(capsys: pytest.CaptureFixture[
         assert set(COLUMNS) <= set(row)
         assert 0.0 <= row["tracked_fraction"] <= 1.0
     assert main(["bench", "robustness", "--steps", "0"]) == 1
+
+
+@pytest.mark.parametrize("argv", [["bench", "frontend", "-v"], ["bench", "-v", "frontend"],
+                                  ["bench", "robustness", "--verbose"],
+                                  ["bench", "keyframe-map", "-v"]])
+def test_bench_takes_verbose_before_or_after_what(argv: list[str]) -> None:
+    from monoslam.tools.cli import build_parser
+
+    assert build_parser().parse_args(argv).verbose is True
+    assert build_parser().parse_args([a for a in argv if a not in ("-v", "--verbose")]
+                                     ).verbose is False

@@ -45,6 +45,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
         p.set_defaults(_bench=module.run)
+    for p in sub.choices.values():
+        # also after WHAT (README: every command takes --verbose); SUPPRESS keeps a
+        # "bench -v WHAT" from being reset to False by the sub-parser's default
+        p.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                       help="debug logging, tracebacks")
 
 
 def run(args: argparse.Namespace) -> int:
