@@ -21,7 +21,7 @@ looked through the EKF's pose errors.
 
 Landmarks are held back until ``min_landmark_observations`` keyframes have measured them
 with at least ``min_landmark_parallax_deg`` between their world rays: iSAM2 fails with
-"Indeterminate linear system" on a point seen once (DESIGN.md) and a point seen twice
+"Indeterminate linear system" on a point seen once (gtsam 4.3.0) and a point seen twice
 along the same ray has no depth. Gauge and scale (monocular: 7 dof) are fixed by a tight
 prior on the first keyframe pose and a range prior on the distance between the first two
 keyframes. A keyframe with fewer than ``min_factors_per_keyframe`` projection factors to

@@ -93,7 +93,7 @@ def serve(
 ) -> dict[str, Trajectory]:
     """Serve until ``stop`` is set; returns (and optionally saves) each camera's trajectory.
 
-    BLAS is pinned to one thread for the front ends (see DESIGN.md: 10x faster at EKF sizes).
+    BLAS is pinned to one thread for the front ends (613x613 EKF update: 5.4 vs 20 ms).
     """
     settings = session_settings or config.zenoh
     preloaded = {c.name: load_calibration(c.calibration) for c in config.cameras

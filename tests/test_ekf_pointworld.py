@@ -39,7 +39,8 @@ from tests.pointworld import (
 
 @pytest.fixture(autouse=True)
 def _one_blas_thread():
-    """EKF-sized products are ~10x slower with threaded OpenBLAS here (DESIGN.md)."""
+    """OpenBLAS threads made a dense 613x613 EKF update 20 ms instead of 5.4 ms
+    single-threaded on a 2-core machine: one BLAS thread."""
     with threadpool_limits(1):
         yield
 
