@@ -8,15 +8,15 @@ from pathlib import Path
 
 import pytest
 from monoslam.tools.cli import main
-from monoslam.tools.io.synth import SynthOptions, generate, write_sequence
+from monoslam.tools.io.synth import write_sequence
+
+from tests.mapworld import smooth_sequence
 
 
 @pytest.fixture(scope="module")
 def short_sequence(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("short")
-    seq = generate(SynthOptions(width=160, height=120, frames=30, motion="smooth",
-                                supersample=1, seed=0))
-    write_sequence(seq, out, progress=False)
+    write_sequence(smooth_sequence(30, width=160, height=120), out, progress=False)
     return out
 
 
