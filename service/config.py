@@ -4,6 +4,8 @@
       key_prefix: monoslam            # keys are <key_prefix>/<camera>/<topic>
       cameras:                        # empty: serve every camera seen on <prefix>/*/image
         - {name: cam0, calibration: calib/cam0.yaml}   # calibration "" -> ask the publisher
+      map_dir: maps                   # keyframe maps <map_dir>/<camera>.npz, loaded at start
+      map_save_period_s: 30           # and saved this often and when the camera stops
       ros2_inputs:
         - {topic: /camera/image_raw, camera: cam0}
       zenoh: {mode: peer, listen: [tcp/127.0.0.1:7447], connect: [], multicast_scouting: false}
@@ -14,6 +16,7 @@ Every value is validated on load (``monoslam.filters.configuration``).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from monoslam.filters.configuration import ConfigError, setting
 
@@ -26,6 +29,9 @@ class CameraEntry:
 
     name: str = setting("cam0", doc="camera name, one key chunk")
     calibration: str = setting("", doc="calibration file path, or empty")
+    map_file: str = setting(
+        "", doc="keyframe map file of this camera (loaded at start, saved periodically and "
+                "on stop); empty: <service.map_dir>/<name>.npz, or none without map_dir")
 
     def validate(self) -> None:
         check_key_chunk(self.name, "name")
@@ -121,7 +127,22 @@ class ServiceConfig:
         True, doc="declare rmw_zenoh liveliness tokens (ros2 node/topic list see the node)"
     )
     ros2_node_name: str = setting("monoslam", doc="ROS 2 node name of the service")
+    map_dir: str = setting(
+        "", doc="directory of the cameras' keyframe maps (<camera>.npz; shared by the "
+                "instances of a fleet so that a taken-over camera relocalises in its map); "
+                "empty: no map files (the map lives only while the camera is served)")
+    map_save_period_s: float = setting(
+        30.0, low=0.0, high=86400.0,
+        doc="save each camera's keyframe map this often, s (0: only when the camera stops)")
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+
+    def map_file(self, camera: str) -> str:
+        """The keyframe map file of ``camera`` ("" for none): its entry's ``map_file``,
+        else ``<map_dir>/<camera>.npz`` when ``map_dir`` is set."""
+        for entry in self.cameras:
+            if entry.name == camera and entry.map_file:
+                return entry.map_file
+        return str(Path(self.map_dir) / f"{camera}.npz") if self.map_dir else ""
 
     def validate(self) -> None:
         for chunk in self.key_prefix.split("/"):

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from monoslam.filters.camera import CameraModel
@@ -32,7 +32,18 @@ class FrontendLike(Protocol):
 
 
 FrontendFactory = Callable[[CameraModel], FrontendLike]
-"""Builds one front end for a camera's calibration (one per camera name)."""
+"""Builds one front end for a camera's calibration (one per camera name). A factory may
+also have ``for_camera(camera, service_config) -> FrontendFactory`` for settings that
+differ per camera (``EkfFrontendSpec``: the camera's keyframe map file); optional
+front-end methods the pipeline uses when present: ``close()`` (when the front end is
+replaced or the camera stops) and ``status_fields() -> dict`` (merged into the status)."""
+
+
+def bind_camera(factory: FrontendFactory, camera: str, service: Any) -> FrontendFactory:
+    """``factory.for_camera(camera, service)`` when the factory has per-camera settings,
+    else ``factory`` (``service``: the ``ServiceConfig``)."""
+    bind = getattr(factory, "for_camera", None)
+    return bind(camera, service) if bind is not None else factory
 
 
 @dataclass(frozen=True)

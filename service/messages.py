@@ -25,6 +25,29 @@ def _floats(a: np.ndarray | None, ndigits: int = 9) -> list[float] | None:
     return [round(float(v), ndigits) for v in np.asarray(a, dtype=np.float64).ravel()]
 
 
+def mean_inlier_nis(estimate: Estimate) -> float | None:
+    """Mean normalised innovation squared of the frame's inliers (features ``matched``
+    with a prediction, its innovation covariance ``S`` and a measurement):
+    ``nu^T S^-1 nu`` with ``nu = uv_measured - uv_predicted`` (pixels; ``S`` the prior
+    innovation covariance of the search). 2 degrees of freedom each, so ~2 for a
+    consistent filter (1-point RANSAC keeps the low ones, so usually less). None when no
+    inlier has them."""
+    values = []
+    for f in estimate.features:
+        if f.matched and f.S is not None and f.uv_measured is not None \
+                and f.uv_predicted is not None:
+            nu = np.asarray(f.uv_measured, dtype=np.float64) - np.asarray(f.uv_predicted)
+            try:
+                values.append(float(nu @ np.linalg.solve(np.asarray(f.S, np.float64), nu)))
+            except np.linalg.LinAlgError:
+                continue
+    return float(np.mean(values)) if values else None
+
+
+def _round(v: float | None, ndigits: int = 4) -> float | None:
+    return None if v is None else round(v, ndigits)
+
+
 def pose_message(
     camera: str,
     estimate: Estimate,
@@ -61,6 +84,7 @@ def pose_message(
         # the front end re-found its pose in its map (Williams et al. 2007) on this frame;
         # False for front ends that cannot relocalise
         "relocalised": bool(estimate.relocalised),
+        "nis": _round(mean_inlier_nis(estimate)),
         "latency_ms": {k: round(float(v), 3) for k, v in latency_ms.items()},
         "sent_ns": int(sent_ns),
     }
@@ -68,7 +92,8 @@ def pose_message(
 
 def map_message(camera: str, estimate: Estimate, seq: int) -> dict[str, Any]:
     """The map of one frame: every feature with id, position, 3x3 covariance (row-major)
-    and status (``parametrisation``, ``matched``, ``predicted`` in view)."""
+    and status (``parametrisation``, ``matched``, ``predicted`` in view, ``searched``:
+    false for a feature predicted in view but not searched this frame)."""
     features = []
     for f in estimate.features:
         features.append({
@@ -78,6 +103,7 @@ def map_message(camera: str, estimate: Estimate, seq: int) -> dict[str, Any]:
             "parametrisation": f.parametrisation,
             "matched": bool(f.matched),
             "predicted": f.uv_predicted is not None,
+            "searched": bool(f.searched) and f.S is not None,
         })
     return {
         "schema": MAP_SCHEMA,

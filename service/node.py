@@ -45,6 +45,7 @@ from .frames import (
     SAMPLE_ROS2_IMAGE,
     FrontendFactory,
     RawSample,
+    bind_camera,
 )
 from .keys import (
     ROS2_COMPRESSED_TYPE,
@@ -323,11 +324,12 @@ class ServiceNode:
         cfg = self._config
         outputs = CameraPublishers(self._session, cfg, camera, self._plan, self._ros2,
                                    self._pose_graph_token(camera))
+        factory = bind_camera(self._factory, camera, cfg)  # e.g. the camera's map file
         try:
             pipeline: Pipeline
             if self._pool is not None:
                 pipeline = start_process_pipeline(
-                    camera, self._pool, outputs.put, frontend=self._factory, config=cfg,
+                    camera, self._pool, outputs.put, frontend=factory, config=cfg,
                     backend=self._backend, sink_factories=self._sink_factories,
                     calibration=self._calibrations.get(camera),
                     calibration_provider=self._query_calibration)
@@ -336,7 +338,7 @@ class ServiceNode:
                     camera, cfg, outputs.put, backend=self._backend,
                     sink_factories=self._sink_factories, ros2_codec=self._ros2)
                 pipeline = CameraPipeline(
-                    camera, self._factory, limits=self._limits,
+                    camera, factory, limits=self._limits,
                     calibration=self._calibrations.get(camera),
                     calibration_provider=self._query_calibration, result_handlers=handlers,
                     sinks=sinks, ros2_codec=self._ros2, **pipeline_settings(cfg))

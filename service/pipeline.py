@@ -39,6 +39,7 @@ from .frames import (
     RawSample,
 )
 from .ingest import LatestSlot, StreamGate
+from .map_link import close_frontend
 from .messages import map_message
 from .ros2 import COMPRESSED_IMAGE, IMAGE, Ros2Codec, unpack_rmw_attachment
 from .sinks import QueuedSink
@@ -238,6 +239,8 @@ class CameraPipeline:
     def process(self, frame: DecodedFrame) -> ProcessedFrame | None:
         """Run the front end on ``frame`` (worker thread), publish and record the result."""
         if self._frontend is None or self._frontend_model != frame.camera_model:
+            if self._frontend is not None:  # a new calibration: a new front end and map
+                close_frontend(self._frontend)
             self._frontend = self._factory(frame.camera_model)
             self._frontend_model = frame.camera_model
             self._epoch = frame.epoch
@@ -307,9 +310,13 @@ class CameraPipeline:
         with self._lock:
             message["trajectory_poses"] = len(self._track)
             message["trajectory_dropped"] = self._track.dropped
-        relocalisations = getattr(self._frontend, "n_relocalisations", None)
-        if relocalisations is not None:  # front ends with a relocalisation map
-            message["relocalisations"] = int(relocalisations)
+        fields = getattr(self._frontend, "status_fields", None)
+        if fields is not None:  # a front end with a keyframe map (MappedFrontend)
+            message.update(fields())
+        else:
+            relocalisations = getattr(self._frontend, "n_relocalisations", None)
+            if relocalisations is not None:  # front ends that can relocalise
+                message["relocalisations"] = int(relocalisations)
         if self.sinks:
             message["sinks"] = {s.sink.name: s.counts() for s in self.sinks}
         return message
@@ -322,3 +329,5 @@ class CameraPipeline:
             t.join(timeout_s)
         for sink in self.sinks:
             sink.close(timeout_s)
+        if self._frontend is not None:  # its keyframe map: saved, its worker stopped
+            close_frontend(self._frontend)

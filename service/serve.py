@@ -7,10 +7,11 @@ import gc
 import logging
 import threading
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from monoslam.backends.config import BackendConfig
+from monoslam.backends.map_config import KeyframeMapConfig
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.config import FrontendConfig
 from monoslam.tools.io.trajectory import Trajectory, write_tum
@@ -19,6 +20,7 @@ from threadpoolctl import threadpool_limits
 from .calibration import load_calibration
 from .config import ServiceConfig, ZenohSettings
 from .frames import FrontendFactory, FrontendLike
+from .map_link import MappedFrontend
 from .node import ServiceNode, SinkFactory
 from .passthrough import PassThroughFrontend
 from .session import open_session
@@ -31,25 +33,45 @@ FRONTENDS = ("ekf", "none")
 @dataclass(frozen=True)
 class EkfFrontendSpec:
     """A picklable front-end factory (it travels to the camera worker processes):
-    monoslam's EKF front end with this configuration and seed."""
+    monoslam's EKF front end with this configuration and seed, and with a keyframe map
+    (:class:`~monoslam.service.map_link.MappedFrontend`: relocalisation, loop closure,
+    its own worker process) when ``keyframe_map`` is given and enabled.
+
+    ``map_file`` / ``map_save_period_s``: the camera's saved map (set per camera by
+    :meth:`for_camera` from the ``service`` section).
+    """
 
     config: FrontendConfig
     seed: int = 0
+    keyframe_map: KeyframeMapConfig | None = None
+    map_file: str = ""
+    map_save_period_s: float = 0.0
 
     def __call__(self, camera: CameraModel) -> FrontendLike:
         from monoslam.filters.frontend import Frontend
 
-        return Frontend(camera, self.config, seed=self.seed)
+        if self.keyframe_map is None or not self.keyframe_map.enabled:
+            return Frontend(camera, self.config, seed=self.seed)
+        return MappedFrontend.open(camera, self.config, self.keyframe_map,
+                                   map_file=self.map_file,
+                                   save_period_s=self.map_save_period_s, seed=self.seed)
+
+    def for_camera(self, camera: str, service: ServiceConfig) -> EkfFrontendSpec:
+        """The factory of one camera: its map file (``service.map_file(camera)``)."""
+        return replace(self, map_file=service.map_file(camera),
+                       map_save_period_s=service.map_save_period_s)
 
 
-def frontend_factory(kind: str, config: FrontendConfig, seed: int = 0) -> FrontendFactory:
-    """``ekf``: monoslam's EKF front end; ``none``: :class:`PassThroughFrontend` (measures
-    the service alone). Both are picklable."""
+def frontend_factory(kind: str, config: FrontendConfig, seed: int = 0,
+                     keyframe_map: KeyframeMapConfig | None = None) -> FrontendFactory:
+    """``ekf``: monoslam's EKF front end (with a keyframe map per camera when
+    ``keyframe_map.enabled``); ``none``: :class:`PassThroughFrontend` (measures the
+    service alone). Both are picklable."""
     if kind == "none":
         return PassThroughFrontend
     if kind != "ekf":
         raise ValueError(f"--frontend {kind!r}: choose one of {list(FRONTENDS)}")
-    return EkfFrontendSpec(config, seed)
+    return EkfFrontendSpec(config, seed, keyframe_map)
 
 
 def freeze_startup_objects() -> None:

@@ -86,7 +86,10 @@ def run(args: argparse.Namespace) -> int:
         if args.route_only:
             route(service.zenoh, stop)
             return 0
-        serve(service, frontend_factory(args.frontend, config.frontend, service.frontend_seed),
+        keyframe_map = config.keyframe_map if config.keyframe_map.enabled else None
+        factory = frontend_factory(args.frontend, config.frontend, service.frontend_seed,
+                                   keyframe_map)
+        serve(service, factory,
               stop, effective_config=config_to_yaml(config),
               save_trajectory=args.save_trajectory, backend=config.backend)
     finally:
