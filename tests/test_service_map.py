@@ -1,0 +1,181 @@
+"""The keyframe map in the live service: map files per camera, the status and message
+fields, and a take-over (issue 9) that relocalises in the dead owner's saved map."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+from monoslam.filters.estimate import Estimate, FeatureReport, TrackingState
+from monoslam.service.client import PoseWatcher
+from monoslam.service.config import CameraEntry, ServiceConfig
+from monoslam.service.messages import map_message, mean_inlier_nis, pose_message
+from monoslam.service.publisher import CameraPublisher, PublishOptions
+from monoslam.tools.demo import stop_process
+from monoslam.tools.io.synth import SynthOptions, generate
+from test_service_doubles import wait_until
+from test_service_fleet import client, router
+from test_service_net import free_port
+
+
+def test_map_file_per_camera() -> None:
+    config = ServiceConfig(map_dir="maps", cameras=(CameraEntry("cam0", map_file="a.npz"),
+                                                    CameraEntry("cam1")))
+    assert config.map_file("cam0") == "a.npz"
+    assert config.map_file("cam1") == str(Path("maps") / "cam1.npz")
+    assert config.map_file("other") == str(Path("maps") / "other.npz")
+    assert ServiceConfig().map_file("cam0") == ""
+
+
+def _estimate(features: tuple[FeatureReport, ...]) -> Estimate:
+    return Estimate(timestamp=1.0, frame_index=3, T_w_c=np.eye(4), pose_cov_w=np.eye(6),
+                    v_w=np.zeros(3), omega_c=np.zeros(3), state=TrackingState.TRACKING,
+                    features=features)
+
+
+def test_pose_nis_and_map_searched() -> None:
+    S = np.diag([4.0, 1.0])
+    inlier = FeatureReport(1, np.zeros(3), np.eye(3), "xyz", uv_predicted=np.array([10.0, 10]),
+                           S=S, uv_measured=np.array([12.0, 11]), matched=True)  # 1 + 1
+    other = FeatureReport(2, np.zeros(3), np.eye(3), "xyz", uv_predicted=np.array([5.0, 5]),
+                          S=S, uv_measured=np.array([5.0, 8]), matched=True)     # 0 + 9
+    outlier = FeatureReport(3, np.zeros(3), np.eye(3), "xyz", uv_predicted=np.array([1.0, 1]),
+                            S=S, uv_measured=np.array([50.0, 1]), matched=False)
+    unsearched = FeatureReport(4, np.zeros(3), np.eye(3), "xyz",
+                               uv_predicted=np.array([1.0, 1]), S=S, searched=False)
+    out_of_view = FeatureReport(5, np.zeros(3), np.eye(3), "inverse_depth")
+    est = _estimate((inlier, other, outlier, unsearched, out_of_view))
+    assert mean_inlier_nis(est) == pytest.approx(5.5)  # (2 + 9) / 2: inliers only
+    assert pose_message("cam0", est, 3, {}, 0)["nis"] == pytest.approx(5.5)
+    assert pose_message("cam0", _estimate(()), 3, {}, 0)["nis"] is None
+    searched = [f["searched"] for f in map_message("cam0", est, 3)["features"]]
+    assert searched == [True, True, True, False, False]
+
+
+# --------------------------------------------------------------------------- take-over
+FRAMES = 90
+
+
+@pytest.fixture(scope="module")
+def room() -> Any:
+    return generate(SynthOptions(width=320, height=240, frames=FRAMES, motion="smooth", seed=3))
+
+
+def _serve(port: int, workdir: Path, zid: str, config: Path) -> subprocess.Popen[bytes]:
+    zconf = workdir / f"{zid}.json5"
+    zconf.write_text(f'{{id: "{zid}"}}\n')
+    return subprocess.Popen(
+        [sys.executable, "-m", "monoslam.tools.cli", "serve", "--config", str(config),
+         "--mode", "client", "-e", f"tcp/127.0.0.1:{port}", "--no-multicast",
+         "--zenoh-config", str(zconf)],
+        stdout=subprocess.DEVNULL, stderr=(workdir / f"{zid}.log").open("wb"))
+
+
+class StillAfterEnd:
+    """Publishes the sequence at ~30 Hz, then its last image again and again (a camera
+    standing still), timestamps always increasing, until stopped."""
+
+    def __init__(self, session: zenoh.Session, seq: Any) -> None:
+        self._frames = list(seq.frames())
+        self.publisher = CameraPublisher(session, PublishOptions(camera="cam0"), seq.camera)
+        self._stop = threading.Event()
+        self.sent = 0
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        dt = 1 / 30
+        while not self._stop.wait(dt):
+            _, gray = self._frames[min(self.sent, len(self._frames) - 1)]
+            self.publisher.publish(gray, self.sent * dt)
+            self.sent += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        self.publisher.close()
+
+
+def _instances(session: zenoh.Session) -> set[str]:
+    replies = session.liveliness().get("monoslam/@fleet/instance/*", timeout=1.0)
+    return {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
+
+
+@pytest.mark.timeout(180)
+def test_taken_over_camera_relocalises_in_the_saved_map(room: Any, tmp_path: Path) -> None:
+    port = free_port()
+    maps = tmp_path / "maps"
+    config = tmp_path / "serve.yaml"
+    config.write_text(f"service: {{map_dir: '{maps}', map_save_period_s: 0.5, "
+                      "status_period_s: 0.2, map_rate_hz: 0}\n")
+    poses: list[tuple[float, dict[str, Any]]] = []
+
+    def on_pose(message: dict[str, Any]) -> None:
+        poses.append((time.monotonic(), message))
+
+    with router(port) as hub:
+        procs = {z: _serve(port, tmp_path, z, config) for z in ("aaaa", "bbbb")}
+        session = client(port)
+        camera = StillAfterEnd(session, room)
+        try:
+            watcher = PoseWatcher(session, "cam0", on_pose=on_pose)
+            assert wait_until(lambda: _instances(session) >= {"aaaa", "bbbb"}, 90.0, 0.2)
+            assert camera.publisher.wait_for_subscriber(10.0, threading.Event())
+            camera.start()
+
+            def saved() -> int:
+                kmap = (watcher.status("cam0") or {}).get("keyframe_map") or {}
+                return int(kmap.get("saves", 0)) if kmap.get("keyframes", 0) >= 4 else 0
+
+            # the owner has tracked the whole sequence, stands still, and saved its map
+            assert wait_until(lambda: camera.sent > FRAMES + 15 and saved() >= 2, 90.0, 0.1), \
+                watcher.status("cam0")
+            status = watcher.status("cam0") or {}
+            victim = status["instance"]
+            survivor = ({"aaaa", "bbbb"} - {victim}).pop()
+            assert (maps / "cam0.npz").is_file()
+            last = np.array(watcher.last_pose("cam0")["position_w"])  # type: ignore[index]
+            path = watcher.trajectory("cam0").positions_w
+            path_length = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+            procs[victim].send_signal(signal.SIGKILL)
+            procs[victim].wait(10)
+            killed_at = time.monotonic()
+            time.sleep(0.3)  # the owner's last poses in flight
+            first_new = len(poses)
+            assert wait_until(lambda: sum(1 for _, m in poses[first_new:]
+                                          if m["state"] == "tracking") >= 5, 60.0, 0.1)
+            taker = [m for _, m in poses[first_new:]]
+            first_reloc = next(i for i, m in enumerate(taker) if m["relocalised"])
+            # relocalised at once, before any pose of a new map
+            assert first_reloc < 5 and all(m["state"] != "tracking"
+                                           for m in taker[:first_reloc])
+            p = np.array(taker[first_reloc]["position_w"])
+            jump = float(np.linalg.norm(p - last))
+            # in the owner's frame: far closer to its last pose than the path it walked
+            # (a new map would start at the origin, a path length away)
+            assert jump < 0.25 * path_length, (jump, path_length, last, p)
+            took_s = next(t for t, m in poses[first_new:] if m["relocalised"]) - killed_at
+            assert wait_until(lambda: (watcher.status("cam0") or {}).get("instance")
+                              == survivor, 5.0)
+            status = watcher.status("cam0") or {}
+            assert status["relocalisations"] >= 1
+            assert status["keyframe_map"]["loaded_from"] == str(maps / "cam0.npz")
+            print(f"take-over: relocalised pose {took_s:.2f} s after the SIGKILL, "
+                  f"{jump:.4f} from the owner's last pose (path {path_length:.3f})")
+            watcher.close()
+        finally:
+            camera.close()
+            for proc in procs.values():
+                stop_process(proc, 15.0)
+            session.close()
+        del hub
