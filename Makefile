@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-real lint typecheck bench clean
+.PHONY: setup demo test test-real test-long lint typecheck bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -34,6 +34,10 @@ test: lint
 # $(MONOSLAM_DATA) (default ../shared/data) to their measured figures; skips without them.
 test-real: $(STAMP)
 	$(BIN)/python -m pytest -q -m real tests/real
+
+# Opt-in long service tests (soak: 100,000 frames; faults), minutes each.
+test-long: $(STAMP)
+	$(BIN)/python -m pytest -q -m long
 
 bench: $(STAMP)
 	$(BIN)/monoslam bench frontend

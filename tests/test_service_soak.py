@@ -1,6 +1,7 @@
-"""Opt-in long tests (minutes, not part of the default run): set MONOSLAM_LONG_TESTS=1.
+"""Opt-in long tests (minutes, not part of the default run): marker ``long``, deselected
+by the default ``addopts`` like ``real``.
 
-    MONOSLAM_LONG_TESTS=1 .venv/bin/pytest -q tests/test_service_soak.py
+    make test-long        # .venv/bin/pytest -q -m long
 
 - soak: 100,000 small frames through ``monoslam serve --frontend none``; resident memory
   of the service and its worker processes after warm-up grows by at most 5 MiB;
@@ -11,15 +12,10 @@
 from __future__ import annotations
 
 import math
-import os
 
 import pytest
 
-pytestmark = [
-    pytest.mark.skipif(not os.environ.get("MONOSLAM_LONG_TESTS"),
-                       reason="long test: set MONOSLAM_LONG_TESTS=1"),
-    pytest.mark.timeout(3600),
-]
+pytestmark = [pytest.mark.long, pytest.mark.timeout(3600)]
 
 
 def test_soak_100k_frames_memory_flat() -> None:
