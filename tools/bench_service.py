@@ -58,6 +58,9 @@ class BenchOptions:
     # "off" / "on": the service publishes map (2 Hz) and annotated frames (5 Hz) as for a
     # viewer, and with "on" a ``monoslam view --save`` child subscribes to all its topics.
     viewer: str = ""
+    # "on" / "off": the keyframe map (keyframe_map.enabled) of each camera; "": the
+    # configuration's default (on)
+    keyframe_map: str = ""
 
 
 @dataclass
@@ -172,9 +175,11 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
     config = workdir / "service.yaml"
     outputs = ("  map_rate_hz: 2.0\n  annotated_rate_hz: 5.0\n" if options.viewer
                else "  map_rate_hz: 0.0\n")
+    kmap = (f"keyframe_map:\n  enabled: {str(options.keyframe_map == 'on').lower()}\n"
+            if options.keyframe_map else "")
     config.write_text("service:\n  status_period_s: 0.2\n" + outputs +
                       f"  workers: {options.workers}\n"
-                      f"backend:\n  kind: {options.backend}\n")
+                      f"backend:\n  kind: {options.backend}\n" + kmap)
     service_log = (workdir / "serve.log").open("wb")
     log.info("service log: %s", workdir / "serve.log")
     proc = subprocess.Popen(

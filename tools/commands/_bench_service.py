@@ -59,8 +59,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--viewer", action="store_true",
                         help="instead: latency at 30 Hz without, then with a `monoslam view` "
                              "client (map 2 Hz and annotated 5 Hz published in both runs)")
+    parser.add_argument("--keyframe-map", action="store_true",
+                        help="instead: latency at 30 Hz with each camera's keyframe map off, "
+                             "then on (keyframe_map.enabled), interleaved --repeats times")
     parser.add_argument("--repeats", type=int, default=2,
-                        help="off/on pairs of --viewer (default 2)")
+                        help="off/on pairs of --viewer / --keyframe-map (default 2)")
     parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
 
 
@@ -87,6 +90,8 @@ def run(args: argparse.Namespace) -> int:
         return _backend_on_off(args)
     if args.viewer:
         return _viewer_on_off(args)
+    if args.keyframe_map:
+        return _keyframe_map_on_off(args)
     result = run_bench(BenchOptions(
         frontend=args.frontend, width=args.width, height=args.height, encoding=args.encoding,
         latency_frames=args.latency_frames, memory_frames=args.memory_frames,
@@ -121,16 +126,48 @@ def _backend_on_off(args: argparse.Namespace) -> int:
     return 0
 
 
+def _interleaved(args: argparse.Namespace, switch: str) -> list[tuple[str, Any]]:
+    """Latency runs with ``BenchOptions.<switch>`` off, on, off, on... (``--repeats``
+    pairs; interleaved because the load of a shared machine drifts between runs)."""
+    runs: list[tuple[str, Any]] = []
+    for state in ("off", "on") * args.repeats:
+        runs.append((state, run_bench(BenchOptions(
+            frontend=args.frontend, width=args.width, height=args.height,
+            encoding=args.encoding, latency_frames=args.latency_frames, latency_only=True,
+            **{switch: state}))))
+    return runs
+
+
+def _ratios(runs: list[tuple[str, Any]]) -> str:
+    def median(state: str, key: str) -> float:
+        return float(np.median([getattr(r, key) for s, r in runs if s == state]))
+
+    fe = median("on", "frontend_ms_median") / median("off", "frontend_ms_median")
+    e2e = median("on", "latency_ms_median") / median("off", "latency_ms_median")
+    return f"  ratio on/off (medians over the runs): front end {fe:.3f}, end-to-end {e2e:.3f}"
+
+
+def _keyframe_map_on_off(args: argparse.Namespace) -> int:
+    """Issue 12 in the service: the keyframe map (its worker process per camera) must
+    keep the camera's per-frame time bounded (same frames, interleaved off/on)."""
+    runs = _interleaved(args, "keyframe_map")
+    print(f"service at 30 Hz, {args.latency_frames} frames {args.width}x{args.height}, "
+          f"keyframe map off/on interleaved x{args.repeats}")
+    for state, r in runs:
+        print(f"  map {state:3s} front end median {r.frontend_ms_median:.2f} ms, "
+              f"p99 {r.frontend_ms_p99:.2f} ms; end-to-end median {r.latency_ms_median:.2f} "
+              f"ms, p99 {r.latency_ms_p99:.2f} ms over {r.latency_poses} poses")
+    print(_ratios(runs))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump([{"keyframe_map": s, **asdict(r)} for s, r in runs], f, indent=2)
+    return 0
+
+
 def _viewer_on_off(args: argparse.Namespace) -> int:
     """Issue 10: a connected viewer must not slow the service (same frames, one
     invocation, viewer off then on)."""
-    runs: list[tuple[str, Any]] = []
-    for state in ("off", "on") * args.repeats:  # interleaved: load drifts between runs
-        runs.append((state, run_bench(BenchOptions(
-            frontend=args.frontend, width=args.width, height=args.height,
-            encoding=args.encoding, latency_frames=args.latency_frames, viewer=state,
-            latency_only=True,
-        ))))
+    runs = _interleaved(args, "viewer")
     print(f"service at 30 Hz, {args.latency_frames} frames {args.width}x{args.height}, "
           f"map 2 Hz and annotated 5 Hz published, viewer off/on interleaved x{args.repeats}")
     for state, r in runs:
@@ -141,13 +178,7 @@ def _viewer_on_off(args: argparse.Namespace) -> int:
               f"ms, p99 {r.latency_ms_p99:.2f} ms over {r.latency_poses} poses{viewer}")
         if r.viewer_summary:
             print(f"    {r.viewer_summary}")
-
-    def median(state: str, key: str) -> float:
-        return float(np.median([getattr(r, key) for s, r in runs if s == state]))
-
-    fe = median("on", "frontend_ms_median") / median("off", "frontend_ms_median")
-    e2e = median("on", "latency_ms_median") / median("off", "latency_ms_median")
-    print(f"  ratio on/off (medians over the runs): front end {fe:.3f}, end-to-end {e2e:.3f}")
+    print(_ratios(runs))
     if args.json:
         with open(args.json, "w") as f:
             json.dump([{"viewer": s, **asdict(r)} for s, r in runs], f, indent=2)
