@@ -13,7 +13,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import cv2
 import numpy as np
@@ -176,16 +176,33 @@ def parse_synthetic_spec(spec: str) -> dict[str, str] | None:
     return options
 
 
+def _frame_span(value: str) -> tuple[int, int]:
+    """``START:LEN`` (frames) -> (start, length), as ``monoslam synth --blackout``."""
+    start, sep, length = value.partition(":")
+    if not sep:
+        raise ValueError(f"{value!r} is not START:LEN")
+    return int(start), int(length)
+
+
+_SYNTH_KINDS: dict[str, object] = {
+    "frames": int, "width": int, "height": int, "fps": float, "motion": str, "seed": int,
+    "supersample": int, "jolt_deg": float, "laps": int, "blackout": _frame_span,
+    "kidnap": _frame_span,
+}
+"""Keys of a ``synthetic:`` spec and their parsers (``SynthOptions`` fields; ``motion``
+may be ``loop``; ``blackout`` / ``kidnap`` are ``START:LEN``: a live relocalisation
+demo, e.g. ``synthetic:frames=600,motion=loop,kidnap=300:30``)."""
+
+
 def open_source(spec: str, *, camera_path: str | None = None, fps: float | None = None,
                 width: int | None = None, height: int | None = None,
                 color: bool = False) -> FrameSource:
-    """Open ``spec``: ``synthetic[:k=v,...]`` (keys frames width height fps
-    motion seed supersample),
+    """Open ``spec``: ``synthetic[:k=v,...]`` (keys frames width height fps motion seed
+    supersample jolt_deg laps blackout kidnap, see :data:`_SYNTH_KINDS`),
     a device (``0``, ``/dev/video0``), or a dataset path / video file."""
     synth = parse_synthetic_spec(spec)
     if synth is not None:
-        kinds = {"frames": int, "width": int, "height": int, "fps": float, "motion": str,
-                 "seed": int, "supersample": int}
+        kinds: Any = _SYNTH_KINDS
         kwargs: dict[str, object] = {}
         for key, value in synth.items():
             if key not in kinds:

@@ -179,3 +179,15 @@ def test_taken_over_camera_relocalises_in_the_saved_map(room: Any, tmp_path: Pat
                 stop_process(proc, 15.0)
             session.close()
         del hub
+
+
+def test_synthetic_source_takes_the_relocalisation_demo_options() -> None:
+    from monoslam.service.sources import SourceError, open_source
+
+    src: Any = open_source("synthetic:frames=10,width=160,height=120,kidnap=4:3,laps=1")
+    assert src.options.kidnap == (4, 3) and src.options.laps == 1
+    src = open_source("synthetic:frames=10,width=160,height=120,motion=disturbance,"
+                      "jolt_deg=5,blackout=2:3")
+    assert src.options.jolt_deg == 5.0 and src.options.blackout == (2, 3)
+    with pytest.raises(SourceError, match="START:LEN"):
+        open_source("synthetic:blackout=4")

@@ -20,7 +20,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "source",
         help="camera index or /dev/videoN, video file, image folder, TUM/EuRoC/KITTI folder, "
-             "or synthetic[:frames=300,width=320,height=240,fps=30,motion=smooth,seed=1]")
+             "or synthetic[:frames=300,width=320,height=240,fps=30,motion=smooth,seed=1,"
+             "kidnap=START:LEN,...]")
     parser.add_argument("--camera", default="cam0", help="camera name (default cam0)")
     parser.add_argument("--key", help="image key (default <prefix>/<camera>/image)")
     parser.add_argument("--key-prefix", default="monoslam", help="key prefix (default monoslam)")
