@@ -83,6 +83,9 @@ class BenchResult:
     memory_frames_received: int = 0
     viewer_summary: str = ""
     viewer_cpu_s: float = 0.0
+    # the camera's last status with a keyframe map: relocalisations, loops_closed,
+    # keyframe_map {keyframes, points, ...}
+    keyframe_map: dict[str, Any] = field(default_factory=dict)
 
 
 def _own_rss_mib(pid: int) -> float:
@@ -225,6 +228,9 @@ def run_bench(options: BenchOptions, progress: bool = True) -> BenchResult:
             fe99 = lat_status.get("frontend_p99")
             result.frontend_ms_median = float(fe) if fe is not None else float("nan")
             result.frontend_ms_p99 = float(fe99) if fe99 is not None else float("nan")
+            if "keyframe_map" in status:
+                result.keyframe_map = {k: status.get(k) for k in
+                                       ("relocalisations", "loops_closed", "keyframe_map")}
 
             rate = options.first_step_hz
             if options.latency_only:

@@ -157,6 +157,12 @@ def _keyframe_map_on_off(args: argparse.Namespace) -> int:
         print(f"  map {state:3s} front end median {r.frontend_ms_median:.2f} ms, "
               f"p99 {r.frontend_ms_p99:.2f} ms; end-to-end median {r.latency_ms_median:.2f} "
               f"ms, p99 {r.latency_ms_p99:.2f} ms over {r.latency_poses} poses")
+        if r.keyframe_map:
+            kmap = r.keyframe_map.get("keyframe_map") or {}
+            print(f"    keyframes {kmap.get('keyframes')}, points {kmap.get('points')}, "
+                  f"dropped {kmap.get('keyframes_dropped')}, relocalisations "
+                  f"{r.keyframe_map.get('relocalisations')}, loops "
+                  f"{r.keyframe_map.get('loops_closed')}")
     print(_ratios(runs))
     if args.json:
         with open(args.json, "w") as f:
