@@ -69,6 +69,39 @@ def room() -> Any:
     return generate(SynthOptions(width=320, height=240, frames=FRAMES, motion="smooth", seed=3))
 
 
+def test_camera_map_is_saved_on_close_and_reloaded(room: Any, tmp_path: Path) -> None:
+    """A bad map file is logged and replaced; close() saves the map and stops the map's
+    worker process; the next front end of the camera loads it and relocalises at once."""
+    from monoslam.backends.map_config import KeyframeMapConfig
+    from monoslam.backends.map_io import load_map
+    from monoslam.filters.config import FrontendConfig
+    from monoslam.service.serve import EkfFrontendSpec
+
+    service = ServiceConfig(map_dir=str(tmp_path), map_save_period_s=0.0)
+    spec = EkfFrontendSpec(FrontendConfig(), 0, KeyframeMapConfig()).for_camera("cam0",
+                                                                                service)
+    (tmp_path / "cam0.npz").write_bytes(b"not a map")
+    frames = list(room.frames())
+    first: Any = spec(room.camera)
+    try:
+        assert first.loaded is None
+        for i, (t, gray) in enumerate(frames[:60]):
+            first.process(gray, t, i)
+    finally:
+        first.close()
+    assert not first.relocaliser._engine._process.is_alive()  # the map worker stopped
+    assert len(load_map(tmp_path / "cam0.npz", room.camera)["kf_id"]) >= 2
+    second: Any = spec(room.camera)
+    try:
+        t, gray = frames[59]
+        estimate = second.process(gray, t, 0)
+        assert second.loaded == str(tmp_path / "cam0.npz")
+        assert estimate.relocalised
+        assert second.status_fields()["relocalisations"] == 1
+    finally:
+        second.close()
+
+
 def _serve(port: int, workdir: Path, zid: str, config: Path) -> subprocess.Popen[bytes]:
     zconf = workdir / f"{zid}.json5"
     zconf.write_text(f'{{id: "{zid}"}}\n')
