@@ -21,7 +21,7 @@ import pytest
 pytest.importorskip("rerun")
 
 from monoslam.service.client import PoseWatcher
-from monoslam.service.messages import map_message, pose_message
+from monoslam.service.messages import map_message, mean_inlier_nis, pose_message
 from monoslam.service.node import ServiceNode
 from monoslam.service.publisher import CameraPublisher, PublishOptions
 from monoslam.service.viewer import ViewerClient, map_record, pose_record
@@ -43,7 +43,8 @@ def test_messages_become_records() -> None:
     assert record.cov_position_w == pytest.approx(np.eye(3) * 1e-6)
     assert record.latency_ms == pytest.approx({"frontend": 1.5, "total": 2.0,
                                                "end_to_end": 3.0})
-    assert record.nis is None and not record.relocalised  # fields the service may add later
+    # the service's mean inlier NIS (service/messages.py), read by the viewer
+    assert record.nis == pytest.approx(mean_inlier_nis(estimate)) and not record.relocalised
     pose.update(nis=2.5, relocalised=True, position_w=[None, 0.0, 0.0])
     later = pose_record(pose)
     assert later.nis == 2.5 and later.relocalised and not later.finite
