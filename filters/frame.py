@@ -51,6 +51,13 @@ class FrameFeatures:
         accepted: (N,) bool, inliers used by the update.
         nis_mean: mean NIS of the accepted matches at the prior (None when none).
         klt_recovered: the frame was re-predicted from KLT tracks (Liu et al. 2014).
+        S_search: (N, 2, 2) search gates when they differ from ``S`` (a KLT search prior,
+            ``recovery``), else None. Only where to look: the update weighs every match
+            with ``S``, the prior of the filter.
+        uv_search: (N, 2) centres of the search gates when they differ from the
+            prediction ``pred.uv_px`` (the KLT search prior), else None.
+        mean_impulse: (6,) the mean of the process noise this frame was predicted with
+            (KLT, ``recovery``), or None (zero).
     """
 
     layout: int
@@ -62,6 +69,19 @@ class FrameFeatures:
     accepted: np.ndarray
     nis_mean: float | None = None
     klt_recovered: bool = False
+    S_search: np.ndarray | None = None
+    uv_search: np.ndarray | None = None
+    mean_impulse: np.ndarray | None = None
+
+    @property
+    def gates(self) -> np.ndarray:
+        """(N, 2, 2) the covariances whose chi2 ellipses the search looks in."""
+        return self.S if self.S_search is None else self.S_search
+
+    @property
+    def gate_centres(self) -> np.ndarray:
+        """(N, 2) the pixels the search gates are centred on."""
+        return self.pred.uv_px if self.uv_search is None else self.uv_search
 
     @property
     def n(self) -> int:

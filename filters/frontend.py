@@ -9,6 +9,9 @@ al. 2014):
 2. predict every feature's pixel and innovation covariance S (``frame.predict_frame``);
 3. select the features to search and search them by NCC inside their chi2 gates
    (``selection``, ``matching``, ``search``, ``gating``);
+   When the gates are wide (low frame rate, dropped frames, jolts, a vehicle), KLT
+   tracks from the previous processed frame first re-predict the frame and narrow the
+   search gates (``recovery.klt_search_prior``);
 4. when active search fails under a sudden motion, KLT tracks from the previous processed
    frame re-predict the frame (``recovery.klt_recover``, Liu et al. 2014 sec. III);
 5. outlier rejection and update: 1-point RANSAC, JCBB or the gate (``rejection``);
@@ -24,6 +27,7 @@ It does no I/O.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 
@@ -35,19 +39,26 @@ from .config import FrontendConfig
 from .delayed_init import DelayedInitialiser
 from .estimate import Estimate, FeatureReport, TrackingState
 from .features import FeatureStore
-from .frame import FrameFeatures, predict_frame
+from .frame import FrameFeatures, predict_frame, predict_pixels
 from .geometry import pose_matrix, rotmat_to_quat
 from .health import HealthMonitor
 from .map_management import add_new_features, manage_map
 from .map_points import map_points
 from .matching import search_frame
+from .motion_models import MotionModelMixture
 from .patches import make_appearance
-from .recovery import klt_recover, needs_recovery
+from .recovery import (
+    KltContext,
+    gates_are_wide,
+    klt_recover,
+    klt_search_prior,
+    needs_recovery,
+)
 from .rejection import make_rejection, reject_and_update
 from .relocalisation import Relocalisation, Relocaliser
 from .state import CAMERA_DIM, FeatureKind, FilterState
 from .target import TargetSpec, detect_target
-from .update import pose_covariance_w
+from .update import joint_innovation_covariance, pose_covariance_w
 
 log = logging.getLogger(__name__)
 
@@ -95,8 +106,11 @@ class Frontend:
         self._next_feature_id = 0
         self.store: FeatureStore | None = None
         self.health = HealthMonitor(config.health)
+        self.motion_models = MotionModelMixture(config.motion, config.sigma_pixel)
         self.n_reinitialisations = 0
         self.n_relocalisations = 0
+        self.n_klt_priors = 0  # frames searched with the KLT search prior
+        self.n_klt_recoveries = 0  # frames re-predicted by Liu's KLT recovery
         self.reset()
 
     @property
@@ -108,6 +122,7 @@ class Frontend:
     def reset(self) -> None:
         """Forget the map and the trajectory; the next frame starts a new run."""
         self._rng = np.random.default_rng(self._seed)
+        self.motion_models.reset()
         self._drop_map()
         self._last_t: float | None = None
         self._prev_gray: np.ndarray | None = None
@@ -157,9 +172,9 @@ class Frontend:
             health = (TrackingState.LOST if self._relocalise_until_s is not None
                       and self._started else TrackingState.INITIALISING)
         elif frame is None:
-            health = self.health.update(0, None)
+            health = self.health.update(0, None, timestamp_s)
         else:
-            health = self.health.update(frame.n_accepted, frame.nis_mean)
+            health = self.health.update(frame.n_accepted, frame.nis_mean, timestamp_s)
         t_out = time.perf_counter()
         estimate = self._estimate(timestamp_s, frame_index, frame, health, reinitialised,
                                   relocalised, timing)
@@ -349,28 +364,58 @@ class Frontend:
         state = store.state
         t = time.perf_counter()
         before_predict = state.camera_rows() if cfg.klt_recovery else None
-        motion.predict(state, dt_s, cfg.motion)
+        motion_cfg = self.motion_models.predict(state.x_v, dt_s)
+        motion.predict(state, dt_s, motion_cfg)
+        sigma_px = self.motion_models.sigma_pixel
+        if sigma_px != cfg.sigma_pixel:  # adaptive measurement noise this frame
+            cfg = dataclasses.replace(cfg, sigma_pixel=sigma_px)
+            rejection = make_rejection(cfg)
+        else:
+            rejection = self.rejection
         timing["predict"] = (time.perf_counter() - t) * 1e3
 
         t = time.perf_counter()
         frame = predict_frame(store, self.camera, cfg.sigma_pixel)
-        search_frame(frame, gray, store, self.camera, cfg.search, cfg.patches,
-                     cfg.max_searched_per_frame)
-        if before_predict is not None and needs_recovery(frame, cfg.health.min_measured,
-                                                         cfg.klt_trigger_ratio):
+        klt = None
+        if before_predict is not None:
             assert self._prev_gray is not None
-            recovered = klt_recover(gray, self._prev_gray, store, self.camera, dt_s,
-                                    before_predict, frame_no - 1, cfg, self._rng)
+            klt = KltContext(gray, self._prev_gray, store, self.camera, dt_s,
+                             before_predict, frame_no - 1, cfg, self._rng)
+        guided = (klt is not None and cfg.klt.search_prior
+                  and gates_are_wide(frame, cfg.search.gate_chi2, cfg.klt.prior_box_px)
+                  and klt_search_prior(frame, klt))
+        if guided:
+            self.n_klt_priors += 1
+        else:
+            search_frame(frame, gray, store, self.camera, cfg.search, cfg.patches,
+                         cfg.max_searched_per_frame)
+        if (not guided and klt is not None
+                and needs_recovery(frame, cfg.health.min_measured, cfg.klt_trigger_ratio)):
+            recovered = klt_recover(klt, motion_cfg)
             if recovered is not None:
                 log.debug("frame %d: KLT recovery", frame_no)
                 frame = recovered
+                self.n_klt_recoveries += 1
         timing["search"] = (time.perf_counter() - t) * 1e3
 
         t = time.perf_counter()
-        reject_and_update(frame, state, self.camera, self.rejection, self._rng)
+        found = np.flatnonzero(frame.search.found & frame.pred.visible)
+        S_found = (joint_innovation_covariance(state, frame.pred, found, cfg.sigma_pixel)
+                   if self.motion_models.n_models > 1 and found.size >= 2 else None)
+        reject_and_update(frame, state, self.camera, rejection, self._rng)
+        if S_found is not None:
+            keep = frame.accepted[found]
+            kept = np.flatnonzero(np.repeat(keep, 2))
+            self.motion_models.update(frame, found[keep], S_found[np.ix_(kept, kept)],
+                                      frame.mean_impulse)
         timing["update"] = (time.perf_counter() - t) * 1e3
         store.record_frame(frame.feature_ids, frame.search.searched, frame.accepted,
                            frame.search.uv_px, frame_no)
+        if frame.n_accepted < 2 * cfg.health.min_measured:
+            # few matches: KLT on the next frame starts from the updated projections
+            post = predict_pixels(store, self.camera)
+            vis = np.flatnonzero(post.visible & ~frame.accepted)
+            store.record_estimated_pixels(post.feature_ids[vis], post.uv_px[vis], frame_no)
         return frame
 
     # ------------------------------------------------------------------ output
