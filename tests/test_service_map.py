@@ -198,10 +198,11 @@ def test_taken_over_camera_relocalises_in_the_saved_map(room: Any, tmp_path: Pat
             # (a new map would start at the origin, a path length away)
             assert jump < 0.25 * path_length, (jump, path_length, last, p)
             took_s = next(t for t, m in poses[first_new:] if m["relocalised"]) - killed_at
+            # a status taken just before the relocalised frame may arrive after its pose
             assert wait_until(lambda: (watcher.status("cam0") or {}).get("instance")
-                              == survivor, 5.0)
+                              == survivor and (watcher.status("cam0") or {}).get(
+                                  "relocalisations", 0) >= 1, 5.0), watcher.status("cam0")
             status = watcher.status("cam0") or {}
-            assert status["relocalisations"] >= 1
             assert status["keyframe_map"]["loaded_from"] == str(maps / "cam0.npz")
             print(f"take-over: relocalised pose {took_s:.2f} s after the SIGKILL, "
                   f"{jump:.4f} from the owner's last pose (path {path_length:.3f})")
