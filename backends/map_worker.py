@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.relocalisation import Relocalisation
+from monoslam.tools.io.process_logging import configure_process_logging, parent_logging_level
 
 from .keyframe_map import KeyframeInput
 from .map_config import KeyframeMapConfig
@@ -41,8 +42,10 @@ class MapWorkerError(RuntimeError):
 
 
 def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: Any,
-           background: bool) -> None:
+           background: bool, log_level: int = logging.INFO) -> None:
     from threadpoolctl import threadpool_limits
+
+    configure_process_logging(log_level)  # spawned: the root logger starts unconfigured
 
     from .map_engine import MapEngine
 
@@ -95,7 +98,8 @@ class MapWorker:
         self._inbox: Any = ctx.Queue(maxsize=config.queue_size)
         self._outbox: Any = ctx.Queue()
         self._process = ctx.Process(target=_serve, args=(camera, config, self._inbox,
-                                                         self._outbox, not lossless),
+                                                         self._outbox, not lossless,
+                                                         parent_logging_level()),
                                     daemon=True, name="monoslam-keyframe-map")
         self._process.start()
         self._ready = False

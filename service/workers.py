@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 from monoslam.filters.camera import CameraModel
+from monoslam.tools.io.process_logging import configure_process_logging, parent_logging_level
 from monoslam.tools.io.trajectory import Trajectory
 
 from .arrival import ArrivalCounter, CalibrationCache, CalibrationProvider
@@ -108,10 +109,13 @@ def _answer(pipeline: CameraPipeline, what: str) -> Any:
     raise ValueError(f"unknown request {what!r}")
 
 
-def worker_main(conn: Connection) -> None:
+def worker_main(conn: Connection, log_level: int = logging.INFO) -> None:
     """Entry point of a worker process: announce readiness, wait for a :class:`WorkerJob`,
-    then serve frames until ``close`` or until the parent goes away (EOF)."""
+    then serve frames until ``close`` or until the parent goes away (EOF). ``log_level``
+    is the parent's logging level (a spawned process starts unconfigured)."""
     from threadpoolctl import threadpool_limits
+
+    configure_process_logging(log_level)
 
     send_lock = threading.Lock()
 
@@ -193,7 +197,8 @@ class WorkerHandle:
     def __init__(self, context: Any) -> None:
         parent, child = context.Pipe(duplex=True)
         self.conn: Connection = parent
-        self.process: BaseProcess = context.Process(target=worker_main, args=(child,),
+        self.process: BaseProcess = context.Process(target=worker_main,
+                                                    args=(child, parent_logging_level()),
                                                     name="monoslam-worker", daemon=False)
         self.process.start()
         child.close()

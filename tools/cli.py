@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from types import ModuleType
 
 from monoslam.tools import commands
+from monoslam.tools.io.process_logging import configure_process_logging
 
 
 def _command_modules() -> list[ModuleType]:
@@ -47,11 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
+    configure_process_logging(logging.DEBUG if args.verbose else logging.INFO)
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:
