@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +35,8 @@ from .map_keyframes import KeyframeSelector
 from .map_worker import MapWorker
 
 log = logging.getLogger(__name__)
+
+OBSERVE_SAMPLES = 10_000  # about 5.5 min at 30 Hz
 
 
 class KeyframeRelocaliser:
@@ -62,7 +65,9 @@ class KeyframeRelocaliser:
         self._first_run_kf_id = 0  # keyframes of this run have ids from here on
         self.n_dropped = 0
         self.failed: str | None = None
-        self.observe_ms: list[float] = []
+        # The newest observe() times only: bounded, so a live camera's memory stays flat;
+        # the summary's observe_ms_* cover the last OBSERVE_SAMPLES frames.
+        self.observe_ms: deque[float] = deque(maxlen=OBSERVE_SAMPLES)
         if map_file is not None:
             arrays = load_map(map_file, camera)
             self._engine.load(arrays)

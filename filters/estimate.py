@@ -101,3 +101,21 @@ class Estimate:
             for f in self.features
             if f.matched and f.uv_measured is not None
         }
+
+
+def mean_inlier_nis(estimate: Estimate) -> float | None:
+    """Mean normalised innovation squared of the frame's inliers: ``nu^T S^-1 nu`` with
+    ``nu = uv_measured - uv_predicted`` (pixels) and ``S`` the (2, 2) innovation covariance
+    at the prediction, over the features ``matched`` that carry all three. chi2(2): about 2
+    for a consistent filter (1-point RANSAC keeps the low ones, so usually less). None when
+    no inlier has them."""
+    values = []
+    for f in estimate.features:
+        if f.matched and f.S is not None and f.uv_measured is not None \
+                and f.uv_predicted is not None:
+            nu = np.asarray(f.uv_measured, dtype=np.float64) - np.asarray(f.uv_predicted)
+            try:
+                values.append(float(nu @ np.linalg.solve(np.asarray(f.S, np.float64), nu)))
+            except np.linalg.LinAlgError:
+                continue
+    return float(np.mean(values)) if values else None

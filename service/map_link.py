@@ -42,7 +42,6 @@ from monoslam.filters.relocalisation import Relocalisation
 log = logging.getLogger(__name__)
 
 _REFRESH_S = 1.0
-_OBSERVE_SAMPLES_KEPT = 1000  # the relocaliser keeps one timing per frame: bounded here
 
 
 class LockedRelocaliser:
@@ -160,9 +159,6 @@ class MappedFrontend:
         """Fetch the map's counters now (a round trip to its worker)."""
         with self._lock:
             summary = dict(self.relocaliser.summary())
-        times = self.relocaliser.observe_ms
-        if len(times) > 2 * _OBSERVE_SAMPLES_KEPT:
-            del times[:-_OBSERVE_SAMPLES_KEPT]
         self._summary = summary
         return summary
 

@@ -11,7 +11,7 @@ import json
 from typing import Any
 
 import numpy as np
-from monoslam.filters.estimate import Estimate
+from monoslam.filters.estimate import Estimate, mean_inlier_nis
 from monoslam.filters.geometry import rotmat_to_quat
 
 POSE_SCHEMA = "monoslam/pose/1"
@@ -23,25 +23,6 @@ def _floats(a: np.ndarray | None, ndigits: int = 9) -> list[float] | None:
     if a is None:
         return None
     return [round(float(v), ndigits) for v in np.asarray(a, dtype=np.float64).ravel()]
-
-
-def mean_inlier_nis(estimate: Estimate) -> float | None:
-    """Mean normalised innovation squared of the frame's inliers (features ``matched``
-    with a prediction, its innovation covariance ``S`` and a measurement):
-    ``nu^T S^-1 nu`` with ``nu = uv_measured - uv_predicted`` (pixels; ``S`` the prior
-    innovation covariance of the search). 2 degrees of freedom each, so ~2 for a
-    consistent filter (1-point RANSAC keeps the low ones, so usually less). None when no
-    inlier has them."""
-    values = []
-    for f in estimate.features:
-        if f.matched and f.S is not None and f.uv_measured is not None \
-                and f.uv_predicted is not None:
-            nu = np.asarray(f.uv_measured, dtype=np.float64) - np.asarray(f.uv_predicted)
-            try:
-                values.append(float(nu @ np.linalg.solve(np.asarray(f.S, np.float64), nu)))
-            except np.linalg.LinAlgError:
-                continue
-    return float(np.mean(values)) if values else None
 
 
 def _round(v: float | None, ndigits: int = 4) -> float | None:

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.estimate import Estimate
+from monoslam.filters.estimate import mean_inlier_nis as nis_per_measurement
 from monoslam.filters.geometry import rotmat_to_quat
 from monoslam.tools.io.visualize import feature_status
 
@@ -120,22 +121,6 @@ class BackendRecord:
     T_w_c: np.ndarray
     landmarks_p_w: np.ndarray
     loop_closures: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=int))
-
-
-def nis_per_measurement(estimate: Estimate) -> float | None:
-    """Mean of ``e^T S^-1 e`` over the frame's inliers (e = measured - predicted pixel,
-    S the innovation covariance at the prediction); chi2(2) gives 2 on average. None
-    without inliers."""
-    values = []
-    for f in estimate.features:
-        if f.matched and f.uv_measured is not None and f.uv_predicted is not None \
-                and f.S is not None:
-            e = np.asarray(f.uv_measured, dtype=np.float64) - f.uv_predicted
-            try:
-                values.append(float(e @ np.linalg.solve(f.S, e)))
-            except np.linalg.LinAlgError:
-                continue
-    return float(np.mean(values)) if values else None
 
 
 def pose_from_estimate(estimate: Estimate, latency_ms: dict[str, float] | None = None
