@@ -17,9 +17,9 @@ from .jcbb import JcbbConfig
 from .klt import KltConfig
 from .map_management import MapConfig
 from .motion import MotionConfig
+from .noise_adaptation import NoiseAdaptationConfig
 from .patches import PatchConfig
 from .ransac import RansacConfig
-from .rejection import check_combination
 from .relocalisation import RelocalisationConfig
 from .search import SearchConfig
 
@@ -69,11 +69,14 @@ class FrontendConfig:
     klt: KltConfig = field(default_factory=KltConfig)
     ransac: RansacConfig = field(default_factory=RansacConfig)
     jcbb: JcbbConfig = field(default_factory=JcbbConfig)
-    iterated: IteratedConfig = field(default_factory=IteratedConfig)  # jcbb/gate updates
+    iterated: IteratedConfig = field(default_factory=IteratedConfig)
     map: MapConfig = field(default_factory=MapConfig)
     health: HealthConfig = field(default_factory=HealthConfig)
     relocalisation: RelocalisationConfig = field(default_factory=RelocalisationConfig)
+    noise: NoiseAdaptationConfig = field(default_factory=NoiseAdaptationConfig)
 
     def validate(self) -> None:
         """Combinations of keys that would otherwise be silently ignored."""
-        check_combination(self.outlier_rejection, self.iterated.iterations)
+        if self.noise.adaptive_pixel and self.motion.adaptive_pixel_noise:
+            raise ValueError("noise.adaptive_pixel and motion.adaptive_pixel_noise both set "
+                             "the pixel noise: choose one")

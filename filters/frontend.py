@@ -45,7 +45,9 @@ from .health import HealthMonitor
 from .map_management import add_new_features, manage_map
 from .map_points import map_points
 from .matching import search_frame
+from .measurement import innovation_covariances, predict_measurements
 from .motion_models import MotionModelMixture
+from .noise_adaptation import PixelNoiseEstimator
 from .patches import make_appearance
 from .recovery import (
     KltContext,
@@ -107,6 +109,8 @@ class Frontend:
         self.store: FeatureStore | None = None
         self.health = HealthMonitor(config.health)
         self.motion_models = MotionModelMixture(config.motion, config.sigma_pixel)
+        self.pixel_noise = (PixelNoiseEstimator(config.noise, config.sigma_pixel)
+                            if config.noise.adaptive_pixel else None)
         self.n_reinitialisations = 0
         self.n_relocalisations = 0
         self.n_klt_priors = 0  # frames searched with the KLT search prior
@@ -123,6 +127,8 @@ class Frontend:
         """Forget the map and the trajectory; the next frame starts a new run."""
         self._rng = np.random.default_rng(self._seed)
         self.motion_models.reset()
+        if self.pixel_noise is not None:
+            self.pixel_noise.reset()
         self._drop_map()
         self._last_t: float | None = None
         self._prev_gray: np.ndarray | None = None
@@ -165,7 +171,8 @@ class Frontend:
             assert self._last_t is not None
             frame = self._track(gray, timestamp_s - self._last_t, frame_no, timing)
             t_map = time.perf_counter()
-            manage_map(self.store, frame, gray, self.camera, self.config, self._rng, frame_no)
+            manage_map(self.store, frame, gray, self.camera, self._map_config(), self._rng,
+                       frame_no)
             timing["map"] = (time.perf_counter() - t_map) * 1e3
 
         if self.store is None:  # looking for the target, or relocalising
@@ -369,6 +376,8 @@ class Frontend:
         motion_cfg = self.motion_models.predict(state.x_v, dt_s)
         motion.predict(state, dt_s, motion_cfg)
         sigma_px = self.motion_models.sigma_pixel
+        if self.pixel_noise is not None:  # estimated from the residuals (noise_adaptation)
+            sigma_px = self.pixel_noise.sigma_pixel
         if sigma_px != cfg.sigma_pixel:  # adaptive measurement noise this frame
             cfg = dataclasses.replace(cfg, sigma_pixel=sigma_px)
             rejection = make_rejection(cfg)
@@ -410,6 +419,8 @@ class Frontend:
             kept = np.flatnonzero(np.repeat(keep, 2))
             self.motion_models.update(frame, found[keep], S_found[np.ix_(kept, kept)],
                                       frame.mean_impulse)
+        if self.pixel_noise is not None:
+            self._adapt_pixel_noise(frame, dt_s)
         timing["update"] = (time.perf_counter() - t) * 1e3
         store.record_frame(frame.feature_ids, frame.search.searched, frame.accepted,
                            frame.search.uv_px, frame_no)
@@ -419,6 +430,24 @@ class Frontend:
             vis = np.flatnonzero(post.visible & ~frame.accepted)
             store.record_estimated_pixels(post.feature_ids[vis], post.uv_px[vis], frame_no)
         return frame
+
+    def _adapt_pixel_noise(self, frame: FrameFeatures, dt_s: float) -> None:
+        """Feed the inliers' residuals after the update and H P+ H^T to the pixel-noise
+        estimate (``noise_adaptation``, eq. 1)."""
+        assert self.store is not None and self.pixel_noise is not None
+        rows = np.flatnonzero(frame.accepted)
+        if rows.size < 2 or not frame.is_current(self.store):
+            return
+        post = predict_measurements(self.store.state, self.camera).subset(rows)
+        HPHt = innovation_covariances(self.store.state, post, 0.0)
+        self.pixel_noise.update(frame.search.uv_px[rows] - post.uv_px, HPHt, dt_s)
+
+    def _map_config(self) -> FrontendConfig:
+        """The configuration map management adds features with: the adapted pixel noise
+        (a new feature's ray uncertainty) when ``noise.adaptive_pixel`` is on."""
+        if self.pixel_noise is None:
+            return self.config
+        return dataclasses.replace(self.config, sigma_pixel=self.pixel_noise.sigma_pixel)
 
     # ------------------------------------------------------------------ output
     def _T_w_c(self) -> np.ndarray:

@@ -36,8 +36,8 @@ from .update import ekf_update, kalman_correction
 
 @dataclass(frozen=True)
 class IteratedConfig:
-    """Iterated-update parameters (``frontend.iterated``; used by the jcbb and gate updates,
-    1-point RANSAC runs its own two plain updates).
+    """Iterated-update parameters (``frontend.iterated``; the update of jcbb and gate, and
+    both partial updates of 1-point RANSAC).
 
     Attributes:
         iterations: linearisations per update; 1 is the plain EKF, Liu et al. 2014 use 2

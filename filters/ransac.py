@@ -37,6 +37,7 @@ from .camera import CameraModel
 from .configuration import ConfigError, setting
 from .gating import chi2_quantile
 from .gating import nis as gated_nis
+from .iterated import IteratedConfig, iterated_ekf_update
 from .measurement import MeasurementPrediction, innovation_covariances, predict_measurements
 from .state import FilterState
 from .update import ekf_update, kalman_correction
@@ -109,6 +110,7 @@ def one_point_ransac(
     sigma_px: float,
     rng: np.random.Generator,
     config: RansacConfig,
+    iterated: IteratedConfig | None = None,
 ) -> RansacResult:
     """1-point RANSAC, low-innovation update, rescue and second update (modifies ``state``).
 
@@ -122,9 +124,20 @@ def one_point_ransac(
         sigma_px: measurement noise standard deviation, pixels.
         rng: seeded generator that orders the hypotheses.
         config: thresholds and hypothesis budget.
+        iterated: with ``iterations`` > 1 both updates are iterated EKF updates
+            (``iterated``); None or 1: plain EKF updates, as in Civera et al. 2010.
     """
     z_px = np.asarray(z_px, dtype=np.float64).reshape(-1, 2)
     N = z_px.shape[0]
+
+    def update(p: MeasurementPrediction, rows: np.ndarray, z: np.ndarray) -> None:
+        if iterated is not None and iterated.iterations > 1:
+            iterated_ekf_update(state, camera, p, rows, z, sigma_px,
+                                iterations=iterated.iterations,
+                                step_tolerance=iterated.step_tolerance)
+        else:
+            ekf_update(state, p, rows, z, sigma_px)
+
     matched = np.asarray(matched, bool) & np.asarray(pred.visible, bool)
     nu = np.where(matched[:, None], z_px - pred.uv_px, 0.0)
     nis = np.full(N, np.inf)
@@ -158,7 +171,7 @@ def one_point_ransac(
 
     # --- update with the low-innovation inliers (Algorithm 1, line 13)
     if low.size:
-        ekf_update(state, pred, low, z_px[low], sigma_px)
+        update(pred, low, z_px[low])
 
     # --- rescue of high-innovation inliers (sec. 3.3): new h, H and S at the updated state
     rest = cand[~best]
@@ -178,7 +191,7 @@ def one_point_ransac(
             nis_r < chi2_quantile(config.rescue_probability, 2)
         )
         if ok.any():
-            ekf_update(state, pred_r, rows_r[ok], z_px[rest[ok]], sigma_px)
+            update(pred_r, rows_r[ok], z_px[rest[ok]])
         rescued = rest[ok]
 
     accepted = np.zeros(N, bool)

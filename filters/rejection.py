@@ -11,9 +11,10 @@ update is the sparse one of ``update``) and returns the accepted rows:
 - ``gate``: every match inside its search gate, one update.
 
 The iterated EKF (``iterated.iterations`` > 1, Liu et al. 2014) replaces the single update
-of ``jcbb`` and ``gate``. 1-point RANSAC's two partial updates are not iterated: the
-combination is refused by :func:`check_combination` (``FrontendConfig.validate``) rather
-than silently ignored.
+of ``jcbb`` and ``gate``, and each of 1-point RANSAC's two partial updates (the hypotheses
+stay single-step corrections). With a pixel noise near the images' own (``noise``) the
+single linearisation of a partial update is no longer good enough: measured on rendered
+sequences, see ``noise_adaptation``.
 
 A new strategy is a class with ``update(state, camera, frame, rng) -> accepted (N,)``
 registered in :data:`STRATEGIES`.
@@ -107,36 +108,27 @@ class JcbbRejection(_SingleUpdate):
 class RansacRejection(_Strategy):
     """1-point RANSAC with rescue (Civera et al. 2010)."""
 
-    def __init__(self, sigma_px: float, config: RansacConfig) -> None:
+    def __init__(self, sigma_px: float, config: RansacConfig,
+                 iterated: IteratedConfig | None = None) -> None:
         self.sigma_px = sigma_px
         self.config = config
+        self.iterated = iterated
 
     def _inliers(self, state: FilterState, camera: CameraModel, frame: FrameFeatures,
                  matched: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         res = one_point_ransac(state, camera, frame.pred, frame.S, frame.search.uv_px,
-                               matched, self.sigma_px, rng, self.config)
+                               matched, self.sigma_px, rng, self.config, self.iterated)
         return np.asarray(res.inliers, dtype=int)
 
 
 STRATEGIES = ("ransac", "jcbb", "gate")
 
 
-def check_combination(outlier_rejection: str, iterations: int) -> None:
-    """Refuse settings whose combination would be ignored (ConfigError names the keys)."""
-    if outlier_rejection == "ransac" and iterations > 1:
-        raise ConfigError(
-            f"frontend.iterated.iterations: {iterations} needs frontend.outlier_rejection "
-            "jcbb or gate (1-point RANSAC makes its own two plain updates); allowed with "
-            "ransac: 1"
-        )
-
-
 def make_rejection(config: FrontendConfig) -> OutlierRejection:
     """The strategy named by ``config.outlier_rejection``."""
-    check_combination(config.outlier_rejection, config.iterated.iterations)
     kind = config.outlier_rejection
     if kind == "ransac":
-        return RansacRejection(config.sigma_pixel, config.ransac)
+        return RansacRejection(config.sigma_pixel, config.ransac, config.iterated)
     if kind == "jcbb":
         return JcbbRejection(config.sigma_pixel, config.iterated, config.jcbb)
     if kind == "gate":

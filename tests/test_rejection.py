@@ -7,9 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 from monoslam.filters.config import FrontendConfig
-from monoslam.filters.configuration import ConfigError, section_from_mapping
 from monoslam.filters.frame import FrameFeatures, empty_search
-from monoslam.filters.frontend import Frontend
 from monoslam.filters.iterated import IteratedConfig
 from monoslam.filters.measurement import innovation_covariances, predict_measurements
 from monoslam.filters.rejection import make_rejection, reject_and_update
@@ -54,21 +52,13 @@ def test_ransac_and_jcbb_reject_outliers_the_gate_does_not(seed: int) -> None:
     assert max(errors["ransac"], errors["jcbb"]) < 0.5 * errors["gate"]
 
 
-def test_the_iterated_update_applies_to_jcbb_and_gate() -> None:
-    for kind in ("jcbb", "gate"):
+def test_the_iterated_update_applies_to_every_strategy() -> None:
+    """jcbb and gate iterate their one update, 1-point RANSAC both partial updates (the
+    hypotheses, hence the inliers, are the same)."""
+    for kind in ("jcbb", "gate", "ransac"):
         acc1, _, e1 = _run(kind, 4, iterations=1)
         acc2, _, e2 = _run(kind, 4, iterations=3)
         np.testing.assert_array_equal(acc1, acc2)
         assert e1 != e2  # a different (re-linearised) update was made
 
 
-def test_ransac_with_iterations_is_refused_naming_the_key() -> None:
-    with pytest.raises(ConfigError, match=r"frontend\.iterated\.iterations: 2 needs "
-                                          r"frontend\.outlier_rejection jcbb or gate"):
-        section_from_mapping(FrontendConfig, {"iterated": {"iterations": 2}}, prefix="frontend")
-    ok = section_from_mapping(FrontendConfig, {"iterated": {"iterations": 2},
-                                               "outlier_rejection": "jcbb"}, prefix="frontend")
-    assert ok.iterated.iterations == 2
-    bad = dataclasses.replace(FrontendConfig(), iterated=IteratedConfig(iterations=2))
-    with pytest.raises(ConfigError, match=r"iterated\.iterations"):
-        Frontend(CAMERA, bad)
