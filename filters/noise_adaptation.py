@@ -47,9 +47,9 @@ class NoiseAdaptationConfig:
     adaptive_pixel: bool = setting(
         False, doc="estimate the pixel noise from the update residuals (noise_adaptation)")
     time_constant_s: float = setting(
-        1.0, low=1e-3, high=1e4, doc="time constant of the running estimate, s")
+        0.3, low=1e-3, high=1e4, doc="time constant of the running estimate, s")
     min_sigma_pixel: float = setting(
-        0.15, low=0.01, high=20.0, doc="floor of the adapted pixel noise std, px")
+        0.05, low=0.01, high=20.0, doc="floor of the adapted pixel noise std, px")
     max_sigma_pixel: float = setting(
         2.0, low=0.01, high=50.0, doc="ceiling of the adapted pixel noise std, px")
 

@@ -8,6 +8,7 @@ import dataclasses
 
 from monoslam.filters.config import FrontendConfig
 from monoslam.filters.motion import MotionConfig
+from monoslam.filters.noise_adaptation import NoiseAdaptationConfig
 from monoslam.tools.bench_consistency import camera_nees
 
 
@@ -20,3 +21,14 @@ def test_adaptive_noise_brings_the_nees_near_its_bounds() -> None:
         FrontendConfig(), motion=MotionConfig(multiple_model=True, adaptive_pixel_noise=True)),
         frames=100)
     assert 2.5 <= adaptive["nees_mean"] <= 9.0
+
+
+def test_pixel_noise_from_the_residuals_raises_the_nees_towards_its_bounds() -> None:
+    """``noise.adaptive_pixel`` (filters/noise_adaptation): the estimate falls from the
+    default 1 px to the rendered frames' ~0.05 px within ~60 frames, and the camera NEES of
+    200 rendered 320x240 frames rises from 0.06 to 2.57 (sequence seed 3; seeds 1-6 gave
+    0.86-16.8, mean 5.6, with the defaults 0.05-0.12). The bounds asserted are wide because
+    one run's pose error is a slow drift: its 190 frames are far from independent samples."""
+    adaptive = camera_nees(dataclasses.replace(
+        FrontendConfig(), noise=NoiseAdaptationConfig(adaptive_pixel=True)), frames=200)
+    assert 1.2 <= adaptive["nees_mean"] <= 12.0
