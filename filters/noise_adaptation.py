@@ -20,11 +20,14 @@ matrix's trace is tr(H P+ H^T) / sigma^2):
 
 over the frame's M inliers (R isotropic, sigma^2 I). With a flat prior (the state fixed by
 the measurements alone) (2) is unbiased whatever sigma the update used, so it moves in one
-step where (1) creeps. It is smoothed over time with a time
-constant (``time_constant_s``; an exponential window, the same at any frame rate) and
-clipped to [``min_sigma_pixel``, ``max_sigma_pixel``]: the floor is the one tuning knob,
-because below ~0.1-0.2 px the single-linearisation EKF becomes overconfident and can
-diverge on rendered data (translation read as rotation), see ``filters/README.md``.
+step where (1) creeps (``tests/test_noise_adaptation.py``). It is smoothed over time with a
+time constant (``time_constant_s``; an exponential window, the same at any frame rate) and
+clipped to [``min_sigma_pixel``, ``max_sigma_pixel``].
+
+Measured (``filters/README.md``): 0.02-0.05 px on rendered frames, 0.5-1.25 px on TUM
+teddy. The NEES rises towards its bounds, but the rendered sequences lose accuracy: their
+match errors are per-feature biases (correlated across 20 frames), which a white-noise R at
+their size over-trusts, so the option is off by default.
 
 Pure numpy, no state but the running estimate; ``Frontend`` calls :meth:`update` after
 each frame's update and predicts the next frame with :attr:`sigma_pixel`.

@@ -6,10 +6,11 @@ from __future__ import annotations
 
 import dataclasses
 
+import pytest
 from monoslam.filters.config import FrontendConfig
 from monoslam.filters.motion import MotionConfig
 from monoslam.filters.noise_adaptation import NoiseAdaptationConfig
-from monoslam.tools.bench_consistency import camera_nees
+from monoslam.tools.bench_consistency import camera_nees, monte_carlo_nees
 
 
 def test_adaptive_noise_brings_the_nees_near_its_bounds() -> None:
@@ -32,3 +33,16 @@ def test_pixel_noise_from_the_residuals_raises_the_nees_towards_its_bounds() -> 
     adaptive = camera_nees(dataclasses.replace(
         FrontendConfig(), noise=NoiseAdaptationConfig(adaptive_pixel=True)), frames=200)
     assert 1.2 <= adaptive["nees_mean"] <= 12.0
+
+
+def test_monte_carlo_nees_averages_runs_per_frame_against_chi2_6m_bounds() -> None:
+    """Two 40-frame runs with the (pessimistic) defaults: the per-frame average over the
+    runs is chi2(12) / 2, bounds [2.20, 11.67]; the defaults' ANEES (~0.1) is below them
+    on every frame."""
+    mc = monte_carlo_nees(FrontendConfig(), (1, 2), frames=40)
+    assert mc["frames"] == 30 and len(mc["nees_mean_per_run"]) == 2
+    lo, hi = mc["anees_95_bounds_per_frame"]
+    assert lo == pytest.approx(4.404 / 2, abs=1e-3) and hi == pytest.approx(23.337 / 2, abs=1e-3)
+    assert mc["anees_mean"] < 0.5 and mc["fraction_of_frames_inside"] == 0.0
+    with pytest.raises(ValueError, match="seed"):
+        monte_carlo_nees(FrontendConfig(), ())

@@ -5,6 +5,13 @@ sequence starts from the known chessboard target (PnP, metric scale, world gauge
 frame the 6-dof error (delta_r_w, delta_theta_w) is weighed by the front end's own
 ``pose_cov_w``: NEES = e^T P^-1 e, chi2 with 6 dof for a consistent filter (mean 6, 95 %
 interval of the mean over N frames about 6 +- 1.96 sqrt(12 / N)).
+
+That interval treats the N frames of one run as independent, which they are not: the pose
+error of a run is a slow drift, and one run's mean NEES scatters by x5-x10 between
+sequence seeds (measured: 0.05-0.12 with the defaults, 0.9-16.8 with
+``noise.adaptive_pixel``). :func:`monte_carlo_nees` runs several seeds and applies the
+textbook test instead (Bar-Shalom, Li, Kirubarajan 2001, sec. 5.4.2): at each frame the
+average NEES over M runs, chi2 with 6M dof divided by M, against its two-sided 95 % bounds.
 """
 
 from __future__ import annotations
@@ -13,6 +20,7 @@ from typing import Any
 
 import numpy as np
 from monoslam.filters.config import FrontendConfig
+from monoslam.filters.gating import chi2_quantile
 from monoslam.filters.geometry import quat_to_rotvec, rotmat_to_quat
 from monoslam.filters.target import TargetSpec
 from monoslam.tools.bench_frontend import InMemorySequence
@@ -30,7 +38,8 @@ def camera_nees(
     seed: int = 3,
     skip: int = 10,
 ) -> dict[str, Any]:
-    """Mean and median 6-dof, position and rotation NEES of one rendered target run."""
+    """Mean and median 6-dof, position and rotation NEES of one rendered target run
+    (``nees_per_frame``: the (frames - skip,) 6-dof values)."""
     from monoslam.tools.io.synth import SynthOptions, generate
 
     seq = generate(SynthOptions(width=width, height=height, frames=frames, seed=seed,
@@ -42,7 +51,9 @@ def camera_nees(
     run = run_frontend(data, config, target=TargetSpec.from_mapping(seq.target.to_mapping()),
                        progress=False)
     truth = seq.groundtruth.poses()
-    full, pos, rot = [], [], []
+    full: list[float] = []
+    pos: list[float] = []
+    rot: list[float] = []
     for est in run.estimates[skip:]:
         T_true = truth[est.frame_index]
         d_r = est.T_w_c[:3, 3] - T_true[:3, 3]
@@ -59,7 +70,42 @@ def camera_nees(
         "nees_mean": float(np.mean(full)), "nees_median": float(np.median(full)),
         "nees_position_mean": float(np.mean(pos)), "nees_rotation_mean": float(np.mean(rot)),
         "chi2_95_bounds_of_mean": [6.0 - half, 6.0 + half],
+        "nees_per_frame": full,
     }
+
+
+def monte_carlo_nees(config: FrontendConfig, seeds: tuple[int, ...], **kwargs: Any
+                     ) -> dict[str, Any]:
+    """:func:`camera_nees` over the sequence ``seeds`` and the average NEES (ANEES) per
+    frame over the runs, with the fraction of frames inside its 95 % bounds
+    [chi2_{6M}(0.025), chi2_{6M}(0.975)] / M (M runs; about 0.95 for a consistent filter).
+    ``kwargs`` go to :func:`camera_nees`."""
+    if not seeds:
+        raise ValueError("monte_carlo_nees needs at least one seed")
+    runs = [camera_nees(config, seed=s, **kwargs) for s in seeds]
+    n = min(len(r["nees_per_frame"]) for r in runs)
+    m = len(runs)
+    anees = np.mean([r["nees_per_frame"][:n] for r in runs], axis=0)
+    lo, hi = chi2_quantile(0.025, 6 * m) / m, chi2_quantile(0.975, 6 * m) / m
+    return {
+        "seeds": list(seeds), "frames": n,
+        "nees_mean_per_run": [r["nees_mean"] for r in runs],
+        "anees_mean": float(np.mean(anees)),
+        "anees_95_bounds_per_frame": [lo, hi],
+        "fraction_of_frames_inside": float(np.mean((anees >= lo) & (anees <= hi))),
+    }
+
+
+def format_monte_carlo(result: dict[str, Any]) -> str:
+    lo, hi = result["anees_95_bounds_per_frame"]
+    per_run = ", ".join(f"{v:.2f}" for v in result["nees_mean_per_run"])
+    return (
+        f"camera NEES over {len(result['seeds'])} rendered runs (seeds "
+        f"{', '.join(map(str, result['seeds']))}; {result['frames']} frames each): mean per "
+        f"run {per_run}; average over the runs per frame (ANEES) {result['anees_mean']:.2f}, "
+        f"inside its 95 % bounds [{lo:.2f}, {hi:.2f}] on "
+        f"{100 * result['fraction_of_frames_inside']:.0f} % of the frames (consistent: ~95 %)"
+    )
 
 
 def format_nees(result: dict[str, Any]) -> str:

@@ -35,6 +35,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="comma-separated feature budgets for the scaling table")
         p.add_argument("--noise", type=float, default=3.0,
                        help="pixel noise std of the consistency run")
+        if name == "consistency":
+            p.add_argument("--seeds", default="",
+                           help="comma-separated sequence seeds: several rendered runs and "
+                                "the per-frame average NEES over them (default: one run, "
+                                "seed 3)")
         p.add_argument("--json", action="store_true", help="print JSON")
         p.set_defaults(_bench=_frontend_or_consistency)
     p = sub.add_parser("robustness", help=ROBUSTNESS_HELP, description=ROBUSTNESS_HELP)
@@ -125,11 +130,21 @@ def _frontend_or_consistency(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ValueError(f"--size WxH and --budgets N,N,...: {exc}") from exc
     if args.what == "consistency":
-        from monoslam.tools.bench_consistency import camera_nees, format_nees
+        from monoslam.tools import bench_consistency as bc
 
-        nees = camera_nees(config.frontend, noise_sigma=args.noise, frames=args.frames,
-                           width=width, height=height)
-        print(json.dumps(nees, indent=2) if args.json else format_nees(nees))
+        try:
+            seeds = tuple(int(v) for v in args.seeds.split(",") if v)
+        except ValueError as exc:
+            raise ValueError(f"--seeds N,N,...: {exc}") from exc
+        common = {"noise_sigma": args.noise, "frames": args.frames, "width": width,
+                  "height": height}
+        if seeds:
+            mc = bc.monte_carlo_nees(config.frontend, seeds, **common)
+            print(json.dumps(mc, indent=2) if args.json else bc.format_monte_carlo(mc))
+            return 0
+        nees = bc.camera_nees(config.frontend, **common)
+        nees.pop("nees_per_frame")
+        print(json.dumps(nees, indent=2) if args.json else bc.format_nees(nees))
         return 0
     result = bench_frontend(config.frontend, budgets, args.frames, width, height,
                             progress=sys.stderr.isatty())
