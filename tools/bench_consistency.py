@@ -93,6 +93,9 @@ def monte_carlo_nees(config: FrontendConfig, seeds: tuple[int, ...], **kwargs: A
         "anees_mean": float(np.mean(anees)),
         "anees_95_bounds_per_frame": [lo, hi],
         "fraction_of_frames_inside": float(np.mean((anees >= lo) & (anees <= hi))),
+        "fraction_below": float(np.mean(anees < lo)),
+        "fraction_above": float(np.mean(anees > hi)),
+        "anees_per_frame": anees.tolist(),
     }
 
 
@@ -104,7 +107,9 @@ def format_monte_carlo(result: dict[str, Any]) -> str:
         f"{', '.join(map(str, result['seeds']))}; {result['frames']} frames each): mean per "
         f"run {per_run}; average over the runs per frame (ANEES) {result['anees_mean']:.2f}, "
         f"inside its 95 % bounds [{lo:.2f}, {hi:.2f}] on "
-        f"{100 * result['fraction_of_frames_inside']:.0f} % of the frames (consistent: ~95 %)"
+        f"{100 * result['fraction_of_frames_inside']:.0f} % of the frames (consistent: ~95 %; "
+        f"below on {100 * result['fraction_below']:.0f} %, above on "
+        f"{100 * result['fraction_above']:.0f} %)"
     )
 
 
