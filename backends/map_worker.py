@@ -12,6 +12,8 @@ OpenCV and one BLAS thread; live (not lossless) it runs at a lower priority (nic
 loaded machine the front end keeps the CPU and the map falls behind instead (its queue
 absorbs that, then keyframes are dropped). A lossless worker keeps the normal priority: the
 front end waits for it when its queue is full, and a starved worker would stall the run.
+The worker ends by itself when its parent process dies (SIGKILL included:
+:mod:`monoslam.backends.orphan_guard`).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from monoslam.tools.io.process_logging import configure_process_logging, parent_
 
 from .keyframe_map import KeyframeInput
 from .map_config import KeyframeMapConfig
+from .orphan_guard import ParentGone, abandon, next_message
 
 log = logging.getLogger(__name__)
 _NICENESS = 10
@@ -42,7 +45,9 @@ class MapWorkerError(RuntimeError):
 
 
 def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: Any,
-           background: bool, log_level: int = logging.INFO) -> None:
+           background: bool, log_level: int = logging.INFO,
+           parent_pid: int | None = None) -> None:
+    """The worker loop; ends on "stop" or when ``parent_pid`` is no longer its parent."""
     from threadpoolctl import threadpool_limits
 
     configure_process_logging(log_level)  # spawned: the root logger starts unconfigured
@@ -59,7 +64,12 @@ def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: A
     add_errors = 0
     outbox.put(("ready", None))
     while True:
-        msg = inbox.get()
+        try:
+            msg = next_message(inbox, parent_pid)
+        except ParentGone as exc:
+            log.warning("map worker: %s; exiting", exc)
+            abandon(inbox, outbox)
+            return
         op = msg[0]
         if op == "stop":
             break
@@ -99,11 +109,18 @@ class MapWorker:
         self._outbox: Any = ctx.Queue()
         self._process = ctx.Process(target=_serve, args=(camera, config, self._inbox,
                                                          self._outbox, not lossless,
-                                                         parent_logging_level()),
+                                                         parent_logging_level(),
+                                                         os.getpid()),
                                     daemon=True, name="monoslam-keyframe-map")
         self._process.start()
         self._ready = False
         self._closed = False
+
+    @property
+    def pid(self) -> int | None:
+        """The worker process's id (None before it started)."""
+        pid: int | None = self._process.pid
+        return pid
 
     def add(self, inp: KeyframeInput) -> bool:
         """Queue a keyframe; False when the queue was full and it was dropped."""

@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import multiprocessing as mp
+import os
 import queue
 import threading
 import time
@@ -35,6 +36,7 @@ from monoslam.filters.estimate import Estimate
 
 from .config import BackendConfig
 from .keyframes import Keyframe, KeyframePolicy
+from .orphan_guard import ParentGone, abandon, next_message
 
 log = logging.getLogger(__name__)
 
@@ -88,8 +90,9 @@ class BackendSnapshot:
 
 
 def _serve(camera: CameraModel, config: BackendConfig, inbox: Any, outbox: Any,
-           optimise_every: int, pin_blas: bool) -> None:
-    """The worker loop (in the child process or the worker thread)."""
+           optimise_every: int, pin_blas: bool, parent_pid: int | None = None) -> None:
+    """The worker loop (in the child process or the worker thread); a child process
+    ends when ``parent_pid`` is no longer its parent (:mod:`.orphan_guard`)."""
     if pin_blas:
         try:
             from threadpoolctl import threadpool_limits
@@ -107,7 +110,12 @@ def _serve(camera: CameraModel, config: BackendConfig, inbox: Any, outbox: Any,
     error: str | None = None
     stop = False
     while not stop:
-        item = inbox.get()
+        try:
+            item = next_message(inbox, parent_pid)
+        except ParentGone as exc:
+            log.warning("backend worker: %s; exiting", exc)
+            abandon(inbox, outbox)
+            return
         batch: list[Keyframe] = []
         if item == _STOP:
             break
@@ -205,7 +213,8 @@ class BackendWorker:
             ctx = mp.get_context("spawn")
             self._inbox: Any = ctx.Queue(maxsize=config.queue_size)
             self._outbox: Any = ctx.Queue()
-            args = (camera, config, self._inbox, self._outbox, optimise_every, True)
+            args = (camera, config, self._inbox, self._outbox, optimise_every, True,
+                    os.getpid())
             self._runner: Any = ctx.Process(target=_serve, args=args, daemon=True,
                                             name="monoslam-backend")
         else:

@@ -158,3 +158,42 @@ def test_loops_of_a_loaded_map_do_not_correct_this_run() -> None:
     from monoslam.backends.map_offline import corrected_poses
 
     assert np.abs(corrected_poses(estimates, arrays)[:, 0, 3]).max() > 0.5  # type: ignore[arg-type]
+
+
+def test_a_kidnap_to_a_place_seen_before_is_relocalised() -> None:
+    """``synth --kidnap`` (back): 15 black frames during which the camera is taken back
+    along its walk; the first lit frame (75) shows frame 15's place, mapped long before."""
+    from monoslam.tools.bench_keyframe_map import dark_span, relocalisation_error
+
+    seq = generate(SynthOptions(width=320, height=240, frames=110, motion="smooth", seed=3,
+                                kidnap=(60, 15)))
+    frames = [Frame(i, float(t), g, None, f"synth:{i}") for i, (t, g) in enumerate(seq.frames())]
+    assert dark_span(frames) == (60, 74)
+    reloc = open_keyframe_map(seq.camera, INLINE)
+    run = run_frontend(InMemorySequence(seq.camera, seq.groundtruth, frames), FrontendConfig(),
+                       progress=False, relocaliser=reloc)
+    finish_keyframe_map(run, reloc)
+    back = relocalisation_error(run, seq.groundtruth, 60, 74)
+    assert run.reinitialisations == 0
+    assert back["relocalised_frame"] is not None and back["frames_after_light"] <= 15, back
+    # the issue's target is 2 cm at 640x480; at 320x240 measured: see the report
+    assert back["position_error_m"] < 0.03 and back["rotation_error_deg"] < 1.0, back
+
+
+def test_pose_alignment_recovers_a_similarity_from_poses() -> None:
+    from monoslam.filters.geometry import quat_to_rotmat
+    from monoslam.tools.bench_keyframe_map import pose_alignment
+
+    rng = np.random.default_rng(4)
+    gt = np.tile(np.eye(4), (20, 1, 1))
+    for T in gt:
+        q = rng.normal(size=4)
+        T[:3, :3] = quat_to_rotmat(q / np.linalg.norm(q))
+        T[:3, 3] = rng.normal(size=3)
+    q = rng.normal(size=4)
+    R, s, t = quat_to_rotmat(q / np.linalg.norm(q)), 2.5, rng.normal(size=3)
+    est = gt.copy()  # est = the inverse similarity applied to the truth
+    est[:, :3, :3] = np.einsum("ij,njk->nik", R.T, gt[:, :3, :3])
+    est[:, :3, 3] = (gt[:, :3, 3] - t) @ R / s
+    scale, R_fit, t_fit = pose_alignment(est, gt)
+    assert scale == pytest.approx(s) and np.allclose(R_fit, R) and np.allclose(t_fit, t)

@@ -338,7 +338,7 @@ def test_blackout_frames_are_black_and_the_truth_goes_on() -> None:
 def test_kidnap_carries_the_camera_across_the_room_in_the_dark() -> None:
     base = {"width": 160, "height": 120, "frames": 120, "seed": 4}
     plain = generate(SynthOptions(**base))
-    seq = generate(SynthOptions(kidnap=(40, 20), **base))
+    seq = generate(SynthOptions(kidnap=(40, 20), kidnap_to="across", **base))
     assert seq.dark_frames == frozenset(range(40, 60))
     assert not seq.render(45).any() and seq.render(39).any() and seq.render(60).any()
     P0, P1 = plain.groundtruth.positions_w, seq.groundtruth.positions_w
@@ -358,8 +358,33 @@ def test_kidnap_carries_the_camera_across_the_room_in_the_dark() -> None:
         SynthOptions(kidnap=(110, 10), **base)  # no lit frame after it
 
 
+def test_kidnap_back_resumes_the_walk_where_it_was_before_the_dark() -> None:
+    base = {"width": 64, "height": 48, "frames": 120, "seed": 4}
+    plain = generate(SynthOptions(**base))
+    seq = generate(SynthOptions(kidnap=(60, 20), **base))  # back by 60 frames (START)
+    assert seq.dark_frames == frozenset(range(60, 80))
+    P0, P1 = plain.groundtruth.poses(), seq.groundtruth.poses()
+    np.testing.assert_allclose(P1[:61], P0[:61], atol=1e-12)  # untouched before
+    # from the last dark frame on, frame k is the plain walk's frame k - 60: the first
+    # lit frame 80 is the place of frame 20, lit and mapped long before
+    np.testing.assert_allclose(P1[79:], P0[19:60], atol=1e-9)
+    np.testing.assert_array_equal(seq.render(80), plain.render(20))
+    steps = np.linalg.norm(np.diff(P1[:, :3, 3], axis=0), axis=1)
+    assert steps.max() < 0.2  # walked back along the path in the dark, not teleported
+    assert np.linalg.norm(P1[80, :3, 3] - P0[80, :3, 3]) > 0.1  # it did move
+    other = generate(SynthOptions(kidnap=(60, 20), kidnap_back=30, **base))
+    np.testing.assert_allclose(other.groundtruth.poses()[79:], P0[49:90], atol=1e-9)
+    for bad in [{"kidnap_back": 19}, {"kidnap_back": 80}, {"kidnap_to": "up"},
+                {"kidnap_back": 30, "kidnap_to": "across"}]:
+        with pytest.raises(ValueError, match=r"synth\.kidnap_(back|to)"):
+            SynthOptions(kidnap=(60, 20), **bad, **base)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"synth\.kidnap_back"):
+        SynthOptions(kidnap_back=30, **base)  # no kidnap
+
+
 def test_images_after_a_kidnap_match_the_carried_ground_truth() -> None:
-    seq = generate(SynthOptions(width=320, height=240, frames=90, seed=3, kidnap=(30, 20)))
+    seq = generate(SynthOptions(width=320, height=240, frames=90, seed=3, kidnap=(30, 20),
+                                kidnap_to="across"))
     rng = np.random.default_rng(8)
     uv_i, uv_j = _covisible_points(seq, 60, 70, rng)
     assert len(uv_i) > 100

@@ -10,6 +10,10 @@
   the machine is shared).
 - ``bench_saved_map``: a run that saves its map, then a run that loads it; the second run's
   ATE in the saved map's frame.
+- ``bench_dark``: a sequence with black frames (``monoslam synth --kidnap`` or
+  ``--blackout``) run with the map off and on: where the filter relocalised after the light
+  returned, the pose error at that frame (the run's trajectory aligned to the truth by a
+  Sim(3) fitted on the frames before the dark), re-initialisations, ATE.
 """
 
 from __future__ import annotations
@@ -176,6 +180,107 @@ def bench_saved_map(config: Config, dataset_path: str, map_path: str,
     return out
 
 
+def dark_span(frames: list[Any]) -> tuple[int, int]:
+    """(first, last) index of the black (all-zero) frames; ValueError when there are none
+    or they are not one contiguous span."""
+    dark = [n for n, f in enumerate(frames) if not np.any(f.gray)]
+    if not dark:
+        raise ValueError("the dark benchmark needs a sequence with black frames "
+                         "(monoslam synth --kidnap / --blackout)")
+    if dark[-1] - dark[0] + 1 != len(dark):
+        raise ValueError(f"black frames {dark[0]}..{dark[-1]} are not contiguous")
+    return dark[0], dark[-1]
+
+
+def pose_alignment(est_T: np.ndarray, gt_T: np.ndarray) -> tuple[float, np.ndarray,
+                                                                   np.ndarray]:
+    """(scale, (3, 3) R, (3,) t) mapping estimate positions into the truth's frame
+    (p_gt = scale R p_est + t) from (N, 4, 4) pose pairs, orientations included: R is the
+    chordal mean of R_gt R_est^T (projected onto SO(3)), then scale and t by least squares
+    on the positions. Unlike a fit on positions alone (Umeyama), this is well determined on
+    a short, nearly straight walk."""
+    M = np.einsum("nij,nkj->ik", gt_T[:, :3, :3], est_T[:, :3, :3])
+    U, _, Vt = np.linalg.svd(M)
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    pe, pg = est_T[:, :3, 3], gt_T[:, :3, 3]
+    pe_c, pg_c = pe - pe.mean(axis=0), pg - pg.mean(axis=0)
+    scale = float(np.sum(pg_c * (pe_c @ R.T)) / max(float(np.sum(pe_c**2)), 1e-12))
+    return scale, R, pg.mean(axis=0) - scale * R @ pe.mean(axis=0)
+
+
+def relocalisation_error(run: Any, gt: Any, first_dark: int, last_dark: int
+                         ) -> dict[str, Any]:
+    """Where ``run`` (an ``OfflineRun``) came back after the dark frames and how well.
+
+    The run's frame is tied to the truth by a Sim(3) fitted on its poses before
+    ``first_dark`` (:func:`pose_alignment`; a relocalised pose is in that same frame);
+    the first frame after ``first_dark`` flagged ``relocalised`` is scored: position error
+    in metres (truth units), rotation error in degrees, and frames after the first lit
+    one."""
+    out: dict[str, Any] = {"relocalised_frame": None, "frames_after_light": None,
+                           "position_error_m": None, "rotation_error_deg": None}
+    back = [e for e in run.estimates if e.relocalised and e.frame_index >= first_dark]
+    out["relocalisations_after_dark"] = len(back)
+    gt_T = gt.poses()
+
+    def truth(e: Any) -> np.ndarray:
+        return np.asarray(gt_T[int(np.argmin(np.abs(gt.stamps_s - e.timestamp)))])
+
+    before = [e for e in run.estimates if e.n_features_in_state > 0
+              and e.frame_index < first_dark]
+    if not back or len(before) < 3:
+        return out
+    scale, R, t = pose_alignment(np.stack([e.T_w_c for e in before]),
+                                 np.stack([truth(e) for e in before]))
+    e = back[0]
+    T_gt = truth(e)
+    R_err = (R @ e.T_w_c[:3, :3]).T @ T_gt[:3, :3]
+    out.update(relocalised_frame=int(e.frame_index),
+               frames_after_light=int(e.frame_index) - (last_dark + 1),
+               position_error_m=float(np.linalg.norm(scale * R @ e.T_w_c[:3, 3] + t
+                                                     - T_gt[:3, 3])),
+               rotation_error_deg=float(np.degrees(np.arccos(
+                   np.clip((np.trace(R_err) - 1.0) / 2.0, -1.0, 1.0)))))
+    return out
+
+
+def bench_dark(config: Config, dataset_path: str, max_frames: int | None = None
+               ) -> dict[str, Any]:
+    """A sequence with black frames, the map off then on (see the module docstring)."""
+    from monoslam.tools.io.datasets import open_dataset
+    from monoslam.tools.offline import (
+        finish_keyframe_map,
+        open_keyframe_map,
+        run_frontend,
+        summarise,
+    )
+
+    dataset = open_dataset(dataset_path, max_frames=max_frames)
+    gt = dataset.groundtruth
+    if gt is None:
+        raise ValueError(f"{dataset_path}: the dark benchmark needs ground truth")
+    frames = dataset_frames(dataset)
+    first_dark, last_dark = dark_span(frames)
+    out: dict[str, Any] = {"dark_frames": [first_dark, last_dark]}
+    for mode in ("off", "map"):
+        reloc = (open_keyframe_map(dataset.camera, config.keyframe_map) if mode == "map"
+                 else None)
+        run = run_frontend(_FrameList(dataset.camera, frames), config.frontend,
+                           progress=False, relocaliser=reloc)
+        if reloc is not None:
+            finish_keyframe_map(run, reloc)
+        summary = summarise(run, gt)
+        out[mode] = {
+            "reinitialisations": run.reinitialisations,
+            "relocalisations": run.relocalisations,
+            "relocalised_frames": summary["relocalised_frames"],
+            "ate_rmse_m": summary["ate_rmse_m"],
+            "ate_percent_of_path": summary["ate_percent_of_path"],
+            **relocalisation_error(run, gt, first_dark, last_dark),
+        }
+    return out
+
+
 class _FrameList:
     """Decoded frames with a camera: what ``run_frontend`` iterates."""
 
@@ -228,4 +333,20 @@ def format_bench(result: dict[str, Any]) -> str:
                          f"first at frame {e['first_relocalised_frame']}, re-initialisations "
                          f"{e['reinitialisations']}")
         lines.append(f"  ratio second (map frame) / first {saved['ratio']:.2f}")
+    dark = result.get("dark")
+    if dark:
+        first, last = dark["dark_frames"]
+        lines.append(f"dark frames {first}..{last} (first lit frame {last + 1}) | "
+                     "re-inits | relocalised at | frames after light | position error mm | "
+                     "rotation error deg | ATE mm | ATE % path")
+        for mode in ("off", "map"):
+            e = dark[mode]
+            pos, rot, ate = e["position_error_m"], e["rotation_error_deg"], e["ate_rmse_m"]
+            lines.append(
+                f"  map {mode:3s} | {e['reinitialisations']} | {e['relocalised_frame']} | "
+                f"{e['frames_after_light']} | "
+                + ("-" if pos is None else f"{pos * 1e3:.1f}") + " | "
+                + ("-" if rot is None else f"{rot:.2f}") + " | "
+                + ("-" if ate is None else f"{ate * 1e3:.1f} | "
+                   f"{e['ate_percent_of_path']:.2f}"))
     return "\n".join(lines)

@@ -1,6 +1,7 @@
 """``monoslam bench keyframe-map``: relocalisation query time with a map of K keyframes
 (``--query DATASET``), the front end's ms per frame with the map off, inline and in its
-worker process (``--live DATASET``), a saved map reloaded (``--saved-map DATASET``)."""
+worker process (``--live DATASET``), a saved map reloaded (``--saved-map DATASET``),
+relocalisation after black frames (``--dark DATASET``)."""
 
 from __future__ import annotations
 
@@ -25,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--saved-map", metavar="DATASET",
                         help="run DATASET saving its map, run it again loading the map; ATE of "
                              "the second run in the first run's frame")
+    parser.add_argument("--dark", metavar="DATASET",
+                        help="DATASET with black frames (synth --kidnap / --blackout), map off "
+                             "and on: relocalised frame, pose error there, re-inits, ATE")
     parser.add_argument("--map-file", default="keyframe-map-bench.map",
                         help="where --saved-map writes the map")
     parser.add_argument("--max-frames", type=int, help="frames read from the datasets")
@@ -33,6 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from monoslam.tools.bench_keyframe_map import (
+        bench_dark,
         bench_live,
         bench_query,
         bench_saved_map,
@@ -42,8 +47,8 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     if config is None:
         return 0
-    if not args.query and not args.live and not args.saved_map:
-        raise ValueError("give --query, --live and/or --saved-map DATASET")
+    if not (args.query or args.live or args.saved_map or args.dark):
+        raise ValueError("give --query, --live, --saved-map and/or --dark DATASET")
     if args.keyframes < 2 or args.queries < 1:
         raise ValueError("--keyframes must be >= 2 and --queries >= 1")
     result: dict[str, Any] = {}
@@ -55,5 +60,7 @@ def run(args: argparse.Namespace) -> int:
     if args.saved_map:
         result["saved_map"] = bench_saved_map(config, args.saved_map, args.map_file,
                                               args.max_frames)
+    if args.dark:
+        result["dark"] = bench_dark(config, args.dark, args.max_frames)
     print(json.dumps(result, indent=2) if args.json else format_bench(result))
     return 0

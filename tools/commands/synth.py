@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from monoslam.tools.io.synth import SynthOptions, generate, write_sequence
+from monoslam.tools.io.synth import KIDNAP_TO, SynthOptions, generate, write_sequence
 from monoslam.tools.io.synth_motion import MOTIONS
 
 NAME = "synth"
@@ -55,8 +55,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--blackout", type=parse_span, default=None, metavar="START:LEN",
                         help="replace frames START..START+LEN-1 by black images")
     parser.add_argument("--kidnap", type=parse_span, default=None, metavar="START:LEN",
-                        help="black frames during which the camera is carried to the other "
-                             "side of the room (half a turn about its centre)")
+                        help="black frames during which the camera is moved: back along its "
+                             "own path to a place seen before (--kidnap-to back), or to the "
+                             "other side of the room (across: half a turn about its centre)")
+    parser.add_argument("--kidnap-to", choices=KIDNAP_TO, default="back",
+                        help="--kidnap: where the camera lands (back)")
+    parser.add_argument("--kidnap-back", type=int, default=None, metavar="N",
+                        help="--kidnap-to back: after the kidnap frame k shows frame k - N "
+                             "of the walk without it (default START: the first lit frame "
+                             "shows frame LEN's place)")
     parser.add_argument("--movers", type=int, default=0, metavar="N",
                         help="N textured boxes moving independently of the room (0)")
     parser.add_argument("--repeated-texture", action="store_true",
@@ -97,6 +104,7 @@ def options_from_args(args: argparse.Namespace) -> SynthOptions:
         objects=not args.no_objects, supersample=args.supersample,
         distortion_model=args.distortion[0], distortion=args.distortion[1],
         jolt_deg=args.jolt_deg, laps=args.laps, blackout=args.blackout, kidnap=args.kidnap,
+        kidnap_to=args.kidnap_to, kidnap_back=args.kidnap_back,
         movers=args.movers, repeated_texture=args.repeated_texture,
     )
 

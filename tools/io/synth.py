@@ -47,9 +47,16 @@ with or without it):
 - ``blackout = (start, length)``: frames ``start .. start + length - 1`` are black (all
   zeros; a hand over the lens); the ground truth goes on.
 - ``kidnap = (start, length)``: those frames are black too, and meanwhile the camera is
-  carried by a half turn about the room's vertical centre line (:class:`Kidnapped`),
-  arriving at the last black frame; afterwards it goes on with its motion there, facing
-  the other half of the room. The ground truth follows the carried camera.
+  moved. With ``kidnap_to = "back"`` (the default) it is taken back along its own path
+  (:class:`Rewound`) by ``kidnap_back`` frames (default ``start``): from the last black
+  frame on, frame k is the camera of frame k - ``kidnap_back`` of the motion without the
+  kidnap, so the first lit frame ``start + length`` shows the place of frame
+  ``start + length - kidnap_back`` (``length`` by default), seen before the lights went
+  out; ``kidnap_back`` must lie in [length, start + length - 1]. With ``kidnap_to =
+  "across"`` the camera is carried by a half turn about the room's vertical centre line
+  (:class:`Kidnapped`), arriving at the last black frame; afterwards it goes on with its
+  motion there, facing the other half of the room (a hand-held walk has not seen it). The
+  ground truth follows the moved camera.
 - ``movers = N``: N floating textured boxes (0.16-0.3 m) that slide sideways (up to
   +-0.8 m, about 0.15 and 0.4 Hz) independently of the room, placed in the first view
   1.3-2.3 m away; their corners are outliers for a static-world filter. They are the last
@@ -86,6 +93,7 @@ from monoslam.tools.io.synth_motion import (
     Motion,
     MotionStage,
     Mover,
+    Rewound,
     loop_lap_period_s,
 )
 from monoslam.tools.io.synth_scene import (
@@ -109,6 +117,7 @@ REPEAT_PERIOD_M = 0.15  # of the repeated-texture wall
 MOVER_AMPLITUDE_M = 0.4  # sideways travel of a mover: within +-2x this
 MOVER_HALF_SIZE_M = (0.08, 0.15)  # range of a mover's half extent along each axis
 MOVER_DEPTH_M = (1.3, 2.3)  # range of a mover's distance in the first view
+KIDNAP_TO = ("back", "across")  # where a kidnap takes the camera (module docstring)
 
 
 def _frame_span(value: tuple[int, int] | None, frames: int, min_length: int,
@@ -143,6 +152,8 @@ class SynthOptions:
     laps: int = 2
     blackout: tuple[int, int] | None = None
     kidnap: tuple[int, int] | None = None
+    kidnap_to: str = "back"
+    kidnap_back: int | None = None
     movers: int = 0
     repeated_texture: bool = False
 
@@ -171,11 +182,28 @@ class SynthOptions:
              "START:LEN with LEN >= 1 inside the frames"),
             ("kidnap", _frame_span(self.kidnap, self.frames - 1, 2, 1),
              "START:LEN with START >= 1, LEN >= 2, and a frame after it"),
+            ("kidnap_to", self.kidnap_to in KIDNAP_TO, f"one of {list(KIDNAP_TO)}"),
+            ("kidnap_back", self._kidnap_back_ok(),
+             "in [LEN, START + LEN - 1] frames of --kidnap START:LEN, with kidnap_to back"),
             ("movers", 0 <= self.movers <= 4, "0..4"),
         ]
         for name, ok, allowed in checks:
             if not ok:
                 raise ValueError(f"synth.{name}: {getattr(self, name)!r} must be {allowed}")
+
+    def _kidnap_back_ok(self) -> bool:
+        if self.kidnap_back is None:
+            return True
+        if self.kidnap is None or self.kidnap_to != "back":
+            return False
+        start, length = self.kidnap
+        return length <= self.kidnap_back <= start + length - 1
+
+    def kidnap_back_frames(self) -> int:
+        """Frames the camera is taken back by a ``kidnap_to = "back"`` kidnap."""
+        if self.kidnap is None:
+            raise ValueError("synth.kidnap_back: no kidnap")
+        return self.kidnap[0] if self.kidnap_back is None else self.kidnap_back
 
     def camera(self) -> CameraModel:
         """The camera of this sequence (see the module docstring)."""
@@ -421,9 +449,12 @@ def camera_motion(options: SynthOptions) -> Motion:
                                   jolt_peak_rate_radps=peak_rate, lap_period_s=lap_s)
     if options.kidnap is not None:
         start, length = options.kidnap
-        centre = 0.5 * (ROOM.min_w + ROOM.max_w)
-        motion = Kidnapped(motion, start / options.fps, (start + length - 1) / options.fps,
-                           centre)
+        t0_s, t1_s = start / options.fps, (start + length - 1) / options.fps
+        if options.kidnap_to == "across":
+            centre = 0.5 * (ROOM.min_w + ROOM.max_w)
+            motion = Kidnapped(motion, t0_s, t1_s, centre)
+        else:
+            motion = Rewound(motion, t0_s, t1_s, options.kidnap_back_frames() / options.fps)
     return motion
 
 

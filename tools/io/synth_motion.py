@@ -28,9 +28,10 @@ twice a sinusoid's amplitude:
   once per lap and is seen again on the next lap; one lap per ``lap_period_s`` after the
   start-up ramp, with a small hand-held wobble. The laps end exactly where they began.
 
-:class:`Kidnapped` moves any motion to another place while the lights are out (the
-``--kidnap`` of ``monoslam synth``), and :class:`Mover` is the independent motion of an
-object in the room (``--movers``).
+:class:`Rewound` takes any motion back along its own path while the lights are out, to a
+place it saw before (the ``--kidnap`` of ``monoslam synth``), :class:`Kidnapped` carries it
+to the other side of the room instead (``--kidnap-to across``), and :class:`Mover` is the
+independent motion of an object in the room (``--movers``).
 """
 
 from __future__ import annotations
@@ -349,6 +350,32 @@ class Kidnapped:
         progress = smootherstep((t - self.t0_s) / (self.t1_s - self.t0_s))
         return np.asarray(yaw_about(self.centre_w, self.yaw_rad * progress)
                           @ self.base.poses(t))
+
+
+@dataclass(frozen=True)
+class Rewound:
+    """``base`` taken back along its own path by ``back_s`` seconds between ``t0_s`` and
+    ``t1_s`` (in the dark): T_w_c(t) = T_base(tau(t)) with the C2 time warp
+    tau(t) = t - back_s * smootherstep((t - t0) / (t1 - t0)). Before ``t0_s`` nothing
+    changes; from ``t1_s`` on the camera is where it was ``back_s`` earlier and goes on
+    along its earlier path (a kidnap to a place already seen, which a map can recognise).
+    Meanwhile it retraces the path backwards (at up to 1.875 back_s / (t1 - t0) times the
+    base speed), so it keeps the base path's clearance to walls and objects."""
+
+    base: Motion
+    t0_s: float
+    t1_s: float
+    back_s: float
+
+    def times_s(self, t_s: np.ndarray) -> np.ndarray:
+        """(N,) times -> (N,) times of the base motion shown then (tau above)."""
+        t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+        return np.asarray(t - self.back_s * smootherstep((t - self.t0_s)
+                                                         / (self.t1_s - self.t0_s)))
+
+    def poses(self, t_s: np.ndarray) -> np.ndarray:
+        """(N,) times in seconds -> (N, 4, 4) T_w_c."""
+        return self.base.poses(self.times_s(t_s))
 
 
 @dataclass(frozen=True)
