@@ -16,12 +16,13 @@ from monoslam.filters.camera import CameraModel
 
 
 def world_to_camera(T_w_c: np.ndarray, p_w: np.ndarray) -> np.ndarray:
-    """(N, 3) camera-frame points of (N, 3) world points."""
+    """(N, 3) camera-frame points of (N, 3) world points seen from the (4, 4) T_w_c."""
     return np.asarray((np.asarray(p_w) - T_w_c[:3, 3]) @ T_w_c[:3, :3])
 
 
 def project_xy(T_w_c: np.ndarray, p_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 2) normalised coordinates and (N,) depths of world points seen from T_w_c."""
+    """(N, 2) normalised coordinates and (N,) depths of (N, 3) world points seen from
+    the (4, 4) T_w_c (a depth near 0 is clamped to 1e-12 in the division)."""
     p_c = world_to_camera(T_w_c, p_w)
     z = p_c[:, 2]
     safe = np.where(np.abs(z) < 1e-12, 1e-12, z)
@@ -30,8 +31,8 @@ def project_xy(T_w_c: np.ndarray, p_w: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 def triangulate(xy_a: np.ndarray, xy_b: np.ndarray, T_w_a: np.ndarray,
                 T_w_b: np.ndarray) -> np.ndarray:
-    """(N, 3) world points from (N, 2) normalised coordinates in two views (linear DLT,
-    Hartley and Zisserman sec. 12.2)."""
+    """(N, 3) world points from (N, 2) normalised coordinates in two views with (4, 4)
+    poses T_w_a, T_w_b (linear DLT, Hartley and Zisserman sec. 12.2)."""
     P_a = np.hstack([T_w_a[:3, :3].T, (-T_w_a[:3, :3].T @ T_w_a[:3, 3])[:, None]])
     P_b = np.hstack([T_w_b[:3, :3].T, (-T_w_b[:3, :3].T @ T_w_b[:3, 3])[:, None]])
     X = cv2.triangulatePoints(P_a, P_b, np.asarray(xy_a, np.float64).T,
@@ -42,7 +43,8 @@ def triangulate(xy_a: np.ndarray, xy_b: np.ndarray, T_w_a: np.ndarray,
 
 
 def ray_angle_deg(p_w: np.ndarray, c_a: np.ndarray, c_b: np.ndarray) -> np.ndarray:
-    """(N,) angle between the rays from camera centres c_a and c_b to (N, 3) points."""
+    """(N,) angle in degrees between the rays from the (3,) camera centres c_a and c_b
+    to (N, 3) points p_w."""
     a = p_w - c_a
     b = p_w - c_b
     cos = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1),
@@ -51,18 +53,19 @@ def ray_angle_deg(p_w: np.ndarray, c_a: np.ndarray, c_b: np.ndarray) -> np.ndarr
 
 
 def ideal_pixels(camera: CameraModel, xy_n: np.ndarray) -> np.ndarray:
-    """(N, 2) pinhole pixels K [xy; 1] of normalised coordinates."""
+    """(N, 2) pinhole pixels K [xy; 1] of (N, 2) (or (2,)) normalised coordinates."""
     xy = np.asarray(xy_n, dtype=np.float64).reshape(-1, 2)
     return np.stack([camera.fx * xy[:, 0] + camera.cx, camera.fy * xy[:, 1] + camera.cy], 1)
 
 
 def pinhole_K(camera: CameraModel) -> np.ndarray:
+    """(3, 3) intrinsic matrix of the camera's fx, fy, cx, cy (no distortion)."""
     return np.array([[camera.fx, 0.0, camera.cx], [0.0, camera.fy, camera.cy],
                      [0.0, 0.0, 1.0]])
 
 
 def pose_from_rt(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
-    """T_w_c from OpenCV's world-to-camera (rvec, tvec)."""
+    """(4, 4) T_w_c from OpenCV's world-to-camera (3,) or (3, 1) rvec and tvec."""
     R_c_w, _ = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64))
     T = np.eye(4)
     T[:3, :3] = R_c_w.T

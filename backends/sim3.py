@@ -25,28 +25,31 @@ class Sim3:
 
     @classmethod
     def identity(cls) -> Sim3:
+        """s = 1, R = (3, 3) identity, t = (3,) zeros."""
         return cls(1.0, np.eye(3), np.zeros(3))
 
     @classmethod
     def from_pose(cls, T: np.ndarray, s: float = 1.0) -> Sim3:
+        """The (4, 4) rigid transform ``T`` ([R t], copied) with scale ``s``."""
         return cls(float(s), np.asarray(T[:3, :3], dtype=np.float64).copy(),
                    np.asarray(T[:3, 3], dtype=np.float64).copy())
 
     def compose(self, other: Sim3) -> Sim3:
-        """(self o other)(p) = self(other(p))."""
+        """(self o other)(p) = self(other(p)); scales multiply."""
         return Sim3(self.s * other.s, self.R @ other.R, self.s * self.R @ other.t + self.t)
 
     def inverse(self) -> Sim3:
+        """p = (1/s) R^T (p' - t): scale 1/s, (3, 3) R^T, (3,) -R^T t / s."""
         return Sim3(1.0 / self.s, self.R.T, -(self.R.T @ self.t) / self.s)
 
     def apply(self, p: np.ndarray) -> np.ndarray:
-        """(N, 3) or (3,) points."""
+        """(N, 3) or (3,) points p -> s R p + t of the same shape."""
         p = np.asarray(p, dtype=np.float64)
         return np.asarray(self.s * p @ self.R.T + self.t)
 
     def apply_pose(self, T_w_c: np.ndarray) -> np.ndarray:
-        """The camera pose T_w_c moved by this transform: rotation R R_wc, centre s R c + t
-        (the camera's own frame keeps unit scale)."""
+        """The (4, 4) camera pose T_w_c moved by this transform -> (4, 4): rotation
+        R R_wc, centre s R c + t (the camera's own frame keeps unit scale)."""
         out = np.eye(4)
         out[:3, :3] = self.R @ T_w_c[:3, :3]
         out[:3, 3] = self.apply(T_w_c[:3, 3])
@@ -65,6 +68,7 @@ class Sim3:
 
     @classmethod
     def from_array(cls, a: np.ndarray) -> Sim3:
+        """From the (7,) array of :meth:`to_array` (s, rotation vector, t)."""
         a = np.asarray(a, dtype=np.float64)
         return cls(float(a[0]), quat_to_rotmat(rotvec_to_quat(a[1:4])), a[4:7].copy())
 

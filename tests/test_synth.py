@@ -362,6 +362,8 @@ def test_kidnap_back_resumes_the_walk_where_it_was_before_the_dark() -> None:
     base = {"width": 64, "height": 48, "frames": 120, "seed": 4}
     plain = generate(SynthOptions(**base))
     seq = generate(SynthOptions(kidnap=(60, 20), **base))  # back by 60 frames (START)
+    # (the plain walk runs 10 frames longer than it shows, for the ahead case below)
+    plain = generate(SynthOptions(**{**base, "frames": 130}))
     assert seq.dark_frames == frozenset(range(60, 80))
     P0, P1 = plain.groundtruth.poses(), seq.groundtruth.poses()
     np.testing.assert_allclose(P1[:61], P0[:61], atol=1e-12)  # untouched before
@@ -374,6 +376,9 @@ def test_kidnap_back_resumes_the_walk_where_it_was_before_the_dark() -> None:
     assert np.linalg.norm(P1[80, :3, 3] - P0[80, :3, 3]) > 0.1  # it did move
     other = generate(SynthOptions(kidnap=(60, 20), kidnap_back=30, **base))
     np.testing.assert_allclose(other.groundtruth.poses()[79:], P0[49:90], atol=1e-9)
+    ahead = generate(SynthOptions(kidnap=(60, 20), kidnap_back=-10, **base))
+    # (stamps are rounded to 1 us, so the shifted times differ by up to that)
+    np.testing.assert_allclose(ahead.groundtruth.poses()[79:110], P0[89:120], atol=1e-6)
     for bad in [{"kidnap_back": 19}, {"kidnap_back": 80}, {"kidnap_to": "up"},
                 {"kidnap_back": 30, "kidnap_to": "across"}]:
         with pytest.raises(ValueError, match=r"synth\.kidnap_(back|to)"):

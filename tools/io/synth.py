@@ -52,7 +52,10 @@ with or without it):
   frame on, frame k is the camera of frame k - ``kidnap_back`` of the motion without the
   kidnap, so the first lit frame ``start + length`` shows the place of frame
   ``start + length - kidnap_back`` (``length`` by default), seen before the lights went
-  out; ``kidnap_back`` must lie in [length, start + length - 1]. With ``kidnap_to =
+  out; ``kidnap_back`` must lie in [length, start + length - 1], or be negative: then the
+  camera is taken ahead along its path, to a place not seen yet (with ``loop`` it comes
+  back to the mapped part later: a new map, then a return to the old one). With
+  ``kidnap_to =
   "across"`` the camera is carried by a half turn about the room's vertical centre line
   (:class:`Kidnapped`), arriving at the last black frame; afterwards it goes on with its
   motion there, facing the other half of the room (a hand-held walk has not seen it). The
@@ -184,7 +187,8 @@ class SynthOptions:
              "START:LEN with START >= 1, LEN >= 2, and a frame after it"),
             ("kidnap_to", self.kidnap_to in KIDNAP_TO, f"one of {list(KIDNAP_TO)}"),
             ("kidnap_back", self._kidnap_back_ok(),
-             "in [LEN, START + LEN - 1] frames of --kidnap START:LEN, with kidnap_to back"),
+             "in [LEN, START + LEN - 1] frames of --kidnap START:LEN (or <= -1: ahead), "
+             "with kidnap_to back"),
             ("movers", 0 <= self.movers <= 4, "0..4"),
         ]
         for name, ok, allowed in checks:
@@ -197,7 +201,7 @@ class SynthOptions:
         if self.kidnap is None or self.kidnap_to != "back":
             return False
         start, length = self.kidnap
-        return length <= self.kidnap_back <= start + length - 1
+        return self.kidnap_back <= -1 or length <= self.kidnap_back <= start + length - 1
 
     def kidnap_back_frames(self) -> int:
         """Frames the camera is taken back by a ``kidnap_to = "back"`` kidnap."""

@@ -360,7 +360,8 @@ class Rewound:
     changes; from ``t1_s`` on the camera is where it was ``back_s`` earlier and goes on
     along its earlier path (a kidnap to a place already seen, which a map can recognise).
     Meanwhile it retraces the path backwards (at up to 1.875 back_s / (t1 - t0) times the
-    base speed), so it keeps the base path's clearance to walls and objects."""
+    base speed), so it keeps the base path's clearance to walls and objects. A negative
+    ``back_s`` takes it ahead along its path instead (to a place it has not seen yet)."""
 
     base: Motion
     t0_s: float
