@@ -140,9 +140,11 @@ class KeyframeMap:
         return len(self.keyframes)
 
     def next_segment(self) -> int:
+        """The id a new segment takes (one more than any keyframe's)."""
         return 1 + max((kf.segment for kf in self.keyframes.values()), default=-1)
 
     def latest(self, segment: int | None = None) -> MapKeyframe | None:
+        """The newest keyframe (of ``segment``, when given), or None."""
         kfs = [kf for kf in self.keyframes.values() if segment is None or kf.segment == segment]
         return max(kfs, key=lambda k: k.kf_id) if kfs else None
 
@@ -158,6 +160,8 @@ class KeyframeMap:
         return counts
 
     def best_covisible(self, kf_id: int, n: int, same_segment: bool = True) -> list[int]:
+        """Up to ``n`` keyframe ids sharing most points with ``kf_id`` (ties: newest
+        first), of its segment only by default."""
         seg = self.keyframes[kf_id].segment
         cov = self.covisibility(kf_id)
         ranked = sorted(cov, key=lambda k: (-cov[k], -k))
@@ -183,6 +187,7 @@ class KeyframeMap:
         return np.ascontiguousarray(np.concatenate(desc)[first]), all_pids[first]
 
     def point_positions(self, point_ids: np.ndarray) -> np.ndarray:
+        """(K, 3) map-frame positions of the (K,) point ids."""
         return np.array([self.points[int(p)].p_w for p in point_ids]).reshape(-1, 3)
 
     def bow_database(self) -> tuple[np.ndarray, np.ndarray]:
@@ -194,6 +199,8 @@ class KeyframeMap:
 
     # ------------------------------------------------------------------ building
     def new_point(self, p_w: np.ndarray, sigma: float, ekf_id: int = -1) -> MapPoint:
+        """A point at the (3,) map-frame ``p_w`` with std ``sigma`` (map units), following
+        EKF feature ``ekf_id`` (-1: triangulated), without observations yet."""
         point = MapPoint(self._next_point, np.asarray(p_w, dtype=np.float64).copy(),
                          float(sigma), {}, ekf_id)
         self.points[point.point_id] = point
@@ -393,6 +400,8 @@ class KeyframeMap:
             self.remove_keyframe(max(options, key=lambda k: (self._redundancy(k), -k)))
 
     def remove_keyframe(self, kf_id: int) -> None:
+        """Drop a keyframe and its observations; points left with none (triangulated ones:
+        with fewer than two) go too."""
         kf = self.keyframes.pop(kf_id)
         self.n_culled += 1
         for pid in kf.point_ids[kf.point_ids >= 0]:
@@ -404,6 +413,7 @@ class KeyframeMap:
                 self.remove_point(point.point_id)
 
     def remove_point(self, pid: int) -> None:
+        """Drop a point; the keypoints that observed it get -1."""
         point = self.points.pop(pid)
         for k, idx in point.observations.items():
             if k in self.keyframes:
@@ -431,10 +441,31 @@ class KeyframeMap:
             if value == drop:
                 self._ekf_points[key] = keep
 
+    def merge_segment(self, moving: int, into: int, S_into_moving: Sim3) -> list[int]:
+        """Segment ``moving`` joins segment ``into`` (a re-anchoring): its keyframes'
+        poses and its points are taken into ``into``'s frame by the Sim(3)
+        ``S_into_moving`` (p_into = s R p_moving + t; points' stds scale by s) and its
+        keyframes take ``into``'s segment id. A point moves when the keyframe that first
+        observed it was in ``moving``. Returns the moved keyframe ids."""
+        moved = sorted(k for k, kf in self.keyframes.items() if kf.segment == moving)
+        moved_set = set(moved)
+        for point in self.points.values():
+            if min(point.observations, default=-1) in moved_set:
+                point.p_w = S_into_moving.apply(point.p_w)
+                point.sigma *= S_into_moving.s
+        for k in moved:
+            kf = self.keyframes[k]
+            kf.set_pose(S_into_moving.compose(kf.S_w_c))
+            kf.segment = into
+        self._ekf_points = {((into if seg == moving else seg), fid): pid
+                            for (seg, fid), pid in self._ekf_points.items()}
+        return moved
+
     # ------------------------------------------------------------------ restore
     def restore(self, keyframes: list[MapKeyframe], points: list[MapPoint],
                 vocabulary: Vocabulary | None, protected: set[int]) -> None:
-        """Replace the content (a loaded map file)."""
+        """Replace the content (a loaded map file): keyframes, points, the vocabulary and
+        the ids of the keyframes in loop constraints."""
         self.keyframes = {kf.kf_id: kf for kf in keyframes}
         self.points = {p.point_id: p for p in points}
         self.vocabulary = vocabulary

@@ -94,6 +94,33 @@ def _path(kmap: KeyframeMap, old: MapKeyframe, new: MapKeyframe) -> float:
                      for a, b in itertools.pairwise(ids)))
 
 
+def depth_ratio(kmap: KeyframeMap, kf: MapKeyframe, match: PlaceMatch,
+                max_rel_sigma: float = _SCALE_POINT_REL_SIGMA,
+                min_pairs: int = _MIN_SIM3_PAIRS) -> tuple[float, float] | None:
+    """(median, relative median absolute deviation) of the ratio of each matched point's
+    depth in the recognised map (seen from the PnP pose ``match.pnp.T_w_c``) to the depth
+    of ``kf``'s own point at the same keypoint (seen from ``kf.T_w_c``), over the pairs
+    whose depth std is under ``max_rel_sigma`` of the depth in both maps; None with fewer
+    than ``min_pairs`` such pairs. The median is robust to the poorly triangulated few (a
+    least-squares Sim(3) over all pairs was off by 10 % here)."""
+    own = kf.point_ids[match.query_index]
+    pair = (own >= 0) & (own != match.point_ids)
+    if pair.sum() < min_pairs:
+        return None
+    d_old = world_to_camera(match.pnp.T_w_c, kmap.point_positions(match.point_ids[pair]))[:, 2]
+    d_own = world_to_camera(kf.T_w_c, kmap.point_positions(own[pair]))[:, 2]
+    rel_sigma = np.array([max(kmap.points[int(a)].sigma / max(da, 1e-9),
+                              kmap.points[int(b)].sigma / max(db, 1e-9))
+                          for a, b, da, db in zip(match.point_ids[pair], own[pair],
+                                                  np.abs(d_old), np.abs(d_own))])
+    ok = (d_old > 0) & (d_own > 0) & (rel_sigma <= max_rel_sigma)
+    if ok.sum() < min_pairs:
+        return None
+    ratio = d_old[ok] / d_own[ok]
+    median = float(np.median(ratio))
+    return median, float(np.median(np.abs(ratio - median))) / median
+
+
 def detect_loop(kmap: KeyframeMap, camera: CameraModel, kf: MapKeyframe,
                 config: KeyframeMapConfig) -> tuple[LoopConstraint, PlaceMatch] | None:
     """A verified loop from ``kf`` to an old keyframe, or None (module docstring)."""
@@ -118,28 +145,14 @@ def detect_loop(kmap: KeyframeMap, camera: CameraModel, kf: MapKeyframe,
         log.info("loop candidate %d -> %d rejected: its relative pose is far from the "
                  "EKF's (perceptual aliasing?)", kf.kf_id, old.kf_id)
         return None
-    own = kf.point_ids[match.query_index]
-    pair = (own >= 0) & (own != match.point_ids)
     scale_change = 1.0
-    if pair.sum() >= _MIN_SIM3_PAIRS:
-        # scale: the median ratio of each matched point's depth in the old map (seen from
-        # the PnP pose) to its depth in the new keyframe's own map (robust to the poorly
-        # triangulated few; a least-squares Sim(3) over all pairs was off by 10 % here)
-        d_old = world_to_camera(T_pnp, kmap.point_positions(match.point_ids[pair]))[:, 2]
-        d_own = world_to_camera(kf.T_w_c, kmap.point_positions(own[pair]))[:, 2]
-        rel_sigma = np.array([max(kmap.points[int(a)].sigma / max(da, 1e-9),
-                                  kmap.points[int(b)].sigma / max(db, 1e-9))
-                              for a, b, da, db in zip(match.point_ids[pair], own[pair],
-                                                      np.abs(d_old), np.abs(d_own))])
-        ok = (d_old > 0) & (d_own > 0) & (rel_sigma <= _SCALE_POINT_REL_SIGMA)
-        if ok.sum() >= _MIN_SIM3_PAIRS:
-            ratio = d_old[ok] / d_own[ok]
-            scale_change = float(np.median(ratio))
-            spread = float(np.median(np.abs(ratio - scale_change))) / scale_change
-            if spread > lc.max_sim3_rms_rel or abs(np.log(scale_change)) < lc.min_scale_change:
-                # the maps disagree point by point, or the change is within what the
-                # points' depth errors give on a drift-free map (a few %): keep the scale
-                scale_change = 1.0
+    ratio = depth_ratio(kmap, kf, match)
+    if ratio is not None:
+        scale_change, spread = ratio
+        if spread > lc.max_sim3_rms_rel or abs(np.log(scale_change)) < lc.min_scale_change:
+            # the maps disagree point by point, or the change is within what the
+            # points' depth errors give on a drift-free map (a few %): keep the scale
+            scale_change = 1.0
     S_new = Sim3(kf.S_w_c.s * scale_change, T_pnp[:3, :3].copy(), T_pnp[:3, 3].copy())
     Z = old.S_w_c.inverse().compose(S_new)
     jump = float(np.linalg.norm(T_pnp[:3, 3] - kf.T_w_c[:3, 3]))

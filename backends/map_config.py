@@ -108,6 +108,9 @@ class LoopConfig:
                                         doc="position error over the path since the old "
                                             "keyframe that makes a loop correct the map")
     bundle_adjust: bool = setting(True, doc="batch BA over the map after a loop correction")
+    reanchor: bool = setting(True, doc="merge a new map (started after relocalisation failed) "
+                                       "into the old one when it recognises it "
+                                       "(backends/reanchor.py)")
     min_keyframes_between: int = setting(5, low=1, high=10**6,
                                          doc="keyframes after a closure before the next")
 

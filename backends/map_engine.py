@@ -23,13 +23,14 @@ import numpy as np
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.relocalisation import MapSeed, Relocalisation
 
-from .keyframe_map import KeyframeInput, KeyframeMap
+from .keyframe_map import KeyframeInput, KeyframeMap, MapKeyframe
 from .loop_closure import LoopConstraint, correct, detect_loop, fuse
 from .map_config import KeyframeMapConfig
 from .map_geometry import world_to_camera
 from .map_io import check_arrays, from_arrays, to_arrays
 from .orb_features import OrbExtractor
 from .place_recognition import recognise
+from .reanchor import Anchor, agree, detect_anchor, merge
 from .sim3 import Sim3
 
 log = logging.getLogger(__name__)
@@ -48,6 +49,8 @@ class EngineStats:
     query_ms: list[float] = field(default_factory=list)
     ba_ms: list[float] = field(default_factory=list)
     loop_frames: list[tuple[int, int]] = field(default_factory=list)
+    reanchors: int = 0
+    reanchor_frames: list[tuple[int, int]] = field(default_factory=list)
 
     def summary(self, kmap: KeyframeMap) -> dict[str, Any]:
         def stat(v: list[float], q: float) -> float:
@@ -59,6 +62,8 @@ class EngineStats:
             "relocalise_calls": self.relocalise_calls, "relocalisations": self.relocalisations,
             "loops_closed": self.loops_closed, "loops_corrected": self.loops_corrected,
             "loop_frames": [list(p) for p in self.loop_frames],
+            "reanchors": self.reanchors,
+            "reanchor_frames": [list(p) for p in self.reanchor_frames],
             "insert_ms_median": stat(self.insert_ms, 50), "insert_ms_p99": stat(self.insert_ms, 99),
             "insert_ms_total": float(sum(self.insert_ms)),
             "query_ms_median": stat(self.query_ms, 50), "query_ms_p99": stat(self.query_ms, 99),
@@ -80,6 +85,8 @@ class MapEngine:
         self._segment = -1
         self._reloc_segment: int | None = None
         self._last_loop_kf = -(10**9)
+        self._unanchored: set[int] = set()  # segments begun beside others (reanchor.py)
+        self._pending_anchor: Anchor | None = None
 
     # ------------------------------------------------------------------ keyframes
     def add(self, inp: KeyframeInput) -> None:
@@ -93,6 +100,8 @@ class MapEngine:
         self.stats.keyframes_added += 1
         if self.config.loops.enabled and not inp.restart:
             self._try_loop(kf.kf_id)
+        if self.config.loops.reanchor and kf.segment in self._unanchored:
+            self._try_anchor(kf)
         self.stats.insert_ms.append((time.perf_counter() - t0) * 1e3)
 
     def _segment_for(self, inp: KeyframeInput) -> int:
@@ -100,8 +109,37 @@ class MapEngine:
             seg, self._reloc_segment = self._reloc_segment, None
             return seg
         if self._segment < 0 or inp.restart == "new_map":
-            return self.map.next_segment()
+            segment = self.map.next_segment()
+            if len(self.map):  # a new map beside an old one: look for the old one
+                self._unanchored.add(segment)
+                self._pending_anchor = None
+            return segment
         return self._segment
+
+    def _try_anchor(self, kf: MapKeyframe) -> None:
+        """An unanchored segment's keyframe: on a recognition of another segment that
+        agrees with the segment's previous one, merge the two (``reanchor.py``)."""
+        found = detect_anchor(self.map, self.camera, kf, self.config)
+        if found is None:
+            return
+        pending, self._pending_anchor = self._pending_anchor, found[0]
+        if pending is None or not agree(pending, found[0], kf.S_w_c.t):
+            return
+        anchor, match = found
+        constraint = merge(self.map, anchor)
+        fuse(self.map, self.map.keyframes[kf.kf_id], match)
+        self.loops.append(constraint)
+        self.ekf_to_map = anchor.S_old_new.compose(self.ekf_to_map)
+        self._segment = anchor.old_segment
+        self._unanchored.discard(anchor.new_segment)
+        self._pending_anchor = None
+        self.stats.reanchors += 1
+        old = self.map.keyframes[anchor.old_kf]
+        self.stats.reanchor_frames.append((old.frame_index, kf.frame_index))
+        log.info("re-anchored: segment %d (keyframe %d, frame %d) merged into segment %d "
+                 "(keyframe %d, frame %d), %d inliers, scale %.3f", anchor.new_segment,
+                 kf.kf_id, kf.frame_index, anchor.old_segment, old.kf_id, old.frame_index,
+                 anchor.n_inliers, anchor.S_old_new.s)
 
     def _try_loop(self, kf_id: int) -> None:
         kf = self.map.keyframes.get(kf_id)
@@ -222,3 +260,5 @@ class MapEngine:
         self.loops, _ = from_arrays(arrays, self.map)
         self.ekf_to_map = Sim3.identity()
         self._segment = -1
+        self._unanchored = set()
+        self._pending_anchor = None

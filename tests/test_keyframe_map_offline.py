@@ -33,6 +33,16 @@ def smooth() -> InMemorySequence:
     return InMemorySequence(seq.camera, seq.groundtruth, frames)
 
 
+@pytest.fixture(scope="module")
+def kidnapped() -> InMemorySequence:
+    """``synth --kidnap 60:15`` (back): frames 60-74 black while the camera is taken back
+    along its walk; the first lit frame (75) shows frame 15's place, mapped long before."""
+    seq = generate(SynthOptions(width=320, height=240, frames=140, motion="smooth", seed=3,
+                                kidnap=(60, 15)))
+    frames = [Frame(i, float(t), g, None, f"synth:{i}") for i, (t, g) in enumerate(seq.frames())]
+    return InMemorySequence(seq.camera, seq.groundtruth, frames)
+
+
 def _subset(data: InMemorySequence, frames: list[Frame]) -> InMemorySequence:
     return InMemorySequence(data.camera, data.groundtruth, frames)
 
@@ -160,20 +170,14 @@ def test_loops_of_a_loaded_map_do_not_correct_this_run() -> None:
     assert np.abs(corrected_poses(estimates, arrays)[:, 0, 3]).max() > 0.5  # type: ignore[arg-type]
 
 
-def test_a_kidnap_to_a_place_seen_before_is_relocalised() -> None:
-    """``synth --kidnap`` (back): 15 black frames during which the camera is taken back
-    along its walk; the first lit frame (75) shows frame 15's place, mapped long before."""
+def test_a_kidnap_to_a_place_seen_before_is_relocalised(kidnapped: InMemorySequence) -> None:
     from monoslam.tools.bench_keyframe_map import dark_span, relocalisation_error
 
-    seq = generate(SynthOptions(width=320, height=240, frames=110, motion="smooth", seed=3,
-                                kidnap=(60, 15)))
-    frames = [Frame(i, float(t), g, None, f"synth:{i}") for i, (t, g) in enumerate(seq.frames())]
-    assert dark_span(frames) == (60, 74)
-    reloc = open_keyframe_map(seq.camera, INLINE)
-    run = run_frontend(InMemorySequence(seq.camera, seq.groundtruth, frames), FrontendConfig(),
-                       progress=False, relocaliser=reloc)
+    assert dark_span(kidnapped.frames) == (60, 74)
+    reloc = open_keyframe_map(kidnapped.camera, INLINE)
+    run = run_frontend(kidnapped, FrontendConfig(), progress=False, relocaliser=reloc)
     finish_keyframe_map(run, reloc)
-    back = relocalisation_error(run, seq.groundtruth, 60, 74)
+    back = relocalisation_error(run, kidnapped.groundtruth, 60, 74)
     assert run.reinitialisations == 0
     assert back["relocalised_frame"] is not None and back["frames_after_light"] <= 15, back
     # the issue's target is 2 cm at 640x480; at 320x240 measured: see the report
@@ -197,3 +201,35 @@ def test_pose_alignment_recovers_a_similarity_from_poses() -> None:
     est[:, :3, 3] = (gt[:, :3, 3] - t) @ R / s
     scale, R_fit, t_fit = pose_alignment(est, gt)
     assert scale == pytest.approx(s) and np.allclose(R_fit, R) and np.allclose(t_fit, t)
+
+
+def test_a_new_map_that_recognises_the_old_one_is_merged_into_it(
+        kidnapped: InMemorySequence) -> None:
+    """No relocalisation time (timeout 0): after the kidnap back the front end starts a new
+    map at once; its keyframes recognise the old map and are merged into it
+    (backends/reanchor.py), so the corrected trajectory puts the new map's frames in the
+    old frame. Measured at 320x240: merged at frame 110; corrected ATE 24 mm against the
+    EKF's 93 mm (two frames, one alignment); without re-anchoring nothing is corrected."""
+    from monoslam.filters.relocalisation import RelocalisationConfig
+
+    frontend = dataclasses.replace(FrontendConfig(),
+                                   relocalisation=RelocalisationConfig(timeout_s=0.0))
+    out = {}
+    for reanchor in (True, False):
+        config = dataclasses.replace(INLINE, loops=dataclasses.replace(INLINE.loops,
+                                                                       reanchor=reanchor))
+        reloc = open_keyframe_map(kidnapped.camera, config)
+        run = run_frontend(kidnapped, frontend, progress=False, relocaliser=reloc)
+        finish_keyframe_map(run, reloc)
+        assert run.reinitialisations >= 1 and run.relocalisations == 0
+        assert run.map_arrays is not None
+        out[reanchor] = (summarise(run, kidnapped.groundtruth),
+                         set(run.map_arrays["kf_segment"].tolist()))
+    merged, segments = out[True]
+    assert merged["reanchors"] == 1 and segments == {0}
+    (old_frame, new_frame), = merged["keyframe_map"]["reanchor_frames"]
+    assert old_frame < 60 <= 75 <= new_frame
+    assert merged["ate_corrected_rmse_m"] < 0.5 * merged["ate_rmse_m"]
+    apart, segments = out[False]
+    assert apart["reanchors"] == 0 and len(segments) == 2
+    assert apart["ate_corrected_rmse_m"] is None

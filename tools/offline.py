@@ -174,9 +174,12 @@ def corrected_trajectories(run: OfflineRun) -> dict[str, Trajectory]:
     loop was closed in this run: the loops and keyframes of a loaded map (``--load-map``)
     belong to another run's frames. After a load only this run's keyframes correct the
     frames, and ``map_ba`` is left out (the map's keyframes are matched to estimates by
-    frame index, which the loaded ones share with this run's)."""
+    frame index, which the loaded ones share with this run's). A re-anchoring (a new map
+    merged into the old one, ``backends/reanchor.py``) corrects like a loop: the frames of
+    the new map land in the old one's frame."""
     kmap = run.keyframe_map or {}
-    if run.map_arrays is None or not kmap.get("loops_closed") or run.camera is None:
+    if (run.map_arrays is None or not (kmap.get("loops_closed") or kmap.get("reanchors"))
+            or run.camera is None):
         return {}
     from monoslam.backends.config import BackendConfig
     from monoslam.backends.map_offline import bundle_adjusted_poses, corrected_poses
@@ -220,6 +223,7 @@ def summarise(run: OfflineRun, groundtruth: Trajectory | None) -> dict[str, Any]
         "relocalisations": run.relocalisations,
         "relocalised_frames": [int(e.frame_index) for e in est if e.relocalised],
         "loops_closed": int(run.keyframe_map["loops_closed"]) if run.keyframe_map else 0,
+        "reanchors": int(run.keyframe_map.get("reanchors", 0)) if run.keyframe_map else 0,
         "ate_corrected_rmse_m": None,
         "ms_per_frame_median": float(np.median(ms)) if n else None,
         "ms_per_frame_p99": float(np.percentile(ms, 99)) if n else None,
