@@ -126,7 +126,9 @@ class KeyframeRelocaliser:
         out.update(mode=self.mode, keyframes_dropped=self.n_dropped, failed=self.failed,
                    keyframes_loaded=self._n_loaded, first_run_kf_id=self._first_run_kf_id,
                    observe_ms_median=float(np.median(ms)) if ms.size else 0.0,
-                   observe_ms_p99=float(np.percentile(ms, 99)) if ms.size else 0.0)
+                   observe_ms_p99=float(np.percentile(ms, 99)) if ms.size else 0.0,
+                   # offline (lossless) this includes waiting for room in the worker's queue
+                   observe_ms_total=float(ms.sum()))
         return out
 
     def export(self) -> dict[str, np.ndarray]:

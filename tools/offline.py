@@ -150,9 +150,12 @@ def open_keyframe_map(camera: CameraModel, config: KeyframeMapConfig,
 
 def finish_keyframe_map(run: OfflineRun, relocaliser: Any,
                         save_path: str | Path | None = None) -> None:
-    """Collect the map's summary and arrays into ``run``, save it, close it."""
+    """Collect the map's summary and arrays into ``run``, save it, close it. The summary
+    waits for the keyframes still queued (``keyframe_map.drain_s``, wall seconds)."""
     try:
+        t0 = time.perf_counter()
         run.keyframe_map = relocaliser.summary()
+        run.keyframe_map["drain_s"] = time.perf_counter() - t0
         if relocaliser.failed is not None:
             if save_path is not None:
                 raise ValueError(f"the keyframe map failed, nothing to save: "
