@@ -209,8 +209,11 @@ def corrected_trajectories(run: OfflineRun) -> dict[str, Trajectory]:
     return out
 
 
-def summarise(run: OfflineRun, groundtruth: Trajectory | None) -> dict[str, Any]:
-    """The run's summary as JSON-ready data (keys documented in the README)."""
+def summarise(run: OfflineRun, groundtruth: Trajectory | None,
+              corrected: dict[str, Trajectory] | None = None) -> dict[str, Any]:
+    """The run's summary as JSON-ready data (keys documented in the README).
+    ``corrected``: :func:`corrected_trajectories` of the run when the caller has it
+    already (its batch BA takes 0.5-4 s on the loop sequences here), else computed."""
     from monoslam.tools.io.evaluation import evaluate
 
     est = run.estimates
@@ -259,9 +262,11 @@ def summarise(run: OfflineRun, groundtruth: Trajectory | None) -> dict[str, Any]
             if run.used_target:
                 summary["ate_se3_rmse_m"] = evaluate(groundtruth, traj, align="se3").ate_rmse
     if groundtruth is not None:
-        for name, corrected in corrected_trajectories(run).items():
+        if corrected is None:
+            corrected = corrected_trajectories(run)
+        for name, trajectory in corrected.items():
             try:
-                ate = evaluate(groundtruth, corrected, align="sim3").ate_rmse
+                ate = evaluate(groundtruth, trajectory, align="sim3").ate_rmse
             except ValueError as exc:
                 log.warning("evaluation of the %s trajectory failed: %s", name, exc)
                 continue

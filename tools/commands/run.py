@@ -154,17 +154,18 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("no frame was processed")
     if args.out:
         write_tum(args.out, result.trajectory)
+    corrected = None
     if args.out_corrected:
         from monoslam.tools.offline import corrected_trajectories
 
-        corrected = corrected_trajectories(result)
+        corrected = corrected_trajectories(result)  # computed once: summarise reuses it
         best = corrected.get("map_ba", corrected.get("loop"))
         if best is None:
             log.warning("--out-corrected: no loop was closed, nothing corrected; %s not "
                         "written", args.out_corrected)
         else:
             write_tum(args.out_corrected, best)
-    summary = summarise(result, dataset.groundtruth)
+    summary = summarise(result, dataset.groundtruth, corrected)
     summary["dataset"] = str(args.dataset)
     if args.json:
         print(json.dumps(summary, indent=2))
