@@ -34,7 +34,7 @@ from monoslam.tools.io.process_logging import configure_process_logging, parent_
 
 from .keyframe_map import KeyframeInput
 from .map_config import KeyframeMapConfig
-from .orphan_guard import ParentGone, abandon, next_message
+from .orphan_guard import next_message
 
 log = logging.getLogger(__name__)
 _NICENESS = 10
@@ -64,11 +64,8 @@ def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: A
     add_errors = 0
     outbox.put(("ready", None))
     while True:
-        try:
-            msg = next_message(inbox, parent_pid)
-        except ParentGone as exc:
-            log.warning("map worker: %s; exiting", exc)
-            abandon(inbox, outbox)
+        msg = next_message(inbox, parent_pid, "map worker", outbox)
+        if msg is None:  # the parent is gone
             return
         op = msg[0]
         if op == "stop":

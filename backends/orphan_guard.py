@@ -21,32 +21,27 @@ log = logging.getLogger(__name__)
 POLL_S = 0.5
 
 
-class ParentGone(Exception):
-    """The worker's parent process died; the worker should end."""
-
-
 def parent_alive(parent_pid: int | None) -> bool:
     """True while ``parent_pid`` (None: not watched, e.g. a worker thread) is this
     process's parent."""
     return parent_pid is None or os.getppid() == parent_pid
 
 
-def next_message(inbox: Any, parent_pid: int | None, poll_s: float = POLL_S) -> Any:
+def next_message(inbox: Any, parent_pid: int | None, who: str, *others: Any,
+                 poll_s: float = POLL_S) -> Any:
     """The next item of ``inbox`` (a multiprocessing or ``queue`` Queue), waiting as long
-    as it takes while the parent lives; raises :class:`ParentGone` when it is gone."""
-    while True:
-        if not parent_alive(parent_pid):
-            raise ParentGone(f"parent process {parent_pid} is gone")
+    as it takes while the parent lives. None when the parent is gone: then it is logged
+    as ``who``'s exit, and ``inbox`` and the ``others`` queues are abandoned (not flushed
+    at exit: their reader is dead, and joining a feeder thread on a full pipe would
+    hang). The workers' messages are never None."""
+    while parent_alive(parent_pid):
         try:
             return inbox.get(timeout=poll_s)
         except queue.Empty:
             continue
-
-
-def abandon(*queues: Any) -> None:
-    """After :class:`ParentGone`: let the process exit without flushing ``queues`` (their
-    reader is dead; joining a feeder thread on a full pipe would hang)."""
-    for q in queues:
+    log.warning("%s: parent process %s is gone; exiting", who, parent_pid)
+    for q in (inbox, *others):
         cancel = getattr(q, "cancel_join_thread", None)
         if cancel is not None:
             cancel()
+    return None

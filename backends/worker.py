@@ -36,7 +36,7 @@ from monoslam.filters.estimate import Estimate
 
 from .config import BackendConfig
 from .keyframes import Keyframe, KeyframePolicy
-from .orphan_guard import ParentGone, abandon, next_message
+from .orphan_guard import next_message
 
 log = logging.getLogger(__name__)
 
@@ -110,11 +110,8 @@ def _serve(camera: CameraModel, config: BackendConfig, inbox: Any, outbox: Any,
     error: str | None = None
     stop = False
     while not stop:
-        try:
-            item = next_message(inbox, parent_pid)
-        except ParentGone as exc:
-            log.warning("backend worker: %s; exiting", exc)
-            abandon(inbox, outbox)
+        item = next_message(inbox, parent_pid, "backend worker", outbox)
+        if item is None:  # the parent is gone
             return
         batch: list[Keyframe] = []
         if item == _STOP:

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from monoslam.backends.orphan_guard import ParentGone, next_message, parent_alive
+from monoslam.backends.orphan_guard import next_message, parent_alive
 
 # The parent: starts one worker, waits until it answers, prints its pid, then sleeps
 # (bounded, so a failed test leaves nothing running for long).
@@ -69,14 +69,14 @@ def test_worker_exits_when_its_parent_is_killed(kind: str) -> None:
             os.kill(worker_pid, signal.SIGKILL)
 
 
-def test_next_message_raises_once_the_parent_is_not_ours() -> None:
+def test_next_message_gives_none_once_the_parent_is_not_ours() -> None:
     import queue
 
     q: queue.Queue[int] = queue.Queue()
     q.put(3)
-    assert next_message(q, os.getppid(), poll_s=0.01) == 3
+    assert next_message(q, os.getppid(), "test", poll_s=0.01) == 3
     q.put(4)
-    assert next_message(q, None, poll_s=0.01) == 4  # a thread's worker: not watched
+    assert next_message(q, None, "test", poll_s=0.01) == 4  # a thread's worker: not watched
     assert parent_alive(None) and parent_alive(os.getppid())
-    with pytest.raises(ParentGone):
-        next_message(q, os.getppid() + 10_000_000, poll_s=0.01)
+    q.put(5)  # waiting, but the parent is not the one given: gone
+    assert next_message(q, os.getppid() + 10_000_000, "test", poll_s=0.01) is None
