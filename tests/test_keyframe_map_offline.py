@@ -180,7 +180,8 @@ def test_a_kidnap_to_a_place_seen_before_is_relocalised(kidnapped: InMemorySeque
     back = relocalisation_error(run, kidnapped.groundtruth, 60, 74)
     assert run.reinitialisations == 0
     assert back["relocalised_frame"] is not None and back["frames_after_light"] <= 15, back
-    # the target is 2 cm at 640x480; at 320x240 measured: see the report
+    # the target is 2 cm at 640x480 (measured there: 14 mm, 0.28 degrees); at
+    # 320x240 measured: relocalised on the first lit frame, 12 mm, 0.15 degrees
     assert back["position_error_m"] < 0.03 and back["rotation_error_deg"] < 1.0, back
 
 
