@@ -234,3 +234,18 @@ def test_a_new_map_that_recognises_the_old_one_is_merged_into_it(
     apart, segments = out[False]
     assert apart["reanchors"] == 0 and len(segments) == 2
     assert apart["ate_corrected_rmse_m"] is None
+
+
+def test_the_dark_bench_table_shows_both_runs() -> None:
+    from monoslam.tools.bench_keyframe_map import format_bench
+
+    lit = {"reinitialisations": 0, "relocalised_frame": 130, "frames_after_light": 0,
+           "position_error_m": 0.0141, "rotation_error_deg": 0.28, "ate_rmse_m": 0.0156,
+           "ate_percent_of_path": 0.77, "reanchors": 0, "ate_corrected_rmse_m": None}
+    lost = dict(lit, reinitialisations=3, relocalised_frame=None, frames_after_light=None,
+                position_error_m=None, rotation_error_deg=None, ate_rmse_m=None)
+    lines = format_bench({"dark": {"dark_frames": [100, 129], "off": lost,
+                                   "map": lit}}).splitlines()
+    assert "first lit frame 130" in lines[0]
+    assert lines[1].split(" | ")[:3] == ["  map off", "3", "None"]
+    assert lines[2].split(" | ")[1:7] == ["0", "130", "0", "14.1", "0.28", "15.6"]

@@ -276,6 +276,8 @@ def bench_dark(config: Config, dataset_path: str, max_frames: int | None = None
             "relocalised_frames": summary["relocalised_frames"],
             "ate_rmse_m": summary["ate_rmse_m"],
             "ate_percent_of_path": summary["ate_percent_of_path"],
+            "reanchors": summary["reanchors"],
+            "ate_corrected_rmse_m": summary["ate_corrected_rmse_m"],
             **relocalisation_error(run, gt, first_dark, last_dark),
         }
     return out
@@ -338,7 +340,7 @@ def format_bench(result: dict[str, Any]) -> str:
         first, last = dark["dark_frames"]
         lines.append(f"dark frames {first}..{last} (first lit frame {last + 1}) | "
                      "re-inits | relocalised at | frames after light | position error mm | "
-                     "rotation error deg | ATE mm | ATE % path")
+                     "rotation error deg | ATE mm | ATE % path | re-anchors | corrected ATE mm")
         for mode in ("off", "map"):
             e = dark[mode]
             pos, rot, ate = e["position_error_m"], e["rotation_error_deg"], e["ate_rmse_m"]
@@ -347,6 +349,8 @@ def format_bench(result: dict[str, Any]) -> str:
                 f"{e['frames_after_light']} | "
                 + ("-" if pos is None else f"{pos * 1e3:.1f}") + " | "
                 + ("-" if rot is None else f"{rot:.2f}") + " | "
-                + ("-" if ate is None else f"{ate * 1e3:.1f} | "
-                   f"{e['ate_percent_of_path']:.2f}"))
+                + ("- | -" if ate is None else f"{ate * 1e3:.1f} | "
+                   f"{e['ate_percent_of_path']:.2f}")
+                + f" | {e['reanchors']} | " + ("-" if e["ate_corrected_rmse_m"] is None
+                                               else f"{e['ate_corrected_rmse_m'] * 1e3:.1f}"))
     return "\n".join(lines)
