@@ -81,6 +81,10 @@ class VerificationConfig:
                                           doc="the final pose is refined on the inliers whose "
                                               "depth std is under this fraction of their "
                                               "depth, when there are enough of them")
+    min_inlier_coverage: float = setting(0.25, low=0.0, high=1.0,
+                                         doc="relocalisation and re-anchoring: the convex "
+                                             "hull of the inliers over the image area (a "
+                                             "repeated photo tile fits on one patch)")
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ from .map_config import KeyframeMapConfig
 from .map_geometry import world_to_camera
 from .map_io import check_arrays, from_arrays, to_arrays
 from .orb_features import OrbExtractor
-from .place_recognition import recognise
+from .place_recognition import inlier_coverage, recognise
 from .reanchor import Anchor, agree, detect_anchor, merge
 from .sim3 import Sim3
 
@@ -214,6 +214,12 @@ class MapEngine:
             match = recognise(self.map, self.camera, query, self.config.verification,
                               seed=self.stats.relocalise_calls)
             if match is None:
+                return None
+            coverage = inlier_coverage(self.camera, query, match)
+            if coverage < self.config.verification.min_inlier_coverage:
+                log.info("relocalisation on keyframe %d rejected: its %d inliers cover %.0f %% "
+                         "of the image (a repeated texture?)", match.keyframe_id,
+                         match.pnp.inliers.size, 100 * coverage)
                 return None
             to_ekf = self.ekf_to_map.inverse()
             T_map = match.pnp.T_w_c

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from monoslam.filters.camera import CameraModel
 
@@ -59,6 +60,19 @@ class PlaceMatch:
     query_index: np.ndarray
     point_ids: np.ndarray
     n_matches: int
+
+
+def inlier_coverage(camera: CameraModel, query: ImageFeatures, match: PlaceMatch) -> float:
+    """Area of the convex hull of the match's inlier pixels over the image area (0..1).
+    A pose fitted on one small patch is what a repeated texture gives: in the synthetic
+    room, whose 1.25 m photo tiles repeat on several walls, a relocalisation 178 degrees
+    off had its 87 inliers on one tile column (15 % of the image) where true ones covered
+    61-67 % (640x480)."""
+    uv = np.ascontiguousarray(query.uv_px[match.query_index], dtype=np.float32)
+    if len(uv) < 3:
+        return 0.0
+    hull = cv2.convexHull(uv.reshape(-1, 1, 2))
+    return float(cv2.contourArea(hull)) / float(camera.width * camera.height)
 
 
 def candidates(kmap: KeyframeMap, query: ImageFeatures, config: VerificationConfig,

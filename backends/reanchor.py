@@ -39,7 +39,7 @@ from monoslam.filters.camera import CameraModel
 from .keyframe_map import KeyframeMap, MapKeyframe
 from .loop_closure import LoopConstraint, depth_ratio
 from .map_config import KeyframeMapConfig
-from .place_recognition import PlaceMatch, recognise
+from .place_recognition import PlaceMatch, inlier_coverage, recognise
 from .sim3 import Sim3
 
 # The scale between the maps comes from the matched points' depths. A new map's points are
@@ -87,7 +87,8 @@ def detect_anchor(kmap: KeyframeMap, camera: CameraModel, kf: MapKeyframe,
         return None
     match = recognise(kmap, camera, kf.features, config.verification, allowed,
                       min_inliers=config.loops.min_inliers, seed=kf.kf_id)
-    if match is None:
+    if match is None or (inlier_coverage(camera, kf.features, match)
+                         < config.verification.min_inlier_coverage):
         return None
     ratio = depth_ratio(kmap, kf, match, _SCALE_MAX_REL_SIGMA, _SCALE_MIN_PAIRS)
     if ratio is None or ratio[1] > _SCALE_MAX_SPREAD:
