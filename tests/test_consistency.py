@@ -28,8 +28,10 @@ def test_pixel_noise_from_the_residuals_raises_the_nees_towards_its_bounds() -> 
     """``noise.adaptive_pixel`` (filters/noise_adaptation): the estimate falls from the
     default 1 px to the rendered frames' ~0.05 px within ~60 frames, and the camera NEES of
     200 rendered 320x240 frames rises from 0.06 to 2.57 (sequence seed 3; seeds 1-6 gave
-    0.86-16.8, mean 5.6, with the defaults 0.05-0.12). The bounds asserted are wide because
-    one run's pose error is a slow drift: its 190 frames are far from independent samples."""
+    0.86-16.8, mean 5.6, with the defaults 0.05-0.12; their per-frame average rises from
+    0.2 to ~13 over the run, so this is not consistency, only the end of the pessimism).
+    The bounds asserted are wide because one run's pose error is a slow drift: its 190
+    frames are far from independent samples."""
     adaptive = camera_nees(dataclasses.replace(
         FrontendConfig(), noise=NoiseAdaptationConfig(adaptive_pixel=True)), frames=200)
     assert 1.2 <= adaptive["nees_mean"] <= 12.0
