@@ -1,5 +1,8 @@
 """``monoslam bench service``: end-to-end latency, highest sustained rate and memory of the
-live service over loopback zenoh (see monoslam.tools.bench_service)."""
+live service over loopback zenoh (``monoslam.tools.bench_service_latency``), and instead
+of those several cameras at once (``bench_service_cameras``), faults in a small
+deployment (``bench_service_faults``) or frames faster than it sustains
+(``bench_service_overload``)."""
 
 from __future__ import annotations
 
@@ -10,16 +13,13 @@ from typing import Any
 
 import numpy as np
 from monoslam.service.serve import FRONTENDS
-from monoslam.tools.bench_service import (
-    BenchOptions,
-    CamerasOptions,
-    FaultsOptions,
-    format_bench,
-    format_cameras,
-    format_faults,
-    run_bench,
-    run_cameras,
-    run_faults,
+from monoslam.tools.bench_service_cameras import CamerasOptions, format_cameras, run_cameras
+from monoslam.tools.bench_service_faults import FaultsOptions, format_faults, run_faults
+from monoslam.tools.bench_service_latency import BenchOptions, format_bench, run_bench
+from monoslam.tools.bench_service_overload import (
+    OverloadOptions,
+    format_overload,
+    run_overload,
 )
 
 NAME = "service"  # a subcommand of ``monoslam bench``
@@ -48,7 +48,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--alone-first", action="store_true",
                         help="with --cameras: run each camera alone first (kept-frames ratio)")
     parser.add_argument("--frames", type=int, default=300,
-                        help="with --cameras: frames per camera (default 300)")
+                        help="with --cameras / --overload: frames per camera (default 300)")
+    parser.add_argument("--drop-patterns", type=int, default=CamerasOptions().drop_patterns,
+                        metavar="N",
+                        help="with --cameras / --overload: offline runs on N random drop "
+                             "patterns of as many frames as the service processed (the "
+                             "offline ATE's spread; default "
+                             f"{CamerasOptions().drop_patterns})")
     parser.add_argument("--workers", choices=("process", "thread"), default="process",
                         help="where the front ends run (default process)")
     parser.add_argument("--latency-only", action="store_true",
@@ -56,6 +62,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--faults", action="store_true",
                         help="instead: publisher / instance / router killed in a small "
                              "deployment; recovery times and frame accounting")
+    parser.add_argument("--instances", type=int, default=FaultsOptions().instances,
+                        help="with --faults: service instances (and cameras), 2 to 5 "
+                             f"(default {FaultsOptions().instances})")
+    parser.add_argument("--overload", action="store_true",
+                        help="instead: the highest sustained rate, then a sequence published "
+                             "at twice it (poses, drops, tracking losses, re-initialisations, "
+                             "ATE vs offline)")
     parser.add_argument("--viewer", action="store_true",
                         help="instead: latency at 30 Hz without, then with a `monoslam view` "
                              "client (map 2 Hz and annotated 5 Hz published in both runs)")
@@ -79,13 +92,19 @@ def _report(text: str, numbers: object, json_path: str | None) -> int:
 def run(args: argparse.Namespace) -> int:
     if args.faults:
         faults = run_faults(FaultsOptions(frontend=args.frontend if args.frontend != "ekf"
-                                          else "none"))
+                                          else "none", instances=args.instances))
         return _report(format_faults(faults), asdict(faults), args.json)
     if args.cameras:
         cams = run_cameras(CamerasOptions(
             cameras=args.cameras, frames=args.frames, width=args.width, height=args.height,
-            frontend=args.frontend, workers=args.workers, alone_first=args.alone_first))
+            frontend=args.frontend, workers=args.workers, alone_first=args.alone_first,
+            drop_patterns=args.drop_patterns))
         return _report(format_cameras(cams), asdict(cams), args.json)
+    if args.overload:
+        over = run_overload(OverloadOptions(
+            frames=args.frames, width=args.width, height=args.height, workers=args.workers,
+            drop_patterns=args.drop_patterns))
+        return _report(format_overload(over), asdict(over), args.json)
     if args.backend:
         return _backend_on_off(args)
     if args.viewer:

@@ -1,0 +1,111 @@
+"""The pieces of ``monoslam bench service`` that decide its figures: frame pacing
+timestamps, the counts taken from pose messages, and the offline references the
+streamed ATE is compared with (no service is started here)."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+from monoslam.service.sources import SourceFrame, SyntheticSource, default_synthetic_options
+from monoslam.tools.bench_service_cameras import CameraRun, CamerasResult, format_cameras
+from monoslam.tools.bench_service_common import Looper, PoseLog
+from monoslam.tools.bench_service_faults import FaultsOptions
+from monoslam.tools.bench_service_overload import OverloadResult, format_overload
+from monoslam.tools.bench_service_scoring import (
+    drop_pattern,
+    frame_indices,
+    max_position_diff_m,
+    offline_reference,
+    offline_trajectory,
+)
+from monoslam.tools.io.trajectory import Trajectory
+
+
+def _frames(stamps: list[float]) -> list[SourceFrame]:
+    return [SourceFrame(t, np.full((2, 2), i, np.uint8)) for i, t in enumerate(stamps)]
+
+
+def test_looper_keeps_the_frames_own_stamps_then_shifts_each_pass() -> None:
+    # synthetic frames carry 6-digit stamps (0.033333): a bench that published i/fps
+    # instead fed the service other time steps than the offline run it is compared with
+    looper = Looper(_frames([0.0, 0.033333, 0.066667]), fps=30.0)
+    stamps = [looper.next()[1] for _ in range(7)]
+    assert stamps[:3] == [0.0, 0.033333, 0.066667]
+    assert stamps[3] == pytest.approx(0.066667 + 1 / 30)
+    assert stamps[6] == pytest.approx(2 * (0.066667 + 1 / 30))
+    assert all(b > a for a, b in itertools.pairwise(stamps))
+
+
+def test_pose_log_counts_losses_and_new_maps_after_the_first() -> None:
+    log = PoseLog()
+    states = ["initialising", "tracking", "tracking", "lost", "lost", "initialising",
+              "tracking", "lost", "tracking"]
+    reinit = {1, 6}  # the first start, and one new map
+    for seq, state in enumerate(states):
+        log({"camera": "c", "seq": seq, "state": state, "reinitialised": seq in reinit,
+             "relocalised": seq == 8})
+    assert log.losses("c") == 2
+    assert log.reinitialisations("c") == 1
+    assert log.relocalisations("c") == 1
+    assert log.losses("other") == 0 and log.reinitialisations("other") == 0
+
+
+def test_frame_indices_match_stamps_to_the_microsecond() -> None:
+    frame_stamps = np.array([0.0, 0.033333, 0.066667, 0.1])
+    assert frame_indices(frame_stamps, np.array([0.1, 0.0333330004, 0.5])) == [1, 3]
+
+
+def test_drop_pattern_keeps_frame_zero_and_is_seeded() -> None:
+    a = drop_pattern(100, 40, np.random.default_rng(3))
+    b = drop_pattern(100, 40, np.random.default_rng(3))
+    assert a == b and a[0] == 0 and len(a) == 40 == len(set(a))
+    assert a == sorted(a) and max(a) < 100
+    assert drop_pattern(10, 99, np.random.default_rng(0)) == list(range(10))
+
+
+def test_max_position_diff_compares_shared_stamps_only() -> None:
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (3, 1))
+    a = Trajectory(np.array([0.0, 1.0, 2.0]), np.zeros((3, 3)), q)
+    b = Trajectory(np.array([1.0, 2.0, 3.0]),
+                   np.array([[0.0, 0.0, 0.5], [0.0, 2.0, 0.0], [9.0, 9.0, 9.0]]), q)
+    assert max_position_diff_m(a, b) == pytest.approx(2.0)
+    c = Trajectory(np.array([5.0]), np.zeros((1, 3)), q[:1])
+    assert math.isnan(max_position_diff_m(a, c))
+
+
+def test_offline_on_the_same_frames_reproduces_a_run_of_them() -> None:
+    # what the bench relies on: the front end is deterministic, so a streamed run whose
+    # frames are known is reproduced exactly by the offline run on those frames
+    source = SyntheticSource(default_synthetic_options(frames=24, width=160, height=120,
+                                                       supersample=1, seed=2))
+    frames = list(source.frames())
+    assert source.camera is not None
+    kept = [i for i in range(len(frames)) if i % 3 != 1]
+    streamed, _ = offline_trajectory(source.camera, frames, kept)
+    ref = offline_reference(source.camera, frames, source.groundtruth, streamed, kept,
+                            patterns=2, pattern_seed=1)
+    assert ref.max_position_diff_m == 0.0
+    assert math.isfinite(ref.full_m) and math.isfinite(ref.same_frames_m)
+    assert len(ref.drop_patterns_m) == 2
+    low, high = ref.spread()
+    assert low <= high
+
+
+def test_reports_format_without_measurements() -> None:
+    text = format_cameras(CamerasResult(options={
+        "cameras": 1, "frames": 3, "width": 8, "height": 8, "fps": 30.0, "frontend": "ekf",
+        "workers": "process"}, together=[CameraRun("cam1", published=3, seed=1)]))
+    assert "cam1: 0/3 frames became poses" in text
+    over = format_overload(OverloadResult(options={
+        "width": 8, "height": 8, "seed": 1, "frames": 3, "workers": "process",
+        "factor": 2.0, "ramp": {"keep_fraction": 0.95}}))
+    assert "live: 0/0 frames became poses" in over
+
+
+def test_faults_options_bound_the_instances() -> None:
+    assert FaultsOptions(instances=3).instances == 3
+    with pytest.raises(ValueError, match="instances"):
+        FaultsOptions(instances=1)
