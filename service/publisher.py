@@ -24,7 +24,7 @@ from .codecs import encode_image
 from .config import ZenohSettings
 from .keys import ROS2_COMPRESSED_TYPE, ROS2_IMAGE_TYPE, camera_key, ros2_key
 from .ros2 import COMPRESSED_IMAGE, IMAGE, Ros2Codec, pack_rmw_attachment
-from .session import open_session
+from .session import link_summary, open_session
 from .sources import FrameSource, SourceFrame, open_source
 from .wire import FrameHeader, pack_header
 
@@ -74,13 +74,20 @@ class PublishOptions:
             raise ValueError(f"--max-frames {self.max_frames}: must be >= 0")
 
 
+class NoSubscriber(RuntimeError):
+    """Nobody subscribed to the image key: within ``--wait-subscriber``, or while every
+    frame was published (nothing was delivered)."""
+
+
 @dataclass
 class PublishStats:
-    """What was sent: frames, bytes, wall time (s)."""
+    """What was sent: frames, bytes, wall time (s), and the frames put while a
+    subscriber matched the key (the others went nowhere)."""
 
     frames: int = 0
     bytes: int = 0
     elapsed_s: float = 0.0
+    frames_matched: int = 0
 
     @property
     def fps(self) -> float:
@@ -179,12 +186,22 @@ class CameraPublisher:
         return len(payload)
 
     def run(self, source: FrameSource, stop: threading.Event | None = None,
-            on_frame: Callable[[int, SourceFrame], None] | None = None) -> PublishStats:
-        """Publish the source until it ends, ``max_frames``, or ``stop``."""
+            on_frame: Callable[[int, SourceFrame], None] | None = None,
+            warn_after_s: float = 5.0) -> PublishStats:
+        """Publish the source until it ends, ``max_frames``, or ``stop``. While no
+        subscriber matches, a warning is logged once after ``warn_after_s``."""
         stop = stop or threading.Event()
         stats = PublishStats()
         t0 = time.monotonic()
+        warned = False
         for frame in paced_frames(source, self.options, stop):
+            if self.has_subscriber():
+                stats.frames_matched += 1
+            elif not warned and not stats.frames_matched and (
+                    time.monotonic() - t0 > warn_after_s):
+                warned = True
+                log.warning("no subscriber on %s after %.0f s (%s); still publishing",
+                            self.key, warn_after_s, link_summary(self._session))
             stats.bytes += self.publish(frame.image, frame.stamp_s)
             stats.frames += 1
             if on_frame is not None:
@@ -231,7 +248,13 @@ def publish(
     fps: float | None = None,
     wait_subscriber_s: float = 0.0,
 ) -> PublishStats:
-    """``monoslam publish`` as a function: open the source and a session, publish."""
+    """``monoslam publish`` as a function: open the source and a session, publish.
+
+    Raises:
+        NoSubscriber: ``wait_subscriber_s`` > 0 and no subscriber matched within it
+            (nothing is published), or frames were published but no subscriber matched
+            while any of them was put (nothing was delivered).
+    """
     color = options.encoding in ("bgr8", "rgb8")
     source = open_source(source_spec, camera_path=calibration, fps=fps, width=width,
                          height=height, color=color)
@@ -243,8 +266,15 @@ def publish(
         try:
             log.info("publishing %s on %s (%s)", source.name, publisher.key, options.encoding)
             if wait_subscriber_s > 0 and not publisher.wait_for_subscriber(
-                    wait_subscriber_s, stop):
-                log.warning("no subscriber after %.1f s; publishing anyway", wait_subscriber_s)
-            return publisher.run(source, stop)
+                    wait_subscriber_s, stop) and not stop.is_set():
+                raise NoSubscriber(f"no subscriber on {publisher.key} within "
+                                   f"{wait_subscriber_s:g} s ({link_summary(session)}); "
+                                   "nothing published")
+            stats = publisher.run(source, stop)
+            if stats.frames and not stats.frames_matched:
+                raise NoSubscriber(f"published {stats.frames} frames on {publisher.key} but "
+                                   f"no subscriber ever matched it ({link_summary(session)})"
+                                   ": nothing was delivered")
+            return stats
         finally:
             publisher.close()

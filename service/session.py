@@ -40,6 +40,17 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     return conf
 
 
+def link_summary(session: zenoh.Session) -> str:
+    """What the session reaches, for a user-facing message: the number of zenoh peers
+    and routers it is connected to, or a hint at the flags when it reaches none."""
+    info = session.info
+    peers, routers = len(list(info.peers_zid())), len(list(info.routers_zid()))
+    if peers + routers == 0:
+        return ("no zenoh peer or router was reached (check -e/--connect, -l/--listen, "
+                "--mode and --zenoh-config)")
+    return f"connected to {peers} zenoh peer(s) and {routers} router(s)"
+
+
 def open_session(settings: ZenohSettings) -> zenoh.Session:
     """Open a session; a bad endpoint or config becomes a ConfigError (one-line error)."""
     conf = zenoh_config(settings)

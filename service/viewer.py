@@ -45,7 +45,7 @@ from .client import query
 from .config import ZenohSettings
 from .keys import camera_from_key, camera_key
 from .messages import from_json
-from .session import open_session
+from .session import link_summary, open_session
 
 log = logging.getLogger(__name__)
 TOPICS = ("pose", "map", "status", "annotated", "backend/trajectory")
@@ -125,12 +125,21 @@ def backend_record(m: dict[str, Any]) -> BackendRecord:
 
 @dataclass
 class ViewCounts:
-    """Messages logged per topic, dropped (viewer behind) and malformed."""
+    """Messages logged per topic, dropped (viewer behind) and malformed; what the
+    session reached at the end (``link``, :func:`~monoslam.service.session.link_summary`)
+    and, when the viewer gave up waiting for a first message, after how long."""
 
     logged: dict[str, int] = field(default_factory=lambda: dict.fromkeys(TOPICS, 0))
     dropped: int = 0
     bad: int = 0
     cameras: list[str] = field(default_factory=list)
+    link: str = ""
+    gave_up_after_s: float | None = None
+
+    @property
+    def received_any(self) -> bool:
+        """True once anything at all arrived on the service's keys."""
+        return bool(sum(self.logged.values()) or self.dropped or self.bad)
 
 
 class ViewerClient:
@@ -273,9 +282,10 @@ class ViewerClient:
 
 def view(settings: ZenohSettings, stop: threading.Event, outputs: Outputs, *,
          camera: str = "*", key_prefix: str = "monoslam", duration_s: float | None = None,
-         out: TextIO | None = None) -> ViewCounts:
+         wait_s: float | None = None, out: TextIO | None = None) -> ViewCounts:
     """View until ``stop`` or ``duration_s``: open the Rerun outputs, subscribe, log.
-    With ``outputs.web`` the viewer's URL is printed to ``out``."""
+    With ``wait_s``, give up (``counts.gave_up_after_s``) when nothing at all arrived
+    within it. With ``outputs.web`` the viewer's URL is printed to ``out``."""
     recording = open_recording(outputs)
     try:
         logger = RerunLogger(recording.stream)
@@ -287,14 +297,38 @@ def view(settings: ZenohSettings, stop: threading.Event, outputs: Outputs, *,
                 print(f"viewer: subscribed to {camera_key(key_prefix, camera, 'pose')} and "
                       "map, status, annotated, backend/trajectory", file=out, flush=True)
             try:
-                stop.wait(duration_s)  # None: until stopped (the signal handler sets it)
+                _wait(client, stop, duration_s, wait_s)
             finally:
                 client.close()
+                client.counts.link = link_summary(session)
     finally:
         recording.close()
     counts = client.counts
+    if out is not None and counts.gave_up_after_s is not None:
+        print(f"viewer: nothing received within {counts.gave_up_after_s:g} s", file=out,
+              flush=True)
     if out is not None:
         logged = ", ".join(f"{k} {v}" for k, v in counts.logged.items())
         print(f"viewer: done; cameras {counts.cameras or 'none'}; logged {logged}; dropped "
               f"{counts.dropped}, malformed {counts.bad}", file=out, flush=True)
     return counts
+
+
+def _wait(client: ViewerClient, stop: threading.Event, duration_s: float | None,
+          wait_s: float | None) -> None:
+    """Until ``stop``, ``duration_s`` (None: no limit) or, while nothing has arrived,
+    ``wait_s`` (None: no limit; then ``client.counts.gave_up_after_s`` is set)."""
+    t0 = time.monotonic()
+    end = None if duration_s is None else t0 + duration_s
+    while True:
+        now = time.monotonic()
+        if end is not None and now >= end:
+            return
+        step: float | None = None if end is None else end - now
+        if wait_s is not None and not client.counts.received_any:
+            if now - t0 >= wait_s:
+                client.counts.gave_up_after_s = wait_s
+                return
+            step = 0.1 if step is None else min(step, 0.1)
+        if stop.wait(step):
+            return

@@ -133,7 +133,10 @@ def test_web_viewer_serves_and_exits_on_sigint() -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode == 0, err
+    # it served and stopped cleanly; with no service it says so and exits 1
+    # (tests/test_service_no_peer.py)
+    assert proc.returncode == 1, err
+    assert "monoslam view: error: nothing arrived" in err and "Traceback" not in err
     assert f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}" in out
     assert "viewer: subscribed to monoslam/*/pose" in out
     assert "viewer: done; cameras none" in out

@@ -45,7 +45,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "this rmw_zenoh topic instead")
     parser.add_argument("--ros2-domain", type=int, default=0, help="ROS_DOMAIN_ID (default 0)")
     parser.add_argument("--wait-subscriber", type=float, default=0.0, metavar="S",
-                        help="wait up to S seconds for a subscriber before the first frame")
+                        help="wait up to S seconds for a subscriber before the first frame "
+                             "(none by then: exit 1, nothing published). Without it, the "
+                             "exit code is 1 when no subscriber matched while any frame "
+                             "was put")
     add_session_arguments(parser)
 
 

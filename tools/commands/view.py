@@ -38,6 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="show this recording instead of a live service (with --web: "
                              "serve it until Ctrl-C)")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    parser.add_argument("--wait", type=float, metavar="S",
+                        help="give up (exit 1) when nothing at all arrives from a service "
+                             "within S seconds (default: wait until Ctrl-C / --duration; "
+                             "exit 1 then too if no pose arrived)")
     add_session_arguments(parser)
 
 
@@ -63,13 +67,24 @@ def run(args: argparse.Namespace) -> int:
         from monoslam.service.session import settings_from_args
         from monoslam.service.viewer import view
 
+        if args.wait is not None and not args.wait > 0:
+            raise ValueError(f"--wait {args.wait}: must be > 0")
         counts = view(settings_from_args(args), stop, outputs,
                       camera=args.camera, key_prefix=args.key_prefix,
-                      duration_s=args.duration, out=sys.stdout)
+                      duration_s=args.duration, wait_s=args.wait, out=sys.stdout)
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-    return 0 if counts.logged["pose"] or args.duration is None else 1
+    if counts.logged["pose"]:
+        return 0
+    keys = f"{args.key_prefix}/{args.camera}/pose, status, map, ..."
+    what = ("nothing arrived" if not counts.received_any
+            else f"messages arrived ({counts.cameras or 'no camera'}) but no pose")
+    within = (f" within {counts.gave_up_after_s:g} s" if counts.gave_up_after_s is not None
+              else "")
+    print(f"monoslam view: error: {what} on {keys}{within} ({counts.link}); is "
+          "`monoslam serve` running with a camera publishing?", file=sys.stderr)
+    return 1
 
 
 def _open(args: argparse.Namespace, outputs: Outputs, stop: threading.Event) -> int:
