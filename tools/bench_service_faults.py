@@ -35,13 +35,16 @@ _ZIDS = ("aaaa", "bbbb", "cccc", "dddd", "eeee")
 
 @dataclass(frozen=True)
 class FaultsOptions:
-    """The deployment and its faults (module docstring); ``instances`` 2 to 5."""
+    """The deployment and its faults (module docstring); ``instances`` 2 to 5;
+    ``max_cameras`` per instance (0: the service's default, 8: the lowest zenoh id then
+    serves every camera)."""
 
     frontend: str = "none"
     width: int = 64
     height: int = 48
     fps: float = 30.0
     instances: int = 2
+    max_cameras: int = 0
     steady_s: float = 3.0
     timeout_s: float = 20.0
 
@@ -106,7 +109,9 @@ class _Deployment:
                 "--zenoh-config", str(self.client_config(name))]
 
     def instance(self, name: str) -> None:
-        self._spawn(name, ["serve", "--frontend", self.o.frontend, *self._client_args(name)])
+        limit = ["--max-cameras", str(self.o.max_cameras)] if self.o.max_cameras else []
+        self._spawn(name, ["serve", "--frontend", self.o.frontend, *limit,
+                           *self._client_args(name)])
 
     def publisher(self, camera: str) -> None:
         o = self.o
@@ -218,8 +223,10 @@ def run_faults(options: FaultsOptions, progress: bool = True) -> FaultsResult:
 
 def format_faults(r: FaultsResult) -> str:
     n = r.options["instances"]
-    lines = [f"monoslam bench service --faults: router + {n} instances + {n} publishers "
-             f"(loopback, zenoh clients of the router); load average "
+    limit = r.options["max_cameras"]
+    lines = [f"monoslam bench service --faults: router + {n} instances"
+             + (f" (at most {limit} cameras each)" if limit else "")
+             + f" + {n} publishers (loopback, zenoh clients of the router); load average "
              f"{r.load_before[0]:.1f} before, {r.load_after[0]:.1f} after"]
     if r.owners_before_kill:
         lines.append("  owners before the instance was killed: " + ", ".join(

@@ -65,6 +65,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--instances", type=int, default=FaultsOptions().instances,
                         help="with --faults: service instances (and cameras), 2 to 5 "
                              f"(default {FaultsOptions().instances})")
+    parser.add_argument("--max-cameras", type=int, default=0, metavar="N",
+                        help="with --faults: cameras per instance at most (default: the "
+                             "service's, 8)")
     parser.add_argument("--overload", action="store_true",
                         help="instead: the highest sustained rate, then a sequence published "
                              "at twice it (poses, drops, tracking losses, re-initialisations, "
@@ -92,7 +95,8 @@ def _report(text: str, numbers: object, json_path: str | None) -> int:
 def run(args: argparse.Namespace) -> int:
     if args.faults:
         faults = run_faults(FaultsOptions(frontend=args.frontend if args.frontend != "ekf"
-                                          else "none", instances=args.instances))
+                                          else "none", instances=args.instances,
+                                          max_cameras=args.max_cameras))
         return _report(format_faults(faults), asdict(faults), args.json)
     if args.cameras:
         cams = run_cameras(CamerasOptions(
