@@ -93,4 +93,5 @@ def pipeline_settings(config: ServiceConfig) -> dict[str, Any]:
             "publisher_timeout_s": config.publisher_timeout_s,
             "restart_backjump_s": config.restart_backjump_s,
             "log_every_s": config.log_every_s,
-            "trajectory_max_poses": config.trajectory_max_poses}
+            "trajectory_max_poses": config.trajectory_max_poses,
+            "frontend_queue_frames": config.frontend_queue_frames}

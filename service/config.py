@@ -107,6 +107,11 @@ class ServiceConfig:
         36_000, low=10, high=10_000_000,
         doc="poses kept per camera for the trajectory query (the newest; 64 bytes each)",
     )
+    frontend_queue_frames: int = setting(
+        1, low=1, high=64,
+        doc="decoded frames waiting for each front end at most (1: the newest frame wins; "
+            "N: a backlog of N in order, the oldest dropped when full)",
+    )
     sink_queue_frames: int = setting(
         8, low=1, high=1024, doc="bounded queue of each estimate sink (map, backend)"
     )

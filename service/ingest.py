@@ -1,15 +1,18 @@
-"""Frame ingestion: a one-item slot where the newest frame wins, and the stream gate that
+"""Frame ingestion: a bounded slot where the newest frame wins, and the stream gate that
 rejects duplicate / out-of-order timestamps and notices a publisher restart.
 
-Nothing here queues: a producer that is faster than its consumer overwrites the slot and
-the overwritten item is reported (counted as ``busy``), so the consumer always takes the
-newest frame and never works through a backlog.
+By default nothing here queues: a producer that is faster than its consumer overwrites
+the slot and the overwritten item is reported (counted as ``busy``), so the consumer
+always takes the newest frame and never works through a backlog. A slot with a larger
+``capacity`` (the front end's, ``service.frontend_queue_frames``) keeps that many frames
+in order and drops the oldest when full: a bounded backlog.
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Generic, TypeVar
@@ -20,44 +23,55 @@ T = TypeVar("T")
 
 
 class LatestSlot(Generic[T]):
-    """Holds at most one item. ``put`` never blocks; ``take`` blocks until an item or
-    ``close``."""
+    """Holds at most ``capacity`` items (1: the newest item wins). ``put`` never blocks:
+    on a full slot it drops the oldest item; ``take`` blocks until an item or ``close``
+    and hands out the oldest one, so with ``capacity`` > 1 items wait in order (a short
+    backlog) instead of replacing each other."""
 
-    def __init__(self, on_replaced: Callable[[T], None] | None = None) -> None:
+    def __init__(self, on_replaced: Callable[[T], None] | None = None,
+                 capacity: int = 1) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
         self._cond = threading.Condition()
-        self._item: T | None = None
+        self._items: deque[T] = deque()
+        self._capacity = capacity
         self._closed = False
         self._on_replaced = on_replaced
 
     def put(self, item: T) -> bool:
-        """Store ``item``; True when it replaced an item nobody took (that one is dropped).
-        Items put after ``close`` are discarded (returns False)."""
+        """Store ``item``; True when the slot was full and its oldest item (which nobody
+        took) was dropped. Items put after ``close`` are discarded (returns False)."""
         with self._cond:
             if self._closed:
                 return False
-            replaced = self._item
-            self._item = item
+            replaced = self._items.popleft() if len(self._items) >= self._capacity else None
+            self._items.append(item)
             self._cond.notify()
         if replaced is not None and self._on_replaced is not None:
             self._on_replaced(replaced)
         return replaced is not None
 
     def take(self, timeout_s: float | None = None) -> T | None:
-        """The newest item (emptying the slot), or None on timeout or once closed."""
+        """The oldest item (the newest with ``capacity`` 1), or None on timeout or once
+        closed."""
         with self._cond:
-            if self._item is None and not self._closed:
+            if not self._items and not self._closed:
                 self._cond.wait(timeout_s)
-            item, self._item = self._item, None
+            item = self._items.popleft() if self._items else None
             return item if not self._closed else None
 
     def empty(self) -> bool:
         with self._cond:
-            return self._item is None
+            return not self._items
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
 
     def close(self) -> None:
         with self._cond:
             self._closed = True
-            self._item = None
+            self._items.clear()
             self._cond.notify_all()
 
     @property

@@ -110,6 +110,7 @@ class CameraPipeline:
         log_every_s: float = 5.0,
         calibration_retry_s: float = 2.0,
         trajectory_max_poses: int = 36_000,
+        frontend_queue_frames: int = 1,
         ros2_codec: Ros2Codec | None = None,
     ) -> None:
         self.camera = camera
@@ -126,7 +127,9 @@ class CameraPipeline:
         self._ros2 = ros2_codec or Ros2Codec()
         self._warn = ThrottledLog(log, log_every_s)
         self._raw: LatestSlot[RawSample] = LatestSlot(self._on_busy)
-        self._decoded: LatestSlot[DecodedFrame] = LatestSlot(self._on_busy)
+        # 1: the newest frame wins; more: a short backlog in order (service config)
+        self._decoded: LatestSlot[DecodedFrame] = LatestSlot(self._on_busy,
+                                                             frontend_queue_frames)
         self._reset_requested = threading.Event()
         self._run = 0  # bumped whenever the front end starts over (new map and world frame)
         self._lock = threading.Lock()

@@ -41,7 +41,8 @@ class CamerasOptions:
     """Several cameras at once: ``cameras`` publisher processes (synthetic sequences with
     seeds 1, 2, ...) into one ``monoslam serve``; each camera alone first when
     ``alone_first``; ``drop_patterns`` random drop patterns per camera for the offline
-    ATE's spread (0: none)."""
+    ATE's spread (0: none); ``frontend_queue_frames`` the service's front-end backlog
+    (1: newest frame wins)."""
 
     cameras: int = 3
     frames: int = 300
@@ -52,6 +53,7 @@ class CamerasOptions:
     workers: str = "process"
     alone_first: bool = False
     drop_patterns: int = 4
+    frontend_queue_frames: int = 1
     timeout_s: float = 300.0
 
 
@@ -114,7 +116,8 @@ def _stream_cameras(o: CamerasOptions, seeds: list[int], workdir: Path) -> list[
             _wait_for_text(workdir / f"{camera}.log", "publishing ", proc, o.timeout_s)
         service = ServiceProcess(
             workdir, "service:\n  status_period_s: 0.5\n  map_rate_hz: 0.0\n"
-                     f"  workers: {o.workers}\n  spare_workers: {len(seeds)}\n",
+                     f"  workers: {o.workers}\n  spare_workers: {len(seeds)}\n"
+                     f"  frontend_queue_frames: {o.frontend_queue_frames}\n",
             port, "--frontend", o.frontend)
         with open_session(loopback_settings(port, listen=False)) as session:
             watcher = PoseWatcher(session, "*", on_pose=poses)
@@ -183,7 +186,8 @@ def format_cameras(r: CamerasResult) -> str:
     alone = {run.camera: run for run in r.alone}
     lines = [f"monoslam bench service --cameras {o['cameras']}: {o['frames']} synthetic "
              f"{o['width']}x{o['height']} frames per camera at {o['fps']:g} Hz, one publisher "
-             f"process each, front end {o['frontend']} in {o['workers']} workers; load "
+             f"process each, front end {o['frontend']} in {o['workers']} workers, front-end "
+             f"queue {o['frontend_queue_frames']}; load "
              f"average {r.load_before[0]:.1f} before, {r.load_after[0]:.1f} after"]
     for run in r.together:
         line = run.format()

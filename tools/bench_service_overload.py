@@ -50,6 +50,7 @@ class OverloadOptions:
     ramp: RampOptions = field(default_factory=RampOptions)
     workers: str = "process"
     drop_patterns: int = 4
+    frontend_queue_frames: int = 1
 
 
 @dataclass
@@ -76,7 +77,8 @@ def run_overload(options: OverloadOptions, progress: bool = True) -> OverloadRes
     port = free_loopback_port()
     workdir = Path(tempfile.mkdtemp(prefix="monoslam-overload-"))
     service = ServiceProcess(workdir, "service:\n  status_period_s: 0.2\n  map_rate_hz: 0.0\n"
-                             f"  workers: {o.workers}\n  spare_workers: 2\n", port,
+                             f"  workers: {o.workers}\n  spare_workers: 2\n"
+                             f"  frontend_queue_frames: {o.frontend_queue_frames}\n", port,
                              "--frontend", "ekf", "--camera", "probe", "--camera", "live")
     poses = PoseLog()
     try:

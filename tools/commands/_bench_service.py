@@ -55,6 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "patterns of as many frames as the service processed (the "
                              "offline ATE's spread; default "
                              f"{CamerasOptions().drop_patterns})")
+    parser.add_argument("--frontend-queue", type=int, default=1, metavar="N",
+                        help="with --cameras / --overload: service.frontend_queue_frames "
+                             "(1: newest frame wins, the default; N: a backlog of N)")
     parser.add_argument("--workers", choices=("process", "thread"), default="process",
                         help="where the front ends run (default process)")
     parser.add_argument("--latency-only", action="store_true",
@@ -102,12 +105,12 @@ def run(args: argparse.Namespace) -> int:
         cams = run_cameras(CamerasOptions(
             cameras=args.cameras, frames=args.frames, width=args.width, height=args.height,
             frontend=args.frontend, workers=args.workers, alone_first=args.alone_first,
-            drop_patterns=args.drop_patterns))
+            drop_patterns=args.drop_patterns, frontend_queue_frames=args.frontend_queue))
         return _report(format_cameras(cams), asdict(cams), args.json)
     if args.overload:
         over = run_overload(OverloadOptions(
             frames=args.frames, width=args.width, height=args.height, workers=args.workers,
-            drop_patterns=args.drop_patterns))
+            drop_patterns=args.drop_patterns, frontend_queue_frames=args.frontend_queue))
         return _report(format_overload(over), asdict(over), args.json)
     if args.backend:
         return _backend_on_off(args)
