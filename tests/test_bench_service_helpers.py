@@ -97,11 +97,12 @@ def test_offline_on_the_same_frames_reproduces_a_run_of_them() -> None:
 def test_reports_format_without_measurements() -> None:
     text = format_cameras(CamerasResult(options={
         "cameras": 1, "frames": 3, "width": 8, "height": 8, "fps": 30.0, "frontend": "ekf",
-        "workers": "process"}, together=[CameraRun("cam1", published=3, seed=1)]))
+        "workers": "process", "frontend_queue_frames": 1},
+        together=[CameraRun("cam1", published=3, seed=1)]))
     assert "cam1: 0/3 frames became poses" in text
     over = format_overload(OverloadResult(options={
         "width": 8, "height": 8, "seed": 1, "frames": 3, "workers": "process",
-        "factor": 2.0, "ramp": {"keep_fraction": 0.95}}))
+        "factor": 2.0, "ramp": {"keep_fraction": 0.95}, "frontend_queue_frames": 1}))
     assert "live: 0/0 frames became poses" in over
 
 

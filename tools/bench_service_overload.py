@@ -117,7 +117,8 @@ def format_overload(r: OverloadResult) -> str:
     return "\n".join([
         f"monoslam bench service --overload: synthetic {o['width']}x{o['height']} seed "
         f"{o['seed']}, {o['frames']} frames (30 Hz frame time), front end ekf in "
-        f"{o['workers']} workers; load average {r.load_before[0]:.1f} before, "
+        f"{o['workers']} workers, front-end queue {o['frontend_queue_frames']}; load "
+        f"average {r.load_before[0]:.1f} before, "
         f"{r.load_after[0]:.1f} after",
         f"  sustained (>= {100 * o['ramp']['keep_fraction']:.0f} % of frames become poses): "
         f"{r.sustained_fps:.0f} fps; the live camera published at {r.sent_fps:.0f} fps "
