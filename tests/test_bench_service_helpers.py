@@ -100,6 +100,9 @@ def test_reports_format_without_measurements() -> None:
         "workers": "process", "frontend_queue_frames": 1},
         together=[CameraRun("cam1", published=3, seed=1)]))
     assert "cam1: 0/3 frames became poses" in text
+    assert "not processed: 3 of the first 90 frames, 0 after" in text
+    run = CameraRun("cam2", published=100, processed=[*range(5, 95), 97])
+    assert run.unprocessed(90) == (5, 4)  # 0-4; 95, 96, 98, 99
     over = format_overload(OverloadResult(options={
         "width": 8, "height": 8, "seed": 1, "frames": 3, "workers": "process",
         "factor": 2.0, "ramp": {"keep_fraction": 0.95}, "frontend_queue_frames": 1}))

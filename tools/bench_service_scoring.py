@@ -162,6 +162,14 @@ class StreamedRun:
     def kept(self) -> float:
         return self.poses / self.published if self.published else 0.0
 
+    def unprocessed(self, first: int) -> tuple[int, int]:
+        """Frames the front end did not process among the first ``first`` published and
+        among the rest (where the drops fall: the EKF's first frames are its slowest)."""
+        done = set(self.processed)
+        early = sum(1 for i in range(min(first, self.published)) if i not in done)
+        late = sum(1 for i in range(first, self.published) if i not in done)
+        return early, late
+
     def record(self, session: zenoh.Session, watcher: PoseWatcher, poses: PoseLog,
                frame_stamps_s: Sequence[float] | np.ndarray, workdir: Path) -> Trajectory:
         """Take the counts from the camera's last status and its pose log, and the frames
@@ -205,11 +213,13 @@ class StreamedRun:
         def ratio(reference: float) -> str:
             return f"x{self.ate_streamed_m / reference:.2f}" if reference else "x nan"
 
+        early, late = self.unprocessed(90)
         lines = [
             f"  {self.camera}: {self.poses}/{self.published} frames became poses "
             f"({100 * self.kept:.1f} %), received {self.received}, dropped {self.dropped}, "
             f"processed {len(self.processed)} (poses lost in transport "
-            f"{len(self.processed) - self.poses})",
+            f"{len(self.processed) - self.poses}); not processed: {early} of the first 90 "
+            f"frames, {late} after",
             f"      tracking losses {self.losses}, re-initialisations "
             f"{self.reinitialisations}, relocalisations {self.relocalisations}, state at the "
             f"end {self.final_state}; front end median {self.frontend_ms_median:.2f} ms, p99 "
