@@ -81,6 +81,10 @@ class VerificationConfig:
                                           doc="the final pose is refined on the inliers whose "
                                               "depth std is under this fraction of their "
                                               "depth, when there are enough of them")
+    min_inlier_coverage: float = setting(0.25, low=0.0, high=1.0,
+                                         doc="relocalisation and re-anchoring: the convex "
+                                             "hull of the inliers over the image area (a "
+                                             "repeated photo tile fits on one patch)")
 
 
 @dataclass(frozen=True)
@@ -108,6 +112,9 @@ class LoopConfig:
                                         doc="position error over the path since the old "
                                             "keyframe that makes a loop correct the map")
     bundle_adjust: bool = setting(True, doc="batch BA over the map after a loop correction")
+    reanchor: bool = setting(True, doc="merge a new map (started after relocalisation failed) "
+                                       "into the old one when it recognises it "
+                                       "(backends/reanchor.py)")
     min_keyframes_between: int = setting(5, low=1, high=10**6,
                                          doc="keyframes after a closure before the next")
 

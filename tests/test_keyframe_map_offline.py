@@ -33,6 +33,16 @@ def smooth() -> InMemorySequence:
     return InMemorySequence(seq.camera, seq.groundtruth, frames)
 
 
+@pytest.fixture(scope="module")
+def kidnapped() -> InMemorySequence:
+    """``synth --kidnap 60:15`` (back): frames 60-74 black while the camera is taken back
+    along its walk; the first lit frame (75) shows frame 15's place, mapped long before."""
+    seq = generate(SynthOptions(width=320, height=240, frames=140, motion="smooth", seed=3,
+                                kidnap=(60, 15)))
+    frames = [Frame(i, float(t), g, None, f"synth:{i}") for i, (t, g) in enumerate(seq.frames())]
+    return InMemorySequence(seq.camera, seq.groundtruth, frames)
+
+
 def _subset(data: InMemorySequence, frames: list[Frame]) -> InMemorySequence:
     return InMemorySequence(data.camera, data.groundtruth, frames)
 
@@ -158,3 +168,84 @@ def test_loops_of_a_loaded_map_do_not_correct_this_run() -> None:
     from monoslam.backends.map_offline import corrected_poses
 
     assert np.abs(corrected_poses(estimates, arrays)[:, 0, 3]).max() > 0.5  # type: ignore[arg-type]
+
+
+def test_a_kidnap_to_a_place_seen_before_is_relocalised(kidnapped: InMemorySequence) -> None:
+    from monoslam.tools.bench_keyframe_map import dark_span, relocalisation_error
+
+    assert dark_span(kidnapped.frames) == (60, 74)
+    reloc = open_keyframe_map(kidnapped.camera, INLINE)
+    run = run_frontend(kidnapped, FrontendConfig(), progress=False, relocaliser=reloc)
+    finish_keyframe_map(run, reloc)
+    back = relocalisation_error(run, kidnapped.groundtruth, 60, 74)
+    assert run.reinitialisations == 0
+    assert back["relocalised_frame"] is not None and back["frames_after_light"] <= 15, back
+    # the issue's target is 2 cm at 640x480 (measured there: 14 mm, 0.28 degrees); at
+    # 320x240 measured: relocalised on the first lit frame, 12 mm, 0.15 degrees
+    assert back["position_error_m"] < 0.03 and back["rotation_error_deg"] < 1.0, back
+
+
+def test_pose_alignment_recovers_a_similarity_from_poses() -> None:
+    from monoslam.filters.geometry import quat_to_rotmat
+    from monoslam.tools.bench_keyframe_map import pose_alignment
+
+    rng = np.random.default_rng(4)
+    gt = np.tile(np.eye(4), (20, 1, 1))
+    for T in gt:
+        q = rng.normal(size=4)
+        T[:3, :3] = quat_to_rotmat(q / np.linalg.norm(q))
+        T[:3, 3] = rng.normal(size=3)
+    q = rng.normal(size=4)
+    R, s, t = quat_to_rotmat(q / np.linalg.norm(q)), 2.5, rng.normal(size=3)
+    est = gt.copy()  # est = the inverse similarity applied to the truth
+    est[:, :3, :3] = np.einsum("ij,njk->nik", R.T, gt[:, :3, :3])
+    est[:, :3, 3] = (gt[:, :3, 3] - t) @ R / s
+    scale, R_fit, t_fit = pose_alignment(est, gt)
+    assert scale == pytest.approx(s) and np.allclose(R_fit, R) and np.allclose(t_fit, t)
+
+
+def test_a_new_map_that_recognises_the_old_one_is_merged_into_it(
+        kidnapped: InMemorySequence) -> None:
+    """No relocalisation time (timeout 0): after the kidnap back the front end starts a new
+    map at once; its keyframes recognise the old map and are merged into it
+    (backends/reanchor.py), so the corrected trajectory puts the new map's frames in the
+    old frame. Measured at 320x240: merged at frame 110; corrected ATE 24 mm against the
+    EKF's 93 mm (two frames, one alignment); without re-anchoring nothing is corrected."""
+    from monoslam.filters.relocalisation import RelocalisationConfig
+
+    frontend = dataclasses.replace(FrontendConfig(),
+                                   relocalisation=RelocalisationConfig(timeout_s=0.0))
+    out = {}
+    for reanchor in (True, False):
+        config = dataclasses.replace(INLINE, loops=dataclasses.replace(INLINE.loops,
+                                                                       reanchor=reanchor))
+        reloc = open_keyframe_map(kidnapped.camera, config)
+        run = run_frontend(kidnapped, frontend, progress=False, relocaliser=reloc)
+        finish_keyframe_map(run, reloc)
+        assert run.reinitialisations >= 1 and run.relocalisations == 0
+        assert run.map_arrays is not None
+        out[reanchor] = (summarise(run, kidnapped.groundtruth),
+                         set(run.map_arrays["kf_segment"].tolist()))
+    merged, segments = out[True]
+    assert merged["reanchors"] == 1 and segments == {0}
+    (old_frame, new_frame), = merged["keyframe_map"]["reanchor_frames"]
+    assert old_frame < 60 <= 75 <= new_frame
+    assert merged["ate_corrected_rmse_m"] < 0.5 * merged["ate_rmse_m"]
+    apart, segments = out[False]
+    assert apart["reanchors"] == 0 and len(segments) == 2
+    assert apart["ate_corrected_rmse_m"] is None
+
+
+def test_the_dark_bench_table_shows_both_runs() -> None:
+    from monoslam.tools.bench_keyframe_map import format_bench
+
+    lit = {"reinitialisations": 0, "relocalised_frame": 130, "frames_after_light": 0,
+           "position_error_m": 0.0141, "rotation_error_deg": 0.28, "ate_rmse_m": 0.0156,
+           "ate_percent_of_path": 0.77, "reanchors": 0, "ate_corrected_rmse_m": None}
+    lost = dict(lit, reinitialisations=3, relocalised_frame=None, frames_after_light=None,
+                position_error_m=None, rotation_error_deg=None, ate_rmse_m=None)
+    lines = format_bench({"dark": {"dark_frames": [100, 129], "off": lost,
+                                   "map": lit}}).splitlines()
+    assert "first lit frame 130" in lines[0]
+    assert lines[1].split(" | ")[:3] == ["  map off", "3", "None"]
+    assert lines[2].split(" | ")[1:7] == ["0", "130", "0", "14.1", "0.28", "15.6"]

@@ -150,9 +150,12 @@ def open_keyframe_map(camera: CameraModel, config: KeyframeMapConfig,
 
 def finish_keyframe_map(run: OfflineRun, relocaliser: Any,
                         save_path: str | Path | None = None) -> None:
-    """Collect the map's summary and arrays into ``run``, save it, close it."""
+    """Collect the map's summary and arrays into ``run``, save it, close it. The summary
+    waits for the keyframes still queued (``keyframe_map.drain_s``, wall seconds)."""
     try:
+        t0 = time.perf_counter()
         run.keyframe_map = relocaliser.summary()
+        run.keyframe_map["drain_s"] = time.perf_counter() - t0
         if relocaliser.failed is not None:
             if save_path is not None:
                 raise ValueError(f"the keyframe map failed, nothing to save: "
@@ -174,9 +177,12 @@ def corrected_trajectories(run: OfflineRun) -> dict[str, Trajectory]:
     loop was closed in this run: the loops and keyframes of a loaded map (``--load-map``)
     belong to another run's frames. After a load only this run's keyframes correct the
     frames, and ``map_ba`` is left out (the map's keyframes are matched to estimates by
-    frame index, which the loaded ones share with this run's)."""
+    frame index, which the loaded ones share with this run's). A re-anchoring (a new map
+    merged into the old one, ``backends/reanchor.py``) corrects like a loop: the frames of
+    the new map land in the old one's frame."""
     kmap = run.keyframe_map or {}
-    if run.map_arrays is None or not kmap.get("loops_closed") or run.camera is None:
+    if (run.map_arrays is None or not (kmap.get("loops_closed") or kmap.get("reanchors"))
+            or run.camera is None):
         return {}
     from monoslam.backends.config import BackendConfig
     from monoslam.backends.map_offline import bundle_adjusted_poses, corrected_poses
@@ -203,8 +209,11 @@ def corrected_trajectories(run: OfflineRun) -> dict[str, Trajectory]:
     return out
 
 
-def summarise(run: OfflineRun, groundtruth: Trajectory | None) -> dict[str, Any]:
-    """The run's summary as JSON-ready data (keys documented in the README)."""
+def summarise(run: OfflineRun, groundtruth: Trajectory | None,
+              corrected: dict[str, Trajectory] | None = None) -> dict[str, Any]:
+    """The run's summary as JSON-ready data (keys documented in the README).
+    ``corrected``: :func:`corrected_trajectories` of the run when the caller has it
+    already (its batch BA takes 0.5-4 s on the loop sequences here), else computed."""
     from monoslam.tools.io.evaluation import evaluate
 
     est = run.estimates
@@ -220,6 +229,7 @@ def summarise(run: OfflineRun, groundtruth: Trajectory | None) -> dict[str, Any]
         "relocalisations": run.relocalisations,
         "relocalised_frames": [int(e.frame_index) for e in est if e.relocalised],
         "loops_closed": int(run.keyframe_map["loops_closed"]) if run.keyframe_map else 0,
+        "reanchors": int(run.keyframe_map.get("reanchors", 0)) if run.keyframe_map else 0,
         "ate_corrected_rmse_m": None,
         "ms_per_frame_median": float(np.median(ms)) if n else None,
         "ms_per_frame_p99": float(np.percentile(ms, 99)) if n else None,
@@ -252,9 +262,11 @@ def summarise(run: OfflineRun, groundtruth: Trajectory | None) -> dict[str, Any]
             if run.used_target:
                 summary["ate_se3_rmse_m"] = evaluate(groundtruth, traj, align="se3").ate_rmse
     if groundtruth is not None:
-        for name, corrected in corrected_trajectories(run).items():
+        if corrected is None:
+            corrected = corrected_trajectories(run)
+        for name, trajectory in corrected.items():
             try:
-                ate = evaluate(groundtruth, corrected, align="sim3").ate_rmse
+                ate = evaluate(groundtruth, trajectory, align="sim3").ate_rmse
             except ValueError as exc:
                 log.warning("evaluation of the %s trajectory failed: %s", name, exc)
                 continue
