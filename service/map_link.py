@@ -171,7 +171,7 @@ class MappedFrontend:
         if summary.get("failed"):
             return False
         signature = (int(summary.get("keyframes", 0)), int(summary.get("points", 0)),
-                     int(summary.get("loops_closed", 0)))
+                     int(summary.get("loops_closed", 0)), int(summary.get("reanchors", 0)))
         if signature[0] == 0 or signature == self._saved_signature:
             return False
         path = Path(self._map_file)
@@ -216,6 +216,7 @@ class MappedFrontend:
         return {
             "relocalisations": self.n_relocalisations,
             "loops_closed": int(s.get("loops_closed", 0)),
+            "reanchors": int(s.get("reanchors", 0)),
             "keyframe_map": {
                 "keyframes": int(s.get("keyframes", 0)),
                 "points": int(s.get("points", 0)),

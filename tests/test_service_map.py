@@ -98,6 +98,7 @@ def test_camera_map_is_saved_on_close_and_reloaded(room: Any, tmp_path: Path) ->
         assert second.loaded == str(tmp_path / "cam0.npz")
         assert estimate.relocalised
         assert second.status_fields()["relocalisations"] == 1
+        assert second.status_fields()["reanchors"] == 0  # relocalised in the loaded map, no new map
     finally:
         second.close()
 
