@@ -105,6 +105,8 @@ class KeyframeInput:
         ekf_p_w: (M, 3) their positions; ekf_sigma: (M,) largest position std.
         restart: "" (same EKF map as the last keyframe), "new_map" (the front end started
             a new map since) or "relocalised" (it relocalised in this map since).
+        ekf_frame: the version of the EKF's world frame the pose and points are in
+            (``backends/ekf_frames.py``; 0 until the front end is first re-anchored).
     """
 
     frame_index: int
@@ -116,6 +118,7 @@ class KeyframeInput:
     ekf_p_w: np.ndarray
     ekf_sigma: np.ndarray
     restart: str = ""
+    ekf_frame: int = 0
 
 
 class KeyframeMap:

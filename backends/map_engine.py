@@ -6,10 +6,13 @@ through :class:`monoslam.backends.relocaliser.KeyframeRelocaliser`.
 
 Frames: the map has its own world frame. ``ekf_to_map`` (Sim(3)) takes the EKF's current
 frame into it: identity until a loop correction moves the keyframes, then the correction of
-the newest keyframe (the EKF itself is not re-anchored: its features and covariance would
-no longer agree with a moved pose, and the protocol has no call for it; instead every pose
-and point that crosses between the two passes through ``ekf_to_map``, so new keyframes land
-in the corrected frame and a relocalisation hands the EKF a pose in its own frame).
+the newest keyframe; a merge (``reanchor.py``) composes the new map's Sim(3) with it. Every
+pose and point that crosses between the two passes through it, so new keyframes land in
+the corrected frame and a relocalisation hands the EKF a pose in its own frame. With
+``loops.reanchor_ekf`` (after a merge) or ``loops.reanchor_ekf_after_loops`` (after a loop
+correction) the map instead offers the front end to move its filter into the map's frame
+(``take_frame_offer``); the EKF frame versions that keep keyframes in flight from being
+moved twice or not at all are :class:`monoslam.backends.ekf_frames.EkfFrames`.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import numpy as np
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.relocalisation import MapSeed, Relocalisation
 
+from .ekf_frames import EkfFrames
 from .keyframe_map import KeyframeInput, KeyframeMap, MapKeyframe
 from .loop_closure import LoopConstraint, correct, detect_loop, fuse
 from .map_config import KeyframeMapConfig
@@ -79,7 +83,7 @@ class MapEngine:
         self.config = config
         self.map = KeyframeMap(camera, config)
         self.orb = OrbExtractor(camera, config.orb)
-        self.ekf_to_map = Sim3.identity()
+        self.ekf_frames = EkfFrames()
         self.loops: list[LoopConstraint] = []
         self.stats = EngineStats()
         self._segment = -1
@@ -91,11 +95,13 @@ class MapEngine:
     # ------------------------------------------------------------------ keyframes
     def add(self, inp: KeyframeInput) -> None:
         t0 = time.perf_counter()
+        self.ekf_frames.see(inp.ekf_frame)
+        to_map = self.ekf_frames.to_map(inp.ekf_frame)
         segment = self._segment_for(inp)
         extra_uv = inp.ekf_uv_px if len(inp.ekf_ids) else None
         features = self.orb.extract(inp.gray, extra_uv, inp.ekf_ids)
-        S_w_c = self.ekf_to_map.compose(Sim3.from_pose(inp.T_w_c))
-        kf = self.map.insert(inp, features, S_w_c, segment, self.ekf_to_map)
+        S_w_c = to_map.compose(Sim3.from_pose(inp.T_w_c))
+        kf = self.map.insert(inp, features, S_w_c, segment, to_map)
         self._segment = segment
         self.stats.keyframes_added += 1
         if self.config.loops.enabled and not inp.restart:
@@ -129,7 +135,7 @@ class MapEngine:
         constraint = merge(self.map, anchor)
         fuse(self.map, self.map.keyframes[kf.kf_id], match)
         self.loops.append(constraint)
-        self.ekf_to_map = anchor.S_old_new.compose(self.ekf_to_map)
+        self.ekf_frames.moved(anchor.S_old_new, offer=self.config.loops.reanchor_ekf)
         self._segment = anchor.old_segment
         self._unanchored.discard(anchor.new_segment)
         self._pending_anchor = None
@@ -158,7 +164,8 @@ class MapEngine:
             if self.config.loops.bundle_adjust:
                 self._bundle_adjust(kf.segment)
             after = self.map.keyframes[kf_id].S_w_c
-            self.ekf_to_map = after.compose(before.inverse()).compose(self.ekf_to_map)
+            self.ekf_frames.moved(after.compose(before.inverse()),
+                                  offer=self.config.loops.reanchor_ekf_after_loops)
             self.stats.loops_corrected += 1
         self._last_loop_kf = kf_id
         self.stats.loops_closed += 1
@@ -200,11 +207,23 @@ class MapEngine:
                 point.p_w = np.asarray(p_w, dtype=np.float64).copy()
 
     # ------------------------------------------------------------------ relocalisation
+    @property
+    def ekf_to_map(self) -> Sim3:
+        """The Sim(3) from the EKF frame of the newest keyframe into the map."""
+        return self.ekf_frames.ekf_to_map
+
+    def take_frame_offer(self) -> tuple[int, Sim3] | None:
+        """A new EKF frame version and the Sim(3) that takes the previous one into it (the
+        map's frame), once; the caller must make the front end apply it (``ekf_frames.py``)."""
+        return self.ekf_frames.take_offer()
+
     def can_relocalise(self) -> bool:
         return len(self.map) > 0
 
-    def relocalise(self, gray: np.ndarray, timestamp_s: float) -> Relocalisation | None:
-        """A verified pose of ``gray`` in the EKF's frame, with seeds (module docstring)."""
+    def relocalise(self, gray: np.ndarray, timestamp_s: float,
+                   ekf_frame: int | None = None) -> Relocalisation | None:
+        """A verified pose of ``gray`` in the EKF's frame (version ``ekf_frame``, default
+        the newest keyframe's), with seeds (module docstring)."""
         t0 = time.perf_counter()
         self.stats.relocalise_calls += 1
         try:
@@ -221,7 +240,8 @@ class MapEngine:
                          "of the image (a repeated texture?)", match.keyframe_id,
                          match.pnp.inliers.size, 100 * coverage)
                 return None
-            to_ekf = self.ekf_to_map.inverse()
+            to_ekf = (self.ekf_to_map if ekf_frame is None
+                      else self.ekf_frames.to_map(ekf_frame)).inverse()
             T_map = match.pnp.T_w_c
             T_ekf = to_ekf.apply_pose(T_map)
             seeds = []
@@ -264,7 +284,7 @@ class MapEngine:
         that loads it starts in the map's frame: ``ekf_to_map`` is the identity."""
         check_arrays(arrays, self.camera)
         self.loops, _ = from_arrays(arrays, self.map)
-        self.ekf_to_map = Sim3.identity()
+        self.ekf_frames.reset()
         self._segment = -1
         self._unanchored = set()
         self._pending_anchor = None

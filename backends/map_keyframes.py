@@ -16,10 +16,13 @@ from monoslam.filters.estimate import Estimate, TrackingState
 from .keyframe_map import KeyframeInput
 from .keyframes import rotation_angle_deg
 from .map_config import KeyframeSelectionConfig
+from .sim3 import Sim3
 
 
-def keyframe_input(estimate: Estimate, gray: np.ndarray, restart: str = "") -> KeyframeInput:
-    """The map's view of one estimate: pose, image and the matched EKF features."""
+def keyframe_input(estimate: Estimate, gray: np.ndarray, restart: str = "",
+                   ekf_frame: int = 0) -> KeyframeInput:
+    """The map's view of one estimate: pose, image and the matched EKF features, in EKF
+    frame version ``ekf_frame`` (``backends/ekf_frames.py``)."""
     feats = [f for f in estimate.features if f.matched and f.uv_measured is not None]
     ids = np.array([f.feature_id for f in feats], dtype=np.int64)
     uv = np.array([f.uv_measured for f in feats], dtype=np.float64).reshape(-1, 2)
@@ -28,7 +31,8 @@ def keyframe_input(estimate: Estimate, gray: np.ndarray, restart: str = "") -> K
                       for f in feats]).reshape(-1)
     return KeyframeInput(int(estimate.frame_index), float(estimate.timestamp),
                          np.asarray(estimate.T_w_c, dtype=np.float64).copy(),
-                         np.ascontiguousarray(gray), ids, uv, p_w, sigma, restart)
+                         np.ascontiguousarray(gray), ids, uv, p_w, sigma, restart,
+                         int(ekf_frame))
 
 
 class KeyframeSelector:
@@ -77,18 +81,26 @@ class KeyframeSelector:
                 return True
         return False
 
-    def consider(self, estimate: Estimate, gray: np.ndarray) -> KeyframeInput | None:
-        """The keyframe input when ``estimate`` is a keyframe (recorded as the last one)."""
+    def consider(self, estimate: Estimate, gray: np.ndarray,
+                 ekf_frame: int = 0) -> KeyframeInput | None:
+        """The keyframe input when ``estimate`` (in EKF frame version ``ekf_frame``) is a
+        keyframe (recorded as the last one)."""
         self._note_restart(estimate)
         if not self.wants(estimate):
             return None
-        inp = keyframe_input(estimate, gray, self._restart)
+        inp = keyframe_input(estimate, gray, self._restart, ekf_frame)
         self._last_frame = int(estimate.frame_index)
         self._last_T = np.asarray(estimate.T_w_c, dtype=np.float64).copy()
         self._last_ids = set(int(i) for i in inp.ekf_ids)
         self._restart = ""
         self._retry = False
         return inp
+
+    def change_frame(self, S: Sim3) -> None:
+        """The front end moved into a new world frame (``S``: old -> new): so does the last
+        keyframe's pose that the parallax is measured from."""
+        if self._last_T is not None:
+            self._last_T = S.apply_pose(self._last_T)
 
     def forget(self, dropped: KeyframeInput) -> None:
         """``dropped`` never reached the map (worker queue full): propose the next frame,

@@ -13,7 +13,9 @@ loaded machine the front end keeps the CPU and the map falls behind instead (its
 absorbs that, then keyframes are dropped). A lossless worker keeps the normal priority: the
 front end waits for it when its queue is full, and a starved worker would stall the run.
 The worker ends by itself when its parent process dies (SIGKILL included:
-:mod:`monoslam.backends.orphan_guard`).
+:mod:`monoslam.backends.orphan_guard`). An offer to move the EKF into the map's frame
+(``MapEngine.take_frame_offer``, ``backends/ekf_frames.py``) made while adding a keyframe
+travels back on a third queue, read without waiting by :meth:`MapWorker.take_frame_offer`.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from monoslam.tools.io.process_logging import configure_process_logging, parent_
 from .keyframe_map import KeyframeInput
 from .map_config import KeyframeMapConfig
 from .orphan_guard import next_message
+from .sim3 import Sim3
 
 log = logging.getLogger(__name__)
 _NICENESS = 10
@@ -46,7 +49,7 @@ class MapWorkerError(RuntimeError):
 
 def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: Any,
            background: bool, log_level: int = logging.INFO,
-           parent_pid: int | None = None) -> None:
+           parent_pid: int | None = None, offers: Any = None) -> None:
     """The worker loop; ends on "stop" or when ``parent_pid`` is no longer its parent."""
     from threadpoolctl import threadpool_limits
 
@@ -73,10 +76,13 @@ def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: A
         try:
             if op == "add":
                 engine.add(msg[1])
+                offer = engine.take_frame_offer()
+                if offer is not None and offers is not None:
+                    offers.put(offer)
                 continue
             reply: Any = None
             if op == "relocalise":
-                reply = engine.relocalise(msg[1], msg[2])
+                reply = engine.relocalise(msg[1], msg[2], *msg[3:])
             elif op == "summary":
                 reply = {**engine.summary(), "add_errors": add_errors}
             elif op == "export":
@@ -104,10 +110,11 @@ class MapWorker:
         self.lossless = lossless
         self._inbox: Any = ctx.Queue(maxsize=config.queue_size)
         self._outbox: Any = ctx.Queue()
+        self._offers: Any = ctx.Queue()
         self._process = ctx.Process(target=_serve, args=(camera, config, self._inbox,
                                                          self._outbox, not lossless,
                                                          parent_logging_level(),
-                                                         os.getpid()),
+                                                         os.getpid(), self._offers),
                                     daemon=True, name="monoslam-keyframe-map")
         self._process.start()
         self._ready = False
@@ -158,10 +165,20 @@ class MapWorker:
                 raise MapWorkerError(f"map worker: {op}: {value}")
             return value
 
-    def relocalise(self, gray: np.ndarray, timestamp_s: float) -> Relocalisation | None:
+    def relocalise(self, gray: np.ndarray, timestamp_s: float,
+                   ekf_frame: int | None = None) -> Relocalisation | None:
         result: Relocalisation | None = self._call("relocalise", np.ascontiguousarray(gray),
-                                                   float(timestamp_s))
+                                                   float(timestamp_s), ekf_frame)
         return result
+
+    def take_frame_offer(self) -> tuple[int, Sim3] | None:
+        """The worker's newest offer to move the EKF (``MapEngine.take_frame_offer``), or
+        None; never waits."""
+        try:
+            offer: tuple[int, Sim3] = self._offers.get_nowait()
+        except queue.Empty:
+            return None
+        return offer
 
     def summary(self) -> dict[str, Any]:
         result: dict[str, Any] = self._call("summary")
@@ -187,3 +204,4 @@ class MapWorker:
             self._process.join(timeout=1.0)
         self._inbox.close()
         self._outbox.close()
+        self._offers.close()

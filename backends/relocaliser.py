@@ -13,6 +13,10 @@ a keyframe to the map (``keyframe_map.worker``: ``process``, a :class:`MapWorker
 ``inline``, the caller's thread); ``relocalise`` is a synchronous query (it runs only while
 the front end is lost). A failure of the map (a bug, its worker gone) is logged once and
 switches the map off (``summary()["failed"]``); the front end is never stopped by it.
+
+``take_frame_change`` hands the front end the map's offer to move the EKF into the map's
+frame (``loops.reanchor_ekf``), once; from then on this object tags the keyframes it sends
+with the new EKF frame version (``backends/ekf_frames.py``).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from typing import Any
 
 import numpy as np
 from monoslam.filters.camera import CameraModel
+from monoslam.filters.change_of_frame import FrameChange
 from monoslam.filters.estimate import Estimate
 from monoslam.filters.relocalisation import Relocalisation
 
@@ -64,6 +69,8 @@ class KeyframeRelocaliser:
         self._n_loaded = 0
         self._first_run_kf_id = 0  # keyframes of this run have ids from here on
         self.n_dropped = 0
+        self.ekf_frame = 0  # the version of the front end's world frame (ekf_frames.py)
+        self.n_frame_changes = 0
         self.failed: str | None = None
         # The newest observe() times only: bounded, so a live camera's memory stays flat;
         # the summary's observe_ms_* cover the last OBSERVE_SAMPLES frames.
@@ -80,7 +87,8 @@ class KeyframeRelocaliser:
 
     def observe(self, gray: np.ndarray, estimate: Estimate) -> None:
         t0 = time.perf_counter()
-        inp = self.selector.consider(estimate, gray) if self.failed is None else None
+        inp = (self.selector.consider(estimate, gray, self.ekf_frame)
+               if self.failed is None else None)
         if inp is not None:
             try:
                 added = self._engine.add(inp)
@@ -101,10 +109,32 @@ class KeyframeRelocaliser:
         if not self.can_relocalise():
             return None
         try:
-            return self._engine.relocalise(gray, timestamp_s)
+            return self._engine.relocalise(gray, timestamp_s, self.ekf_frame)
         except Exception as exc:  # the map must never stop the front end
             self._fail(exc)
             return None
+
+    def take_frame_change(self) -> FrameChange | None:
+        """The map's offer to move the EKF into its frame, once (the caller applies it to
+        the whole filter); None most of the time."""
+        if self.failed is not None:
+            return None
+        try:
+            offer = self._engine.take_frame_offer()
+        except Exception as exc:  # the map must never stop the front end
+            self._fail(exc)
+            return None
+        if offer is None:
+            return None
+        version, S = offer
+        if version != self.ekf_frame + 1:  # one offer at a time: cannot happen
+            log.error("ignored an offer of EKF frame %d in frame %d", version, self.ekf_frame)
+            return None
+        self.ekf_frame = version
+        self.selector.change_frame(S)
+        self.n_frame_changes += 1
+        log.info("EKF re-anchored into the map's frame (version %d, scale %.3f)", version, S.s)
+        return FrameChange(S.s, S.R, S.t)
 
     def _fail(self, exc: Exception) -> None:
         """The map broke (a bug, or its worker died): log it once and switch it off; the
@@ -125,6 +155,7 @@ class KeyframeRelocaliser:
         ms = np.asarray(self.observe_ms)
         out.update(mode=self.mode, keyframes_dropped=self.n_dropped, failed=self.failed,
                    keyframes_loaded=self._n_loaded, first_run_kf_id=self._first_run_kf_id,
+                   ekf_frame_changes=self.n_frame_changes,
                    observe_ms_median=float(np.median(ms)) if ms.size else 0.0,
                    observe_ms_p99=float(np.percentile(ms, 99)) if ms.size else 0.0,
                    # offline (lossless) this includes waiting for room in the worker's queue

@@ -12,7 +12,8 @@ A feature is one thing with several parts, all kept here under its stable id:
 
 Its only operations are :meth:`FeatureStore.add`, :meth:`~FeatureStore.remove`,
 :meth:`~FeatureStore.convert` (inverse depth -> XYZ), :meth:`~FeatureStore.start_partial`
-and :meth:`~FeatureStore.step_partials` (partial -> XYZ), plus
+and :meth:`~FeatureStore.step_partials` (partial -> XYZ), :meth:`~FeatureStore.change_frame`
+(a new world frame for everything, after the keyframe map re-anchored it), plus
 :meth:`~FeatureStore.record_frame` for the counters. Each change of the slots bumps
 :attr:`FeatureStore.layout` (and :attr:`~FeatureStore.members` when features come or go);
 a per-frame working set (:mod:`~monoslam.filters.frame`) remembers both: its rows are
@@ -31,6 +32,7 @@ from types import MappingProxyType
 
 import numpy as np
 
+from .change_of_frame import FrameChange, change_state_frame, transform_appearance
 from .delayed_init import DelayedInitialiser
 from .patches import FeatureAppearance
 from .state import FeatureKind, FilterState
@@ -174,6 +176,17 @@ class FeatureStore:
         """Change a feature's parametrisation in place (``FilterState.reparametrise``)."""
         self.state.reparametrise(feature_id, kind, y_new, dynew_dy)
         self.layout += 1
+
+    def change_frame(self, change: FrameChange) -> None:
+        """Move the filter and every feature's patch geometry into a new world frame
+        (``change_of_frame.py``). Partial (particle) features are dropped: their depth
+        hypotheses are not part of the state; new corners replace them."""
+        change_state_frame(change, self.state)
+        for rec in self._records.values():
+            rec.appearance = transform_appearance(change, rec.appearance)
+        if self.delayed is not None:
+            self.delayed.partials = []
+        self.layout += 1  # a working set's Jacobians were taken in the old frame
 
     def start_partial(self, uv_px: np.ndarray, appearance: FeatureAppearance) -> None:
         """Begin Davison's delayed initialisation of a corner at ``uv_px`` (2,)."""

@@ -35,6 +35,7 @@ import numpy as np
 
 from . import motion
 from .camera import CameraModel
+from .change_of_frame import transform_pose
 from .config import FrontendConfig
 from .delayed_init import DelayedInitialiser
 from .estimate import Estimate, FeatureReport, TrackingState
@@ -113,6 +114,7 @@ class Frontend:
                             if config.noise.adaptive_pixel else None)
         self.n_reinitialisations = 0
         self.n_relocalisations = 0
+        self.n_frame_changes = 0  # re-anchored into the map's frame (change_of_frame.py)
         self.n_klt_priors = 0  # frames searched with the KLT search prior
         self.n_klt_recoveries = 0  # frames re-predicted by Liu's KLT recovery
         self.reset()
@@ -196,7 +198,20 @@ class Frontend:
             self._lose(timestamp_s, frame_index)
         if self.relocaliser is not None:
             self.relocaliser.observe(gray, estimate)
+            self._change_frame()
         return estimate
+
+    def _change_frame(self) -> None:
+        """The map re-anchored the filter (``relocalisation.py``): the whole state, the
+        patches' geometry and the last pose move into the map's frame, once."""
+        assert self.relocaliser is not None
+        change = self.relocaliser.take_frame_change()
+        if change is None:
+            return
+        if self.store is not None:
+            self.store.change_frame(change)
+        self._last_T_w_c = transform_pose(change, self._last_T_w_c)
+        self.n_frame_changes += 1
 
     def _lose(self, timestamp_s: float, frame_index: int) -> None:
         """Tracking lost on this frame: drop the map; relocalise or start anew next frame.

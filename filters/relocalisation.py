@@ -20,7 +20,11 @@ The front end's side (``Frontend``):
   (patches cut from this image at ``uv_px``), and the frame's ``Estimate`` says
   ``relocalised``; only after the timeout does it start a new map as before;
 - at start-up, while ``can_relocalise()`` is true (a loaded map), it tries ``relocalise``
-  before starting a map of its own, so a run localises in a saved map's frame.
+  before starting a map of its own, so a run localises in a saved map's frame;
+- after every frame (after ``observe``) it calls ``take_frame_change()``: when the map has
+  moved under the filter (a new map merged into an old one) and wants the filter in its
+  frame, it answers once with the similarity, and the front end applies it to its whole
+  state (``change_of_frame.py``); later estimates are in the map's frame.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from .change_of_frame import FrameChange
 from .configuration import setting
 
 if TYPE_CHECKING:
@@ -106,4 +111,9 @@ class Relocaliser(Protocol):
 
     def relocalise(self, gray: np.ndarray, timestamp_s: float) -> Relocalisation | None:
         """A verified pose of this (H, W) uint8 frame in the map, or None."""
+        ...
+
+    def take_frame_change(self) -> FrameChange | None:
+        """A change of world frame the front end must apply to its filter now (given once),
+        or None."""
         ...

@@ -327,6 +327,17 @@ class FilterState:
         self._by_id[feature_id] = new_slot
         self._slots = [new_slot if s.feature_id == feature_id else s for s in self._slots]
 
+    def apply_change_of_coordinates(self, x_new: np.ndarray, J: np.ndarray) -> None:
+        """A change of coordinates of the whole state: x <- x_new (n,), P <- J P J^T with
+        J (n, n) the Jacobian of the map (e.g. a change of world frame,
+        ``change_of_frame.py``). The layout (slots, ids) is unchanged."""
+        n = self._n
+        x_new = np.asarray(x_new, dtype=np.float64).reshape(n)
+        J = np.asarray(J, dtype=np.float64).reshape(n, n)
+        P = J @ self._P[:n, :n] @ J.T
+        self._x[:n] = x_new
+        self._P[:n, :n] = 0.5 * (P + P.T)
+
     def apply_camera_transition(
         self, x_v_new: np.ndarray, F: np.ndarray, Q: np.ndarray
     ) -> None:

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 from monoslam.backends.map_config import KeyframeMapConfig
 from monoslam.filters.camera import CameraModel
+from monoslam.filters.change_of_frame import FrameChange
 from monoslam.filters.config import FrontendConfig
 from monoslam.filters.estimate import Estimate
 from monoslam.filters.relocalisation import Relocalisation
@@ -62,6 +63,10 @@ class LockedRelocaliser:
         with self._lock:
             result: Relocalisation | None = self._inner.relocalise(gray, timestamp_s)
         return result
+
+    def take_frame_change(self) -> FrameChange | None:
+        change: FrameChange | None = self._inner.take_frame_change()  # never waits
+        return change
 
 
 def load_checked(path: str, camera: CameraModel) -> str | None:

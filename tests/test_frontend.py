@@ -289,6 +289,9 @@ class GroundTruthRelocaliser:
         seeds = tuple(MapSeed(p, u, 0.01, k) for k, (p, u) in enumerate(zip(points_w, uv)))
         return Relocalisation(T_w_c, 0.01, 0.01, seeds, keyframe_id=i, n_inliers=len(seeds))
 
+    def take_frame_change(self) -> None:
+        return None
+
 
 def _run_with_blackout(data: InMemorySequence, relocaliser: GroundTruthRelocaliser | None,
                        black: range) -> tuple[Frontend, list[Estimate]]:
@@ -351,6 +354,9 @@ class NeverRecognises:
 
     def relocalise(self, gray: np.ndarray, timestamp_s: float) -> Relocalisation | None:
         self.queries.append(timestamp_s)
+        return None
+
+    def take_frame_change(self) -> None:
         return None
 
 

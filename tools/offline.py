@@ -230,6 +230,8 @@ def summarise(run: OfflineRun, groundtruth: Trajectory | None,
         "relocalised_frames": [int(e.frame_index) for e in est if e.relocalised],
         "loops_closed": int(run.keyframe_map["loops_closed"]) if run.keyframe_map else 0,
         "reanchors": int(run.keyframe_map.get("reanchors", 0)) if run.keyframe_map else 0,
+        "ekf_frame_changes": (int(run.keyframe_map.get("ekf_frame_changes", 0))
+                              if run.keyframe_map else 0),
         "ate_corrected_rmse_m": None,
         "ms_per_frame_median": float(np.median(ms)) if n else None,
         "ms_per_frame_p99": float(np.percentile(ms, 99)) if n else None,
