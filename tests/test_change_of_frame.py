@@ -131,3 +131,71 @@ def test_a_bad_frame_change_is_refused() -> None:
         FrameChange(0.0, np.eye(3), np.zeros(3))
     with pytest.raises(ValueError, match="rotation"):
         FrameChange(1.0, 2.0 * np.eye(3), np.zeros(3))
+
+
+class OffersOnce:
+    """A map that holds nothing to relocalise against and asks for one change of frame
+    after ``at_frame`` observed frames (the relocalisation contract's
+    ``take_frame_change``)."""
+
+    def __init__(self, change: FrameChange, at_frame: int) -> None:
+        self.change: FrameChange | None = change
+        self.at_frame = at_frame
+        self.observed = 0
+
+    def observe(self, gray: np.ndarray, estimate: object) -> None:
+        self.observed += 1
+
+    def can_relocalise(self) -> bool:
+        return False
+
+    def relocalise(self, gray: np.ndarray, timestamp_s: float) -> None:
+        return None
+
+    def take_frame_change(self) -> FrameChange | None:
+        if self.observed < self.at_frame:
+            return None
+        change, self.change = self.change, None
+        return change
+
+
+@pytest.fixture(scope="module")
+def short_smooth() -> list[tuple[float, np.ndarray]]:
+    from monoslam.tools.io.synth import SynthOptions, generate
+
+    seq = generate(SynthOptions(width=320, height=240, frames=70, motion="smooth", seed=3))
+    return [(float(t), g) for t, g in seq.frames()], seq.camera
+
+
+@pytest.mark.parametrize("scale", [1.0, 1.5])
+def test_the_front_end_goes_on_in_the_new_frame(short_smooth, scale: float) -> None:
+    """A rigid change mid-run: the rest of the run is the original run moved by it (to
+    rounding: the filter is equivariant under rotations and translations). With a scale
+    the motion and depth priors are not scaled, so the runs differ a little; tracking goes
+    on without a re-initialisation."""
+    from monoslam.filters.config import FrontendConfig
+    from monoslam.filters.estimate import TrackingState
+    from monoslam.filters.frontend import Frontend
+
+    frames, camera = short_smooth
+    change = FrameChange(scale, quat_to_rotmat(rotvec_to_quat(np.array([0.4, -1.0, 0.3]))),
+                         np.array([1.0, -2.0, 0.5]))
+    plain = Frontend(camera, FrontendConfig())
+    ref = [plain.process(g, t, i).T_w_c for i, (t, g) in enumerate(frames)]
+    fe = Frontend(camera, FrontendConfig(), relocaliser=OffersOnce(change, 30))
+    out = [fe.process(g, t, i) for i, (t, g) in enumerate(frames)]
+    assert fe.n_frame_changes == 1 and fe.n_reinitialisations == 0
+    assert all(e.state == TrackingState.TRACKING for e in out[30:])
+    for i in range(30):
+        np.testing.assert_array_equal(out[i].T_w_c, ref[i])
+    err = [np.linalg.norm(out[i].T_w_c[:3, 3] - transform_pose(change, ref[i])[:3, 3])
+           for i in range(30, len(frames))]
+    rot = [np.linalg.norm(out[i].T_w_c[:3, :3] - transform_pose(change, ref[i])[:3, :3])
+           for i in range(30, len(frames))]
+    if scale == 1.0:
+        # measured: 0.6 um after 40 frames (rounding grows through the updates)
+        assert max(err) < 1e-5 and max(rot) < 1e-5, (max(err), max(rot))
+    else:
+        path = sum(np.linalg.norm(ref[i + 1][:3, 3] - ref[i][:3, 3]) for i in range(69))
+        # measured: 0.36 mm over a 16 cm path
+        assert max(err) < 0.01 * scale * path and max(rot) < 0.01, (max(err), path)
