@@ -7,7 +7,11 @@ takes the EKF's pose of that frame to the map's (loop-corrected) one. Every fram
 pose is moved by the correction interpolated in time between the keyframes around it
 (rotation on the geodesic, translation linear, scale geometric; before the first keyframe
 the first correction, after the last the last), as ``backends/offline.py`` does for the
-SE(3) corrections of the GTSAM backend.
+SE(3) corrections of the GTSAM backend. When the front end was re-anchored into the map's
+frame during the run (``loops.reanchor_ekf``), a frame is corrected only from keyframes of
+its own EKF frame (the change's times split the run): a correction interpolated between
+one before the change (the whole merge) and one after it (about the identity) would be
+neither.
 """
 
 from __future__ import annotations
@@ -36,17 +40,26 @@ def keyframe_corrections(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, lis
     return stamps, corr
 
 
-def corrected_poses(estimates: Sequence[Estimate], arrays: dict[str, np.ndarray]
-                    ) -> np.ndarray:
+def corrected_poses(estimates: Sequence[Estimate], arrays: dict[str, np.ndarray],
+                    frame_changes_s: Sequence[float] = ()) -> np.ndarray:
     """(N, 4, 4) every estimate's pose moved by the interpolated keyframe correction
-    (module docstring); the EKF poses unchanged when the map has no keyframe."""
-    stamps, corr = keyframe_corrections(arrays)
+    (module docstring); the EKF poses unchanged when the map has no keyframe.
+    ``frame_changes_s``: timestamps of the last frames before each re-anchoring of the
+    EKF (``KeyframeRelocaliser.summary()["ekf_frame_change_stamps_s"]``)."""
+    stamps_all, corr_all = keyframe_corrections(arrays)
     out = np.stack([np.asarray(e.T_w_c, dtype=np.float64) for e in estimates]) \
         if estimates else np.zeros((0, 4, 4))
-    if not corr:
-        return out
+    changes = np.sort(np.asarray(frame_changes_s, dtype=np.float64))
+    kf_frame = np.searchsorted(changes, stamps_all, side="left")  # EKF frame of each
+    by_frame = {int(v): (stamps_all[kf_frame == v],
+                         [c for c, k in zip(corr_all, kf_frame) if k == v])
+                for v in np.unique(kf_frame)}
     for n, est in enumerate(estimates):
         t = float(est.timestamp)
+        found = by_frame.get(int(np.searchsorted(changes, t, side="left")))
+        if found is None:  # no keyframe in this EKF frame: it is the map's own
+            continue
+        stamps, corr = found
         j = int(np.searchsorted(stamps, t, side="right"))
         if j == 0:
             C = corr[0]
@@ -95,7 +108,8 @@ def map_keyframes(arrays: dict[str, np.ndarray], estimates: Sequence[Estimate],
 
 
 def bundle_adjusted_poses(estimates: Sequence[Estimate], arrays: dict[str, np.ndarray],
-                          camera: CameraModel, config: BackendConfig
+                          camera: CameraModel, config: BackendConfig,
+                          frame_changes_s: Sequence[float] = ()
                           ) -> tuple[np.ndarray, str | None, int]:
     """Batch BA over the map's keyframes and points (:func:`map_keyframes`), started from
     the loop-corrected map; every frame then gets the loop correction and, on top, the
@@ -108,7 +122,7 @@ def bundle_adjusted_poses(estimates: Sequence[Estimate], arrays: dict[str, np.nd
     from .offline import corrected_poses as se3_corrected
     from .offline import smooth_keyframes
 
-    looped = corrected_poses(estimates, arrays)
+    looped = corrected_poses(estimates, arrays, frame_changes_s)
     keyframes = map_keyframes(arrays, estimates)
     run = smooth_keyframes(keyframes, camera, config, "batch")
     if not run.ok:

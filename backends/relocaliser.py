@@ -71,6 +71,8 @@ class KeyframeRelocaliser:
         self.n_dropped = 0
         self.ekf_frame = 0  # the version of the front end's world frame (ekf_frames.py)
         self.n_frame_changes = 0
+        self.frame_change_stamps_s: list[float] = []  # last frame before each change
+        self._last_stamp_s: float | None = None
         self.failed: str | None = None
         # The newest observe() times only: bounded, so a live camera's memory stays flat;
         # the summary's observe_ms_* cover the last OBSERVE_SAMPLES frames.
@@ -87,6 +89,7 @@ class KeyframeRelocaliser:
 
     def observe(self, gray: np.ndarray, estimate: Estimate) -> None:
         t0 = time.perf_counter()
+        self._last_stamp_s = float(estimate.timestamp)
         inp = (self.selector.consider(estimate, gray, self.ekf_frame)
                if self.failed is None else None)
         if inp is not None:
@@ -133,6 +136,8 @@ class KeyframeRelocaliser:
         self.ekf_frame = version
         self.selector.change_frame(S)
         self.n_frame_changes += 1
+        if self._last_stamp_s is not None:
+            self.frame_change_stamps_s.append(self._last_stamp_s)
         log.info("EKF re-anchored into the map's frame (version %d, scale %.3f)", version, S.s)
         return FrameChange(S.s, S.R, S.t)
 
@@ -156,6 +161,7 @@ class KeyframeRelocaliser:
         out.update(mode=self.mode, keyframes_dropped=self.n_dropped, failed=self.failed,
                    keyframes_loaded=self._n_loaded, first_run_kf_id=self._first_run_kf_id,
                    ekf_frame_changes=self.n_frame_changes,
+                   ekf_frame_change_stamps_s=list(self.frame_change_stamps_s),
                    observe_ms_median=float(np.median(ms)) if ms.size else 0.0,
                    observe_ms_p99=float(np.percentile(ms, 99)) if ms.size else 0.0,
                    # offline (lossless) this includes waiting for room in the worker's queue

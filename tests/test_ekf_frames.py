@@ -97,3 +97,25 @@ def test_after_a_merge_the_offered_frame_and_the_old_one_agree() -> None:
         inp = keyframe_input(seq, i, S_new_w.apply_pose(seq.pose(i)))
         plain.add(dataclasses.replace(inp, restart="new_map" if n == 0 else ""))
     assert plain.stats.reanchors == 1 and plain.take_frame_offer() is None
+
+
+def test_corrections_are_not_interpolated_across_a_change_of_frame() -> None:
+    """Keyframes before the change carry the merge (a 2 m shift), those after it none:
+    frames between the two are corrected from their own side only (interpolating gave
+    1.2 m errors for three frames on the kidnap-ahead loop)."""
+    from types import SimpleNamespace
+
+    from monoslam.backends.map_offline import corrected_poses
+
+    shift = np.eye(4)
+    shift[0, 3] = 2.0
+    stamps = np.array([0.0, 1.0, 2.0, 3.0])
+    arrays = {"kf_timestamp_s": stamps,
+              "kf_sim3": np.array([Sim3.from_pose(T).to_array()
+                                   for T in (shift, shift, np.eye(4), np.eye(4))]),
+              "kf_T_w_c_ekf": np.stack([np.eye(4)] * 4)}
+    estimates = [SimpleNamespace(timestamp=t, T_w_c=np.eye(4)) for t in (0.5, 1.2, 1.8, 2.5)]
+    x = corrected_poses(estimates, arrays, [1.5])[:, 0, 3]  # type: ignore[arg-type]
+    np.testing.assert_allclose(x, [2.0, 2.0, 0.0, 0.0], atol=1e-12)
+    blended = corrected_poses(estimates, arrays)[:, 0, 3]  # type: ignore[arg-type]
+    assert 0.1 < blended[1] < 1.9 and 0.1 < blended[2] < 1.9

@@ -155,6 +155,7 @@ def _map_method(run: Any, estimates: list[Any], stamps: np.ndarray, method: str,
     arrays = getattr(run, "map_arrays", None)
     summary = getattr(run, "keyframe_map", None) or {}
     map_ms = float(summary.get("insert_ms_total", 0.0))
+    changes = summary.get("ekf_frame_change_stamps_s", ())
     entry.update(keyframes=len(arrays["kf_id"]) if arrays is not None else 0,
                  loops_closed=int(summary.get("loops_closed", 0)), error=None,
                  backend_ms_total=map_ms, ms_per_frame=entry["frontend_ms_per_frame"]
@@ -163,9 +164,10 @@ def _map_method(run: Any, estimates: list[Any], stamps: np.ndarray, method: str,
         entry.update(error="the keyframe map did not run (keyframe_map.enabled)")
         return None
     if method == "loop":
-        return _trajectory(stamps, corrected_poses(estimates, arrays))
+        return _trajectory(stamps, corrected_poses(estimates, arrays, changes))
     t0 = time.perf_counter()
-    poses, error, n_points = bundle_adjusted_poses(estimates, arrays, run.camera, backend)
+    poses, error, n_points = bundle_adjusted_poses(estimates, arrays, run.camera, backend,
+                                                   changes)
     ba_ms = (time.perf_counter() - t0) * 1e3
     entry.update(error=error, landmarks=n_points, backend_ms_total=map_ms + ba_ms,
                  backend_optimise_ms=ba_ms,

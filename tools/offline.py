@@ -197,11 +197,12 @@ def corrected_trajectories(run: OfflineRun) -> dict[str, Trajectory]:
         mine = arrays["kf_id"] >= int(kmap.get("first_run_kf_id", 0))
         arrays = {k: arrays[k][mine] for k in ("kf_id", "kf_timestamp_s", "kf_sim3",
                                                "kf_T_w_c_ekf")}
-    out = {"loop": Trajectory.from_poses(stamps, corrected_poses(started, arrays))}
+    changes = kmap.get("ekf_frame_change_stamps_s", ())
+    out = {"loop": Trajectory.from_poses(stamps, corrected_poses(started, arrays, changes))}
     if loaded:
         return out
     poses, error, _ = bundle_adjusted_poses(started, run.map_arrays, run.camera,
-                                            BackendConfig())
+                                            BackendConfig(), changes)
     if error is None:
         out["map_ba"] = Trajectory.from_poses(stamps, poses)
     else:
