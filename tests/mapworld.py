@@ -16,6 +16,7 @@ import numpy as np
 from monoslam.backends.keyframe_map import KeyframeInput
 from monoslam.backends.map_config import KeyframeMapConfig
 from monoslam.backends.map_engine import MapEngine
+from monoslam.backends.sim3 import Sim3
 from monoslam.tools.io.synth import ROOM, SyntheticSequence, SynthOptions, generate
 from monoslam.tools.io.synth_motion import look_at_rotation
 from monoslam.tools.io.synth_scene import build_scene
@@ -63,6 +64,17 @@ def smooth_sequence(frames: int, seed: int = 1, width: int = 320,
 def keyframe_input(seq: SyntheticSequence, index: int, T_w_c: np.ndarray) -> KeyframeInput:
     return KeyframeInput(index, float(seq.stamps_s[index]), T_w_c, seq.render(index),
                          np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0))
+
+
+def add_moved_segment(engine: MapEngine, seq: SyntheticSequence, S_new_w: Sim3,
+                      indices: list[int], until_reanchored: bool = True) -> None:
+    """Feed ``engine`` the frames ``indices`` as a new map (the first keyframe restarts)
+    whose frame is the truth's moved by ``S_new_w``; stop after a re-anchoring."""
+    for n, i in enumerate(indices):
+        inp = keyframe_input(seq, i, S_new_w.apply_pose(seq.pose(i)))
+        engine.add(dataclasses.replace(inp, restart="new_map" if n == 0 else ""))
+        if until_reanchored and engine.stats.reanchors:
+            return
 
 
 def engine_from_poses(seq: SyntheticSequence, indices: list[int],

@@ -4,15 +4,13 @@ exactly once; and the engine's offer after a merge puts the EKF where the map is
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 from monoslam.backends.ekf_frames import EkfFrames
 from monoslam.backends.sim3 import Sim3
 from monoslam.filters.geometry import quat_to_rotmat
 
-from tests.mapworld import engine_from_poses, inline_config, keyframe_input, smooth_sequence
+from tests.mapworld import add_moved_segment, engine_from_poses, inline_config, smooth_sequence
 
 
 def _sim3(seed: int, scale: float) -> Sim3:
@@ -67,11 +65,7 @@ def test_after_a_merge_the_offered_frame_and_the_old_one_agree() -> None:
     seq = smooth_sequence(60, seed=1)
     engine = engine_from_poses(seq, list(range(0, 30, 6)), inline_config(reanchor_ekf=True))
     S_new_w = _sim3(2, 1.7)
-    for n, i in enumerate(range(30, 60, 6)):
-        inp = keyframe_input(seq, i, S_new_w.apply_pose(seq.pose(i)))
-        engine.add(dataclasses.replace(inp, restart="new_map" if n == 0 else ""))
-        if engine.stats.reanchors:
-            break
+    add_moved_segment(engine, seq, S_new_w, list(range(30, 60, 6)))
     assert engine.stats.reanchors == 1
     offer = engine.take_frame_offer()
     assert offer is not None and engine.take_frame_offer() is None
@@ -93,9 +87,7 @@ def test_after_a_merge_the_offered_frame_and_the_old_one_agree() -> None:
                                before.apply(np.array([0.0, 0.0, 2.0])), atol=1e-9)
     # without the option nothing is offered
     plain = engine_from_poses(seq, list(range(0, 30, 6)))
-    for n, i in enumerate(range(30, 60, 6)):
-        inp = keyframe_input(seq, i, S_new_w.apply_pose(seq.pose(i)))
-        plain.add(dataclasses.replace(inp, restart="new_map" if n == 0 else ""))
+    add_moved_segment(plain, seq, S_new_w, list(range(30, 60, 6)), until_reanchored=False)
     assert plain.stats.reanchors == 1 and plain.take_frame_offer() is None
 
 

@@ -10,7 +10,7 @@ from monoslam.backends.reanchor import Anchor, agree
 from monoslam.backends.sim3 import Sim3
 from monoslam.filters.geometry import quat_to_rotmat
 
-from tests.mapworld import engine_from_poses, inline_config, keyframe_input, smooth_sequence
+from tests.mapworld import add_moved_segment, engine_from_poses, inline_config, smooth_sequence
 
 
 def _sim3(seed: int, scale: float) -> Sim3:
@@ -23,11 +23,7 @@ def test_a_second_segment_in_another_frame_is_merged_back() -> None:
     seq = smooth_sequence(60, seed=1)
     engine = engine_from_poses(seq, list(range(0, 30, 6)))  # segment 0, the truth's frame
     S_new_w = _sim3(2, 1.7)  # the new map's frame: truth -> new (scale 1.7)
-    for n, i in enumerate(range(30, 60, 6)):
-        inp = keyframe_input(seq, i, S_new_w.apply_pose(seq.pose(i)))
-        engine.add(dataclasses.replace(inp, restart="new_map" if n == 0 else ""))
-        if engine.stats.reanchors:
-            break
+    add_moved_segment(engine, seq, S_new_w, list(range(30, 60, 6)))
     assert engine.stats.reanchors == 1
     assert {kf.segment for kf in engine.map.keyframes.values()} == {0}
     # every keyframe back in the truth's frame; measured: the scale 3.0 % off (the median
