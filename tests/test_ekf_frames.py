@@ -111,3 +111,39 @@ def test_corrections_are_not_interpolated_across_a_change_of_frame() -> None:
     np.testing.assert_allclose(x, [2.0, 2.0, 0.0, 0.0], atol=1e-12)
     blended = corrected_poses(estimates, arrays)[:, 0, 3]  # type: ignore[arg-type]
     assert 0.1 < blended[1] < 1.9 and 0.1 < blended[2] < 1.9
+
+
+def test_the_front_end_follows_the_map_through_the_relocaliser() -> None:
+    """The map frame moves under the EKF after frame 29 (as a merge moves it): the front
+    end takes the offer once (at the end of frame 30), goes on in the map's frame, and the
+    keyframes after it (tagged with the new version) land where the unmoved run's
+    keyframes would, moved."""
+    from monoslam.backends.relocaliser import KeyframeRelocaliser
+    from monoslam.filters.config import FrontendConfig
+    from monoslam.filters.frontend import Frontend
+
+    seq = smooth_sequence(50, seed=3)
+    frames = list(seq.frames())
+    plain = Frontend(seq.camera, FrontendConfig())
+    ref = [plain.process(g, float(t), i).T_w_c for i, (t, g) in enumerate(frames)]
+    S = Sim3(1.3, quat_to_rotmat(np.array([0.9, 0.1, -0.3, 0.2]) / np.linalg.norm(
+        [0.9, 0.1, -0.3, 0.2])), np.array([0.5, -1.0, 2.0]))
+    reloc = KeyframeRelocaliser(seq.camera, inline_config(reanchor_ekf=True))
+    fe = Frontend(seq.camera, FrontendConfig(), relocaliser=reloc)
+    out = []
+    for i, (t, g) in enumerate(frames):
+        out.append(fe.process(g, float(t), i).T_w_c)
+        if i == 29:
+            reloc._engine.ekf_frames.moved(S, offer=True)
+    assert fe.n_frame_changes == 1 and reloc.ekf_frame == 1
+    assert reloc.frame_change_stamps_s == [float(frames[30][0])]
+    assert reloc.summary()["ekf_frame_changes"] == 1 and reloc.take_frame_change() is None
+    np.testing.assert_array_equal(out[30], ref[30])
+    for i in range(31, len(frames)):  # measured: 0.20 mm at most (keyframes 0.07 mm)
+        np.testing.assert_allclose(out[i][:3, 3], S.apply_pose(ref[i])[:3, 3], atol=2e-3)
+    later = [kf for kf in reloc._engine.map.keyframes.values() if kf.frame_index >= 30]
+    assert later
+    for kf in later:
+        np.testing.assert_allclose(kf.S_w_c.t, S.apply_pose(ref[kf.frame_index])[:3, 3],
+                                   atol=2e-3)
+    reloc.close()
