@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 
 from .configuration import setting
 from .detection import DetectionConfig
+from .first_motion import FirstMotionConfig
 from .health import HealthConfig
 from .inverse_depth import FeatureInitConfig
 from .iterated import IteratedConfig
@@ -67,6 +68,7 @@ class FrontendConfig:
     patches: PatchConfig = field(default_factory=PatchConfig)
     search: SearchConfig = field(default_factory=SearchConfig)
     klt: KltConfig = field(default_factory=KltConfig)
+    first_motion: FirstMotionConfig = field(default_factory=FirstMotionConfig)
     ransac: RansacConfig = field(default_factory=RansacConfig)
     jcbb: JcbbConfig = field(default_factory=JcbbConfig)
     iterated: IteratedConfig = field(default_factory=IteratedConfig)  # jcbb/gate updates

@@ -5,6 +5,8 @@ This module only orchestrates; each stage is a function over the frame's working
 ``filters/README.md``. Per processed frame (Davison et al. 2007; Civera et al. 2010; Liu et
 al. 2014):
 
+0. on the first frame of a targetless map, replace the rest prior on the velocity by
+   the two-view motion of the first frame pair when it shows parallax (``first_motion``);
 1. predict the camera with the constant-velocity model (``motion.predict``);
 2. predict every feature's pixel and innovation covariance S (``frame.predict_frame``);
 3. select the features to search and search them by NCC inside their chi2 gates
@@ -39,6 +41,7 @@ from .config import FrontendConfig
 from .delayed_init import DelayedInitialiser
 from .estimate import Estimate, FeatureReport, TrackingState
 from .features import FeatureStore
+from .first_motion import first_motion, velocity_prior
 from .frame import FrameFeatures, predict_frame, predict_pixels
 from .geometry import pose_matrix, rotmat_to_quat
 from .health import HealthMonitor
@@ -111,6 +114,7 @@ class Frontend:
         self.n_relocalisations = 0
         self.n_klt_priors = 0  # frames searched with the KLT search prior
         self.n_klt_recoveries = 0  # frames re-predicted by Liu's KLT recovery
+        self.n_first_motions = 0  # maps whose first velocity came from two views
         self.reset()
 
     @property
@@ -131,6 +135,7 @@ class Frontend:
         self.n_processed = 0  # the front end's clock: frames processed since reset
         self._started = False  # a map has been started since reset
         self._relocalise_until_s: float | None = None  # relocalising until this time
+        self._at_rest_since: int | None = None  # targetless map started on this frame
 
     def _drop_map(self) -> None:
         """No filter until a later frame starts one (reset, or tracking lost)."""
@@ -307,6 +312,7 @@ class Frontend:
                 return True
         store = self._new_store(T_w_c, GAUGE_POSE_SIGMA, GAUGE_POSE_SIGMA)
         self._top_up(store, gray, frame_no)
+        self._at_rest_since = frame_no
         return True
 
     def _start_from_relocalisation(self, gray: np.ndarray, frame_no: int,
@@ -365,6 +371,10 @@ class Frontend:
         store, cfg = self.store, self.config
         state = store.state
         t = time.perf_counter()
+        if self._at_rest_since is not None:
+            if self._at_rest_since == frame_no - 1 and cfg.first_motion.enabled:
+                self._set_first_velocity(gray, dt_s)
+            self._at_rest_since = None
         before_predict = state.camera_rows() if cfg.klt_recovery else None
         motion_cfg = self.motion_models.predict(state.x_v, dt_s)
         motion.predict(state, dt_s, motion_cfg)
@@ -419,6 +429,25 @@ class Frontend:
             vis = np.flatnonzero(post.visible & ~frame.accepted)
             store.record_estimated_pixels(post.feature_ids[vis], post.uv_px[vis], frame_no)
         return frame
+
+    def _set_first_velocity(self, gray: np.ndarray, dt_s: float) -> None:
+        """On the first frame after a targetless start: the velocity prior from the
+        two-view motion of the start frame and this one (``first_motion``), or the rest
+        prior kept when the flow shows no parallax."""
+        assert self.state is not None and self._prev_gray is not None
+        cfg = self.config
+        found = first_motion(self._prev_gray, gray, self.camera, cfg.first_motion, cfg.klt)
+        if found is None:
+            return
+        prior = velocity_prior(found, self.state.x_v[3:7], dt_s, cfg.features.rho0_inv_m,
+                               cfg.sigma_pixel, float(np.sqrt(self.camera.fx * self.camera.fy)),
+                               cfg.sigma_v_init_mps, cfg.sigma_omega_init_radps,
+                               cfg.first_motion)
+        self.state.replace_velocity_prior(prior.v_w, prior.omega_c, prior.P)
+        self.n_first_motions += 1
+        log.debug("first velocity from two views: |v| %.3f m/s, |omega| %.3f rad/s, "
+                  "%d inliers, parallax %.1f px", float(np.linalg.norm(prior.v_w)),
+                  float(np.linalg.norm(prior.omega_c)), found.n_inliers, found.parallax_px)
 
     # ------------------------------------------------------------------ output
     def _T_w_c(self) -> np.ndarray:

@@ -327,6 +327,22 @@ class FilterState:
         self._by_id[feature_id] = new_slot
         self._slots = [new_slot if s.feature_id == feature_id else s for s in self._slots]
 
+    def replace_velocity_prior(self, v_w: np.ndarray, omega_c: np.ndarray,
+                               P_vel: np.ndarray) -> None:
+        """Replace the camera's velocity (v_w (3,), omega_c (3,)) by an independent prior
+        with covariance ``P_vel`` (6, 6), v_w first: the rows and columns of x_v[7:13]
+        get zero cross-covariance with the rest of the state. Meant for a velocity that
+        has not been predicted or updated since the map started (then it is correlated
+        with nothing and this replaces one prior by another, first_motion)."""
+        P_vel = np.asarray(P_vel, dtype=np.float64).reshape(6, 6)
+        vel = slice(7, CAMERA_DIM)
+        n = self._n
+        self._x[7:10] = np.asarray(v_w, dtype=np.float64).reshape(3)
+        self._x[10:13] = np.asarray(omega_c, dtype=np.float64).reshape(3)
+        self._P[vel, :n] = 0.0
+        self._P[:n, vel] = 0.0
+        self._P[vel, vel] = 0.5 * (P_vel + P_vel.T)
+
     def apply_camera_transition(
         self, x_v_new: np.ndarray, F: np.ndarray, Q: np.ndarray
     ) -> None:
