@@ -23,9 +23,12 @@ from .selection import select_for_search
 def search_frame(frame: FrameFeatures, gray: np.ndarray, store: FeatureStore,
                  camera: CameraModel, search: SearchConfig, patches: PatchConfig,
                  max_searched: int) -> None:
-    """Select the features to search and search them inside ``frame.gates`` around
-    ``frame.gate_centres``; fills
-    ``frame.selected`` and ``frame.search`` (the store's layout must be the frame's)."""
+    """Select at most ``max_searched`` of the frame's N features and search them in
+    ``gray`` ((H, W) uint8) inside ``frame.gates`` ((N, 2, 2) innovation covariances of
+    the search gates) around ``frame.gate_centres`` ((N, 2) px). Fills
+    ``frame.selected`` ((N,) bool) and ``frame.search`` (a ``SearchResult`` with one row
+    per feature: ``found`` (N,), ``uv_px`` (N, 2), ``score`` (N,), ``searched`` (N,),
+    ``ambiguous`` (N,)). The store's layout must be the frame's."""
     assert frame.is_current(store), "the working set was built for another layout"
     pred = frame.pred
     gates = frame.gates

@@ -62,10 +62,16 @@ def klt_probe(
     is ``motion.impulse_between(state.x_v, probe.x_v, dt_s)`` (Liu et al. 2014).
 
     Args:
-        state: the filter *before* this frame's prediction (not modified).
+        state: the filter *before* this frame's prediction (not modified): x (n,), P (n, n).
+        camera: the camera model.
         feature_ids: (N,) features tracked from the previous frame.
-        uv_klt_px: (N, 2) their KLT positions in this frame.
+        uv_klt_px: (N, 2) their KLT positions in this frame, px.
         ok: (N,) bool, which tracks converged.
+        dt_s: time since the previous processed frame, s.
+        config: the front-end configuration.
+        rng: RANSAC's generator.
+    Returns:
+        the updated copy (its x_v (13,) is the camera the tracks measured), or None.
     """
     probe = state.copy()
     # the widest of the motion models, inflated: a jolt must fit inside the probe's gates
@@ -86,15 +92,19 @@ def klt_probe(
 
 
 def needs_recovery(frame: FrameFeatures, min_measured: int, trigger_ratio: float) -> bool:
-    """Active search failed: enough features searched, fewer than ``trigger_ratio`` found."""
+    """Active search failed: at least ``min_measured`` of the frame's N features searched
+    (``frame.search.searched`` (N,) bool), fewer than ``trigger_ratio`` of them found
+    (``frame.search.found`` (N,) bool)."""
     n_searched = int(frame.search.searched.sum())
     n_found = int(frame.search.found.sum())
     return n_searched >= min_measured and n_found < trigger_ratio * n_searched
 
 
 def gates_are_wide(frame: FrameFeatures, gate_chi2: float, box_px: float) -> bool:
-    """The median gate box side (the larger of its two) of the features predicted in
-    view exceeds ``box_px``: the prediction is too uncertain to search cheaply."""
+    """The median gate box side (the larger of its two, px) of the features predicted in
+    view (``frame.pred.visible`` (N,) bool, gates ``frame.S`` (N, 2, 2) at the chi2
+    quantile ``gate_chi2``) exceeds ``box_px``: the prediction is too uncertain to search
+    cheaply."""
     vis = frame.pred.visible
     if not vis.any():
         return False
@@ -177,9 +187,13 @@ def klt_recover(ctx: KltContext, motion_config: MotionConfig) -> FrameFeatures |
     noise, predict again (with ``motion_config``, this frame's motion model,
     ``motion_models``) and search again.
 
+    Args:
+        ctx: the frame's KLT context (images (H, W) uint8, the store, the camera rows
+            before this frame's prediction: x_v (13,), P rows (13, n)).
+        motion_config: this frame's motion model.
     Returns:
-        the new, searched working set, or None (the state then holds the ordinary
-        prediction).
+        the new, searched working set (N features: ``search.uv_px`` (N, 2), ...), or
+        None (the state then holds the ordinary prediction).
     """
     probe = _probe_from_tracks(ctx)
     if probe is None:
@@ -197,8 +211,9 @@ def klt_search_prior(frame: FrameFeatures, ctx: KltContext) -> bool:
     """The KLT search prior (module docstring) on this frame's working set ``frame``
     (the ordinary prediction, which stays the filter's prior): search centred on the
     probe's predicted pixels inside the probe's gates, S_probe + ``klt.prior_floor_px``^2
-    I (the prediction and S where the probe has none). Returns False, with ``frame``
-    untouched and unsearched, when the probe failed."""
+    I (the prediction and S where the probe has none): sets ``frame.uv_search`` (N, 2)
+    px and ``frame.S_search`` (N, 2, 2) for its N features, then searches. Returns
+    False, with ``frame`` untouched and unsearched, when the probe failed."""
     probe = _probe_from_tracks(ctx)
     if probe is None:
         return False

@@ -44,7 +44,9 @@ class OutlierRejection(Protocol):
 
     def update(self, state: FilterState, camera: CameraModel, frame: FrameFeatures,
                rng: np.random.Generator) -> np.ndarray:
-        """(N,) bool, the rows of ``frame`` accepted and used by the update."""
+        """Update ``state`` (n,) / (n, n) with the inliers among the found, visible rows of
+        ``frame`` (N features: ``frame.search.uv_px`` (N, 2), ``frame.pred``, ``frame.S``
+        (N, 2, 2)). Returns (N,) bool, the rows accepted and used by the update."""
         ...
 
 
@@ -53,6 +55,8 @@ class _Strategy:
 
     def update(self, state: FilterState, camera: CameraModel, frame: FrameFeatures,
                rng: np.random.Generator) -> np.ndarray:
+        """(N,) bool accepted rows of ``frame`` (N features), see
+        :meth:`OutlierRejection.update`."""
         matched = np.asarray(frame.search.found & frame.pred.visible)
         accepted = np.zeros(frame.n, dtype=bool)
         if matched.any():
@@ -61,7 +65,8 @@ class _Strategy:
 
     def _inliers(self, state: FilterState, camera: CameraModel, frame: FrameFeatures,
                  matched: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Rows (M,) int accepted, after updating ``state`` with them."""
+        """Rows (M,) int accepted among ``matched`` (N,) bool, after updating ``state``
+        with them."""
         raise NotImplementedError
 
 
@@ -73,6 +78,7 @@ class _SingleUpdate(_Strategy):
         self.iterated = iterated
 
     def keep(self, state: FilterState, frame: FrameFeatures, matched: np.ndarray) -> np.ndarray:
+        """(N,) bool: the rows of ``matched`` (N,) bool to update with (here all)."""
         return matched
 
     def _inliers(self, state: FilterState, camera: CameraModel, frame: FrameFeatures,
@@ -100,6 +106,8 @@ class JcbbRejection(_SingleUpdate):
         self.config = config
 
     def keep(self, state: FilterState, frame: FrameFeatures, matched: np.ndarray) -> np.ndarray:
+        """(N,) bool: the rows of ``matched`` (N,) bool in the largest jointly compatible
+        set."""
         return matched & jcbb_matches(state, frame.pred, frame.search.uv_px, matched,
                                       self.sigma_px, self.config).compatible
 
@@ -146,8 +154,10 @@ def make_rejection(config: FrontendConfig) -> OutlierRejection:
 
 def reject_and_update(frame: FrameFeatures, state: FilterState, camera: CameraModel,
                       strategy: OutlierRejection, rng: np.random.Generator) -> None:
-    """Run the strategy; fill ``frame.accepted`` and ``frame.nis_mean`` (mean NIS of the
-    accepted matches at the prior prediction, for the health monitor)."""
+    """Run the strategy on ``frame`` (N features) and update ``state``; fill
+    ``frame.accepted`` (N,) bool and ``frame.nis_mean`` (float, the mean NIS of the
+    accepted matches at the prior prediction ``frame.pred.uv_px`` (N, 2) with ``frame.S``
+    (N, 2, 2), for the health monitor; None when nothing was accepted)."""
     frame.accepted = strategy.update(state, camera, frame, rng)
     if frame.accepted.any():
         rows = np.flatnonzero(frame.accepted)
