@@ -125,7 +125,7 @@ def convert_low_linearity(store: FeatureStore, threshold: float) -> None:
         store.convert(fid, FeatureKind.XYZ, p_w, dp_dy)
 
 
-def inverse_depth_prior(store: FeatureStore, pred: MeasurementPrediction,
+def inverse_depth_prior(pred: MeasurementPrediction,
                         config: FrontendConfig) -> tuple[float, float]:
     """Prior (rho0, sigma_rho) of a new inverse-depth feature, 1/m.
 
@@ -138,22 +138,24 @@ def inverse_depth_prior(store: FeatureStore, pred: MeasurementPrediction,
     translation underestimated threefold). Without XYZ features the configured prior
     holds (its value then sets the map's arbitrary scale).
 
-    Known flaw, kept so that the runs stay as they were (fixing it changes the real
-    sequences' trajectories, e.g. TUM fr3/teddy, whose ATE moves by a seed-dependent
-    amount either way): ``pred`` may predate this frame's conversions, and a feature converted
-    to XYZ since then contributes the z of its inverse-depth prediction, which is the depth
-    times rho (~1), not its depth. Using ``pred.sizes == 3`` instead of the current kind
-    fixes it.
+    ``pred`` may predate this frame's conversions: the kinds are the prediction's own
+    (``pred.sizes == 3``), because the z of a feature converted to XYZ since then is that
+    of its inverse-depth prediction, the depth times rho, not its depth (reading the
+    current kind, as before, mixed those in: KITTI clip front-end seeds 0-9 with the
+    first-velocity estimate, median / worst ATE 0.30 / 15.9 % either way; TUM teddy at
+    30 / 15 / 10 Hz medians 0.77 / 0.96 / 1.23 % before, 0.88 / 0.95 / 1.02 % after, worst
+    16.3 % at 10 Hz before, 1.97 % after).
+
+    Args:
+        pred: a prediction of (some of) its features: ``p_c`` (N, 3), ``visible`` (N,),
+            ``sizes`` (N,) (3 XYZ, 6 inverse depth).
+        config: the front-end configuration.
     """
     cfg = config.features
     if not config.adaptive_depth_prior:
         return cfg.rho0_inv_m, cfg.sigma_rho_inv_m
-    depths = [
-        float(pred.p_c[row, 2])
-        for row, fid in enumerate(pred.feature_ids)
-        if pred.visible[row] and store.kind(int(fid)) == FeatureKind.XYZ
-    ]
-    if len(depths) < 3:
+    depths = pred.p_c[np.asarray(pred.visible, bool) & (pred.sizes == 3), 2]
+    if depths.size < 3:
         return cfg.rho0_inv_m, cfg.sigma_rho_inv_m
     rho0 = 1.0 / max(float(np.median(depths)), 1e-6)
     return rho0, rho0 * cfg.sigma_rho_inv_m / cfg.rho0_inv_m
@@ -186,7 +188,7 @@ def add_new_features(
             if n_wanted <= 0:
                 return
     corners = detect_corners(gray, n_wanted, avoid, config.detection, rng)
-    rho0, sigma_rho = inverse_depth_prior(store, pred, config)
+    rho0, sigma_rho = inverse_depth_prior(pred, config)
     T_w_c = pose_matrix(state.x_v[0:3], state.x_v[3:7])
     for uv in corners[:n_wanted]:
         appearance = make_appearance(gray, uv, camera, T_w_c, config.patches)
