@@ -106,7 +106,7 @@ class MappedFrontend:
         self._save_period_s = save_period_s
         self.loaded = loaded
         self._summary: dict[str, Any] = {}
-        self._saved_signature: tuple[int, int, int] | None = None
+        self._saved_signature: tuple[int, int, int, int] | None = None
         self.saves = 0
         self.save_errors = 0
         self.last_save_keyframes = 0
