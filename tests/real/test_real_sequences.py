@@ -1,8 +1,8 @@
 """Regression pins on the three real sequences of ``../shared/data`` (``make test-real``).
 
 Each figure is pinned to what the front end measured at the commit that set it (the
-figures of the README's real-sequence table, re-pinned after the robust-tracking and
-keyframe-map work; defaults, keyframe map on), within 5 % of its value either
+figures of the README's real-sequence table, re-pinned after the first-velocity
+estimate; defaults, keyframe map on), within 5 % of its value either
 way (the runs are deterministic: a change means the tracker changed). When the tracker
 is changed on purpose, re-measure with::
 
@@ -29,10 +29,10 @@ TOLERANCE = 0.05  # relative, either way
 
 # sequence folder, config file (repository-relative) or None, pinned summary figures
 PINS: dict[str, tuple[str | None, dict[str, float]]] = {
-    "tum_fr3_teddy": (None, {"tracked_fraction": 0.985, "ate_percent_of_path": 0.7812,
+    "tum_fr3_teddy": (None, {"tracked_fraction": 0.985, "ate_percent_of_path": 1.0244,
                              "reinitialisations": 0}),
-    # KITTI tracks with the defaults now but is inaccurate (README): the pin detects change
-    "kitti06_clip": (None, {"tracked_fraction": 0.9804, "ate_percent_of_path": 13.18,
+    # KITTI with the defaults and the first-velocity estimate (README: seed-dependent)
+    "kitti06_clip": (None, {"tracked_fraction": 0.9804, "ate_percent_of_path": 0.6718,
                             "reinitialisations": 0}),
     "handheld_desk": (None, {"tracked_fraction": 0.9916, "reinitialisations": 0}),
 }
