@@ -46,8 +46,8 @@ class MapWorkerError(RuntimeError):
 
 def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: Any,
            background: bool, log_level: int = logging.INFO,
-           parent_pid: int | None = None) -> None:
-    """The worker loop; ends on "stop" or when ``parent_pid`` is no longer its parent."""
+           watch_parent: bool = False) -> None:
+    """The worker loop; ends on "stop" or, when ``watch_parent``, once its parent is gone."""
     from threadpoolctl import threadpool_limits
 
     configure_process_logging(log_level)  # spawned: the root logger starts unconfigured
@@ -64,7 +64,7 @@ def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: A
     add_errors = 0
     outbox.put(("ready", None))
     while True:
-        msg = next_message(inbox, parent_pid, "map worker", outbox)
+        msg = next_message(inbox, watch_parent, "map worker", outbox)
         if msg is None:  # the parent is gone
             return
         op = msg[0]
@@ -107,7 +107,7 @@ class MapWorker:
         self._process = ctx.Process(target=_serve, args=(camera, config, self._inbox,
                                                          self._outbox, not lossless,
                                                          parent_logging_level(),
-                                                         os.getpid()),
+                                                         True),
                                     daemon=True, name="monoslam-keyframe-map")
         self._process.start()
         self._ready = False

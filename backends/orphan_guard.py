@@ -3,17 +3,21 @@
 A spawned worker (the keyframe map's ``MapWorker``, the ``BackendWorker``) is a daemon of
 its parent: it is terminated when the parent exits normally, but a SIGKILLed (or crashed)
 parent runs no clean-up, and a worker blocked on its queue would run on forever, orphaned.
-So the worker waits for its next message in short slices and checks between them that its
-parent is still the one that started it (``os.getppid()``: an orphan is re-parented to
-init or a sub-reaper, so the parent pid changes). It notices within ``poll_s`` while idle,
-and after the call in progress while busy.
+So the worker waits for its next message in short slices and checks between them whether
+its parent is still alive, on the parent's sentinel (``multiprocessing.parent_process()
+.sentinel``: the read end of a pipe whose write end only the parent holds, so it becomes
+readable, at EOF, when the parent dies, however it dies). This works with every start
+method: comparing ``os.getppid()`` with the parent's pid would not, since under
+``forkserver`` the child's parent is the fork server. It notices within ``poll_s`` while
+idle, and after the call in progress while busy.
 """
 
 from __future__ import annotations
 
 import logging
-import os
+import multiprocessing as mp
 import queue
+from multiprocessing.connection import wait
 from typing import Any
 
 log = logging.getLogger(__name__)
@@ -21,25 +25,34 @@ log = logging.getLogger(__name__)
 POLL_S = 0.5
 
 
-def parent_alive(parent_pid: int | None) -> bool:
-    """True while ``parent_pid`` (None: not watched, e.g. a worker thread) is this
-    process's parent."""
-    return parent_pid is None or os.getppid() == parent_pid
+def parent_sentinel(watch_parent: bool) -> int | None:
+    """The sentinel of this process's multiprocessing parent; None when not watched
+    (``watch_parent`` False, e.g. a worker thread) or when this process was not started by
+    :mod:`multiprocessing` (nothing to watch)."""
+    parent = mp.parent_process() if watch_parent else None
+    return None if parent is None else int(parent.sentinel)
 
 
-def next_message(inbox: Any, parent_pid: int | None, who: str, *others: Any,
+def parent_alive(sentinel: int | None) -> bool:
+    """True while the parent whose ``sentinel`` (from :func:`parent_sentinel`; None: not
+    watched) is given lives: its sentinel is not yet readable."""
+    return sentinel is None or not wait([sentinel], timeout=0)
+
+
+def next_message(inbox: Any, watch_parent: bool, who: str, *others: Any,
                  poll_s: float = POLL_S) -> Any:
     """The next item of ``inbox`` (a multiprocessing or ``queue`` Queue), waiting as long
-    as it takes while the parent lives. None when the parent is gone: then it is logged
-    as ``who``'s exit, and ``inbox`` and the ``others`` queues are abandoned (not flushed
-    at exit: their reader is dead, and joining a feeder thread on a full pipe would
-    hang). The workers' messages are never None."""
-    while parent_alive(parent_pid):
+    as it takes while the parent lives (watched only when ``watch_parent``). None when the
+    parent is gone: then it is logged as ``who``'s exit, and ``inbox`` and the ``others``
+    queues are abandoned (not flushed at exit: their reader is dead, and joining a feeder
+    thread on a full pipe would hang). The workers' messages are never None."""
+    sentinel = parent_sentinel(watch_parent)
+    while parent_alive(sentinel):
         try:
             return inbox.get(timeout=poll_s)
         except queue.Empty:
             continue
-    log.warning("%s: parent process %s is gone; exiting", who, parent_pid)
+    log.warning("%s: its parent process is gone; exiting", who)
     for q in (inbox, *others):
         cancel = getattr(q, "cancel_join_thread", None)
         if cancel is not None:

@@ -23,7 +23,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import multiprocessing as mp
-import os
 import queue
 import threading
 import time
@@ -90,9 +89,9 @@ class BackendSnapshot:
 
 
 def _serve(camera: CameraModel, config: BackendConfig, inbox: Any, outbox: Any,
-           optimise_every: int, pin_blas: bool, parent_pid: int | None = None) -> None:
+           optimise_every: int, pin_blas: bool, watch_parent: bool = False) -> None:
     """The worker loop (in the child process or the worker thread); a child process
-    ends when ``parent_pid`` is no longer its parent (:mod:`.orphan_guard`)."""
+    (``watch_parent``) ends once its parent is gone (:mod:`.orphan_guard`)."""
     if pin_blas:
         try:
             from threadpoolctl import threadpool_limits
@@ -110,7 +109,7 @@ def _serve(camera: CameraModel, config: BackendConfig, inbox: Any, outbox: Any,
     error: str | None = None
     stop = False
     while not stop:
-        item = next_message(inbox, parent_pid, "backend worker", outbox)
+        item = next_message(inbox, watch_parent, "backend worker", outbox)
         if item is None:  # the parent is gone
             return
         batch: list[Keyframe] = []
@@ -210,8 +209,7 @@ class BackendWorker:
             ctx = mp.get_context("spawn")
             self._inbox: Any = ctx.Queue(maxsize=config.queue_size)
             self._outbox: Any = ctx.Queue()
-            args = (camera, config, self._inbox, self._outbox, optimise_every, True,
-                    os.getpid())
+            args = (camera, config, self._inbox, self._outbox, optimise_every, True, True)
             self._runner: Any = ctx.Process(target=_serve, args=args, daemon=True,
                                             name="monoslam-backend")
         else:
@@ -221,6 +219,14 @@ class BackendWorker:
             self._runner = threading.Thread(target=_serve, args=args, daemon=True,
                                             name="monoslam-backend")
         self._runner.start()
+
+    @property
+    def pid(self) -> int | None:
+        """The worker process's id; None for a worker thread."""
+        if isinstance(self._runner, mp.process.BaseProcess):
+            pid: int | None = self._runner.pid
+            return pid
+        return None
 
     # ------------------------------------------------------------------ front-end side
     def submit(self, estimate: Estimate) -> bool:

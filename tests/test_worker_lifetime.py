@@ -11,7 +11,8 @@ import time
 from pathlib import Path
 
 import pytest
-from monoslam.backends.orphan_guard import next_message, parent_alive
+from monoslam.backends import orphan_guard
+from monoslam.backends.orphan_guard import next_message, parent_alive, parent_sentinel
 
 # The parent: starts one worker, waits until it answers, prints its pid, then sleeps
 # (bounded, so a failed test leaves nothing running for long).
@@ -30,7 +31,7 @@ else:
     from monoslam.backends.worker import BackendWorker
     worker = BackendWorker(camera, BackendConfig(kind="isam2", worker="process"))
     worker.wait_ready()
-    pid = worker._runner.pid
+    pid = worker.pid
 print(pid, flush=True)
 time.sleep(60)
 """
@@ -69,14 +70,60 @@ def test_worker_exits_when_its_parent_is_killed(kind: str) -> None:
             os.kill(worker_pid, signal.SIGKILL)
 
 
-def test_next_message_gives_none_once_the_parent_is_not_ours() -> None:
+class _FakeParent:
+    def __init__(self, sentinel: int) -> None:
+        self.sentinel = sentinel
+
+
+def test_next_message_gives_none_once_the_parent_is_gone(
+        monkeypatch: pytest.MonkeyPatch) -> None:
     import queue
 
     q: queue.Queue[int] = queue.Queue()
     q.put(3)
-    assert next_message(q, os.getppid(), "test", poll_s=0.01) == 3
-    q.put(4)
-    assert next_message(q, None, "test", poll_s=0.01) == 4  # a thread's worker: not watched
-    assert parent_alive(None) and parent_alive(os.getppid())
-    q.put(5)  # waiting, but the parent is not the one given: gone
-    assert next_message(q, os.getppid() + 10_000_000, "test", poll_s=0.01) is None
+    assert next_message(q, True, "test", poll_s=0.01) == 3  # pytest: no mp parent to watch
+    read_fd, write_fd = os.pipe()  # a parent's sentinel: EOF once its write end closes
+    try:
+        monkeypatch.setattr(orphan_guard.mp, "parent_process", lambda: _FakeParent(read_fd))
+        q.put(4)
+        assert next_message(q, True, "test", poll_s=0.01) == 4  # the parent lives
+        assert parent_alive(parent_sentinel(True))
+        q.put(5)
+        assert next_message(q, False, "test", poll_s=0.01) == 5  # a thread: not watched
+        assert parent_sentinel(False) is None and parent_alive(None)
+        os.close(write_fd)  # the parent dies
+        write_fd = -1
+        assert not parent_alive(parent_sentinel(True))
+        q.put(6)  # waiting, but the parent is gone
+        assert next_message(q, True, "test", poll_s=0.01) is None
+    finally:
+        os.close(read_fd)
+        if write_fd >= 0:
+            os.close(write_fd)
+
+
+def _child_waits(inbox: object, outbox: object) -> None:
+    """A worker's loop in a child process: the next message, or "gone" when the guard
+    gives up on its parent."""
+    item = next_message(inbox, True, "test child", poll_s=0.05)
+    outbox.put("gone" if item is None else item)  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("method", ["forkserver", "spawn"])
+def test_a_healthy_worker_waits_for_its_message_under_any_start_method(method: str) -> None:
+    """Under forkserver the child's parent pid is the fork server's, not the process that
+    started it: a guard on ``os.getppid()`` would end a healthy worker at once."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context(method)
+    inbox, outbox = ctx.Queue(), ctx.Queue()
+    child = ctx.Process(target=_child_waits, args=(inbox, outbox), daemon=True)
+    child.start()
+    try:
+        time.sleep(0.5)  # several of the child's poll slices
+        inbox.put("hello")
+        assert outbox.get(timeout=30) == "hello"
+    finally:
+        child.join(timeout=10)
+        if child.is_alive():
+            child.kill()
