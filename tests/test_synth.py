@@ -19,9 +19,10 @@ from monoslam.tools.io.synth import (
     SyntheticSequence,
     SynthOptions,
     generate,
+    motion_stage,
     write_sequence,
 )
-from monoslam.tools.io.synth_motion import MOTIONS
+from monoslam.tools.io.synth_motion import MOTIONS, CameraMotion, Rewound
 from monoslam.tools.io.synth_scene import Box
 from monoslam.tools.io.trajectory import read_tum
 
@@ -369,22 +370,56 @@ def test_kidnap_back_resumes_the_walk_where_it_was_before_the_dark() -> None:
     np.testing.assert_allclose(P1[:61], P0[:61], atol=1e-12)  # untouched before
     # from the last dark frame on, frame k is the plain walk's frame k - 60: the first
     # lit frame 80 is the place of frame 20, lit and mapped long before
-    np.testing.assert_allclose(P1[79:], P0[19:60], atol=1e-9)
+    np.testing.assert_allclose(P1[80:], P0[20:60], atol=1e-9)
+    # the last dark frame: the landing place (its stamp is rounded to 1 us, the clamp of
+    # the warp in the dark is not)
+    np.testing.assert_allclose(P1[79], P0[19], atol=1e-6)
     np.testing.assert_array_equal(seq.render(80), plain.render(20))
     steps = np.linalg.norm(np.diff(P1[:, :3, 3], axis=0), axis=1)
     assert steps.max() < 0.2  # walked back along the path in the dark, not teleported
     assert np.linalg.norm(P1[80, :3, 3] - P0[80, :3, 3]) > 0.1  # it did move
     other = generate(SynthOptions(kidnap=(60, 20), kidnap_back=30, **base))
-    np.testing.assert_allclose(other.groundtruth.poses()[79:], P0[49:90], atol=1e-9)
+    np.testing.assert_allclose(other.groundtruth.poses()[79:], P0[49:90], atol=1e-6)
     ahead = generate(SynthOptions(kidnap=(60, 20), kidnap_back=-10, **base))
     # (stamps are rounded to 1 us, so the shifted times differ by up to that)
     np.testing.assert_allclose(ahead.groundtruth.poses()[79:110], P0[89:120], atol=1e-6)
     for bad in [{"kidnap_back": 19}, {"kidnap_back": 80}, {"kidnap_to": "up"},
+                {"kidnap_back": 20},  # would land on frame 60, the first dark one
                 {"kidnap_back": 30, "kidnap_to": "across"}]:
         with pytest.raises(ValueError, match=r"synth\.kidnap_(back|to)"):
             SynthOptions(kidnap=(60, 20), **bad, **base)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"synth\.kidnap_back"):
         SynthOptions(kidnap_back=30, **base)  # no kidnap
+    with pytest.raises(ValueError, match=r"synth\.kidnap_to"):
+        SynthOptions(kidnap_to="across", **base)  # no kidnap
+    # the default back (START = 5) would show frame 20's place, dark-time: refused too
+    with pytest.raises(ValueError, match=r"synth\.kidnap_back: the default START = 5 .*"
+                                         r"--kidnap-back"):
+        SynthOptions(kidnap=(5, 20), **base)
+
+
+@pytest.mark.parametrize(("start", "length", "back"), [(10, 20, 29), (40, 20, 30),
+                                                       (60, 20, 60), (40, 20, 21)])
+def test_kidnap_back_never_passes_its_landing_place(start: int, length: int,
+                                                    back: int) -> None:
+    """In the dark the rewound walk goes back no further than where it lands (frame
+    start + length - 1 - back at the last dark frame), never before frame 0, and from
+    there on is the walk ``back`` frames earlier (a unit-slope warp alone dipped to -2.15
+    and 26.9 frames for the first two)."""
+    fps = 30.0
+    t0_s, t1_s = start / fps, (start + length - 1) / fps
+    warp = Rewound(CameraMotion("smooth", motion_stage("smooth"), 0), t0_s, t1_s,
+                   back / fps)
+    t_s = np.linspace(0.0, (start + length + 10) / fps, 4001)
+    tau_frames = warp.times_s(t_s) * fps
+    landing = start + length - 1 - back
+    in_dark = (t_s >= t0_s) & (t_s <= t1_s)
+    assert tau_frames.min() >= 0.0
+    assert tau_frames[in_dark].min() >= landing - 1e-9
+    np.testing.assert_allclose(warp.times_s(np.array([t1_s]))[0] * fps, landing)
+    after = t_s > t1_s
+    np.testing.assert_allclose(tau_frames[after], t_s[after] * fps - back)
+    np.testing.assert_array_equal(tau_frames[t_s < t0_s], t_s[t_s < t0_s] * fps)
 
 
 def test_images_after_a_kidnap_match_the_carried_ground_truth() -> None:
@@ -469,16 +504,16 @@ def test_repeated_texture_wall_has_identical_twins() -> None:
 def test_new_options_are_deterministic_and_written_to_synth_yaml(tmp_path: Path) -> None:
     def files(folder: str, seed: int) -> dict[str, bytes]:
         return _synth_files(tmp_path / folder, seed, "--frames", "6", "--movers", "1",
-                            "--kidnap", "2:2", "--blackout", "5:1", "--repeated-texture")
+                            "--kidnap", "3:2", "--blackout", "5:1", "--repeated-texture")
 
     a, b, c = files("a", 5), files("b", 5), files("c", 6)
     assert a == b
     assert a["rgb/0.000000.png"] != c["rgb/0.000000.png"]
     written = yaml.safe_load(a["synth.yaml"])
-    assert written["kidnap"] == [2, 2] and written["blackout"] == [5, 1]
+    assert written["kidnap"] == [3, 2] and written["blackout"] == [5, 1]
     assert written["movers"] == 1 and written["repeated_texture"] is True
     assert SynthOptions(**{k: tuple(v) if isinstance(v, list) else v
-                           for k, v in written.items()}).kidnap == (2, 2)
+                           for k, v in written.items()}).kidnap == (3, 2)
 
 
 def test_cli_rejects_bad_event_options(tmp_path: Path,

@@ -62,9 +62,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="--kidnap: where the camera lands (back)")
     parser.add_argument("--kidnap-back", type=int, default=None, metavar="N",
                         help="--kidnap-to back: after the kidnap frame k shows frame k - N "
-                             "of the walk without it (default START: the first lit frame "
-                             "shows frame LEN's place; negative: ahead, to a place not seen "
-                             "yet)")
+                             "of the walk without it; N in [LEN + 1, START + LEN - 1] "
+                             "(default START, so START must exceed LEN: the first lit frame "
+                             "shows frame LEN's place) or negative: ahead, to a place not "
+                             "seen yet")
     parser.add_argument("--movers", type=int, default=0, metavar="N",
                         help="N textured boxes moving independently of the room (0)")
     parser.add_argument("--repeated-texture", action="store_true",

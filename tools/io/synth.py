@@ -52,7 +52,10 @@ with or without it):
   frame on, frame k is the camera of frame k - ``kidnap_back`` of the motion without the
   kidnap, so the first lit frame ``start + length`` shows the place of frame
   ``start + length - kidnap_back`` (``length`` by default), seen before the lights went
-  out; ``kidnap_back`` must lie in [length, start + length - 1], or be negative: then the
+  out; ``kidnap_back`` (the default ``start`` included) must lie in [length + 1,
+  start + length - 1] (so that place is one of the lit frames 1 .. start - 1; the
+  camera waits there for the last dark frames rather than overshoot it, see
+  :class:`Rewound`), or be negative: then the
   camera is taken ahead along its path, to a place not seen yet (with ``loop`` it comes
   back to the mapped part later: a new map, then a return to the old one). With
   ``kidnap_to =
@@ -185,23 +188,32 @@ class SynthOptions:
              "START:LEN with LEN >= 1 inside the frames"),
             ("kidnap", _frame_span(self.kidnap, self.frames - 1, 2, 1),
              "START:LEN with START >= 1, LEN >= 2, and a frame after it"),
-            ("kidnap_to", self.kidnap_to in KIDNAP_TO, f"one of {list(KIDNAP_TO)}"),
+            ("kidnap_to", self.kidnap_to in KIDNAP_TO and (self.kidnap is not None
+                                                           or self.kidnap_to == "back"),
+             f"one of {list(KIDNAP_TO)}, and 'across' only with --kidnap"),
             ("kidnap_back", self._kidnap_back_ok(),
-             "in [LEN, START + LEN - 1] frames of --kidnap START:LEN (or <= -1: ahead), "
-             "with kidnap_to back"),
+             "in [LEN + 1, START + LEN - 1] frames of --kidnap START:LEN, so that the "
+             "first lit frame shows a place lit before the dark (or <= -1: ahead), with "
+             "kidnap_to back; set --kidnap-back, or a START > LEN"),
             ("movers", 0 <= self.movers <= 4, "0..4"),
         ]
         for name, ok, allowed in checks:
             if not ok:
-                raise ValueError(f"synth.{name}: {getattr(self, name)!r} must be {allowed}")
+                shown = repr(getattr(self, name))
+                if name == "kidnap_back" and self.kidnap_back is None and self.kidnap:
+                    shown = f"the default START = {self.kidnap[0]}"
+                raise ValueError(f"synth.{name}: {shown} must be {allowed}")
 
     def _kidnap_back_ok(self) -> bool:
-        if self.kidnap_back is None:
+        """The explicit ``kidnap_back``, or its default ``start`` when a back kidnap is
+        given, takes the camera to a place lit before the dark (or ahead)."""
+        if self.kidnap_back is None and (self.kidnap is None or self.kidnap_to != "back"):
             return True
         if self.kidnap is None or self.kidnap_to != "back":
             return False
         start, length = self.kidnap
-        return self.kidnap_back <= -1 or length <= self.kidnap_back <= start + length - 1
+        back = self.kidnap_back_frames()
+        return back <= -1 or length + 1 <= back <= start + length - 1
 
     def kidnap_back_frames(self) -> int:
         """Frames the camera is taken back by a ``kidnap_to = "back"`` kidnap."""

@@ -355,13 +355,22 @@ class Kidnapped:
 @dataclass(frozen=True)
 class Rewound:
     """``base`` taken back along its own path by ``back_s`` seconds between ``t0_s`` and
-    ``t1_s`` (in the dark): T_w_c(t) = T_base(tau(t)) with the C2 time warp
-    tau(t) = t - back_s * smootherstep((t - t0) / (t1 - t0)). Before ``t0_s`` nothing
-    changes; from ``t1_s`` on the camera is where it was ``back_s`` earlier and goes on
-    along its earlier path (a kidnap to a place already seen, which a map can recognise).
-    Meanwhile it retraces the path backwards (at up to 1.875 back_s / (t1 - t0) times the
-    base speed), so it keeps the base path's clearance to walls and objects. A negative
-    ``back_s`` takes it ahead along its path instead (to a place it has not seen yet)."""
+    ``t1_s`` (in the dark): T_w_c(t) = T_base(tau(t)) with the time warp
+    tau(t) = max(t - back_s * smootherstep((t - t0) / (t1 - t0)), t1 - back_s) for t in
+    [t0, t1], tau(t) = t before and t - back_s after. Before ``t0_s`` nothing changes; from
+    ``t1_s`` on the camera is where it was ``back_s`` earlier and goes on along its earlier
+    path (a kidnap to a place already seen, which a map can recognise). Meanwhile it
+    retraces the path backwards (at up to 1.875 back_s / (t1 - t0) times the base speed),
+    so it keeps the base path's clearance to walls and objects.
+
+    The clamp at the landing time t1 - back_s: the unclamped warp has unit slope at t1, so
+    when it runs backwards it must dip below its end value just before t1 (e.g. 2.1 frames
+    below for back 30 frames over a 20-frame dark), showing places beyond the landing one,
+    before frame 0 when the landing is frame 0. Clamped, the camera waits at the landing
+    place for the last dark frames instead, and starts along its path again at t1 (its
+    speed jumps there, in the dark: nothing is rendered). A negative ``back_s`` takes it
+    ahead along its path instead (to a place it has not seen yet; that warp is monotonic
+    and never reaches its end value early, so the clamp does not act)."""
 
     base: Motion
     t0_s: float
@@ -371,8 +380,11 @@ class Rewound:
     def times_s(self, t_s: np.ndarray) -> np.ndarray:
         """(N,) times -> (N,) times of the base motion shown then (tau above)."""
         t = np.asarray(t_s, dtype=np.float64).reshape(-1)
-        return np.asarray(t - self.back_s * smootherstep((t - self.t0_s)
-                                                         / (self.t1_s - self.t0_s)))
+        tau = t - self.back_s * smootherstep((t - self.t0_s) / (self.t1_s - self.t0_s))
+        if self.back_s > 0:
+            in_dark = (t >= self.t0_s) & (t <= self.t1_s)
+            tau = np.where(in_dark, np.maximum(tau, self.t1_s - self.back_s), tau)
+        return np.asarray(tau)
 
     def poses(self, t_s: np.ndarray) -> np.ndarray:
         """(N,) times in seconds -> (N, 4, 4) T_w_c."""
