@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -241,11 +243,58 @@ def test_the_dark_bench_table_shows_both_runs() -> None:
 
     lit = {"reinitialisations": 0, "relocalised_frame": 130, "frames_after_light": 0,
            "position_error_m": 0.0141, "rotation_error_deg": 0.28, "ate_rmse_m": 0.0156,
-           "ate_percent_of_path": 0.77, "reanchors": 0, "ate_corrected_rmse_m": None}
+           "ate_percent_of_path": 0.77, "reanchors": 0, "ate_corrected_rmse_m": None,
+           "tracked_fraction": 0.97, "frames_scored": 240, "state_at_end": "tracking",
+           "alignment_frames": [40, 99], "reinitialised_before_dark_at": 40}
     lost = dict(lit, reinitialisations=3, relocalised_frame=None, frames_after_light=None,
-                position_error_m=None, rotation_error_deg=None, ate_rmse_m=None)
+                position_error_m=None, rotation_error_deg=None, ate_rmse_m=None,
+                tracked_fraction=0.63, frames_scored=180, state_at_end="lost",
+                reinitialised_before_dark_at=None)
     lines = format_bench({"dark": {"dark_frames": [100, 129], "off": lost,
                                    "map": lit}}).splitlines()
     assert "first lit frame 130" in lines[0]
     assert lines[1].split(" | ")[:3] == ["  map off", "3", "None"]
+    assert lines[1].split(" | ")[-3:] == ["0.63", "180", "lost (LOST AT THE END)"]
+    assert lines[2].split(" | ")[0] == "  map on "
     assert lines[2].split(" | ")[1:7] == ["0", "130", "0", "14.1", "0.28", "15.6"]
+    assert lines[2].split(" | ")[-3:] == ["0.97", "240", "tracking"]
+    assert "re-initialised at frame 40" in lines[3] and "frames 40..99" in lines[3]
+
+
+def test_dark_span_needs_a_lit_frame_after_the_dark() -> None:
+    from monoslam.tools.bench_keyframe_map import dark_span
+
+    def frames(*lit: bool) -> list[Any]:
+        return [SimpleNamespace(gray=np.full((4, 4), 9 if on else 0, np.uint8))
+                for on in lit]
+
+    assert dark_span(frames(True, False, False, True)) == (1, 2)
+    with pytest.raises(ValueError, match="no lit frame follows"):
+        dark_span(frames(True, True, False, False))  # --max-frames cut at the dark
+    with pytest.raises(ValueError, match="not contiguous"):
+        dark_span(frames(True, False, True, False, True))
+
+
+def test_the_relocalisation_error_is_aligned_on_the_map_in_use_before_the_dark() -> None:
+    """A re-initialisation before the dark starts a new EKF map in a frame of its own:
+    the alignment is fitted on that map's frames only (fitted across both, the error of a
+    perfect relocalisation here would be metres)."""
+    from monoslam.tools.bench_keyframe_map import relocalisation_error
+
+    stamps = np.arange(40) / 30.0
+    gt_T = np.tile(np.eye(4), (40, 1, 1))
+    gt_T[:, 0, 3] = np.linspace(0.0, 1.0, 40)
+    gt_T[:, 1, 3] = 0.2 * np.sin(np.linspace(0.0, 3.0, 40))
+    gt = SimpleNamespace(stamps_s=stamps, poses=lambda: gt_T)
+    estimates = []
+    for k in range(40):
+        T = gt_T[k].copy()
+        if k >= 10:  # the map restarted at frame 10: another frame, twice the scale
+            T[:3, 3] = 2.0 * T[:3, 3] + np.array([5.0, -3.0, 1.0])
+        estimates.append(SimpleNamespace(timestamp=stamps[k], frame_index=k, T_w_c=T,
+                                         n_features_in_state=12, reinitialised=k == 10,
+                                         relocalised=k == 35))
+    out = relocalisation_error(SimpleNamespace(estimates=estimates), gt, 25, 34)
+    assert out["reinitialised_before_dark_at"] == 10 and out["alignment_frames"] == [10, 24]
+    assert out["relocalised_frame"] == 35 and out["frames_after_light"] == 0
+    assert out["position_error_m"] < 1e-9 and out["rotation_error_deg"] < 1e-6

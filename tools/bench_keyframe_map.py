@@ -13,7 +13,9 @@
 - ``bench_dark``: a sequence with black frames (``monoslam synth --kidnap`` or
   ``--blackout``) run with the map off and on: where the filter relocalised after the light
   returned, the pose error at that frame (the run's trajectory aligned to the truth by a
-  Sim(3) fitted on the frames before the dark), re-initialisations, ATE.
+  Sim(3) fitted on the frames before the dark of the EKF map in use then),
+  re-initialisations, ATE, with each run's tracked fraction, frames scored and state at
+  the end (the two ATE rows are over the frames each run scored, in its own alignment).
 """
 
 from __future__ import annotations
@@ -189,7 +191,21 @@ def dark_span(frames: list[Any]) -> tuple[int, int]:
                          "(monoslam synth --kidnap / --blackout)")
     if dark[-1] - dark[0] + 1 != len(dark):
         raise ValueError(f"black frames {dark[0]}..{dark[-1]} are not contiguous")
+    if dark[-1] == len(frames) - 1:
+        raise ValueError(f"black frames {dark[0]}..{dark[-1]} run to the last frame read: "
+                         "no lit frame follows them (read more frames, --max-frames)")
     return dark[0], dark[-1]
+
+
+def alignment_estimates(estimates: list[Any], first_dark: int) -> list[Any]:
+    """The estimates a dark run's alignment to the truth is fitted on: the started frames
+    (features in the state) before ``first_dark`` that belong to the EKF map in use when
+    the lights went out, i.e. from the last re-initialisation before the dark on (a
+    re-initialised filter starts a new map in a frame of its own)."""
+    before = [e for e in estimates if e.frame_index < first_dark]
+    restarts = [n for n, e in enumerate(before) if e.reinitialised]
+    start = restarts[-1] if restarts else 0
+    return [e for e in before[start:] if e.n_features_in_state > 0]
 
 
 def pose_alignment(est_T: np.ndarray, gt_T: np.ndarray) -> tuple[float, np.ndarray,
@@ -213,12 +229,16 @@ def relocalisation_error(run: Any, gt: Any, first_dark: int, last_dark: int
     """Where ``run`` (an ``OfflineRun``) came back after the dark frames and how well.
 
     The run's frame is tied to the truth by a Sim(3) fitted on its poses before
-    ``first_dark`` (:func:`pose_alignment`; a relocalised pose is in that same frame);
+    ``first_dark`` of the EKF map in use then (:func:`alignment_estimates`: from the last
+    re-initialisation before the dark on; ``alignment_frames`` gives the first and last
+    frame fitted; :func:`pose_alignment`; a relocalised pose is in that same frame);
     the first frame after ``first_dark`` flagged ``relocalised`` is scored: position error
     in metres (truth units), rotation error in degrees, and frames after the first lit
     one."""
     out: dict[str, Any] = {"relocalised_frame": None, "frames_after_light": None,
-                           "position_error_m": None, "rotation_error_deg": None}
+                           "position_error_m": None, "rotation_error_deg": None,
+                           "alignment_frames": None,
+                           "reinitialised_before_dark_at": None}
     back = [e for e in run.estimates if e.relocalised and e.frame_index >= first_dark]
     out["relocalisations_after_dark"] = len(back)
     gt_T = gt.poses()
@@ -226,8 +246,12 @@ def relocalisation_error(run: Any, gt: Any, first_dark: int, last_dark: int
     def truth(e: Any) -> np.ndarray:
         return np.asarray(gt_T[int(np.argmin(np.abs(gt.stamps_s - e.timestamp)))])
 
-    before = [e for e in run.estimates if e.n_features_in_state > 0
-              and e.frame_index < first_dark]
+    restarts = [int(e.frame_index) for e in run.estimates
+                if e.reinitialised and e.frame_index < first_dark]
+    out["reinitialised_before_dark_at"] = restarts[-1] if restarts else None
+    before = alignment_estimates(run.estimates, first_dark)
+    if len(before) >= 3:
+        out["alignment_frames"] = [int(before[0].frame_index), int(before[-1].frame_index)]
     if not back or len(before) < 3:
         return out
     scale, R, t = pose_alignment(np.stack([e.T_w_c for e in before]),
@@ -271,6 +295,11 @@ def bench_dark(config: Config, dataset_path: str, max_frames: int | None = None
             finish_keyframe_map(run, reloc)
         summary = summarise(run, gt)
         out[mode] = {
+            # the ATE rows of the two runs are over the frames each one scored, in its
+            # own alignment: read them with the tracked fraction and the end state
+            "tracked_fraction": summary["tracked_fraction"],
+            "frames_scored": summary["associated_poses"],
+            "state_at_end": str(run.estimates[-1].state) if run.estimates else None,
             "reinitialisations": run.reinitialisations,
             "relocalisations": run.relocalisations,
             "relocalised_frames": summary["relocalised_frames"],
@@ -340,17 +369,31 @@ def format_bench(result: dict[str, Any]) -> str:
         first, last = dark["dark_frames"]
         lines.append(f"dark frames {first}..{last} (first lit frame {last + 1}) | "
                      "re-inits | relocalised at | frames after light | position error mm | "
-                     "rotation error deg | ATE mm | ATE % path | re-anchors | corrected ATE mm")
-        for mode in ("off", "map"):
+                     "rotation error deg | ATE mm | ATE % path | re-anchors | corrected ATE mm"
+                     " | tracked fraction | frames scored | state at end")
+        notes = []
+        for mode, label in (("off", "off"), ("map", "on")):
             e = dark[mode]
             pos, rot, ate = e["position_error_m"], e["rotation_error_deg"], e["ate_rmse_m"]
+            end = e.get("state_at_end")
             lines.append(
-                f"  map {mode:3s} | {e['reinitialisations']} | {e['relocalised_frame']} | "
+                f"  map {label:3s} | {e['reinitialisations']} | {e['relocalised_frame']} | "
                 f"{e['frames_after_light']} | "
                 + ("-" if pos is None else f"{pos * 1e3:.1f}") + " | "
                 + ("-" if rot is None else f"{rot:.2f}") + " | "
                 + ("- | -" if ate is None else f"{ate * 1e3:.1f} | "
                    f"{e['ate_percent_of_path']:.2f}")
                 + f" | {e['reanchors']} | " + ("-" if e["ate_corrected_rmse_m"] is None
-                                               else f"{e['ate_corrected_rmse_m'] * 1e3:.1f}"))
+                                               else f"{e['ate_corrected_rmse_m'] * 1e3:.1f}")
+                + f" | {e['tracked_fraction']:.2f} | {e['frames_scored']} | {end}"
+                + (" (LOST AT THE END)" if end == "lost" else ""))
+            fitted = e.get("alignment_frames")
+            if e.get("reinitialised_before_dark_at") is not None and fitted is not None:
+                notes.append(f"  map {label}: re-initialised at frame "
+                             f"{e['reinitialised_before_dark_at']} before the dark; the "
+                             f"relocalisation error is aligned on frames {fitted[0]}.."
+                             f"{fitted[1]} only (that EKF map)")
+        lines += notes
+        lines.append("  (each ATE is over the frames that run scored, in its own Sim(3) "
+                     "alignment: compare rows only with their tracked fractions)")
     return "\n".join(lines)
