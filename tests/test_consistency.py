@@ -43,8 +43,39 @@ def test_monte_carlo_nees_averages_runs_per_frame_against_chi2_6m_bounds() -> No
     on every frame."""
     mc = monte_carlo_nees(FrontendConfig(), (1, 2), frames=40)
     assert mc["frames"] == 30 and len(mc["nees_mean_per_run"]) == 2
+    assert mc["frames_per_run"] == [30, 30] and mc["frame_indices"] == list(range(10, 40))
     lo, hi = mc["anees_95_bounds_per_frame"]
     assert lo == pytest.approx(4.404 / 2, abs=1e-3) and hi == pytest.approx(23.337 / 2, abs=1e-3)
     assert mc["anees_mean"] < 0.5 and mc["fraction_of_frames_inside"] == 0.0
     with pytest.raises(ValueError, match="seed"):
         monte_carlo_nees(FrontendConfig(), ())
+    with pytest.raises(ValueError, match="1 given more than once"):
+        monte_carlo_nees(FrontendConfig(), (1, 2, 1))
+
+
+def test_monte_carlo_nees_lines_runs_up_by_frame_index(monkeypatch: pytest.MonkeyPatch
+                                                       ) -> None:
+    """A run that skipped a frame is not shifted against the others: the average is over
+    the frames every run estimated, by frame index."""
+    from monoslam.tools import bench_consistency as bc
+
+    runs = {1: ([10, 11, 12, 13], [1.0, 2.0, 3.0, 4.0]),
+            2: ([10, 12, 13, 14], [5.0, 7.0, 8.0, 9.0])}  # frame 11 skipped, one more
+    monkeypatch.setattr(bc, "camera_nees", lambda config, seed, **kw: {
+        "frame_index_per_frame": runs[seed][0], "nees_per_frame": runs[seed][1],
+        "nees_mean": float(sum(runs[seed][1]) / 4)})
+    mc = bc.monte_carlo_nees(FrontendConfig(), (1, 2))
+    assert mc["frame_indices"] == [10, 12, 13] and mc["frames"] == 3
+    assert mc["frames_per_run"] == [4, 4]
+    assert mc["anees_per_frame"] == [3.0, 5.0, 6.0]
+
+
+@pytest.mark.parametrize("seeds", ["1,1", ",", ""])
+def test_bench_consistency_refuses_repeated_or_empty_seeds(seeds: str,
+                                                           capsys: pytest.CaptureFixture[str]
+                                                           ) -> None:
+    from monoslam.tools.cli import main
+
+    assert main(["bench", "consistency", "--seeds", seeds, "--frames", "12"]) != 0
+    err = capsys.readouterr().err
+    assert "--seeds" in err and ("more than once" in err or "at least one" in err), err

@@ -39,7 +39,9 @@ def camera_nees(
     skip: int = 10,
 ) -> dict[str, Any]:
     """Mean and median 6-dof, position and rotation NEES of one rendered target run
-    (``nees_per_frame``: the (frames - skip,) 6-dof values)."""
+    (``nees_per_frame``: the 6-dof values of the estimates after the first ``skip``, and
+    ``frame_index_per_frame`` their frame indices; a frame the front end skipped has
+    none)."""
     from monoslam.tools.io.synth import SynthOptions, generate
 
     seq = generate(SynthOptions(width=width, height=height, frames=frames, seed=seed,
@@ -54,7 +56,9 @@ def camera_nees(
     full: list[float] = []
     pos: list[float] = []
     rot: list[float] = []
+    index: list[int] = []
     for est in run.estimates[skip:]:
+        index.append(int(est.frame_index))
         T_true = truth[est.frame_index]
         d_r = est.T_w_c[:3, 3] - T_true[:3, 3]
         d_theta = quat_to_rotvec(rotmat_to_quat(est.T_w_c[:3, :3] @ T_true[:3, :3].T))
@@ -71,24 +75,43 @@ def camera_nees(
         "nees_position_mean": float(np.mean(pos)), "nees_rotation_mean": float(np.mean(rot)),
         "chi2_95_bounds_of_mean": [6.0 - half, 6.0 + half],
         "nees_per_frame": full,
+        "frame_index_per_frame": index,
     }
+
+
+def check_seeds(seeds: tuple[int, ...]) -> None:
+    """ValueError unless ``seeds`` is non-empty and has no repeats: the chi2(6M) / M
+    bounds of :func:`monte_carlo_nees` hold for M independent runs, and two runs of one
+    seed are the same run."""
+    if not seeds:
+        raise ValueError("seeds: need at least one seed")
+    repeated = sorted({s for s in seeds if seeds.count(s) > 1})
+    if repeated:
+        raise ValueError(f"seeds: {', '.join(map(str, repeated))} given more than once "
+                         "(identical runs are not independent samples of the NEES)")
 
 
 def monte_carlo_nees(config: FrontendConfig, seeds: tuple[int, ...], **kwargs: Any
                      ) -> dict[str, Any]:
-    """:func:`camera_nees` over the sequence ``seeds`` and the average NEES (ANEES) per
-    frame over the runs, with the fraction of frames inside its 95 % bounds
+    """:func:`camera_nees` over the distinct sequence ``seeds`` and the average NEES
+    (ANEES) per frame over the runs, with the fraction of frames inside its 95 % bounds
     [chi2_{6M}(0.025), chi2_{6M}(0.975)] / M (M runs; about 0.95 for a consistent filter).
-    ``kwargs`` go to :func:`camera_nees`."""
-    if not seeds:
-        raise ValueError("monte_carlo_nees needs at least one seed")
+    The runs are lined up by frame index, over the frames every run estimated
+    (``frames``; ``frames_per_run`` gives each run's count, ``frame_indices`` the frames
+    used). ``kwargs`` go to :func:`camera_nees`."""
+    check_seeds(seeds)
     runs = [camera_nees(config, seed=s, **kwargs) for s in seeds]
-    n = min(len(r["nees_per_frame"]) for r in runs)
+    common = sorted(set.intersection(*(set(r["frame_index_per_frame"]) for r in runs)))
+    if not common:
+        raise ValueError("the runs have no estimated frame in common")
     m = len(runs)
-    anees = np.mean([r["nees_per_frame"][:n] for r in runs], axis=0)
+    anees = np.mean([[dict(zip(r["frame_index_per_frame"], r["nees_per_frame"],
+                               strict=True))[k] for k in common] for r in runs], axis=0)
     lo, hi = chi2_quantile(0.025, 6 * m) / m, chi2_quantile(0.975, 6 * m) / m
     return {
-        "seeds": list(seeds), "frames": n,
+        "seeds": list(seeds), "frames": len(common),
+        "frames_per_run": [len(r["nees_per_frame"]) for r in runs],
+        "frame_indices": common,
         "nees_mean_per_run": [r["nees_mean"] for r in runs],
         "anees_mean": float(np.mean(anees)),
         "anees_95_bounds_per_frame": [lo, hi],
@@ -100,11 +123,16 @@ def monte_carlo_nees(config: FrontendConfig, seeds: tuple[int, ...], **kwargs: A
 
 
 def format_monte_carlo(result: dict[str, Any]) -> str:
+    """One paragraph of a :func:`monte_carlo_nees` result: the seeds, the frames every run
+    estimated (of each run's count), each run's mean NEES, the ANEES and how many frames
+    it has inside, below and above its 95 % bounds."""
     lo, hi = result["anees_95_bounds_per_frame"]
     per_run = ", ".join(f"{v:.2f}" for v in result["nees_mean_per_run"])
+    counts = ", ".join(map(str, result["frames_per_run"]))
     return (
         f"camera NEES over {len(result['seeds'])} rendered runs (seeds "
-        f"{', '.join(map(str, result['seeds']))}; {result['frames']} frames each): mean per "
+        f"{', '.join(map(str, result['seeds']))}; lined up by frame index over the "
+        f"{result['frames']} frames estimated in every run, of {counts}): mean per "
         f"run {per_run}; average over the runs per frame (ANEES) {result['anees_mean']:.2f}, "
         f"inside its 95 % bounds [{lo:.2f}, {hi:.2f}] on "
         f"{100 * result['fraction_of_frames_inside']:.0f} % of the frames (consistent: ~95 %; "
@@ -114,6 +142,7 @@ def format_monte_carlo(result: dict[str, Any]) -> str:
 
 
 def format_nees(result: dict[str, Any]) -> str:
+    """One paragraph of a :func:`camera_nees` result against its (one-run) bounds."""
     lo, hi = result["chi2_95_bounds_of_mean"]
     return (
         f"camera NEES over {result['frames']} frames (target start, pixel noise "

@@ -36,10 +36,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p.add_argument("--noise", type=float, default=3.0,
                        help="pixel noise std of the consistency run")
         if name == "consistency":
-            p.add_argument("--seeds", default="",
-                           help="comma-separated sequence seeds: several rendered runs and "
-                                "the per-frame average NEES over them (default: one run, "
-                                "seed 3)")
+            p.add_argument("--seeds", default=None, metavar="N,N,...",
+                           help="comma-separated distinct sequence seeds: several rendered "
+                                "runs and the per-frame average NEES over them (default: "
+                                "one run, seed 3)")
         p.add_argument("--json", action="store_true", help="print JSON")
         p.set_defaults(_bench=_frontend_or_consistency)
     p = sub.add_parser("robustness", help=ROBUSTNESS_HELP, description=ROBUSTNESS_HELP)
@@ -132,13 +132,17 @@ def _frontend_or_consistency(args: argparse.Namespace) -> int:
     if args.what == "consistency":
         from monoslam.tools import bench_consistency as bc
 
-        try:
-            seeds = tuple(int(v) for v in args.seeds.split(",") if v)
-        except ValueError as exc:
-            raise ValueError(f"--seeds N,N,...: {exc}") from exc
+        seeds: tuple[int, ...] | None = None
+        if args.seeds is not None:
+            try:
+                seeds = tuple(int(v) for v in args.seeds.split(",") if v.strip())
+                bc.check_seeds(seeds)
+            except ValueError as exc:
+                raise ValueError(f"--seeds {args.seeds!r}: expected distinct seeds "
+                                 f"N,N,...: {exc}") from exc
         common = {"noise_sigma": args.noise, "frames": args.frames, "width": width,
                   "height": height}
-        if seeds:
+        if seeds is not None:
             mc = bc.monte_carlo_nees(config.frontend, seeds, **common)
             print(json.dumps(mc, indent=2) if args.json else bc.format_monte_carlo(mc))
             return 0
