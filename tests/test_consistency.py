@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 from monoslam.filters.config import FrontendConfig
 from monoslam.filters.motion import MotionConfig
@@ -79,3 +80,36 @@ def test_bench_consistency_refuses_repeated_or_empty_seeds(seeds: str,
     assert main(["bench", "consistency", "--seeds", seeds, "--frames", "12"]) != 0
     err = capsys.readouterr().err
     assert "--seeds" in err and ("more than once" in err or "at least one" in err), err
+
+
+def test_the_diagnosis_compares_errors_with_the_claimed_sigmas_and_the_true_matches(
+        ) -> None:
+    """``bench consistency --diagnose`` on 30 rendered frames with the defaults: the
+    matches are a fraction of a pixel from the true image of their features (measured
+    0.10 px RMS, median 0.036 px over 200 frames), the pessimistic 1 px noise shows as
+    errors ~10x below the claimed sigmas and inlier NIS ~0.01 instead of 2. The same
+    matches shifted by one pixel measure one pixel: the truth is really used."""
+    from monoslam.tools import bench_consistency as bc
+
+    seq, run = bc.target_run(FrontendConfig(), noise_sigma=3.0, frames=30, width=320,
+                             height=240, seed=3)
+    errors = bc.true_match_errors(seq, run.estimates)
+    assert len(errors) > 200
+    assert np.sqrt(np.mean(errors**2)) < 0.3 and np.median(errors) < 0.1
+    shifted = [dataclasses.replace(e, features=tuple(
+        dataclasses.replace(f, uv_measured=f.uv_measured + np.array([1.0, 0.0]))
+        if f.uv_measured is not None else f for f in e.features)) for e in run.estimates]
+    assert np.median(bc.true_match_errors(seq, shifted)) == pytest.approx(1.0, abs=0.1)
+    nis = bc.inlier_nis(run.estimates)
+    assert len(nis) > 200 and 0.001 < nis.mean() < 0.2
+
+    row = bc.diagnose_run(FrontendConfig(), frames=30)
+    assert row["frames"] == 20 and row["adapted_sigma_pixel"] is None
+    assert row["position_error_mm_mean"] < 0.5 * row["position_sigma_mm_mean"]
+    assert row["rotation_error_mrad_mean"] < 0.5 * row["rotation_sigma_mrad_mean"]
+    assert row["true_match_error_px_rms"] == pytest.approx(np.sqrt(np.mean(errors**2)))
+    assert "inlier NIS" in bc.format_diagnosis([row])
+    adapted = bc.diagnose_run(dataclasses.replace(
+        FrontendConfig(), noise=NoiseAdaptationConfig(adaptive_pixel=True)), frames=30)
+    # falls from the configured 1 px (to the 0.05 px floor within ~60 frames)
+    assert adapted["adapted_sigma_pixel"] < 0.5

@@ -25,7 +25,32 @@ from monoslam.filters.geometry import quat_to_rotvec, rotmat_to_quat
 from monoslam.filters.target import TargetSpec
 from monoslam.tools.bench_frontend import InMemorySequence
 from monoslam.tools.io.dataset_base import Frame
-from monoslam.tools.offline import run_frontend
+from monoslam.tools.io.synth import SyntheticSequence, SynthOptions, generate
+from monoslam.tools.offline import OfflineRun, run_frontend
+
+
+def target_run(config: FrontendConfig, *, noise_sigma: float, frames: int, width: int,
+               height: int, seed: int) -> tuple[SyntheticSequence, OfflineRun]:
+    """A rendered target sequence (metric start, world gauge of the truth) and the front
+    end's run over it."""
+    seq = generate(SynthOptions(width=width, height=height, frames=frames, seed=seed,
+                                target=True, noise_sigma=noise_sigma))
+    assert seq.target is not None
+    data = InMemorySequence(seq.camera, seq.groundtruth, [
+        Frame(i, float(t), g, None, f"synth:{i}") for i, (t, g) in enumerate(seq.frames())
+    ])
+    run = run_frontend(data, config, target=TargetSpec.from_mapping(seq.target.to_mapping()),
+                       progress=False)
+    return seq, run
+
+
+def pose_error(T_w_c: np.ndarray, T_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(3,) position error delta_r_w (m) and (3,) rotation error delta_theta_w (rad, world
+    frame: R_est = exp(delta_theta) R_true) of a (4, 4) pose against the truth, the error
+    ``pose_cov_w`` describes."""
+    d_r = T_w_c[:3, 3] - T_true[:3, 3]
+    d_theta = quat_to_rotvec(rotmat_to_quat(T_w_c[:3, :3] @ T_true[:3, :3].T))
+    return d_r, d_theta
 
 
 def camera_nees(
@@ -42,16 +67,8 @@ def camera_nees(
     (``nees_per_frame``: the 6-dof values of the estimates after the first ``skip``, and
     ``frame_index_per_frame`` their frame indices; a frame the front end skipped has
     none)."""
-    from monoslam.tools.io.synth import SynthOptions, generate
-
-    seq = generate(SynthOptions(width=width, height=height, frames=frames, seed=seed,
-                                target=True, noise_sigma=noise_sigma))
-    assert seq.target is not None
-    data = InMemorySequence(seq.camera, seq.groundtruth, [
-        Frame(i, float(t), g, None, f"synth:{i}") for i, (t, g) in enumerate(seq.frames())
-    ])
-    run = run_frontend(data, config, target=TargetSpec.from_mapping(seq.target.to_mapping()),
-                       progress=False)
+    seq, run = target_run(config, noise_sigma=noise_sigma, frames=frames, width=width,
+                          height=height, seed=seed)
     truth = seq.groundtruth.poses()
     full: list[float] = []
     pos: list[float] = []
@@ -59,9 +76,7 @@ def camera_nees(
     index: list[int] = []
     for est in run.estimates[skip:]:
         index.append(int(est.frame_index))
-        T_true = truth[est.frame_index]
-        d_r = est.T_w_c[:3, 3] - T_true[:3, 3]
-        d_theta = quat_to_rotvec(rotmat_to_quat(est.T_w_c[:3, :3] @ T_true[:3, :3].T))
+        d_r, d_theta = pose_error(est.T_w_c, truth[est.frame_index])
         err = np.r_[d_r, d_theta]
         P = est.pose_cov_w
         full.append(float(err @ np.linalg.solve(P, err)))
@@ -150,3 +165,122 @@ def format_nees(result: dict[str, Any]) -> str:
         f"{result['nees_median']:.2f}; position {result['nees_position_mean']:.2f}, rotation "
         f"{result['nees_rotation_mean']:.2f}); consistent would be within [{lo:.2f}, {hi:.2f}]"
     )
+
+
+def inlier_nis(estimates: list[Any]) -> np.ndarray:
+    """(K,) normalised innovation squared nu^T S^-1 nu, nu = uv_measured - uv_predicted,
+    of every inlier (matched) feature of ``estimates``: chi2 with 2 dof for a consistent
+    filter (mean 2; somewhat less for gated inliers)."""
+    out = [float(nu @ np.linalg.solve(f.S, nu))
+           for e in estimates for f in e.features
+           if f.matched and f.S is not None and f.uv_measured is not None
+           and f.uv_predicted is not None
+           for nu in [np.asarray(f.uv_measured) - np.asarray(f.uv_predicted)]]
+    return np.array(out)
+
+
+def true_match_errors(seq: SyntheticSequence, estimates: list[Any]) -> np.ndarray:
+    """(K,) pixel distance of every inlier match from the true image of its feature, on a
+    rendered sequence.
+
+    A feature's true point is where the rendered surface is hit by the ray of the pixel it
+    was initialised at: the pixel its reported ``p_w`` projects to under the estimated
+    pose of the frame it first appears in (an inverse-depth feature's point lies on the
+    ray through its initial pixel from the camera then, whatever its depth), cast from
+    the true pose of that frame. Each later inlier ``uv_measured`` is compared with that
+    point projected by the true pose of its frame. Features whose initial pixel falls
+    outside the image or hits no surface are left out."""
+    camera = seq.camera
+    truth = seq.groundtruth.poses()
+    first: dict[int, tuple[int, np.ndarray]] = {}  # feature id -> (frame, initial pixel)
+    for e in estimates:
+        T_c_w = np.linalg.inv(e.T_w_c)
+        for f in e.features:
+            if f.feature_id not in first:
+                p_c = T_c_w[:3, :3] @ np.asarray(f.p_w) + T_c_w[:3, 3]
+                if p_c[2] > 0:
+                    first[f.feature_id] = (int(e.frame_index), camera.project(p_c)[0][0])
+    by_frame: dict[int, list[tuple[int, np.ndarray]]] = {}
+    for fid, (k, uv) in first.items():
+        if bool(camera.in_image(uv[None])[0]):
+            by_frame.setdefault(k, []).append((fid, uv))
+    p_true: dict[int, tuple[int, np.ndarray]] = {}
+    for k, items in by_frame.items():
+        pts = seq.point_on_surface(truth[k], np.stack([uv for _, uv in items]),
+                                   t_s=float(seq.groundtruth.stamps_s[k]))
+        for (fid, _), p in zip(items, pts, strict=True):
+            if np.all(np.isfinite(p)):
+                p_true[fid] = (k, p)
+    errors = []
+    for e in estimates:
+        T_c_w = np.linalg.inv(truth[e.frame_index])
+        for f in e.features:
+            anchor = p_true.get(f.feature_id)
+            if (anchor is None or not f.matched or f.uv_measured is None
+                    or e.frame_index <= anchor[0]):
+                continue
+            p_c = T_c_w[:3, :3] @ anchor[1] + T_c_w[:3, 3]
+            if p_c[2] > 0:
+                errors.append(float(np.linalg.norm(np.asarray(f.uv_measured)
+                                                   - camera.project(p_c)[0][0])))
+    return np.array(errors)
+
+
+def diagnose_run(config: FrontendConfig, *, seed: int = 3, noise_sigma: float = 3.0,
+                 frames: int = 200, width: int = 320, height: int = 240, skip: int = 10
+                 ) -> dict[str, Any]:
+    """Why one rendered target run's NEES is what it is: the errors against what the filter
+    claims, over the estimates after the first ``skip``.
+
+    Returns (lengths in mm, angles in mrad, pixels in px): ``position_error_mm_mean``
+    (mean |delta_r_w|) against ``position_sigma_mm_mean`` (mean sqrt(tr P_rr)),
+    ``rotation_error_mrad_mean`` against ``rotation_sigma_mrad_mean`` (sqrt(tr P_thth)),
+    ``inlier_nis_mean`` (:func:`inlier_nis`, 2 when consistent), ``true_match_error_px_rms``
+    and ``_median`` (:func:`true_match_errors`), ``adapted_sigma_pixel`` (the front end's
+    at the end, None unless ``noise.adaptive_pixel``) and ``sigma_pixel`` (configured)."""
+    seq, run = target_run(config, noise_sigma=noise_sigma, frames=frames, width=width,
+                          height=height, seed=seed)
+    truth = seq.groundtruth.poses()
+    ests = run.estimates[skip:]
+    errors = [pose_error(e.T_w_c, truth[e.frame_index]) for e in ests]
+    P = np.stack([e.pose_cov_w for e in ests])
+    nis = inlier_nis(ests)
+    match = true_match_errors(seq, run.estimates)
+    return {
+        "seed": seed, "frames": len(ests), "noise_sigma": noise_sigma,
+        "position_error_mm_mean": 1e3 * float(np.mean([np.linalg.norm(d) for d, _ in errors])),
+        "position_sigma_mm_mean": 1e3 * float(np.mean(np.sqrt(np.trace(P[:, :3, :3],
+                                                                       axis1=1, axis2=2)))),
+        "rotation_error_mrad_mean": 1e3 * float(np.mean([np.linalg.norm(t)
+                                                         for _, t in errors])),
+        "rotation_sigma_mrad_mean": 1e3 * float(np.mean(np.sqrt(np.trace(P[:, 3:, 3:],
+                                                                         axis1=1, axis2=2)))),
+        "inlier_nis_mean": float(np.mean(nis)) if len(nis) else None,
+        "inliers": len(nis),
+        "true_match_error_px_rms": float(np.sqrt(np.mean(match**2))) if len(match) else None,
+        "true_match_error_px_median": float(np.median(match)) if len(match) else None,
+        "matches_scored": len(match),
+        "sigma_pixel": config.sigma_pixel,
+        "adapted_sigma_pixel": run.adapted_sigma_pixel,
+    }
+
+
+def format_diagnosis(rows: list[dict[str, Any]]) -> str:
+    """A table of :func:`diagnose_run` results, one row per run."""
+    def num(v: Any, fmt: str) -> str:
+        return "-" if v is None else format(v, fmt)
+
+    lines = ["consistency diagnosis (rendered target runs; means over the frames after the "
+             "first 10) | seed | frames | |position error| mm | sqrt(tr P_rr) mm | "
+             "|rotation error| mrad | sqrt(tr P_thth) mrad | inlier NIS mean (2 if "
+             "consistent) | true match error px RMS | median | pixel sigma px (adapted at "
+             "the end)"]
+    for r in rows:
+        lines.append(
+            f"  | {r['seed']} | {r['frames']} | {r['position_error_mm_mean']:.2f} | "
+            f"{r['position_sigma_mm_mean']:.2f} | {r['rotation_error_mrad_mean']:.2f} | "
+            f"{r['rotation_sigma_mrad_mean']:.2f} | {num(r['inlier_nis_mean'], '.3f')} | "
+            f"{num(r['true_match_error_px_rms'], '.3f')} | "
+            f"{num(r['true_match_error_px_median'], '.3f')} | {r['sigma_pixel']:g} ("
+            f"{num(r['adapted_sigma_pixel'], '.3f')})")
+    return "\n".join(lines)

@@ -47,6 +47,8 @@ class OfflineRun:
         camera: the camera used.
         skipped_frames: frames rejected by the front end (bad size, timestamp), by index.
         used_target: True when the run started from a known target (metric scale).
+        adapted_sigma_pixel: the pixel noise std the front end had adapted to at the end
+            (``noise.adaptive_pixel``, filters/noise_adaptation.py), px; None when off.
     """
 
     estimates: list[Estimate] = field(default_factory=list)
@@ -58,6 +60,7 @@ class OfflineRun:
     relocalisations: int = 0
     keyframe_map: dict[str, Any] | None = None
     map_arrays: dict[str, np.ndarray] | None = None
+    adapted_sigma_pixel: float | None = None
 
     @property
     def trajectory(self) -> Trajectory:
@@ -133,6 +136,8 @@ def run_frontend(
     run.ms_per_frame = np.array(times)
     run.reinitialisations = frontend.n_reinitialisations
     run.relocalisations = frontend.n_relocalisations
+    if frontend.pixel_noise is not None:
+        run.adapted_sigma_pixel = frontend.pixel_noise.sigma_pixel
     if target is not None and not any(e.n_features_in_state for e in run.estimates):
         log.warning("the start-up target was never found")
     return run
@@ -244,6 +249,7 @@ def summarise(run: OfflineRun, groundtruth: Trajectory | None,
         "path_length_m": None,
         "associated_poses": 0,
         "started_from_target": run.used_target,
+        "adapted_sigma_pixel": run.adapted_sigma_pixel,
     }
     for stage, values in run.stage_ms().items():
         summary[f"ms_{stage}_median"] = float(np.median(values))

@@ -40,6 +40,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            help="comma-separated distinct sequence seeds: several rendered "
                                 "runs and the per-frame average NEES over them (default: "
                                 "one run, seed 3)")
+            p.add_argument("--diagnose", action="store_true",
+                           help="per run (the --seeds, default 3): mean |position error| vs "
+                                "sqrt(tr P_rr), rotation error vs its sigma, mean inlier NIS, "
+                                "the true match error against the rendered surface and the "
+                                "adapted pixel sigma at the end (noise.adaptive_pixel)")
         p.add_argument("--json", action="store_true", help="print JSON")
         p.set_defaults(_bench=_frontend_or_consistency)
     p = sub.add_parser("robustness", help=ROBUSTNESS_HELP, description=ROBUSTNESS_HELP)
@@ -142,6 +147,11 @@ def _frontend_or_consistency(args: argparse.Namespace) -> int:
                                  f"N,N,...: {exc}") from exc
         common = {"noise_sigma": args.noise, "frames": args.frames, "width": width,
                   "height": height}
+        if args.diagnose:
+            rows = [bc.diagnose_run(config.frontend, seed=s, **common)
+                    for s in (seeds or (3,))]
+            print(json.dumps(rows, indent=2) if args.json else bc.format_diagnosis(rows))
+            return 0
         if seeds is not None:
             mc = bc.monte_carlo_nees(config.frontend, seeds, **common)
             print(json.dumps(mc, indent=2) if args.json else bc.format_monte_carlo(mc))
