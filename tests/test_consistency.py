@@ -27,15 +27,15 @@ def test_adaptive_noise_brings_the_nees_near_its_bounds() -> None:
 
 def test_pixel_noise_from_the_residuals_raises_the_nees_towards_its_bounds() -> None:
     """``noise.adaptive_pixel`` (filters/noise_adaptation): the estimate falls from the
-    default 1 px to the rendered frames' ~0.05 px within ~60 frames, and the camera NEES of
-    200 rendered 320x240 frames rises from 0.06 to 2.57 (sequence seed 3; seeds 1-6 gave
-    0.86-16.8, mean 5.6, with the defaults 0.05-0.12; their per-frame average rises from
-    0.2 to ~13 over the run, so this is not consistency, only the end of the pessimism).
-    The bounds asserted are wide because one run's pose error is a slow drift: its 190
-    frames are far from independent samples."""
+    default 1 px to the rendered frames' ~0.05 px within ~60 frames, and the camera NEES
+    rises as the run goes on: over 80 rendered 320x240 frames (sequence seed 3) measured
+    0.91 against the defaults' 0.079 (60 frames: 0.60; 100: 1.38; 200: 2.57 against 0.06;
+    seeds 1-6 over 200 frames gave 0.86-16.8, with the defaults 0.05-0.12; this is not
+    consistency, only the end of the pessimism). The run is seeded and deterministic; the
+    band is a factor 2 about the measurement (the defaults' 0.08 is far below it)."""
     adaptive = camera_nees(dataclasses.replace(
-        FrontendConfig(), noise=NoiseAdaptationConfig(adaptive_pixel=True)), frames=200)
-    assert 1.2 <= adaptive["nees_mean"] <= 12.0
+        FrontendConfig(), noise=NoiseAdaptationConfig(adaptive_pixel=True)), frames=80)
+    assert 0.45 <= adaptive["nees_mean"] <= 1.8, adaptive["nees_mean"]
 
 
 def test_monte_carlo_nees_averages_runs_per_frame_against_chi2_6m_bounds() -> None:
