@@ -6,7 +6,11 @@ import dataclasses
 
 import numpy as np
 import pytest
+from monoslam.backends import map_engine
 from monoslam.backends.map_engine import MapEngine
+from monoslam.backends.map_geometry import PnpResult
+from monoslam.backends.orb_features import ImageFeatures
+from monoslam.backends.place_recognition import PlaceMatch, inlier_coverage
 
 from tests.mapworld import engine_from_poses, inline_config, smooth_sequence
 
@@ -71,3 +75,64 @@ def test_an_empty_map_cannot_relocalise(seq) -> None:  # type: ignore[no-untyped
     eng = MapEngine(seq.camera, inline_config())
     assert not eng.can_relocalise()
     assert eng.relocalise(seq.render(0), 0.0) is None
+
+
+def _match_at(uv_px: np.ndarray) -> tuple[ImageFeatures, PlaceMatch]:
+    """A query whose keypoints are ``uv_px`` (N, 2) and a match with all of them inliers."""
+    n = len(uv_px)
+    query = ImageFeatures(np.asarray(uv_px, np.float64), np.zeros((n, 2)),
+                          np.zeros((n, 32), np.uint8), np.full(n, -1, np.int64))
+    pnp = PnpResult(np.eye(4), np.arange(n), 0.5, 0.01, 0.001)
+    return query, PlaceMatch(0, 0.5, pnp, np.arange(n), np.arange(n), n)
+
+
+def test_inlier_coverage_is_the_hull_area_of_the_inliers_over_the_image(seq) -> None:  # type: ignore[no-untyped-def]
+    camera = seq.camera  # 320x240
+    rng = np.random.default_rng(2)
+    corners = np.array([[0.0, 0.0], [160.0, 0.0], [160.0, 120.0], [0.0, 120.0]])
+    inside = rng.uniform([0, 0], [160, 120], (40, 2))
+    assert inlier_coverage(camera, *_match_at(np.r_[corners, inside])) == pytest.approx(0.25)
+    tight = rng.normal([200.0, 100.0], 6.0, (80, 2))  # one patch, 87 inliers on a tile
+    spread = rng.uniform([10, 10], [310, 230], (80, 2))
+    assert inlier_coverage(camera, *_match_at(tight)) < 0.03
+    assert inlier_coverage(camera, *_match_at(spread)) > 0.5  # measured 0.67
+    assert inlier_coverage(camera, *_match_at(corners[:2])) == 0.0  # too few for a hull
+    line = np.stack([np.linspace(0, 300, 20), np.linspace(0, 200, 20)], axis=1)
+    assert inlier_coverage(camera, *_match_at(line)) < 1e-6  # collinear (float32 hull)
+    # only the inliers count: a spread query with its inliers in the tight cluster
+    query, match = _match_at(np.r_[tight, spread])
+    cluster_only = dataclasses.replace(match, query_index=np.arange(len(tight)))
+    assert inlier_coverage(camera, query, cluster_only) < 0.03
+
+
+def test_relocalise_rejects_a_fit_whose_inliers_cover_too_little_of_the_image(
+        seq, engine, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    """The same verified match, its inliers reduced to the 30 keypoints nearest one point
+    (a tight cluster, as a repeated texture gives), is refused below
+    ``verification.min_inlier_coverage`` and accepted when that floor is 0."""
+    real = map_engine.recognise
+    clustered: list[float] = []
+
+    def cluster(kmap, camera, query, config, seed=0):  # type: ignore[no-untyped-def]
+        match = real(kmap, camera, query, config, seed=seed)
+        assert match is not None
+        uv = query.uv_px[match.query_index]
+        near = np.argsort(np.linalg.norm(uv - uv[0], axis=1))[:30]
+        tight = dataclasses.replace(match, query_index=match.query_index[near],
+                                    point_ids=match.point_ids[near])
+        clustered.append(inlier_coverage(camera, query, tight))
+        return tight
+
+    frame = seq.render(28)
+    spread = engine.relocalise(frame, 100.0)  # unchanged: accepted (coverage >= 25 %)
+    assert spread is not None
+    monkeypatch.setattr(map_engine, "recognise", cluster)
+    before = engine.stats.relocalisations
+    assert engine.relocalise(frame, 101.0) is None
+    assert clustered[-1] < engine.config.verification.min_inlier_coverage
+    assert engine.stats.relocalisations == before
+    verification = dataclasses.replace(engine.config.verification, min_inlier_coverage=0.0)
+    monkeypatch.setattr(engine, "config", dataclasses.replace(engine.config,
+                                                              verification=verification))
+    accepted = engine.relocalise(frame, 102.0)
+    assert accepted is not None and len(accepted.seeds) == 30
