@@ -20,8 +20,9 @@ re-anchoring needs two keyframes of the segment whose Sim(3)s agree (rotation wi
 ``_AGREE_REL`` of the scene depth; the newest recognition is kept until the next one), a
 form of ORB-SLAM's temporal consistency check for loops (Mur-Artal et al. 2015, sec.
 VII-A, which asks for three consecutive ones). It does not catch an alias that stays
-consistent: a whole wall's pattern seen again elsewhere (see the report of the synthetic
-loop below). Then the new segment's keyframes
+consistent: a whole wall's pattern seen again elsewhere (the known weak points of the
+keyframe map in ``backends/README.md``: a one-lap loop whose first lit frame shows the
+same photo tiles side by side as frame 0). Then the new segment's keyframes
 and points move into the old frame and join its segment, the matched points are fused
 (:func:`monoslam.backends.loop_closure.fuse`), the recognition is kept as a loop
 constraint (so later pose graphs hold the two parts together), and the map engine's

@@ -115,7 +115,15 @@ class PixelNoiseEstimator:
 
     def update(self, residuals_px: np.ndarray, HPHt_post: np.ndarray, dt_s: float) -> None:
         """Fold one frame's inliers in (nothing with fewer than two: too little evidence,
-        and a frame that barely matched says more about the matcher than the noise)."""
+        and a frame that barely matched says more about the matcher than the noise).
+
+        Args:
+            residuals_px: (M, 2) z - h(x+) of the frame's M inliers after the update, px.
+            HPHt_post: (M, 2, 2) H P+ H^T of the same features, px^2 (the posterior's
+                pixel covariance without R, see :func:`residual_variance`).
+            dt_s: time since the previous frame, s (> 0): the smoothing weight is
+                1 - exp(-dt_s / time_constant_s).
+        """
         r = np.asarray(residuals_px, dtype=np.float64).reshape(-1, 2)
         if r.shape[0] < 2 or not np.all(np.isfinite(r)):
             return
