@@ -292,7 +292,8 @@ def test_the_relocalisation_error_is_aligned_on_the_map_in_use_before_the_dark()
         if k >= 10:  # the map restarted at frame 10: another frame, twice the scale
             T[:3, 3] = 2.0 * T[:3, 3] + np.array([5.0, -3.0, 1.0])
         estimates.append(SimpleNamespace(timestamp=stamps[k], frame_index=k, T_w_c=T,
-                                         n_features_in_state=12, reinitialised=k == 10,
+                                         n_features_in_state=12,
+                                         reinitialised=k in (0, 10),  # 0: the first map
                                          relocalised=k == 35))
     out = relocalisation_error(SimpleNamespace(estimates=estimates), gt, 25, 34)
     assert out["reinitialised_before_dark_at"] == 10 and out["alignment_frames"] == [10, 24]

@@ -197,15 +197,30 @@ def dark_span(frames: list[Any]) -> tuple[int, int]:
     return dark[0], dark[-1]
 
 
+def reinitialisations_before(estimates: list[Any], first_dark: int) -> list[int]:
+    """Positions in ``estimates`` of the re-initialisations before ``first_dark``: frames
+    flagged ``reinitialised`` after an earlier frame had a map (the first map's start is
+    flagged too, and is not one)."""
+    out: list[int] = []
+    started = False
+    for n, e in enumerate(estimates):
+        if e.frame_index >= first_dark:
+            break
+        if e.reinitialised and started:
+            out.append(n)
+        started = started or e.n_features_in_state > 0
+    return out
+
+
 def alignment_estimates(estimates: list[Any], first_dark: int) -> list[Any]:
     """The estimates a dark run's alignment to the truth is fitted on: the started frames
     (features in the state) before ``first_dark`` that belong to the EKF map in use when
     the lights went out, i.e. from the last re-initialisation before the dark on (a
     re-initialised filter starts a new map in a frame of its own)."""
-    before = [e for e in estimates if e.frame_index < first_dark]
-    restarts = [n for n, e in enumerate(before) if e.reinitialised]
+    restarts = reinitialisations_before(estimates, first_dark)
     start = restarts[-1] if restarts else 0
-    return [e for e in before[start:] if e.n_features_in_state > 0]
+    return [e for e in estimates[start:] if e.frame_index < first_dark
+            and e.n_features_in_state > 0]
 
 
 def pose_alignment(est_T: np.ndarray, gt_T: np.ndarray) -> tuple[float, np.ndarray,
@@ -246,9 +261,9 @@ def relocalisation_error(run: Any, gt: Any, first_dark: int, last_dark: int
     def truth(e: Any) -> np.ndarray:
         return np.asarray(gt_T[int(np.argmin(np.abs(gt.stamps_s - e.timestamp)))])
 
-    restarts = [int(e.frame_index) for e in run.estimates
-                if e.reinitialised and e.frame_index < first_dark]
-    out["reinitialised_before_dark_at"] = restarts[-1] if restarts else None
+    restarts = reinitialisations_before(run.estimates, first_dark)
+    out["reinitialised_before_dark_at"] = (int(run.estimates[restarts[-1]].frame_index)
+                                           if restarts else None)
     before = alignment_estimates(run.estimates, first_dark)
     if len(before) >= 3:
         out["alignment_frames"] = [int(before[0].frame_index), int(before[-1].frame_index)]
