@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 from monoslam.filters.config import FrontendConfig
 from monoslam.filters.motion import MotionConfig
@@ -26,15 +27,15 @@ def test_adaptive_noise_brings_the_nees_near_its_bounds() -> None:
 
 def test_pixel_noise_from_the_residuals_raises_the_nees_towards_its_bounds() -> None:
     """``noise.adaptive_pixel`` (filters/noise_adaptation): the estimate falls from the
-    default 1 px to the rendered frames' ~0.05 px within ~60 frames, and the camera NEES of
-    200 rendered 320x240 frames rises from 0.06 to 2.57 (sequence seed 3; seeds 1-6 gave
-    0.86-16.8, mean 5.6, with the defaults 0.05-0.12; their per-frame average rises from
-    0.2 to ~13 over the run, so this is not consistency, only the end of the pessimism).
-    The bounds asserted are wide because one run's pose error is a slow drift: its 190
-    frames are far from independent samples."""
+    default 1 px to the rendered frames' ~0.05 px within ~60 frames, and the camera NEES
+    rises as the run goes on: over 80 rendered 320x240 frames (sequence seed 3) measured
+    0.91 against the defaults' 0.079 (60 frames: 0.60; 100: 1.38; 200: 2.57 against 0.06;
+    seeds 1-6 over 200 frames gave 0.86-16.8, with the defaults 0.05-0.12; this is not
+    consistency, only the end of the pessimism). The run is seeded and deterministic; the
+    band is a factor 2 about the measurement (the defaults' 0.08 is far below it)."""
     adaptive = camera_nees(dataclasses.replace(
-        FrontendConfig(), noise=NoiseAdaptationConfig(adaptive_pixel=True)), frames=200)
-    assert 1.2 <= adaptive["nees_mean"] <= 12.0
+        FrontendConfig(), noise=NoiseAdaptationConfig(adaptive_pixel=True)), frames=80)
+    assert 0.45 <= adaptive["nees_mean"] <= 1.8, adaptive["nees_mean"]
 
 
 def test_monte_carlo_nees_averages_runs_per_frame_against_chi2_6m_bounds() -> None:
@@ -43,8 +44,72 @@ def test_monte_carlo_nees_averages_runs_per_frame_against_chi2_6m_bounds() -> No
     on every frame."""
     mc = monte_carlo_nees(FrontendConfig(), (1, 2), frames=40)
     assert mc["frames"] == 30 and len(mc["nees_mean_per_run"]) == 2
+    assert mc["frames_per_run"] == [30, 30] and mc["frame_indices"] == list(range(10, 40))
     lo, hi = mc["anees_95_bounds_per_frame"]
     assert lo == pytest.approx(4.404 / 2, abs=1e-3) and hi == pytest.approx(23.337 / 2, abs=1e-3)
     assert mc["anees_mean"] < 0.5 and mc["fraction_of_frames_inside"] == 0.0
     with pytest.raises(ValueError, match="seed"):
         monte_carlo_nees(FrontendConfig(), ())
+    with pytest.raises(ValueError, match="1 given more than once"):
+        monte_carlo_nees(FrontendConfig(), (1, 2, 1))
+
+
+def test_monte_carlo_nees_lines_runs_up_by_frame_index(monkeypatch: pytest.MonkeyPatch
+                                                       ) -> None:
+    """A run that skipped a frame is not shifted against the others: the average is over
+    the frames every run estimated, by frame index."""
+    from monoslam.tools import bench_consistency as bc
+
+    runs = {1: ([10, 11, 12, 13], [1.0, 2.0, 3.0, 4.0]),
+            2: ([10, 12, 13, 14], [5.0, 7.0, 8.0, 9.0])}  # frame 11 skipped, one more
+    monkeypatch.setattr(bc, "camera_nees", lambda config, seed, **kw: {
+        "frame_index_per_frame": runs[seed][0], "nees_per_frame": runs[seed][1],
+        "nees_mean": float(sum(runs[seed][1]) / 4)})
+    mc = bc.monte_carlo_nees(FrontendConfig(), (1, 2))
+    assert mc["frame_indices"] == [10, 12, 13] and mc["frames"] == 3
+    assert mc["frames_per_run"] == [4, 4]
+    assert mc["anees_per_frame"] == [3.0, 5.0, 6.0]
+
+
+@pytest.mark.parametrize("seeds", ["1,1", ",", ""])
+def test_bench_consistency_refuses_repeated_or_empty_seeds(seeds: str,
+                                                           capsys: pytest.CaptureFixture[str]
+                                                           ) -> None:
+    from monoslam.tools.cli import main
+
+    assert main(["bench", "consistency", "--seeds", seeds, "--frames", "12"]) != 0
+    err = capsys.readouterr().err
+    assert "--seeds" in err and ("more than once" in err or "at least one" in err), err
+
+
+def test_the_diagnosis_compares_errors_with_the_claimed_sigmas_and_the_true_matches(
+        ) -> None:
+    """``bench consistency --diagnose`` on 30 rendered frames with the defaults: the
+    matches are a fraction of a pixel from the true image of their features (measured
+    0.10 px RMS, median 0.036 px over 200 frames), the pessimistic 1 px noise shows as
+    errors ~10x below the claimed sigmas and inlier NIS ~0.01 instead of 2. The same
+    matches shifted by one pixel measure one pixel: the truth is really used."""
+    from monoslam.tools import bench_consistency as bc
+
+    seq, run = bc.target_run(FrontendConfig(), noise_sigma=3.0, frames=30, width=320,
+                             height=240, seed=3)
+    errors = bc.true_match_errors(seq, run.estimates)
+    assert len(errors) > 200
+    assert np.sqrt(np.mean(errors**2)) < 0.3 and np.median(errors) < 0.1
+    shifted = [dataclasses.replace(e, features=tuple(
+        dataclasses.replace(f, uv_measured=f.uv_measured + np.array([1.0, 0.0]))
+        if f.uv_measured is not None else f for f in e.features)) for e in run.estimates]
+    assert np.median(bc.true_match_errors(seq, shifted)) == pytest.approx(1.0, abs=0.1)
+    nis = bc.inlier_nis(run.estimates)
+    assert len(nis) > 200 and 0.001 < nis.mean() < 0.2
+
+    row = bc.diagnose_run(FrontendConfig(), frames=30)
+    assert row["frames"] == 20 and row["adapted_sigma_pixel"] is None
+    assert row["position_error_mm_mean"] < 0.5 * row["position_sigma_mm_mean"]
+    assert row["rotation_error_mrad_mean"] < 0.5 * row["rotation_sigma_mrad_mean"]
+    assert row["true_match_error_px_rms"] == pytest.approx(np.sqrt(np.mean(errors**2)))
+    assert "inlier NIS" in bc.format_diagnosis([row])
+    adapted = bc.diagnose_run(dataclasses.replace(
+        FrontendConfig(), noise=NoiseAdaptationConfig(adaptive_pixel=True)), frames=30)
+    # falls from the configured 1 px (to the 0.05 px floor within ~60 frames)
+    assert adapted["adapted_sigma_pixel"] < 0.5
