@@ -248,6 +248,14 @@ class ViewerClient:
             if m.get("error"):
                 self._logger.text(name, f"backend error: {m['error']}", level="ERROR")
 
+    def fetch_calibration(self, name: str, timeout_s: float = 1.0) -> bool:
+        """Query camera ``name``'s calibration now (one query of up to ``timeout_s``),
+        for a caller that wants the frustum and the map overlays from the first message;
+        otherwise the first message of a camera triggers the query. True when known."""
+        self._calibration_tried[name] = time.monotonic()
+        self._query_calibration(name, timeout_s)
+        return self._logger.has_calibration(name)
+
     def _ensure_calibration(self, name: str) -> None:
         """Query the publisher's calibration once per camera (again every few seconds
         while there is none)."""
@@ -257,8 +265,11 @@ class ViewerClient:
         if now - self._calibration_tried.get(name, -1e9) < CALIBRATION_RETRY_S:
             return
         self._calibration_tried[name] = now
+        self._query_calibration(name, 1.0)
+
+    def _query_calibration(self, name: str, timeout_s: float) -> None:
         for _key, payload in query(self._session,
-                                   camera_key(self._prefix, name, "calibration"), 1.0):
+                                   camera_key(self._prefix, name, "calibration"), timeout_s):
             try:
                 model = calibration_from_json(payload)
             except ValueError as exc:

@@ -69,6 +69,9 @@ def test_viewer_against_a_loopback_service(net: Net, tmp_path: Path) -> None:  #
         publisher = CameraPublisher(net.client, PublishOptions(camera="cam0", rate_hz=60.0),
                                     CAMERA)
         assert publisher.wait_for_subscriber(5.0, threading.Event())
+        # the calibration before the first map, so that every map is drawn in the image
+        # (a first query that times out on a loaded machine is retried only after 5 s)
+        assert wait_until(lambda: viewer.fetch_calibration("cam0", 2.0), 10.0)
         time.sleep(0.5)  # a new session's first samples can be lost (service/README.md)
         publisher.run(ListSource(30, fps=30.0))
 
