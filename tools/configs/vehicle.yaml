@@ -2,14 +2,16 @@
 # A vehicle turns slowly (small angular acceleration) but may move fast from the first
 # frame (large initial velocity uncertainty, larger linear acceleration).
 #   monoslam run ../shared/data/kitti06_clip --config tools/configs/vehicle.yaml --seed N
-# With the KLT search prior the defaults also track the KITTI clip (0 re-initialisations
-# in most front-end seeds); neither reaches its accuracy reliably. Measured on the 51-frame
-# KITTI 06 clip, front-end seeds 0-3 (ATE, Sim(3), % of the 59.9 m path):
-#   this file  16.9 (1 re-init), 0.39, 0.39, 7.0
-#   defaults   13.2, 0.93, 6.7, 10.5 (0 re-inits)
-# On TUM teddy this file gives 7.8, 6.4, 7.7, 2.4 % (defaults 0.78, 0.89, 0.74, 1.05 %):
-# it is not a default. motion.multiple_model (motion_models.py) weighs both priors by the
-# images but was not reliably better on either sequence.
+# With the first-velocity estimate (filters/first_motion.py) this file is accurate on the
+# 51-frame KITTI 06 clip, but it is worse on hand-held data, so it is not the default.
+# Measured with `monoslam run DATASET --config tools/configs/vehicle.yaml --seed N --json
+# --no-keyframe-map` (ATE, Sim(3), % of path):
+#   KITTI seeds 0-9    0.20, 0.27, 0.20, 0.37, 0.41, 0.35, 0.56, 0.37, 0.36, 0.21 (0 re-inits)
+#   KITTI seeds 10-19  0.14, 0.41, 0.19, 0.75, 0.22, 0.42, 0.15, 0.23, 0.29, 0.31 (0 re-inits)
+#   TUM teddy seeds 0-2  1.99, 2.49, 2.13 (the defaults: 1.02, 1.13, 0.72)
+# With the defaults KITTI has median 0.30 % over seeds 0-9 but single seeds at 4-23 %.
+# motion.multiple_model (motion_models.py) weighs a vehicle model like this one against
+# the hand-held one by the images; it was not reliably better on either sequence.
 frontend:
   sigma_v_init_mps: 1.0
   motion:
