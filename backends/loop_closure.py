@@ -33,6 +33,7 @@ import numpy as np
 from monoslam.filters.camera import CameraModel
 
 from .keyframe_map import KeyframeMap, MapKeyframe
+from .keyframes import rotation_angle_deg
 from .map_config import KeyframeMapConfig, LoopConfig
 from .map_geometry import world_to_camera
 from .place_recognition import PlaceMatch, recognise
@@ -79,8 +80,7 @@ def _plausible(kmap: KeyframeMap, old: MapKeyframe, new: MapKeyframe, T_pnp: np.
     keyframes instead."""
     rel_loop = old.T_w_c[:3, :3].T @ T_pnp[:3, :3]
     rel_ekf = old.T_w_c_ekf[:3, :3].T @ new.T_w_c_ekf[:3, :3]
-    cos = (np.trace(rel_loop.T @ rel_ekf) - 1) / 2
-    if np.degrees(np.arccos(np.clip(cos, -1, 1))) > lc.max_rotation_drift_deg:
+    if rotation_angle_deg(rel_loop, rel_ekf) > lc.max_rotation_drift_deg:
         return False
     jump = float(np.linalg.norm(T_pnp[:3, 3] - new.T_w_c[:3, 3]))
     return jump <= lc.max_drift_rel * _path(kmap, old, new)
@@ -156,8 +156,7 @@ def detect_loop(kmap: KeyframeMap, camera: CameraModel, kf: MapKeyframe,
     S_new = Sim3(kf.S_w_c.s * scale_change, T_pnp[:3, :3].copy(), T_pnp[:3, 3].copy())
     Z = old.S_w_c.inverse().compose(S_new)
     jump = float(np.linalg.norm(T_pnp[:3, 3] - kf.T_w_c[:3, 3]))
-    cos = (np.trace(T_pnp[:3, :3].T @ kf.T_w_c[:3, :3]) - 1) / 2
-    turn = float(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+    turn = rotation_angle_deg(T_pnp[:3, :3], kf.T_w_c[:3, :3])
     needs = (scale_change != 1.0 or turn > lc.min_correction_deg
              or jump > max(3 * match.pnp.sigma_position,
                            lc.min_correction_rel * _path(kmap, old, kf)))

@@ -38,6 +38,7 @@ import numpy as np
 from monoslam.filters.camera import CameraModel
 
 from .keyframe_map import KeyframeMap, MapKeyframe
+from .keyframes import rotation_angle_deg
 from .loop_closure import LoopConstraint, depth_ratio
 from .map_config import KeyframeMapConfig
 from .place_recognition import PlaceMatch, inlier_coverage, recognise
@@ -109,8 +110,7 @@ def agree(a: Anchor, b: Anchor, centre_new: np.ndarray) -> bool:
     where they put the (3,) point ``centre_new`` (new segment's frame)."""
     if (a.new_segment, a.old_segment) != (b.new_segment, b.old_segment):
         return False
-    cos = (np.trace(a.S_old_new.R.T @ b.S_old_new.R) - 1) / 2
-    if np.degrees(np.arccos(np.clip(cos, -1, 1))) > _AGREE_DEG:
+    if rotation_angle_deg(a.S_old_new.R, b.S_old_new.R) > _AGREE_DEG:
         return False
     if abs(np.log(a.S_old_new.s / b.S_old_new.s)) > _AGREE_LOG_SCALE:
         return False

@@ -79,6 +79,11 @@ class CameraModel:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     @property
+    def focal_px(self) -> float:
+        """Geometric mean of fx and fy, px: converts a pixel error to an angle (rad)."""
+        return float(np.sqrt(self.fx * self.fy))
+
+    @property
     def has_distortion(self) -> bool:
         return self.distortion_model != "none"
 

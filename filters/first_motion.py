@@ -222,7 +222,7 @@ def first_motion(prev_gray: np.ndarray, gray: np.ndarray, camera: CameraModel,
         return None  # no flow at all: at rest (and the essential matrix is degenerate)
     rays0, _ = camera.unproject(uv0[ok])
     rays1, _ = camera.unproject(uv1[ok])
-    motion = two_view_motion(rays0, rays1, float(np.sqrt(camera.fx * camera.fy)), config)
+    motion = two_view_motion(rays0, rays1, camera.focal_px, config)
     if motion is None or motion.parallax_px < config.min_parallax_px:
         return None
     return motion

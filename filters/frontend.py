@@ -466,7 +466,7 @@ class Frontend:
         if found is None:
             return
         prior = velocity_prior(found, self.state.x_v[3:7], dt_s, cfg.features.rho0_inv_m,
-                               cfg.sigma_pixel, float(np.sqrt(self.camera.fx * self.camera.fy)),
+                               cfg.sigma_pixel, self.camera.focal_px,
                                cfg.sigma_v_init_mps, cfg.sigma_omega_init_radps,
                                cfg.first_motion)
         self.state.replace_velocity_prior(prior.v_w, prior.omega_c, prior.P)

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 from monoslam.backends.keyframe_map import KeyframeInput
+from monoslam.backends.keyframes import rotation_angle_deg
 from monoslam.backends.map_config import KeyframeMapConfig
 from monoslam.tools.config import Config
 
@@ -273,13 +274,11 @@ def relocalisation_error(run: Any, gt: Any, first_dark: int, last_dark: int
                                  np.stack([truth(e) for e in before]))
     e = back[0]
     T_gt = truth(e)
-    R_err = (R @ e.T_w_c[:3, :3]).T @ T_gt[:3, :3]
     out.update(relocalised_frame=int(e.frame_index),
                frames_after_light=int(e.frame_index) - (last_dark + 1),
                position_error_m=float(np.linalg.norm(scale * R @ e.T_w_c[:3, 3] + t
                                                      - T_gt[:3, 3])),
-               rotation_error_deg=float(np.degrees(np.arccos(
-                   np.clip((np.trace(R_err) - 1.0) / 2.0, -1.0, 1.0)))))
+               rotation_error_deg=rotation_angle_deg(R @ e.T_w_c[:3, :3], T_gt[:3, :3]))
     return out
 
 
