@@ -166,6 +166,9 @@ class ViewerClient:
         self._calibration_tried: dict[str, float] = {}
         self._models: dict[str, CameraModel] = {}
         self._poses: dict[str, dict[int, np.ndarray]] = {}
+        # the newest map per camera whose frame's pose has not arrived yet (the topics
+        # are separate subscriptions: a map can overtake the pose of its own frame)
+        self._maps_waiting: dict[str, MapRecord] = {}
         self._thread = threading.Thread(target=self._work, name="viewer-log", daemon=True)
         self._thread.start()
         self._subs = [session.declare_subscriber(camera_key(key_prefix, camera, topic),
@@ -228,14 +231,17 @@ class ViewerClient:
                 poses[record.frame] = pose_matrix(record.position_w, record.q_wc_wxyz)
                 while len(poses) > POSES_KEPT:  # for the maps, which trail the poses
                     del poses[next(iter(poses))]
+                waiting = self._maps_waiting.get(name)
+                if waiting is not None and waiting.frame == record.frame:
+                    del self._maps_waiting[name]
+                    self._draw_map(name, waiting)
         elif topic == "map":
             record = map_record(m)
             self._logger.map(name, record)
-            pose = self._poses.get(name, {}).get(record.frame)
-            model = self._models.get(name)
-            if pose is not None and model is not None:
-                self._logger.overlay(name, record.frame, record.stamp_s,
-                                     overlay_from_map(record, pose, model))
+            if record.frame in self._poses.get(name, {}):
+                self._draw_map(name, record)
+            else:
+                self._maps_waiting[name] = record
         elif topic == "status":
             frame = m.get("last_seq")
             self._logger.scalars(name, "rates", {
@@ -247,6 +253,14 @@ class ViewerClient:
             self._logger.backend(name, record, self._last_pose.get(name, (None, None))[0])
             if m.get("error"):
                 self._logger.text(name, f"backend error: {m['error']}", level="ERROR")
+
+    def _draw_map(self, name: str, record: MapRecord) -> None:
+        """The map drawn in the image at its frame's pose (needs the calibration)."""
+        model = self._models.get(name)
+        if model is not None:
+            self._logger.overlay(name, record.frame, record.stamp_s,
+                                 overlay_from_map(record, self._poses[name][record.frame],
+                                                  model))
 
     def fetch_calibration(self, name: str, timeout_s: float = 1.0) -> bool:
         """Query camera ``name``'s calibration now (one query of up to ``timeout_s``),
