@@ -39,8 +39,9 @@ class KltConfig:
         True, doc="when the gates are wide, search where KLT tracks put the camera "
                   "(recovery.klt_search_prior) instead of in the wide gates")
     prior_box_px: float = setting(
-        40.0, low=0.0, high=2000.0,
-        doc="the search prior runs when the median gate box side exceeds this, px")
+        80.0, low=0.0, high=2000.0,
+        doc="the search prior runs when the median gate box side exceeds this, px (80: "
+            "above the 30 Hz gates of motion.agile_model; see filters/README.md)")
     prior_floor_px: float = setting(
         2.0, low=0.0, high=100.0,
         doc="std added to the probe's gates (the tracks' own error), px")

@@ -41,6 +41,13 @@ class MotionConfig:
     sigma_alpha_radps2: float = setting(
         6.0, low=1e-6, high=100.0, doc="angular acceleration noise std, rad/s^2 (camera)"
     )
+    agile_model: bool = setting(
+        True, doc="weigh a second hand-held model, its stds agile_noise_ratio times "
+                   "larger, against the first by the images (motion_models): the process "
+                   "noise follows how smoothly the camera moves")
+    agile_noise_ratio: float = setting(
+        2.0, low=1.0, high=100.0,
+        doc="the agile model's sigma_a and sigma_alpha / the hand-held model's")
     multiple_model: bool = setting(
         False, doc="weigh a vehicle model against the hand-held one by the images "
                   "(motion_models: one filter, IMM with models that share f)")

@@ -43,9 +43,13 @@ from .state import CAMERA_DIM
 
 
 def model_sigmas(config: MotionConfig) -> np.ndarray:
-    """(K, 2) (sigma_a, sigma_alpha) of each model: hand-held first; the vehicle model
-    when ``multiple_model`` is on."""
+    """(K, 2) (sigma_a, sigma_alpha) of each model: hand-held first; the agile hand-held
+    model (both stds times ``agile_noise_ratio``) when ``agile_model`` is on; the vehicle
+    model when ``multiple_model`` is on."""
     rows = [(config.sigma_a_mps2, config.sigma_alpha_radps2)]
+    if config.agile_model:
+        rows.append((config.sigma_a_mps2 * config.agile_noise_ratio,
+                     config.sigma_alpha_radps2 * config.agile_noise_ratio))
     if config.multiple_model:
         rows.append((config.vehicle_sigma_a_mps2, config.vehicle_sigma_alpha_radps2))
     return np.array(rows, dtype=np.float64)

@@ -25,10 +25,13 @@ from tests.pointworld import (
 
 HAND_HELD = (4.0, 6.0)
 VEHICLE = (8.0, 1.0)
+# the hand-held model with the vehicle one, and with its agile twin (motion.agile_model)
+VEHICLE_MIXTURE = MotionConfig(agile_model=False, multiple_model=True)
+AGILE_MIXTURE = MotionConfig(agile_model=True, agile_noise_ratio=2.0, multiple_model=False)
 
 
 def test_markov_step_is_the_same_chain_at_any_frame_rate() -> None:
-    mix = MotionModelMixture(MotionConfig(multiple_model=True))
+    mix = MotionModelMixture(VEHICLE_MIXTURE)
     x_v = np.r_[np.zeros(3), 1.0, np.zeros(9)]
     mix.probabilities = np.array([0.9, 0.1])
     mix.predict(x_v, 0.1)
@@ -48,7 +51,7 @@ def test_markov_step_is_the_same_chain_at_any_frame_rate() -> None:
     cfg = mix.predict(x_v, 1e-9)
     assert cfg.sigma_alpha_radps2 == pytest.approx(np.sqrt(0.5 * 36 + 0.5 * 1), rel=1e-6)
     # one model only: nothing mixes
-    single = MotionModelMixture(MotionConfig(multiple_model=False))
+    single = MotionModelMixture(MotionConfig(agile_model=False, multiple_model=False))
     assert single.n_models == 1
     assert single.predict(x_v, 0.1).sigma_alpha_radps2 == 6.0
 
@@ -85,15 +88,18 @@ def test_joint_innovation_covariance_is_h_p_ht_plus_r() -> None:
     np.testing.assert_allclose(S[0:2, 0:2], S_each[0], rtol=1e-9)
 
 
-def _vehicle_probability(truth_sigmas: tuple[float, float], seed: int) -> float:
-    """Mean probability of the vehicle model over the second half of a 10 Hz run drawn
-    from the constant-velocity model with ``truth_sigmas``."""
+def _second_model_probability(truth_sigmas: tuple[float, float], seed: int,
+                              config: MotionConfig = VEHICLE_MIXTURE, dt: float = 0.1,
+                              frames: int = 30) -> float:
+    """Mean probability of the mixture's second model (the vehicle, or the agile
+    hand-held model) over the second half of a run at 1/dt Hz drawn from the
+    constant-velocity model with ``truth_sigmas``."""
     rng = np.random.default_rng(seed)
     points, state = _world(seed, 150)
-    dt = 0.1
     x_v0 = state.x_v.copy()
-    truth = cv_trajectory(rng, x_v0, 30, dt, *truth_sigmas)
-    mix = MotionModelMixture(MotionConfig(multiple_model=True))
+    truth = cv_trajectory(rng, x_v0, frames, dt, *truth_sigmas)
+    mix = MotionModelMixture(config)
+    assert mix.n_models == 2
     sigma_px = 0.5
     vehicle = []
     for k in range(1, len(truth)):
@@ -118,18 +124,33 @@ def _vehicle_probability(truth_sigmas: tuple[float, float], seed: int) -> float:
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_the_images_pick_the_model_the_motion_came_from(seed: int) -> None:
-    p_vehicle = _vehicle_probability(VEHICLE, seed)
-    p_hand_held = _vehicle_probability(HAND_HELD, seed)
+    p_vehicle = _second_model_probability(VEHICLE, seed)
+    p_hand_held = _second_model_probability(HAND_HELD, seed)
     assert p_vehicle > 0.8
     assert p_hand_held < 0.3
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_images_tell_a_shaky_hand_from_a_smooth_one_at_30_hz(seed: int) -> None:
+    """The agile model (both stds twice the hand-held's) is one noise level, not one kind
+    of motion: the same evidence must choose between the two levels."""
+    agile = (2 * HAND_HELD[0], 2 * HAND_HELD[1])
+    p_shaky = _second_model_probability(agile, seed, AGILE_MIXTURE, 1 / 30, 90)
+    p_hand_held = _second_model_probability(HAND_HELD, seed, AGILE_MIXTURE, 1 / 30, 90)
+    assert p_shaky > 0.7
+    assert p_hand_held < 0.3
+
+
 def test_configuration_names_the_models() -> None:
-    cfg = dataclasses.replace(MotionConfig(multiple_model=True), vehicle_sigma_alpha_radps2=0.5)
+    cfg = dataclasses.replace(VEHICLE_MIXTURE, vehicle_sigma_alpha_radps2=0.5)
     mix = MotionModelMixture(cfg)
     np.testing.assert_array_equal(mix.sigmas, [[4.0, 6.0], [8.0, 0.5]])
-    both = MotionModelMixture(MotionConfig(multiple_model=True, adaptive_pixel_noise=True,
-                                           pixel_noise_low_ratio=0.3), sigma_pixel=1.0)
+    three = MotionModelMixture(dataclasses.replace(cfg, agile_model=True,
+                                                   agile_noise_ratio=3.0))
+    np.testing.assert_array_equal(three.sigmas, [[4.0, 6.0], [12.0, 18.0], [8.0, 0.5]])
+    both = MotionModelMixture(dataclasses.replace(VEHICLE_MIXTURE, adaptive_pixel_noise=True,
+                                                  pixel_noise_low_ratio=0.3),
+                              sigma_pixel=1.0)
     assert both.n_models == 4
     np.testing.assert_allclose(both.pixel_sigmas, [1.0, 1.0, 0.3, 0.3])
     both.predict(np.r_[np.zeros(3), 1.0, np.zeros(9)], 1 / 30)

@@ -49,6 +49,10 @@ class OfflineRun:
         used_target: True when the run started from a known target (metric scale).
         adapted_sigma_pixel: the pixel noise std the front end had adapted to at the end
             (``noise.adaptive_pixel``, filters/noise_adaptation.py), px; None when off.
+        klt_search_priors: frames searched around the KLT probe (wide gates,
+            ``recovery.klt_search_prior``).
+        klt_recoveries: frames re-predicted by Liu et al.'s KLT recovery after a failed
+            search.
     """
 
     estimates: list[Estimate] = field(default_factory=list)
@@ -61,6 +65,8 @@ class OfflineRun:
     keyframe_map: dict[str, Any] | None = None
     map_arrays: dict[str, np.ndarray] | None = None
     adapted_sigma_pixel: float | None = None
+    klt_search_priors: int = 0
+    klt_recoveries: int = 0
 
     @property
     def trajectory(self) -> Trajectory:
@@ -136,6 +142,8 @@ def run_frontend(
     run.ms_per_frame = np.array(times)
     run.reinitialisations = frontend.n_reinitialisations
     run.relocalisations = frontend.n_relocalisations
+    run.klt_search_priors = frontend.n_klt_priors
+    run.klt_recoveries = frontend.n_klt_recoveries
     if frontend.pixel_noise is not None:
         run.adapted_sigma_pixel = frontend.pixel_noise.sigma_pixel
     if target is not None and not any(e.n_features_in_state for e in run.estimates):
@@ -253,6 +261,8 @@ def summarise(run: OfflineRun, groundtruth: Trajectory | None,
         "associated_poses": 0,
         "started_from_target": run.used_target,
         "adapted_sigma_pixel": run.adapted_sigma_pixel,
+        "klt_search_priors": run.klt_search_priors,
+        "klt_recoveries": run.klt_recoveries,
     }
     for stage, values in run.stage_ms().items():
         summary[f"ms_{stage}_median"] = float(np.median(values))
