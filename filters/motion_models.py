@@ -69,6 +69,46 @@ def noise_jacobian(x_v: np.ndarray, dt_s: float) -> np.ndarray:
     return G
 
 
+def low_rank_log_likelihoods(S_mix: np.ndarray, A: np.ndarray, deltas: np.ndarray,
+                              nu: np.ndarray) -> np.ndarray:
+    """(K,) log N(nu; 0, S_k) up to a common constant, S_k = S_mix + A diag(delta_k) A^T,
+    with one Cholesky factor of S_mix (2M, 2M) instead of one per model: the models differ
+    only in the 6 impulse variances, so the matrix determinant lemma and Woodbury's
+    identity reduce each to 6 x 6 algebra,
+
+        log det S_k = log det S_mix + log det(I + D_k C),
+        nu^T S_k^-1 nu = nu^T S_mix^-1 nu - b^T (I + D_k C)^-1 D_k b,
+
+    with C = A^T S_mix^-1 A and b = A^T S_mix^-1 nu (D_k may be singular or negative:
+    the form never inverts it). A model whose S_k is not positive definite gets -inf.
+
+    Args:
+        S_mix: (2M, 2M) joint innovation covariance at the mixed prior.
+        A: (2M, 6) Jacobian of the pixels with respect to the impulses (H_v G).
+        deltas: (K, 6) impulse variances of each model minus the mixed ones.
+        nu: (2M,) innovations.
+    """
+    try:
+        L = np.linalg.cholesky(S_mix)
+    except np.linalg.LinAlgError:
+        return np.full(deltas.shape[0], -np.inf)
+    a = np.linalg.solve(L, nu)
+    B = np.linalg.solve(L, A)
+    C = B.T @ B
+    b = B.T @ a
+    base = -0.5 * float(a @ a) - float(np.log(np.diag(L)).sum())
+    out = np.empty(deltas.shape[0])
+    eye = np.eye(A.shape[1])
+    for k, d in enumerate(deltas):
+        M = eye + d[:, None] * C
+        sign, logdet = np.linalg.slogdet(M)
+        if sign <= 0:
+            out[k] = -np.inf
+            continue
+        out[k] = base + 0.5 * float(b @ np.linalg.solve(M, d * b)) - 0.5 * logdet
+    return out
+
+
 class MotionModelMixture:
     """Probabilities of the motion models of ``config`` and the mixed prior they give.
 
@@ -143,6 +183,8 @@ class MotionModelMixture:
         if mean_impulse is not None:
             # the innovations against the prediction without the impulse, to first order
             nu = nu + HG @ mean_impulse
+        if np.all(r2 == r2_mix):
+            return low_rank_log_likelihoods(S_joint, HG, var - var_mix, nu)
         out = np.empty(self.n_models)
         for k in range(self.n_models):
             S_k = S_joint + (HG * (var[k] - var_mix)) @ HG.T

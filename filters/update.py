@@ -82,13 +82,14 @@ def joint_innovation_covariance(
         return np.zeros((0, 0))
     rows = np.concatenate([np.arange(CAMERA_DIM), cols.reshape(-1)])  # 13 + 6M
     P_r = state.P[np.ix_(rows, rows)]
-    # (P H^T) restricted to those rows; the feature windows are P_r's rows 13 + 6j + k
-    PHt = P_r[:, :CAMERA_DIM] @ Hv.T
-    PHt += np.einsum("rmk,mik->rmi", P_r[:, CAMERA_DIM:].reshape(-1, M, 6),
-                     Hy).reshape(-1, 2 * M)
-    S = Hv @ PHt[:CAMERA_DIM]
-    S += np.einsum("mik,mkc->mic", Hy, PHt[CAMERA_DIM:].reshape(M, 6, 2 * M)).reshape(
-        2 * M, 2 * M)
+    # H restricted to those columns, dense (2M, 13 + 6M): the camera block, then feature j's
+    # (2, 6) block at rows 2j, columns 13 + 6j (padding columns of XYZ windows are zero in
+    # Hy). Two BLAS products beat the blockwise einsums ~3x at M ~ 25.
+    blocks = np.zeros((M, 2, M, 6))
+    ar = np.arange(M)
+    blocks[ar, :, ar, :] = Hy
+    H_r = np.hstack([Hv, blocks.reshape(2 * M, 6 * M)])
+    S = H_r @ (P_r @ H_r.T)
     S = 0.5 * (S + S.T)
     S[np.diag_indices(2 * M)] += sigma_px**2
     return np.asarray(S)

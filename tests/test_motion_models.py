@@ -11,7 +11,7 @@ import pytest
 from monoslam.filters.frame import FrameFeatures, empty_search
 from monoslam.filters.measurement import innovation_covariances, predict_measurements
 from monoslam.filters.motion import MotionConfig, predict
-from monoslam.filters.motion_models import MotionModelMixture
+from monoslam.filters.motion_models import MotionModelMixture, low_rank_log_likelihoods
 from monoslam.filters.state import CAMERA_DIM, FeatureKind, FilterState
 from monoslam.filters.update import ekf_update, joint_innovation_covariance
 
@@ -155,3 +155,25 @@ def test_configuration_names_the_models() -> None:
     np.testing.assert_allclose(both.pixel_sigmas, [1.0, 1.0, 0.3, 0.3])
     both.predict(np.r_[np.zeros(3), 1.0, np.zeros(9)], 1 / 30)
     assert both.sigma_pixel == pytest.approx(np.sqrt((2 * 1.0 + 2 * 0.09) / 4))
+
+
+def test_low_rank_likelihoods_equal_one_cholesky_per_model() -> None:
+    """The determinant lemma and Woodbury form (one factorisation of S_mix) against
+    log N(nu; 0, S_k) computed with each S_k's own Cholesky factor."""
+    rng = np.random.default_rng(5)
+    m2 = 40
+    A = rng.normal(size=(m2, 6)) * 3.0
+    var_k = np.abs(rng.normal(size=(3, 6))) * np.array([[1.0], [4.0], [0.2]])
+    var_mix = np.array([0.5, 0.3, 0.2]) @ var_k
+    R = rng.normal(size=(m2, m2))
+    S_0 = R @ R.T / m2 + np.eye(m2)  # the part that does not depend on the model
+    S_mix = S_0 + (A * var_mix) @ A.T
+    nu = rng.normal(size=m2) * 2.0
+    direct = []
+    for v in var_k:
+        S_k = S_0 + (A * v) @ A.T
+        L = np.linalg.cholesky(S_k)
+        e = np.linalg.solve(L, nu)
+        direct.append(-0.5 * float(e @ e) - float(np.log(np.diag(L)).sum()))
+    low_rank = low_rank_log_likelihoods(S_mix, A, var_k - var_mix, nu)
+    np.testing.assert_allclose(low_rank, direct, rtol=1e-9, atol=1e-9)
