@@ -3,14 +3,17 @@
 # frame (large initial velocity uncertainty, larger linear acceleration).
 #   monoslam run ../shared/data/kitti06_clip --config tools/configs/vehicle.yaml --seed N
 # Since the first interval's velocity is measured (filters/first_motion.py, predicted
-# without process noise) the defaults track the 51-frame KITTI 06 clip nearly as well as
-# this file does (defaults: median 0.31 / 0.35 % over seeds 0-9 / 10-19, one seed 3.3 %),
-# and this file is worse on hand-held data; it stays as an option for a vehicle camera.
+# without process noise) the defaults track the 51-frame KITTI 06 clip as well as this
+# file does (defaults: median 0.29 % over seeds 0-19, worst 0.58 %), and this file is
+# worse on hand-held data; it stays as an option for a vehicle camera.
 # Measured with `monoslam run DATASET --config tools/configs/vehicle.yaml --seed N --json
 # --no-keyframe-map` (ATE, Sim(3), % of path):
 #   KITTI seeds 0-9    0.22, 0.21, 0.39, 0.34, 0.26, 0.54, 0.29, 0.28, 0.13, 0.31 (0 re-inits)
 #   KITTI seeds 10-19  0.51, 0.40, 0.59, 0.41, 0.26, 0.24, 0.44, 0.71, 0.28, 0.18 (0 re-inits)
-#   TUM teddy seeds 0-2  1.60, 3.75, 1.44 (the defaults: 0.80, 0.81, 0.56)
+#   TUM teddy seeds 0-2  2.62, 3.75, 2.38 (the defaults: 0.59, 1.29, 0.60)
+# The agile hand-held model of the defaults (motion.agile_model) is off here: a vehicle
+# prior is narrow on purpose, and its agile twin (16 m/s^2, 2 rad/s^2) gave KITTI median
+# 0.32 % (worst 0.80 %) and teddy 1.98, 3.12, 19.6 % over the same seeds.
 # motion.multiple_model (motion_models.py) weighs a vehicle model like this one against
 # the hand-held one by the images; it was not reliably better on either sequence.
 frontend:
@@ -18,5 +21,6 @@ frontend:
   motion:
     sigma_a_mps2: 8.0
     sigma_alpha_radps2: 1.0
+    agile_model: false
   search:
     max_box_px: 600
