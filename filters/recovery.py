@@ -56,10 +56,11 @@ def klt_probe(
     rng: np.random.Generator,
 ) -> FilterState | None:
     """A throw-away copy of ``state`` predicted with the process noise of the widest
-    motion model inflated by ``config.klt_noise_scale`` (so that a jolt fits inside the
-    gates) and updated by the KLT tracks with 1-point RANSAC, or None when fewer than
-    ``health.min_measured`` tracks are usable or accepted. The camera motion it implies
-    is ``motion.impulse_between(state.x_v, probe.x_v, dt_s)`` (Liu et al. 2014).
+    motion model (the agile one aside) inflated by ``config.klt_noise_scale`` (so that a
+    jolt fits inside the gates) and updated by the KLT tracks with 1-point RANSAC, or
+    None when fewer than ``health.min_measured`` tracks are usable or accepted. The camera
+    motion it implies is ``motion.impulse_between(state.x_v, probe.x_v, dt_s)`` (Liu et
+    al. 2014).
 
     Args:
         state: the filter *before* this frame's prediction (not modified): x (n,), P (n, n).
@@ -74,8 +75,13 @@ def klt_probe(
         the updated copy (its x_v (13,) is the camera the tracks measured), or None.
     """
     probe = state.copy()
-    # the widest of the motion models, inflated: a jolt must fit inside the probe's gates
-    s_a, s_alpha = model_sigmas(config.motion).max(axis=0) * config.klt_noise_scale
+    # the widest of the motion models, inflated: a jolt must fit inside the probe's gates.
+    # The agile model is left out: it is a noise level of the hand-held model, which the
+    # inflation covers already; counting it doubled the probe's gates, and on TUM teddy at
+    # 10 Hz (where the probe runs every frame) that let seed 26 of 28 drift to 7.4 % of
+    # the path (0.69 % without it)
+    widest = model_sigmas(dataclasses.replace(config.motion, agile_model=False)).max(axis=0)
+    s_a, s_alpha = widest * config.klt_noise_scale
     loose = dataclasses.replace(config.motion, sigma_a_mps2=float(s_a),
                                 sigma_alpha_radps2=float(s_alpha))
     motion.predict(probe, dt_s, loose)
