@@ -47,7 +47,12 @@ class MotionConfig:
                    "noise follows how smoothly the camera moves")
     agile_noise_ratio: float = setting(
         2.0, low=1.0, high=100.0,
-        doc="the agile model's sigma_a and sigma_alpha / the hand-held model's")
+        doc="the agile model's sigma_a and sigma_alpha / the hand-held model's, over "
+            "intervals up to twice agile_shake_time_s")
+    agile_shake_time_s: float = setting(
+        1.0 / 60.0, low=1e-4, high=10.0,
+        doc="correlation time of the agile model's extra shake: over longer intervals "
+            "it averages out, its variance growing as dt, not dt^2 (motion_models)")
     multiple_model: bool = setting(
         False, doc="weigh a vehicle model against the hand-held one by the images "
                   "(motion_models: one filter, IMM with models that share f)")

@@ -55,6 +55,32 @@ def model_sigmas(config: MotionConfig) -> np.ndarray:
     return np.array(rows, dtype=np.float64)
 
 
+def shake_sigmas(config: MotionConfig) -> np.ndarray:
+    """(K, 2) the part of each model's (sigma_a, sigma_alpha) that is shake, rows as in
+    :func:`model_sigmas`: sqrt(ratio^2 - 1) times the hand-held stds for the agile model
+    (its variance is the hand-held one plus the shake's), zero for the others."""
+    sig = model_sigmas(config)
+    shake = np.zeros_like(sig)
+    if config.agile_model:
+        shake[1] = sig[0] * math.sqrt(config.agile_noise_ratio**2 - 1.0)
+    return shake
+
+
+def sigmas_at(sigmas: np.ndarray, shake: np.ndarray, dt_s: float,
+              shake_time_s: float) -> np.ndarray:
+    """(K, 2) the stds of ``sigmas`` (K, 2) to use over an interval of ``dt_s``.
+
+    Davison's impulse n = a dt holds the acceleration constant over the interval
+    (variance sigma^2 dt^2), right for the hand's own motion. A shake of correlation time
+    tau averages out over longer intervals: once dt > 2 tau its impulse variance grows as
+    sigma^2 (2 tau) dt, as white acceleration's does. The shake's part (``shake`` (K, 2),
+    :func:`shake_sigmas`) of the variance is therefore scaled by min(1, 2 tau / dt): all
+    of it at 30 Hz with tau = 1/60 s, a third at 10 Hz.
+    """
+    factor = min(1.0, 2.0 * shake_time_s / dt_s) if dt_s > 0 else 1.0
+    return np.sqrt(sigmas**2 - (1.0 - factor) * shake**2)
+
+
 def impulse_variances(sigmas: np.ndarray, dt_s: float) -> np.ndarray:
     """(K, 6) diagonal of Pn_k = diag(sigma_a^2 dt^2 I3, sigma_alpha^2 dt^2 I3)."""
     return np.repeat((sigmas * dt_s) ** 2, 3, axis=1)
@@ -124,6 +150,8 @@ class MotionModelMixture:
         if config.adaptive_pixel_noise:
             levels.append(sigma_pixel * config.pixel_noise_low_ratio)
         self.sigmas = np.tile(sig, (len(levels), 1))
+        self._shake = np.tile(shake_sigmas(config), (len(levels), 1))
+        self._sigmas_dt = self.sigmas  # the stds of the last predicted interval
         self.pixel_sigmas = np.repeat(np.array(levels), len(sig))
         self.sigma_pixel = sigma_pixel
         self.reset()
@@ -145,8 +173,9 @@ class MotionModelMixture:
         return len(self.sigmas)
 
     def mixed_sigmas(self, probabilities: np.ndarray) -> np.ndarray:
-        """(2,) sqrt(sum_k mu_k sigma_k^2) of (sigma_a, sigma_alpha)."""
-        return np.sqrt(probabilities @ self.sigmas**2)
+        """(2,) sqrt(sum_k mu_k sigma_k^2) of (sigma_a, sigma_alpha), the stds of the last
+        predicted interval (:func:`sigmas_at`)."""
+        return np.sqrt(probabilities @ self._sigmas_dt**2)
 
     def predict(self, x_v: np.ndarray, dt_s: float) -> MotionConfig:
         """The Markov step over ``dt_s`` from the camera state ``x_v`` (13,) before the
@@ -164,6 +193,8 @@ class MotionModelMixture:
         self._predicted = mu
         self._G = noise_jacobian(x_v, dt_s)
         self._dt_s = dt_s
+        self._sigmas_dt = sigmas_at(self.sigmas, self._shake, dt_s,
+                                    self.config.agile_shake_time_s)
         self.sigma_pixel = float(np.sqrt(mu @ self.pixel_sigmas**2))
         s_a, s_alpha = self.mixed_sigmas(mu)
         return dataclasses.replace(self.config, sigma_a_mps2=float(s_a),
@@ -174,7 +205,7 @@ class MotionModelMixture:
         """(K,) log-likelihood of each model given the accepted ``rows`` of ``frame``
         (S_joint: their joint innovation covariance at the prior, 2M x 2M)."""
         assert self._G is not None
-        var = impulse_variances(self.sigmas, self._dt_s)  # (K, 6)
+        var = impulse_variances(self._sigmas_dt, self._dt_s)  # (K, 6)
         var_mix = self._predicted @ var
         r2 = self.pixel_sigmas**2
         r2_mix = self._predicted @ r2

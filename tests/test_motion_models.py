@@ -11,7 +11,13 @@ import pytest
 from monoslam.filters.frame import FrameFeatures, empty_search
 from monoslam.filters.measurement import innovation_covariances, predict_measurements
 from monoslam.filters.motion import MotionConfig, predict
-from monoslam.filters.motion_models import MotionModelMixture, low_rank_log_likelihoods
+from monoslam.filters.motion_models import (
+    MotionModelMixture,
+    low_rank_log_likelihoods,
+    model_sigmas,
+    shake_sigmas,
+    sigmas_at,
+)
 from monoslam.filters.state import CAMERA_DIM, FeatureKind, FilterState
 from monoslam.filters.update import ekf_update, joint_innovation_covariance
 
@@ -177,3 +183,26 @@ def test_low_rank_likelihoods_equal_one_cholesky_per_model() -> None:
         direct.append(-0.5 * float(e @ e) - float(np.log(np.diag(L)).sum()))
     low_rank = low_rank_log_likelihoods(S_mix, A, var_k - var_mix, nu)
     np.testing.assert_allclose(low_rank, direct, rtol=1e-9, atol=1e-9)
+
+
+def test_the_agile_models_shake_averages_out_over_long_intervals() -> None:
+    """At 30 Hz (dt = 2 tau) the agile model has its full stds; at 10 Hz its shake's
+    variance is a third (variance as dt, not dt^2); the other models never change."""
+    cfg = MotionConfig(agile_model=True, agile_noise_ratio=2.0, agile_shake_time_s=1 / 60,
+                       multiple_model=True)
+    sig, shake = model_sigmas(cfg), shake_sigmas(cfg)
+    np.testing.assert_allclose(sigmas_at(sig, shake, 1 / 30, 1 / 60), sig)
+    np.testing.assert_allclose(sigmas_at(sig, shake, 1 / 60, 1 / 60), sig)
+    at_10_hz = sigmas_at(sig, shake, 0.1, 1 / 60)
+    hand = np.array(HAND_HELD)
+    np.testing.assert_allclose(at_10_hz[1] ** 2, hand**2 * (1 + 3 / 3))
+    np.testing.assert_allclose(at_10_hz[[0, 2]], sig[[0, 2]])
+    # the mixture predicts with them
+    mix = MotionModelMixture(cfg)
+    x_v = np.r_[np.zeros(3), 1.0, np.zeros(9)]
+    mix.probabilities = np.array([0.0, 1.0, 0.0])
+    mixed = mix.predict(x_v, 1e-9)  # a tiny step: the Markov chain barely moves
+    assert mixed.sigma_a_mps2 == pytest.approx(8.0, rel=1e-6)
+    mix.probabilities = np.array([0.0, 1.0, 0.0])
+    mix.predict(x_v, 0.1)
+    np.testing.assert_allclose(mix.mixed_sigmas(np.array([0.0, 1.0, 0.0])), at_10_hz[1])
