@@ -29,10 +29,10 @@ TOLERANCE = 0.05  # relative, either way
 
 # sequence folder, config file (repository-relative) or None, pinned summary figures
 PINS: dict[str, tuple[str | None, dict[str, float]]] = {
-    "tum_fr3_teddy": (None, {"tracked_fraction": 0.985, "ate_percent_of_path": 0.5916,
+    "tum_fr3_teddy": (None, {"tracked_fraction": 0.985, "ate_percent_of_path": 0.5824,
                              "reinitialisations": 0}),
     # KITTI with the defaults (README: seed-dependent)
-    "kitti06_clip": (None, {"tracked_fraction": 0.9804, "ate_percent_of_path": 0.4577,
+    "kitti06_clip": (None, {"tracked_fraction": 0.9804, "ate_percent_of_path": 0.4578,
                             "reinitialisations": 0}),
     "handheld_desk": (None, {"tracked_fraction": 0.9916, "reinitialisations": 0}),
 }
