@@ -51,8 +51,9 @@ import numpy as np
 from .configuration import setting
 from .gating import chi2_quantile, chi2_quantiles_even_dof
 from .gating import nis as gated_nis
-from .measurement import MeasurementPrediction, feature_columns
+from .measurement import MeasurementPrediction
 from .state import FilterState
+from .update import joint_innovation_covariance
 
 ColumnBlock = Callable[[int], np.ndarray]
 """A lazy joint covariance: ``f(j) -> (2N, 2)``, the column block j of S_joint."""
@@ -89,50 +90,6 @@ class JcbbResult:
     joint_nis: float
     nodes: int
     complete: bool
-
-
-def joint_innovation_covariance(
-    state: FilterState, pred: MeasurementPrediction, idx: np.ndarray, sigma_px: float
-) -> np.ndarray:
-    """S_joint = H P H^T + sigma^2 I for the rows ``idx`` of ``pred``: (2M, 2M), pixels^2.
-
-    H is never built densely: row block i touches the 13 camera columns and the 6-column
-    window of its own feature (``measurement.feature_columns``; for an XYZ feature columns 3:6
-    of ``pred.dh_dy`` are zero, so the clipped indices they meet are irrelevant). With
-    H = [Hv | Hf], Hf block diagonal,
-
-        S = Hv Pvv Hv^T + Hv Pvf Hf^T + (Hv Pvf Hf^T)^T + Hf Pff Hf^T,
-
-    which reads only P[cam, cam], P[cam, f] and P[f, f] of the measured features:
-    O(M^2 36) work, independent of the state size n.
-
-    Args:
-        state: a ``FilterState`` (reads ``P`` and ``n``).
-        pred: a ``MeasurementPrediction`` with Jacobians, predicted from ``state``.
-        idx: (M,) rows of ``pred``.
-        sigma_px: measurement noise standard deviation, pixels.
-    """
-    idx = np.asarray(idx, dtype=np.int64)
-    m = idx.size
-    if m == 0:
-        return np.zeros((0, 0))
-    P = state.P
-    f_cols = feature_columns(np.asarray(pred.starts)[idx], int(state.n)).ravel()  # (6M,)
-    Hv = pred.dh_dxv[idx].reshape(2 * m, 13)
-    Hf = pred.dh_dy[idx]  # (M, 2, 6), the diagonal blocks of Hf
-    Hf_t = Hf.transpose(0, 2, 1)  # (M, 6, 2)
-    # right-multiplication by Hf^T, block by block: X (r, 6M) -> X Hf^T (r, 2M)
-    def times_hf_t(X: np.ndarray) -> np.ndarray:
-        r = X.shape[0]
-        return (X.reshape(r, m, 6).transpose(1, 0, 2) @ Hf_t).transpose(1, 0, 2).reshape(r, -1)
-
-    cross = times_hf_t(Hv @ P[:13][:, f_cols])  # Hv Pvf Hf^T (2M, 2M)
-    P_ff = P[np.ix_(f_cols, f_cols)].reshape(m, 6, 6 * m)  # only the (6M)^2 entries needed
-    Hf_Pff = (Hf @ P_ff).reshape(2 * m, 6 * m)
-    S = Hv @ P[:13, :13] @ Hv.T + cross + cross.T + times_hf_t(Hf_Pff)
-    S = 0.5 * (S + S.T)  # exact symmetry; the two triangles are rounded differently
-    S[np.diag_indices(2 * m)] += sigma_px**2
-    return S
 
 
 class _Search:

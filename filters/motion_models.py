@@ -1,12 +1,15 @@
-"""Two motion models in one filter: hand-held and vehicle, weighed by the images.
+"""Several motion models in one filter, weighed by the images: hand-held, agile
+hand-held (on by default) and vehicle (off by default).
 
-A hand-held camera turns quickly (angular accelerations of several rad/s^2); a camera
-on a car turns slowly but may move fast. One constant-velocity prior cannot serve both:
-the hand-held one makes a 10 Hz car's gates far too wide and lets rotation explain its
-translation, the vehicle one cannot follow a hand. The two models here share the state and
-the transition f (constant velocity, ``motion``) and differ only in the impulse covariance
-Pn (``sigma_a_mps2``, ``sigma_alpha_radps2`` against ``vehicle_sigma_a_mps2``,
-``vehicle_sigma_alpha_radps2``).
+A smooth walk and a shaking hand need different process noise; a camera on a car turns
+slowly but may move fast. One constant-velocity prior cannot serve all of them: the
+hand-held one makes a 10 Hz car's gates far too wide and lets rotation explain its
+translation, the vehicle one cannot follow a hand, and a prior wide enough for a shaking
+hand loosens a smooth walk. The models here share the state and the transition f
+(constant velocity, ``motion``) and differ only in the impulse covariance Pn: the
+hand-held ``sigma_a_mps2``, ``sigma_alpha_radps2``; the agile model, the same times
+``agile_noise_ratio`` over short intervals (its extra shake averages out over long ones,
+:func:`sigmas_at`); the vehicle ``vehicle_sigma_a_mps2``, ``vehicle_sigma_alpha_radps2``.
 
 With a shared f, the interacting multiple model filter (IMM, Blom and Bar-Shalom 1988)
 reduces to one filter whose process noise is the probability-weighted mixture of the
@@ -17,7 +20,7 @@ F P F^T + sum_k mu_k Q_k). Per processed frame:
    continuous-time chain that leaves each model at rate 1 / ``model_switch_time_s``: the
    same chain at any frame rate or with dropped frames, and neither model's probability
    ever reaches zero;
-2. the prediction uses sigma^2 = sum_k mu_pred_k sigma_k^2 (Q is linear in Pn);
+2. the prediction uses sigma^2 = sum_k mu_pred_k sigma_k(dt)^2 (Q is linear in Pn);
 3. after outlier rejection, each model's likelihood of the accepted innovations, jointly:
    S_k = S_mix + (H_v G) (Pn_k - Pn_mix) (H_v G)^T (S_mix the joint innovation covariance
    of the accepted matches at the prior, H_v G the Jacobian of the pixels with respect to
@@ -27,7 +30,9 @@ F P F^T + sum_k mu_k Q_k). Per processed frame:
 4. mu = mu_pred * L_k / sum.
 
 The joint (not per-feature) likelihood matters: the innovations of one frame share the
-camera's error and are strongly correlated.
+camera's error and are strongly correlated. The models differ only in the 6 impulse
+variances, so their likelihoods share one factorisation of S_mix
+(:func:`low_rank_log_likelihoods`).
 """
 
 from __future__ import annotations
@@ -42,43 +47,48 @@ from .motion import MotionConfig, df_dn, quat_normalise_jacobian
 from .state import CAMERA_DIM
 
 
-def model_sigmas(config: MotionConfig) -> np.ndarray:
-    """(K, 2) (sigma_a, sigma_alpha) of each model: hand-held first; the agile hand-held
-    model (both stds times ``agile_noise_ratio``) when ``agile_model`` is on; the vehicle
-    model when ``multiple_model`` is on."""
-    rows = [(config.sigma_a_mps2, config.sigma_alpha_radps2)]
+def model_rows(config: MotionConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The models of ``config``, one row each: hand-held first; the agile hand-held model
+    when ``agile_model`` is on; the vehicle model when ``multiple_model`` is on.
+
+    Returns:
+        sigmas: (K, 2) (sigma_a m/s^2, sigma_alpha rad/s^2) of each model over intervals
+            up to twice ``agile_shake_time_s``.
+        shake: (K, 2) the part of them that is shake, same units: the agile model's
+            variance is the hand-held one plus the shake's, sqrt(ratio^2 - 1) times the
+            hand-held stds; zero for the other models.
+    """
+    hand = (config.sigma_a_mps2, config.sigma_alpha_radps2)
+    rows, shake = [hand], [(0.0, 0.0)]
     if config.agile_model:
-        rows.append((config.sigma_a_mps2 * config.agile_noise_ratio,
-                     config.sigma_alpha_radps2 * config.agile_noise_ratio))
+        ratio = config.agile_noise_ratio
+        extra = math.sqrt(max(ratio * ratio - 1.0, 0.0))
+        rows.append((hand[0] * ratio, hand[1] * ratio))
+        shake.append((hand[0] * extra, hand[1] * extra))
     if config.multiple_model:
         rows.append((config.vehicle_sigma_a_mps2, config.vehicle_sigma_alpha_radps2))
-    return np.array(rows, dtype=np.float64)
+        shake.append((0.0, 0.0))
+    return np.array(rows, dtype=np.float64), np.array(shake, dtype=np.float64)
 
 
-def shake_sigmas(config: MotionConfig) -> np.ndarray:
-    """(K, 2) the part of each model's (sigma_a, sigma_alpha) that is shake, rows as in
-    :func:`model_sigmas`: sqrt(ratio^2 - 1) times the hand-held stds for the agile model
-    (its variance is the hand-held one plus the shake's), zero for the others."""
-    sig = model_sigmas(config)
-    shake = np.zeros_like(sig)
-    if config.agile_model:
-        shake[1] = sig[0] * math.sqrt(config.agile_noise_ratio**2 - 1.0)
-    return shake
+def model_sigmas(config: MotionConfig) -> np.ndarray:
+    """(K, 2) (sigma_a m/s^2, sigma_alpha rad/s^2) of each model (:func:`model_rows`)."""
+    return model_rows(config)[0]
 
 
 def sigmas_at(sigmas: np.ndarray, shake: np.ndarray, dt_s: float,
               shake_time_s: float) -> np.ndarray:
-    """(K, 2) the stds of ``sigmas`` (K, 2) to use over an interval of ``dt_s``.
+    """(K, 2) the stds of ``sigmas`` (K, 2; m/s^2, rad/s^2) over an interval of ``dt_s``.
 
     Davison's impulse n = a dt holds the acceleration constant over the interval
     (variance sigma^2 dt^2), right for the hand's own motion. A shake of correlation time
     tau averages out over longer intervals: once dt > 2 tau its impulse variance grows as
     sigma^2 (2 tau) dt, as white acceleration's does. The shake's part (``shake`` (K, 2),
-    :func:`shake_sigmas`) of the variance is therefore scaled by min(1, 2 tau / dt): all
+    :func:`model_rows`) of the variance is therefore scaled by min(1, 2 tau / dt): all
     of it at 30 Hz with tau = 1/60 s, a third at 10 Hz.
     """
     factor = min(1.0, 2.0 * shake_time_s / dt_s) if dt_s > 0 else 1.0
-    return np.sqrt(sigmas**2 - (1.0 - factor) * shake**2)
+    return np.sqrt(np.maximum(sigmas**2 - (1.0 - factor) * shake**2, 0.0))
 
 
 def impulse_variances(sigmas: np.ndarray, dt_s: float) -> np.ndarray:
@@ -95,43 +105,60 @@ def noise_jacobian(x_v: np.ndarray, dt_s: float) -> np.ndarray:
     return G
 
 
+def gaussian_log_likelihood(S: np.ndarray, nu: np.ndarray) -> float:
+    """log N(nu; 0, S) up to the constant -M log(2 pi) of every model: nu (2M,), S (2M,
+    2M); -inf when S has no Cholesky factor."""
+    try:
+        L = np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        return -math.inf
+    e = np.linalg.solve(L, nu)
+    return -0.5 * float(e @ e) - float(np.log(np.diag(L)).sum())
+
+
 def low_rank_log_likelihoods(S_mix: np.ndarray, A: np.ndarray, deltas: np.ndarray,
-                              nu: np.ndarray) -> np.ndarray:
+                              nu: np.ndarray) -> np.ndarray | None:
     """(K,) log N(nu; 0, S_k) up to a common constant, S_k = S_mix + A diag(delta_k) A^T,
-    with one Cholesky factor of S_mix (2M, 2M) instead of one per model: the models differ
-    only in the 6 impulse variances, so the matrix determinant lemma and Woodbury's
-    identity reduce each to 6 x 6 algebra,
+    from one Cholesky factor L of S_mix (2M, 2M) instead of one per model.
 
-        log det S_k = log det S_mix + log det(I + D_k C),
-        nu^T S_k^-1 nu = nu^T S_mix^-1 nu - b^T (I + D_k C)^-1 D_k b,
+    The models differ only in the 6 impulse variances. With B = L^-1 A = Q R (thin QR,
+    R (r, 6), r = min(2M, 6)), a = L^-1 nu, c = Q^T a and W_k = R diag(delta_k) R^T
+    (r, r, symmetric), S_k = L (I + Q W_k Q^T) L^T, whose eigenvalues besides those of
+    S_mix's factor are those of I + W_k, so
 
-    with C = A^T S_mix^-1 A and b = A^T S_mix^-1 nu (D_k may be singular or negative:
-    the form never inverts it). A model whose S_k is not positive definite gets -inf.
+        log det S_k = log det S_mix + log det(I + W_k),
+        nu^T S_k^-1 nu = a^T a - c^T c + c^T (I + W_k)^-1 c
+
+    (Woodbury with Q^T Q = I), and S_k is positive definite exactly when I + W_k is: a
+    model whose I + W_k has no Cholesky factor gets -inf. delta_k may be negative.
 
     Args:
-        S_mix: (2M, 2M) joint innovation covariance at the mixed prior.
+        S_mix: (2M, 2M) joint innovation covariance at the mixed prior, px^2.
         A: (2M, 6) Jacobian of the pixels with respect to the impulses (H_v G).
         deltas: (K, 6) impulse variances of each model minus the mixed ones.
-        nu: (2M,) innovations.
+        nu: (2M,) innovations, px.
+    Returns:
+        the (K,) log-likelihoods, or None when S_mix itself is not positive definite
+        (the caller then factorises each S_k).
     """
     try:
         L = np.linalg.cholesky(S_mix)
     except np.linalg.LinAlgError:
-        return np.full(deltas.shape[0], -np.inf)
+        return None
     a = np.linalg.solve(L, nu)
-    B = np.linalg.solve(L, A)
-    C = B.T @ B
-    b = B.T @ a
-    base = -0.5 * float(a @ a) - float(np.log(np.diag(L)).sum())
+    Q, R = np.linalg.qr(np.linalg.solve(L, A))
+    c = Q.T @ a
+    base = -0.5 * float(a @ a - c @ c) - float(np.log(np.diag(L)).sum())
     out = np.empty(deltas.shape[0])
-    eye = np.eye(A.shape[1])
+    eye = np.eye(R.shape[0])
     for k, d in enumerate(deltas):
-        M = eye + d[:, None] * C
-        sign, logdet = np.linalg.slogdet(M)
-        if sign <= 0:
+        try:
+            Lw = np.linalg.cholesky(eye + (R * d) @ R.T)
+        except np.linalg.LinAlgError:
             out[k] = -np.inf
             continue
-        out[k] = base + 0.5 * float(b @ np.linalg.solve(M, d * b)) - 0.5 * logdet
+        e = np.linalg.solve(Lw, c)
+        out[k] = base - 0.5 * float(e @ e) - float(np.log(np.diag(Lw)).sum())
     return out
 
 
@@ -145,12 +172,14 @@ class MotionModelMixture:
 
     def __init__(self, config: MotionConfig, sigma_pixel: float = 1.0) -> None:
         self.config = config
-        sig = model_sigmas(config)
+        sig, shake = model_rows(config)
         levels = [sigma_pixel]
         if config.adaptive_pixel_noise:
             levels.append(sigma_pixel * config.pixel_noise_low_ratio)
         self.sigmas = np.tile(sig, (len(levels), 1))
-        self._shake = np.tile(shake_sigmas(config), (len(levels), 1))
+        self._shake = np.tile(shake, (len(levels), 1))
+        # one measurement-noise level: the models' likelihoods share one factorisation
+        self._one_pixel_level = not config.adaptive_pixel_noise
         self._sigmas_dt = self.sigmas  # the stds of the last predicted interval
         self.pixel_sigmas = np.repeat(np.array(levels), len(sig))
         self.sigma_pixel = sigma_pixel
@@ -214,19 +243,15 @@ class MotionModelMixture:
         if mean_impulse is not None:
             # the innovations against the prediction without the impulse, to first order
             nu = nu + HG @ mean_impulse
-        if np.all(r2 == r2_mix):
-            return low_rank_log_likelihoods(S_joint, HG, var - var_mix, nu)
+        if self._one_pixel_level:
+            shared = low_rank_log_likelihoods(S_joint, HG, var - var_mix, nu)
+            if shared is not None:
+                return shared
         out = np.empty(self.n_models)
         for k in range(self.n_models):
             S_k = S_joint + (HG * (var[k] - var_mix)) @ HG.T
             S_k[np.diag_indices_from(S_k)] += r2[k] - r2_mix
-            try:
-                L = np.linalg.cholesky(S_k)
-            except np.linalg.LinAlgError:
-                out[k] = -np.inf
-                continue
-            e = np.linalg.solve(L, nu)
-            out[k] = -0.5 * float(e @ e) - float(np.log(np.diag(L)).sum())
+            out[k] = gaussian_log_likelihood(S_k, nu)
         return out
 
     def update(self, frame: FrameFeatures, rows: np.ndarray, S_joint: np.ndarray | None,

@@ -77,9 +77,8 @@ def klt_probe(
     probe = state.copy()
     # the widest of the motion models, inflated: a jolt must fit inside the probe's gates.
     # The agile model is left out: it is a noise level of the hand-held model, which the
-    # inflation covers already; counting it doubled the probe's gates, and on TUM teddy at
-    # 10 Hz (where the probe runs every frame) that let seed 26 of 28 drift to 7.4 % of
-    # the path (0.69 % without it)
+    # inflation covers already (counting it doubled the probe's gates; measured in
+    # filters/README.md, "Motion models")
     widest = model_sigmas(dataclasses.replace(config.motion, agile_model=False)).max(axis=0)
     s_a, s_alpha = widest * config.klt_noise_scale
     loose = dataclasses.replace(config.motion, sigma_a_mps2=float(s_a),

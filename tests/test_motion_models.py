@@ -13,9 +13,10 @@ from monoslam.filters.measurement import innovation_covariances, predict_measure
 from monoslam.filters.motion import MotionConfig, predict
 from monoslam.filters.motion_models import (
     MotionModelMixture,
+    gaussian_log_likelihood,
+    impulse_variances,
     low_rank_log_likelihoods,
-    model_sigmas,
-    shake_sigmas,
+    model_rows,
     sigmas_at,
 )
 from monoslam.filters.state import CAMERA_DIM, FeatureKind, FilterState
@@ -175,14 +176,23 @@ def test_low_rank_likelihoods_equal_one_cholesky_per_model() -> None:
     S_0 = R @ R.T / m2 + np.eye(m2)  # the part that does not depend on the model
     S_mix = S_0 + (A * var_mix) @ A.T
     nu = rng.normal(size=m2) * 2.0
-    direct = []
-    for v in var_k:
-        S_k = S_0 + (A * v) @ A.T
-        L = np.linalg.cholesky(S_k)
-        e = np.linalg.solve(L, nu)
-        direct.append(-0.5 * float(e @ e) - float(np.log(np.diag(L)).sum()))
+    direct = [gaussian_log_likelihood(S_0 + (A * v) @ A.T, nu) for v in var_k]
     low_rank = low_rank_log_likelihoods(S_mix, A, var_k - var_mix, nu)
+    assert low_rank is not None
     np.testing.assert_allclose(low_rank, direct, rtol=1e-9, atol=1e-9)
+    # a model whose S_k is not positive definite (a variance far below the mixture's)
+    bad = var_mix - 50.0 * np.abs(rng.normal(size=6)) - 1e3
+    low_rank = low_rank_log_likelihoods(S_mix, A, np.vstack([var_k - var_mix,
+                                                              bad - var_mix]), nu)
+    assert low_rank is not None and low_rank[-1] == -np.inf
+    assert gaussian_log_likelihood(S_0 + (A * bad) @ A.T, nu) == -np.inf
+    # fewer than 6 pixel rows (two matches): the thin QR has r = 4
+    low_rank = low_rank_log_likelihoods(S_mix[:4, :4], A[:4], var_k - var_mix, nu[:4])
+    direct = [gaussian_log_likelihood(S_0[:4, :4] + (A[:4] * v) @ A[:4].T, nu[:4])
+              for v in var_k]
+    np.testing.assert_allclose(low_rank, direct, rtol=1e-9, atol=1e-9)
+    # S_mix itself not positive definite: the caller factorises each model instead
+    assert low_rank_log_likelihoods(-S_mix, A, var_k - var_mix, nu) is None
 
 
 def test_the_agile_models_shake_averages_out_over_long_intervals() -> None:
@@ -190,12 +200,13 @@ def test_the_agile_models_shake_averages_out_over_long_intervals() -> None:
     variance is a third (variance as dt, not dt^2); the other models never change."""
     cfg = MotionConfig(agile_model=True, agile_noise_ratio=2.0, agile_shake_time_s=1 / 60,
                        multiple_model=True)
-    sig, shake = model_sigmas(cfg), shake_sigmas(cfg)
+    sig, shake = model_rows(cfg)
     np.testing.assert_allclose(sigmas_at(sig, shake, 1 / 30, 1 / 60), sig)
     np.testing.assert_allclose(sigmas_at(sig, shake, 1 / 60, 1 / 60), sig)
     at_10_hz = sigmas_at(sig, shake, 0.1, 1 / 60)
     hand = np.array(HAND_HELD)
-    np.testing.assert_allclose(at_10_hz[1] ** 2, hand**2 * (1 + 3 / 3))
+    # variance: the hand-held part plus the shake's (ratio^2 - 1) times (2 tau / dt)
+    np.testing.assert_allclose(at_10_hz[1] ** 2, hand**2 * (1 + (2**2 - 1) * (2 / 60) / 0.1))
     np.testing.assert_allclose(at_10_hz[[0, 2]], sig[[0, 2]])
     # the mixture predicts with them
     mix = MotionModelMixture(cfg)
@@ -206,3 +217,34 @@ def test_the_agile_models_shake_averages_out_over_long_intervals() -> None:
     mix.probabilities = np.array([0.0, 1.0, 0.0])
     mix.predict(x_v, 0.1)
     np.testing.assert_allclose(mix.mixed_sigmas(np.array([0.0, 1.0, 0.0])), at_10_hz[1])
+
+
+def test_the_mixture_weighs_the_models_with_the_stds_of_the_interval() -> None:
+    """At 10 Hz the likelihoods use the agile model's shrunk stds (sigmas_at), the same
+    as the prediction: each model's log N(nu; 0, S_k) computed directly agrees."""
+    rng = np.random.default_rng(3)
+    points, state = _world(3, 40)
+    cfg = MotionConfig(agile_model=True, agile_noise_ratio=2.0)
+    mix = MotionModelMixture(cfg)
+    dt = 0.1
+    predict(state, dt, mix.predict(state.x_v, dt))
+    truth = cv_trajectory(rng, state.x_v.copy(), 2, dt, 8.0, 12.0)
+    idx, z = observe(points, truth.x_v[1], WIDE_CAMERA, 0.5, rng)
+    pred = predict_measurements(state, WIDE_CAMERA)
+    rows = idx[pred.visible[idx]]
+    search = empty_search(len(pred))
+    search.found[rows] = True
+    search.uv_px[rows] = z[pred.visible[idx]]
+    frame = FrameFeatures(0, 0, pred, innovation_covariances(state, pred, 0.5),
+                          search.found.copy(), search, search.found.copy())
+    S_joint = joint_innovation_covariance(state, pred, rows, 0.5)
+    got = mix.log_likelihoods(frame, rows, S_joint, None)
+    sig, shake = model_rows(cfg)
+    var = impulse_variances(sigmas_at(sig, shake, dt, cfg.agile_shake_time_s), dt)
+    assert not np.allclose(var, impulse_variances(sig, dt))  # the agile model shrank
+    var_mix = mix.predicted @ var
+    nu = (search.uv_px[rows] - pred.uv_px[rows]).reshape(-1)
+    HG = pred.dh_dxv[rows].reshape(-1, CAMERA_DIM) @ mix._G
+    direct = [gaussian_log_likelihood(S_joint + (HG * (v - var_mix)) @ HG.T, nu)
+              for v in var]
+    np.testing.assert_allclose(got, direct, rtol=1e-8, atol=1e-8)
