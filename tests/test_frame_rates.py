@@ -105,8 +105,9 @@ def test_the_klt_probe_reaches_ransac_as_a_whole_state_hypothesis(
     cfg = dataclasses.replace(cfg, ransac=dataclasses.replace(
         cfg.ransac, probe_hypothesis=probe_hypothesis))
     data = _subset(renders[SYNTH_SEEDS[0]], np.arange(0, 60, 4))
-    run_frontend(data, cfg, progress=False)
+    run = run_frontend(data, cfg, progress=False)
     hypotheses = [s for s in seen if s is not None]
+    assert run.klt_search_priors > 0  # counted, as monoslam run --json reports them
     if probe_hypothesis:
         assert hypotheses and all(n == m for n, m in hypotheses)
     else:

@@ -173,6 +173,8 @@ def test_klt_recovery_keeps_track_through_jolts(disturbance: InMemorySequence) -
         data.groundtruth,
     )
     assert with_klt["lost_frames"] == 0
+    # the summary counts the recoveries (monoslam run --json: klt_recoveries)
+    assert with_klt["klt_recoveries"] > 0 and without["klt_recoveries"] == 0
     # measured 0.53 % with KLT, 6.9 % without (front-end seed 0)
     assert with_klt["ate_percent_of_path"] <= 1.0
     assert with_klt["ate_percent_of_path"] < without["ate_percent_of_path"]

@@ -10,7 +10,7 @@
 # --no-keyframe-map` (ATE, Sim(3), % of path):
 #   KITTI seeds 0-9    0.22, 0.21, 0.39, 0.34, 0.26, 0.54, 0.29, 0.28, 0.13, 0.31 (0 re-inits)
 #   KITTI seeds 10-19  0.51, 0.40, 0.59, 0.41, 0.26, 0.24, 0.44, 0.71, 0.28, 0.18 (0 re-inits)
-#   TUM teddy seeds 0-2  2.62, 3.75, 2.38 (the defaults: 0.59, 1.29, 0.60)
+#   TUM teddy seeds 0-2  2.62, 3.75, 2.38 (the defaults: 0.58, 0.74, 0.59)
 # The agile hand-held model of the defaults (motion.agile_model) is off here: a vehicle
 # prior is narrow on purpose, and its agile twin (16 m/s^2, 2 rad/s^2) gave KITTI median
 # 0.32 % (worst 0.80 %) and teddy 1.98, 3.12, 19.6 % over the same seeds.
