@@ -145,8 +145,9 @@ def low_rank_log_likelihoods(S_mix: np.ndarray, A: np.ndarray, deltas: np.ndarra
         L = np.linalg.cholesky(S_mix)
     except np.linalg.LinAlgError:
         return None
-    a = np.linalg.solve(L, nu)
-    Q, R = np.linalg.qr(np.linalg.solve(L, A))
+    X = np.linalg.solve(L, np.column_stack([nu, A]))  # one solve: L^-1 [nu | A]
+    a = X[:, 0]
+    Q, R = np.linalg.qr(X[:, 1:])
     c = Q.T @ a
     base = -0.5 * float(a @ a - c @ c) - float(np.log(np.diag(L)).sum())
     out = np.empty(deltas.shape[0])

@@ -16,7 +16,8 @@ from monoslam.filters.state import CAMERA_DIM, FilterState
 from tests.pointworld import WIDE_CAMERA
 
 
-def _probe_sigmas(motion_cfg: MotionConfig, monkeypatch: pytest.MonkeyPatch) -> tuple:
+def _probe_sigmas(motion_cfg: MotionConfig,
+                  monkeypatch: pytest.MonkeyPatch) -> tuple[float, float]:
     used: list[MotionConfig] = []
 
     def spy(state: FilterState, dt_s: float, config: MotionConfig, *args: object) -> None:
