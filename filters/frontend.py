@@ -116,6 +116,7 @@ class Frontend:
         self.motion_models = MotionModelMixture(config.motion, config.sigma_pixel)
         self.pixel_noise = (PixelNoiseEstimator(config.noise, config.sigma_pixel)
                             if config.noise.adaptive_pixel else None)
+        self._frame_sigma_px = config.sigma_pixel  # the frame-wide pixel noise of this frame
         self.n_reinitialisations = 0
         self.n_relocalisations = 0
         self.n_frame_changes = 0  # re-anchored into the map's frame (change_of_frame.py)
@@ -407,6 +408,7 @@ class Frontend:
         sigma_px = self.motion_models.sigma_pixel
         if self.pixel_noise is not None:  # estimated from the residuals (noise_adaptation)
             sigma_px = self.pixel_noise.sigma_pixel
+        self._frame_sigma_px = sigma_px
         if sigma_px != cfg.sigma_pixel:  # adaptive measurement noise this frame
             cfg = dataclasses.replace(cfg, sigma_pixel=sigma_px)
             rejection = make_rejection(cfg)
@@ -488,14 +490,21 @@ class Frontend:
 
     def _adapt_pixel_noise(self, frame: FrameFeatures, dt_s: float) -> None:
         """Feed the inliers' residuals after the update and H P+ H^T to the pixel-noise
-        estimate (``noise_adaptation``, eq. 1)."""
+        estimate (``noise_adaptation``, eqs. 2 and 3), and give every feature of the state
+        its noise ratio for the next frame."""
         assert self.store is not None and self.pixel_noise is not None
         rows = np.flatnonzero(frame.accepted)
-        if rows.size < 2 or not frame.is_current(self.store):
-            return
-        post = predict_measurements(self.store.state, self.camera).subset(rows)
-        HPHt = innovation_covariances(self.store.state, post, 0.0)
-        self.pixel_noise.update(frame.search.uv_px[rows] - post.uv_px, HPHt, dt_s)
+        state = self.store.state
+        if rows.size >= 2 and frame.is_current(self.store):
+            post = predict_measurements(state, self.camera).subset(rows)
+            HPHt = innovation_covariances(state, post, 0.0)
+            self.pixel_noise.update(frame.search.uv_px[rows] - post.uv_px, HPHt, dt_s,
+                                    post.feature_ids,
+                                    self._frame_sigma_px * frame.pred.noise_ratio[rows])
+        ids = np.asarray(state.feature_ids(), dtype=np.intp)
+        self.pixel_noise.forget(ids)
+        if ids.size:
+            state.set_pixel_noise_ratios(ids, self.pixel_noise.feature_ratios(ids))
 
     def _map_config(self) -> FrontendConfig:
         """The configuration map management adds features with: the adapted pixel noise

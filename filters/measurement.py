@@ -92,6 +92,8 @@ class MeasurementPrediction:
         p_c: (N, 3) point (or, for inverse depth, rho-scaled direction) in the camera frame.
         starts: (N,) int, start of each feature's slice in the state it was predicted from.
         sizes: (N,) int, 3 or 6.
+        noise_ratio: (N,) each feature's pixel noise std over the frame-wide sigma_px
+            (``FilterState.pixel_noise_ratios``): R_i = (sigma_px * noise_ratio_i)^2 I.
     """
 
     feature_ids: np.ndarray
@@ -102,6 +104,7 @@ class MeasurementPrediction:
     p_c: np.ndarray
     starts: np.ndarray
     sizes: np.ndarray
+    noise_ratio: np.ndarray
 
     def __len__(self) -> int:
         return int(self.feature_ids.shape[0])
@@ -114,7 +117,14 @@ class MeasurementPrediction:
             self.dh_dxv[idx] if has_j else self.dh_dxv,
             self.dh_dy[idx] if has_j else self.dh_dy,
             self.visible[idx], self.p_c[idx], self.starts[idx], self.sizes[idx],
+            self.noise_ratio[idx],
         )
+
+    def pixel_variances(self, sigma_px: float, idx: np.ndarray | None = None) -> np.ndarray:
+        """(M,) the measurement noise variance (sigma_px * noise_ratio)^2 of the rows
+        ``idx`` (all when None), px^2."""
+        ratio = self.noise_ratio if idx is None else self.noise_ratio[idx]
+        return np.asarray((sigma_px * ratio) ** 2)
 
 
 def feature_columns(starts: np.ndarray, n: int) -> np.ndarray:
@@ -190,19 +200,21 @@ def predict_measurements(
     if ids.shape[0] == 0:
         return MeasurementPrediction(
             ids, np.zeros((0, 2)), np.zeros((0, 2, CAMERA_DIM)), np.zeros((0, 2, 6)),
-            np.zeros(0, dtype=bool), np.zeros((0, 3)), starts, sizes,
+            np.zeros(0, dtype=bool), np.zeros((0, 3)), starts, sizes, np.ones(0),
         )
     Y = xs[feature_columns(starts, xs.shape[0])]  # (N, 6)
     uv, visible, p_c, dh_dxv, dh_dy = project_features(
         xs[:CAMERA_DIM], Y, sizes == 6, camera, with_jacobians, margin_px
     )
-    return MeasurementPrediction(ids, uv, dh_dxv, dh_dy, visible, p_c, starts, sizes)
+    return MeasurementPrediction(ids, uv, dh_dxv, dh_dy, visible, p_c, starts, sizes,
+                                 state.pixel_noise_ratios(ids))
 
 
 def innovation_covariances(
     state: FilterState, pred: MeasurementPrediction, sigma_px: float
 ) -> np.ndarray:
-    """S_i = H_i P H_i^T + sigma^2 I for each predicted feature, (N, 2, 2).
+    """S_i = H_i P H_i^T + R_i for each predicted feature, (N, 2, 2); R_i = (sigma_px *
+    noise_ratio_i)^2 I.
 
     H_i touches only the camera block and feature i's block, so
     S_i = Hv Pvv Hv^T + Hv Pvy Hy^T + (.)^T + Hy Pyy Hy^T, all gathered per feature.
@@ -224,6 +236,7 @@ def innovation_covariances(
         + Hy @ P_yy @ Hy.transpose(0, 2, 1)
     )
     S = 0.5 * (S + S.transpose(0, 2, 1))
-    S[:, 0, 0] += sigma_px**2
-    S[:, 1, 1] += sigma_px**2
+    r2 = pred.pixel_variances(sigma_px)
+    S[:, 0, 0] += r2
+    S[:, 1, 1] += r2
     return S

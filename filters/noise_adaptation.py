@@ -24,10 +24,28 @@ step where (1) creeps (``tests/test_noise_adaptation.py``). It is smoothed over 
 time constant (``time_constant_s``; an exponential window, the same at any frame rate) and
 clipped to [``min_sigma_pixel``, ``max_sigma_pixel``].
 
-Measured (``filters/README.md``): 0.02-0.05 px on rendered frames, 0.5-1.25 px on TUM
-teddy. The NEES rises towards its bounds, but the rendered sequences lose accuracy: their
-match errors are per-feature biases (correlated across 20 frames), which a white-noise R at
-their size over-trusts, so the option is off by default.
+One std for all matches is not what a rendered run shows: there the true match error is
+a per-feature property. Over 200 frames of the ``bench consistency`` runs (sequence seeds
+1-3, ``--diagnose``) the median match is 0.03 px from the truth, the RMS 0.05-0.16 px, and
+the five worst of ~26 features carry 57-90 % of the squared error. A frame-wide R
+fitted to the mean over-trusts those five and under-trusts the rest. With ``per_feature``
+each feature i also gets its own variance from its own terms of (2),
+
+    v_i = |r_i|^2 / (2 - tr(H_i P+ H_i^T) / sigma_i^2),
+    sigma_i^2 = (n0 sigma^2 + n_i mean(v_i)) / (n0 + n_i)                       (3)
+
+(sigma_i the std the update used for it, the mean over its last ``feature_window_frames``
+observations, n_i <= that window, n0 = ``feature_prior_frames`` pulling a feature seen
+a few times towards the frame-wide sigma^2; a term whose own state took most of the
+residual, dof below 1/2, is left out). It enters the filter as R_i = sigma_i^2 I through
+``FilterState.set_pixel_noise_ratios`` (ratio sigma_i / sigma), so search gates,
+outlier rejection and the update all use it.
+
+Measured (``filters/README.md``): the frame-wide std falls to 0.05 px on rendered
+frames and to 0.5-0.9 px on TUM teddy. The NEES rises towards its bounds and, with
+``per_feature``, the rendered sequences keep most of their accuracy; TUM teddy loses
+accuracy with either (its errors have a part the residuals cannot see), so the option
+is off by default.
 
 Pure numpy, no state but the running estimate; ``Frontend`` calls :meth:`update` after
 each frame's update and predicts the next frame with :attr:`sigma_pixel`.
@@ -55,6 +73,14 @@ class NoiseAdaptationConfig:
         0.05, low=0.01, high=20.0, doc="floor of the adapted pixel noise std, px")
     max_sigma_pixel: float = setting(
         2.0, low=0.01, high=50.0, doc="ceiling of the adapted pixel noise std, px")
+    per_feature: bool = setting(
+        True, doc="also one noise std per feature, from its own residuals (eq. 3)")
+    feature_prior_frames: float = setting(
+        5.0, low=0.0, high=1e4,
+        doc="weight of the frame-wide estimate in a feature's, in observations")
+    feature_window_frames: int = setting(
+        30, low=1, high=100000,
+        doc="a feature's estimate averages its last ~this many observations")
 
     def validate(self) -> None:
         if self.min_sigma_pixel > self.max_sigma_pixel:
@@ -64,7 +90,7 @@ class NoiseAdaptationConfig:
 
 
 def residual_variance(residuals_px: np.ndarray, HPHt_post: np.ndarray,
-                      sigma_px: float) -> float | None:
+                      sigma_px: float | np.ndarray) -> float | None:
     """One frame's isotropic measurement variance, px^2, from the residuals after the
     update with pixel noise ``sigma_px``: eq. (2), sum |r_i|^2 / (2M - sum tr(H P+ H^T)_i /
     sigma^2), or None when the residual degrees of freedom are below one.
@@ -73,26 +99,39 @@ def residual_variance(residuals_px: np.ndarray, HPHt_post: np.ndarray,
         residuals_px: (M, 2) z - h(x+) of the inliers, after the update.
         HPHt_post: (M, 2, 2) H P+ H^T of the same features (the posterior's pixel
             covariance, without R), the diagonal blocks of the joint one.
-        sigma_px: the pixel noise std the update used.
+        sigma_px: the pixel noise std the update used, px: one for all, or (M,) per inlier.
     """
-    r = np.asarray(residuals_px, dtype=np.float64).reshape(-1, 2)
-    C = np.asarray(HPHt_post, dtype=np.float64).reshape(-1, 2, 2)
-    if r.shape[0] == 0 or r.shape[0] != C.shape[0]:
-        raise ValueError(f"need matching non-empty residuals and covariances, got "
-                         f"{r.shape[0]} and {C.shape[0]}")
-    if not sigma_px > 0:
-        raise ValueError(f"sigma_px must be > 0, got {sigma_px}")
-    dof = 2.0 * r.shape[0] - float(np.trace(C, axis1=1, axis2=2).sum()) / sigma_px**2
+    r, dof_i = _residual_terms(residuals_px, HPHt_post, sigma_px)
+    dof = float(dof_i.sum())
     if dof < 1.0:
         return None
     return float(np.sum(r * r)) / dof
 
 
+def _residual_terms(residuals_px: np.ndarray, HPHt_post: np.ndarray,
+                    sigma_px: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 2) residuals and (M,) each inlier's residual degrees of freedom
+    2 - tr(H_i P+ H_i^T) / sigma_i^2, checked."""
+    r = np.asarray(residuals_px, dtype=np.float64).reshape(-1, 2)
+    C = np.asarray(HPHt_post, dtype=np.float64).reshape(-1, 2, 2)
+    if r.shape[0] == 0 or r.shape[0] != C.shape[0]:
+        raise ValueError(f"need matching non-empty residuals and covariances, got "
+                         f"{r.shape[0]} and {C.shape[0]}")
+    sigma = np.broadcast_to(np.asarray(sigma_px, dtype=np.float64), (r.shape[0],))
+    if not np.all(sigma > 0):
+        raise ValueError(f"sigma_px must be > 0, got {sigma_px}")
+    return r, 2.0 - np.trace(C, axis1=1, axis2=2) / sigma**2
+
+
 class PixelNoiseEstimator:
-    """Running estimate of the pixel noise std from the update residuals.
+    """Running estimate of the pixel noise std from the update residuals: one frame-wide
+    (``sigma_pixel``) and, with ``per_feature``, one per feature (:meth:`feature_ratios`).
 
     ``sigma_pixel`` starts at the configured ``frontend.sigma_pixel`` (clipped) and moves
-    towards each frame's :func:`residual_variance` with weight 1 - exp(-dt / tau).
+    towards each frame's :func:`residual_variance` with weight 1 - exp(-dt / tau). A
+    feature's variance is eq. (3) of the module docstring: the mean of its own per-frame
+    terms over its last ``feature_window_frames`` observations, shrunk towards the
+    frame-wide variance with the weight of ``feature_prior_frames`` observations.
     """
 
     def __init__(self, config: NoiseAdaptationConfig, sigma_pixel: float) -> None:
@@ -101,19 +140,46 @@ class PixelNoiseEstimator:
         self.reset()
 
     def reset(self) -> None:
-        """Back to the configured pixel noise."""
+        """Back to the configured pixel noise, and no feature's."""
         self._variance = self._clip(self.initial_sigma_pixel) ** 2
+        self._feature_mean: dict[int, float] = {}  # id -> windowed mean of its terms, px^2
+        self._feature_count: dict[int, int] = {}  # id -> observations, capped at the window
         self.n_updates = 0
 
-    def _clip(self, sigma: float) -> float:
-        return float(np.clip(sigma, self.config.min_sigma_pixel, self.config.max_sigma_pixel))
+    def _clip(self, sigma: float | np.ndarray) -> np.ndarray | float:
+        return np.clip(sigma, self.config.min_sigma_pixel, self.config.max_sigma_pixel)
 
     @property
     def sigma_pixel(self) -> float:
         """The pixel noise std to predict, search and update the next frame with, px."""
-        return self._clip(math.sqrt(self._variance))
+        return float(self._clip(math.sqrt(self._variance)))
 
-    def update(self, residuals_px: np.ndarray, HPHt_post: np.ndarray, dt_s: float) -> None:
+    def feature_ratios(self, feature_ids: np.ndarray) -> np.ndarray:
+        """(N,) each feature's pixel noise std over :attr:`sigma_pixel` (1 for a feature
+        not seen yet, or without ``per_feature``), for ``FilterState.set_pixel_noise_ratios``."""
+        ids = np.asarray(feature_ids, dtype=np.intp).reshape(-1)
+        if not self.config.per_feature:
+            return np.ones(ids.shape[0])
+        n0 = self.config.feature_prior_frames
+        var_g = self.sigma_pixel**2
+        out = np.ones(ids.shape[0])
+        for k, fid in enumerate(ids):
+            n = self._feature_count.get(int(fid), 0)
+            if n:
+                var = (n0 * var_g + n * self._feature_mean[int(fid)]) / (n0 + n)
+                out[k] = float(self._clip(math.sqrt(max(var, 0.0)))) / math.sqrt(var_g)
+        return out
+
+    def forget(self, keep_ids: np.ndarray) -> None:
+        """Drop the estimates of every feature not in ``keep_ids`` (deleted features)."""
+        keep = {int(i) for i in keep_ids}
+        for fid in [f for f in self._feature_mean if f not in keep]:
+            del self._feature_mean[fid]
+            del self._feature_count[fid]
+
+    def update(self, residuals_px: np.ndarray, HPHt_post: np.ndarray, dt_s: float,
+               feature_ids: np.ndarray | None = None,
+               sigma_used_px: np.ndarray | None = None) -> None:
         """Fold one frame's inliers in (nothing with fewer than two: too little evidence,
         and a frame that barely matched says more about the matcher than the noise).
 
@@ -123,17 +189,39 @@ class PixelNoiseEstimator:
                 pixel covariance without R, see :func:`residual_variance`).
             dt_s: time since the previous frame, s (> 0): the smoothing weight is
                 1 - exp(-dt_s / time_constant_s).
+            feature_ids: (M,) the inliers' feature ids, for the per-feature estimates.
+            sigma_used_px: (M,) the pixel noise std each inlier was updated with
+                (default :attr:`sigma_pixel` for all).
         """
         r = np.asarray(residuals_px, dtype=np.float64).reshape(-1, 2)
         if r.shape[0] < 2 or not np.all(np.isfinite(r)):
             return
         if dt_s <= 0 or not math.isfinite(dt_s):
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
-        frame_var = residual_variance(r, HPHt_post, self.sigma_pixel)
-        if frame_var is None:
+        sigma = self.sigma_pixel if sigma_used_px is None else sigma_used_px
+        r, dof_i = _residual_terms(r, HPHt_post, sigma)
+        if feature_ids is not None and self.config.per_feature:
+            self._update_features(np.asarray(feature_ids).reshape(-1), r, dof_i)
+        dof = float(dof_i.sum())
+        if dof < 1.0:
             return
+        frame_var = float(np.sum(r * r)) / dof
         w = 1.0 - math.exp(-dt_s / self.config.time_constant_s)
         self._variance += w * (frame_var - self._variance)
         # the clip bounds the state too, so a long spell at a bound leaves it promptly
-        self._variance = self._clip(math.sqrt(max(self._variance, 0.0))) ** 2
+        self._variance = float(self._clip(math.sqrt(max(self._variance, 0.0)))) ** 2
         self.n_updates += 1
+
+    def _update_features(self, ids: np.ndarray, r: np.ndarray, dof_i: np.ndarray) -> None:
+        """Each inlier's term |r_i|^2 / dof_i into its feature's windowed mean; an inlier
+        whose own state took most of its residual (dof_i below 1/2, e.g. a feature seen
+        for the first times) says too little and is left out."""
+        window = self.config.feature_window_frames
+        for fid, r_i, d_i in zip(ids, r, dof_i, strict=True):
+            if d_i < 0.5:
+                continue
+            term = float(r_i @ r_i) / float(d_i)
+            n = min(self._feature_count.get(int(fid), 0) + 1, window)
+            mean = self._feature_mean.get(int(fid), term)
+            self._feature_mean[int(fid)] = mean + (term - mean) / n
+            self._feature_count[int(fid)] = n

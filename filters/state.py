@@ -76,6 +76,9 @@ class FilterState:
         self._P[:CAMERA_DIM, :CAMERA_DIM] = 0.5 * (P_vv + P_vv.T)
         self._slots: list[FeatureSlot] = []
         self._by_id: dict[int, FeatureSlot] = {}
+        # per-feature pixel noise std over the frame's sigma_px (noise_adaptation); 1 when
+        # not set. Kept here so that every prediction of a feature carries it.
+        self._noise_ratio: dict[int, float] = {}
         self._next_id = int(first_feature_id)
 
     # ------------------------------------------------------------------ read access
@@ -121,6 +124,25 @@ class FilterState:
     def feature_ids(self) -> list[int]:
         return [s.feature_id for s in self._slots]
 
+    def pixel_noise_ratios(self, feature_ids: np.ndarray) -> np.ndarray:
+        """(N,) each feature's pixel noise std over the frame-wide ``sigma_px`` (1 unless
+        set by :meth:`set_pixel_noise_ratios`): its measurement noise is
+        (sigma_px * ratio)^2 I."""
+        if not self._noise_ratio:  # the common case: no adaptation, no lookups
+            return np.ones(len(feature_ids))
+        get = self._noise_ratio.get
+        return np.fromiter((get(int(i), 1.0) for i in feature_ids), dtype=np.float64,
+                           count=len(feature_ids))
+
+    def set_pixel_noise_ratios(self, feature_ids: np.ndarray, ratios: np.ndarray) -> None:
+        """Set the features' noise ratios ((N,) ids of features in the state, (N,) > 0)."""
+        ratios = np.asarray(ratios, dtype=np.float64).reshape(-1)
+        if ratios.shape[0] != len(feature_ids) or not np.all(ratios > 0):
+            raise ValueError("need one positive noise ratio per feature")
+        for fid, r in zip(feature_ids, ratios, strict=True):
+            self.slot(int(fid))  # KeyError for an unknown id
+            self._noise_ratio[int(fid)] = float(r)
+
     def __contains__(self, feature_id: object) -> bool:
         return feature_id in self._by_id
 
@@ -148,6 +170,7 @@ class FilterState:
         other._n = self._n
         other._slots = list(self._slots)
         other._by_id = dict(self._by_id)
+        other._noise_ratio = dict(self._noise_ratio)
         other._next_id = self._next_id
         return other
 
@@ -266,6 +289,7 @@ class FilterState:
         self._resize_block(slot.start, slot.size, 0)
         self._slots = [s for s in self._slots if s.feature_id != feature_id]
         del self._by_id[feature_id]
+        self._noise_ratio.pop(feature_id, None)
 
     def remove_features(self, feature_ids: list[int]) -> None:
         """Delete several features at once: one compaction of x and P instead of one
@@ -296,6 +320,7 @@ class FilterState:
             start += s.size
         for fid in gone:
             del self._by_id[fid]
+            self._noise_ratio.pop(fid, None)
 
     def reparametrise(
         self, feature_id: int, kind: FeatureKind, y_new: np.ndarray, dynew_dy: np.ndarray

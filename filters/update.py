@@ -63,7 +63,7 @@ def _gain_terms(
     S = Hv @ PHt[:CAMERA_DIM]  # (2M, 2M)
     S += np.einsum("mik,mkc->mic", Hy, PHt[cols]).reshape(2 * M, 2 * M)
     S = 0.5 * (S + S.T)
-    S[np.diag_indices(2 * M)] += sigma_px**2
+    S[np.diag_indices(2 * M)] += np.repeat(pred.pixel_variances(sigma_px, idx), 2)
     L = np.linalg.cholesky(S)
     return PHt, L
 
@@ -91,7 +91,7 @@ def joint_innovation_covariance(
     H_r = np.hstack([Hv, blocks.reshape(2 * M, 6 * M)])
     S = H_r @ (P_r @ H_r.T)
     S = 0.5 * (S + S.T)
-    S[np.diag_indices(2 * M)] += sigma_px**2
+    S[np.diag_indices(2 * M)] += np.repeat(pred.pixel_variances(sigma_px, idx), 2)
     return np.asarray(S)
 
 

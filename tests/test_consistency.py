@@ -32,10 +32,10 @@ def test_pixel_noise_from_the_residuals_raises_the_nees_towards_its_bounds() -> 
     """``noise.adaptive_pixel`` (filters/noise_adaptation): the estimate falls from the
     default 1 px to the rendered frames' ~0.05 px within ~60 frames, and the camera NEES
     rises as the run goes on: over 80 rendered 320x240 frames (sequence seed 3) measured
-    0.91 against the defaults' 0.079 (60 frames: 0.60; 100: 1.38; 200: 2.57 against 0.06;
-    seeds 1-6 over 200 frames gave 0.86-16.8, with the defaults 0.05-0.12; this is not
-    consistency, only the end of the pessimism). The run is seeded and deterministic; the
-    band is a factor 2 about the measurement (the defaults' 0.08 is far below it)."""
+    0.80 with the per-feature noise (``per_feature``, the option's default; 0.91 without)
+    against the defaults' 0.079 (60 frames: 0.71; 100: 0.84; this is not consistency, only
+    the end of the pessimism). The run is seeded and deterministic; the band is a factor 2
+    about the measurement (the defaults' 0.08 is far below it)."""
     adaptive = camera_nees(dataclasses.replace(
         FrontendConfig(), noise=NoiseAdaptationConfig(adaptive_pixel=True)), frames=80)
     assert 0.45 <= adaptive["nees_mean"] <= 1.8, adaptive["nees_mean"]
@@ -112,6 +112,9 @@ def test_the_diagnosis_compares_errors_with_the_claimed_sigmas_and_the_true_matc
     assert row["rotation_error_mrad_mean"] < 0.5 * row["rotation_sigma_mrad_mean"]
     assert row["true_match_error_px_rms"] == pytest.approx(np.sqrt(np.mean(errors**2)))
     assert "inlier NIS" in bc.format_diagnosis([row])
+    share = row["worst_5_features_share"]
+    assert share is not None and 5 / row["features_scored"] < share <= 1.0
+    assert bc.worst_feature_share({1: np.array([3.0]), 2: np.array([1.0, 0.0])}, k=1) == 0.9
     adapted = bc.diagnose_run(dataclasses.replace(
         FrontendConfig(), noise=NoiseAdaptationConfig(adaptive_pixel=True)), frames=30)
     # falls from the configured 1 px (to the 0.05 px floor within ~60 frames)

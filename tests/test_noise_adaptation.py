@@ -5,6 +5,8 @@ sigma."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from monoslam.filters.config import FrontendConfig
@@ -14,6 +16,7 @@ from monoslam.filters.noise_adaptation import (
     PixelNoiseEstimator,
     residual_variance,
 )
+from monoslam.filters.state import FeatureKind, FilterState
 
 
 def _frame(rng: np.random.Generator, sigma_true: float, sigma_filter: float,
@@ -109,3 +112,85 @@ def test_configuration_names_the_keys() -> None:
         section_from_mapping(FrontendConfig, {"noise": {"adaptive_pixel": True},
                                               "motion": {"adaptive_pixel_noise": True}},
                              prefix="frontend")
+
+
+def _frame_per_feature(rng: np.random.Generator, sigma_true: np.ndarray,
+                       sigma_filter: np.ndarray, n_state: int = 9, prior_std: float = 10.0
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_frame` with one noise std per measurement: (M,) ``sigma_true`` and the
+    (M,) ``sigma_filter`` the update used."""
+    m = sigma_true.shape[0]
+    H = rng.normal(size=(2 * m, n_state))
+    x_true = rng.normal(size=n_state) * prior_std
+    P0 = np.eye(n_state) * prior_std**2
+    x0 = x_true + rng.normal(size=n_state) * prior_std
+    z = H @ x_true + rng.normal(size=2 * m) * np.repeat(sigma_true, 2)
+    S = H @ P0 @ H.T + np.diag(np.repeat(sigma_filter, 2) ** 2)
+    K = np.linalg.solve(S, H @ P0).T
+    x1 = x0 + K @ (z - H @ x0)
+    C = H @ (P0 - K @ H @ P0) @ H.T
+    blocks = np.stack([C[2 * i:2 * i + 2, 2 * i:2 * i + 2] for i in range(m)])
+    return (z - H @ x1).reshape(m, 2), blocks
+
+
+def test_per_feature_estimates_find_the_noisy_features() -> None:
+    """Eq. (3): 20 features, 4 of them ten times noisier (0.5 against 0.05 px, as the worst
+    matches of a rendered run against the median). After 200 frames of updates made with
+    the estimates themselves (and a weak pull towards the frame-wide estimate, which
+    otherwise lifts the clean features' towards it by design), each feature's std is within
+    30 % of its own; the frame-wide one lies between."""
+    rng = np.random.default_rng(5)
+    sigma_true = np.full(20, 0.05)
+    sigma_true[[2, 7, 11, 16]] = 0.5
+    ids = np.arange(100, 120)
+    cfg = NoiseAdaptationConfig(adaptive_pixel=True, min_sigma_pixel=0.01,
+                                feature_prior_frames=0.5, feature_window_frames=60)
+    est = PixelNoiseEstimator(cfg, sigma_pixel=1.0)
+    for _ in range(200):
+        used = est.sigma_pixel * est.feature_ratios(ids)
+        r, C = _frame_per_feature(rng, sigma_true, used)
+        est.update(r, C, 1 / 30, ids, used)
+    got = est.sigma_pixel * est.feature_ratios(ids)
+    np.testing.assert_allclose(got, sigma_true, rtol=0.3)
+    assert 0.05 < est.sigma_pixel < 0.5
+
+
+def test_a_feature_estimate_starts_at_the_frame_wide_one_and_is_forgotten() -> None:
+    """Before its first residual a feature has ratio 1; one residual moves it by 1 / (1 +
+    feature_prior_frames) of the way; ``forget`` drops deleted features; without
+    ``per_feature`` every ratio is 1."""
+    cfg = NoiseAdaptationConfig(adaptive_pixel=True, feature_prior_frames=4.0,
+                                time_constant_s=1e4)  # the frame-wide estimate ~fixed
+    est = PixelNoiseEstimator(cfg, sigma_pixel=1.0)
+    r = np.array([[3.0, 0.0], [0.0, 0.0]])
+    C = np.zeros((2, 2, 2))
+    est.update(r, C, 1 / 30, np.array([1, 2]))
+    var_g = est.sigma_pixel**2
+    ratios = est.feature_ratios(np.array([1, 2, 3]))
+    assert ratios[2] == 1.0
+    assert (ratios[0] * est.sigma_pixel) ** 2 == pytest.approx((4 * var_g + 9.0 / 2) / 5)
+    assert (ratios[1] * est.sigma_pixel) ** 2 == pytest.approx(4 * var_g / 5)
+    est.forget(np.array([2]))
+    assert est.feature_ratios(np.array([1]))[0] == 1.0
+    off = PixelNoiseEstimator(dataclasses.replace(cfg, per_feature=False), sigma_pixel=1.0)
+    off.update(r, C, 1 / 30, np.array([1, 2]))
+    np.testing.assert_array_equal(off.feature_ratios(np.array([1, 2])), [1.0, 1.0])
+
+
+def test_the_state_keeps_a_ratio_per_feature() -> None:
+    """FilterState: 1 by default, copied, dropped with the feature, refused when not
+    positive or for an unknown id."""
+    state = FilterState(np.r_[np.zeros(3), 1.0, np.zeros(9)], np.eye(13))
+    ids = [state.add_feature_with_covariance(FeatureKind.XYZ, np.array([0.0, 0.0, 2.0 + k]),
+                                             np.eye(3))
+           for k in range(3)]
+    np.testing.assert_array_equal(state.pixel_noise_ratios(np.array(ids)), [1.0, 1.0, 1.0])
+    state.set_pixel_noise_ratios(np.array(ids[:2]), np.array([0.5, 2.0]))
+    other = state.copy()
+    state.remove_feature(ids[0])
+    state.remove_features([ids[1]])
+    np.testing.assert_array_equal(other.pixel_noise_ratios(np.array(ids)), [0.5, 2.0, 1.0])
+    with pytest.raises(ValueError, match="positive"):
+        other.set_pixel_noise_ratios(np.array(ids[:1]), np.array([0.0]))
+    with pytest.raises(KeyError):
+        state.set_pixel_noise_ratios(np.array(ids[:1]), np.array([1.0]))

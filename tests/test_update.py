@@ -11,9 +11,10 @@ from monoslam.filters.geometry import (
     quat_to_rotvec,
     rotvec_to_quat,
 )
-from monoslam.filters.measurement import predict_measurements
+from monoslam.filters.measurement import innovation_covariances, predict_measurements
 from monoslam.filters.update import (
     ekf_update,
+    joint_innovation_covariance,
     kalman_correction,
     normalised_innovation_squared,
     pose_covariance_w,
@@ -33,16 +34,31 @@ def _dense_H(pred, n: int) -> np.ndarray:
     return H
 
 
-def test_sparse_update_equals_dense_textbook_update(rng) -> None:
+@pytest.mark.parametrize("per_feature_noise", [False, True])
+def test_sparse_update_equals_dense_textbook_update(rng, per_feature_noise: bool) -> None:
+    """Also with one noise ratio per feature (noise_adaptation): R = diag((sigma *
+    ratio_i)^2) then, in the update, its gain and S."""
     cam = CAMERAS["radtan"]
     state, _ = build_state(cam, rng)
-    pred = predict_measurements(state, cam)
     idx = np.array([0, 2, 3, 5])
+    ratios = np.ones(state.n_features)
+    if per_feature_noise:
+        ratios = rng.uniform(0.2, 3.0, size=state.n_features)
+        state.set_pixel_noise_ratios(np.array(state.feature_ids()), ratios)
+    pred = predict_measurements(state, cam)
+    np.testing.assert_array_equal(pred.noise_ratio, ratios)
     z = pred.uv_px[idx] + rng.normal(scale=2.0, size=(4, 2))
     sigma = 1.3
     x0, P0 = state.x.copy(), state.P.copy()
     H = _dense_H(pred.subset(idx), state.n)
-    S = H @ P0 @ H.T + sigma**2 * np.eye(8)
+    R = np.diag(np.repeat((sigma * ratios[idx]) ** 2, 2))
+    S = H @ P0 @ H.T + R
+    np.testing.assert_allclose(joint_innovation_covariance(state, pred, idx, sigma), S,
+                               rtol=1e-10, atol=1e-12)
+    S_i = innovation_covariances(state, pred, sigma)[idx]
+    for j in range(4):
+        np.testing.assert_allclose(S_i[j], S[2 * j:2 * j + 2, 2 * j:2 * j + 2], rtol=1e-10,
+                                   atol=1e-12)
     K = P0 @ H.T @ np.linalg.inv(S)
     nu = (z - pred.uv_px[idx]).ravel()
     x_ref = x0 + K @ nu

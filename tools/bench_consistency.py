@@ -181,7 +181,23 @@ def inlier_nis(estimates: list[Any]) -> np.ndarray:
 
 def true_match_errors(seq: SyntheticSequence, estimates: list[Any]) -> np.ndarray:
     """(K,) pixel distance of every inlier match from the true image of its feature, on a
-    rendered sequence.
+    rendered sequence (:func:`true_match_errors_by_feature`, all features)."""
+    by_feature = true_match_errors_by_feature(seq, estimates)
+    return np.concatenate(list(by_feature.values())) if by_feature else np.zeros(0)
+
+
+def worst_feature_share(by_feature: dict[int, np.ndarray], k: int = 5) -> float | None:
+    """The share of the squared true match error carried by the ``k`` features with the
+    largest sums (None without matches)."""
+    sums = sorted((float(np.sum(e**2)) for e in by_feature.values()), reverse=True)
+    total = sum(sums)
+    return sum(sums[:k]) / total if total > 0 else None
+
+
+def true_match_errors_by_feature(seq: SyntheticSequence, estimates: list[Any]
+                                 ) -> dict[int, np.ndarray]:
+    """{feature id: (K_i,) pixel distance of each of its inlier matches from its true
+    image}, on a rendered sequence.
 
     A feature's true point is where the rendered surface is hit by the ray of the pixel it
     was initialised at: the pixel its reported ``p_w`` projects to under the estimated
@@ -211,7 +227,7 @@ def true_match_errors(seq: SyntheticSequence, estimates: list[Any]) -> np.ndarra
         for (fid, _), p in zip(items, pts, strict=True):
             if np.all(np.isfinite(p)):
                 p_true[fid] = (k, p)
-    errors = []
+    errors: dict[int, list[float]] = {}
     for e in estimates:
         T_c_w = np.linalg.inv(truth[e.frame_index])
         for f in e.features:
@@ -221,9 +237,9 @@ def true_match_errors(seq: SyntheticSequence, estimates: list[Any]) -> np.ndarra
                 continue
             p_c = T_c_w[:3, :3] @ anchor[1] + T_c_w[:3, 3]
             if p_c[2] > 0:
-                errors.append(float(np.linalg.norm(np.asarray(f.uv_measured)
-                                                   - camera.project(p_c)[0][0])))
-    return np.array(errors)
+                errors.setdefault(f.feature_id, []).append(float(np.linalg.norm(
+                    np.asarray(f.uv_measured) - camera.project(p_c)[0][0])))
+    return {fid: np.array(v) for fid, v in errors.items()}
 
 
 def diagnose_run(config: FrontendConfig, *, seed: int = 3, noise_sigma: float = 3.0,
@@ -245,7 +261,8 @@ def diagnose_run(config: FrontendConfig, *, seed: int = 3, noise_sigma: float = 
     errors = [pose_error(e.T_w_c, truth[e.frame_index]) for e in ests]
     P = np.stack([e.pose_cov_w for e in ests])
     nis = inlier_nis(ests)
-    match = true_match_errors(seq, run.estimates)
+    by_feature = true_match_errors_by_feature(seq, run.estimates)
+    match = (np.concatenate(list(by_feature.values())) if by_feature else np.zeros(0))
     return {
         "seed": seed, "frames": len(ests), "noise_sigma": noise_sigma,
         "position_error_mm_mean": 1e3 * float(np.mean([np.linalg.norm(d) for d, _ in errors])),
@@ -260,6 +277,8 @@ def diagnose_run(config: FrontendConfig, *, seed: int = 3, noise_sigma: float = 
         "true_match_error_px_rms": float(np.sqrt(np.mean(match**2))) if len(match) else None,
         "true_match_error_px_median": float(np.median(match)) if len(match) else None,
         "matches_scored": len(match),
+        "features_scored": len(by_feature),
+        "worst_5_features_share": worst_feature_share(by_feature),
         "sigma_pixel": config.sigma_pixel,
         "adapted_sigma_pixel": run.adapted_sigma_pixel,
     }
@@ -273,14 +292,16 @@ def format_diagnosis(rows: list[dict[str, Any]]) -> str:
     lines = ["consistency diagnosis (rendered target runs; means over the frames after the "
              "first 10) | seed | frames | |position error| mm | sqrt(tr P_rr) mm | "
              "|rotation error| mrad | sqrt(tr P_thth) mrad | inlier NIS mean (2 if "
-             "consistent) | true match error px RMS | median | pixel sigma px (adapted at "
-             "the end)"]
+             "consistent) | true match error px RMS | median | share of the squared error "
+             "in the worst 5 features | pixel sigma px (adapted at the end)"]
     for r in rows:
         lines.append(
             f"  | {r['seed']} | {r['frames']} | {r['position_error_mm_mean']:.2f} | "
             f"{r['position_sigma_mm_mean']:.2f} | {r['rotation_error_mrad_mean']:.2f} | "
             f"{r['rotation_sigma_mrad_mean']:.2f} | {num(r['inlier_nis_mean'], '.3f')} | "
             f"{num(r['true_match_error_px_rms'], '.3f')} | "
-            f"{num(r['true_match_error_px_median'], '.3f')} | {r['sigma_pixel']:g} ("
+            f"{num(r['true_match_error_px_median'], '.3f')} | "
+            f"{num(r['worst_5_features_share'], '.2f')} of {r['features_scored']} | "
+            f"{r['sigma_pixel']:g} ("
             f"{num(r['adapted_sigma_pixel'], '.3f')})")
     return "\n".join(lines)

@@ -43,7 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             p.add_argument("--diagnose", action="store_true",
                            help="per run (the --seeds, default 3): mean |position error| vs "
                                 "sqrt(tr P_rr), rotation error vs its sigma, mean inlier NIS, "
-                                "the true match error against the rendered surface and the "
+                                "the true match error against the rendered surface (and the "
+                                "share of its square in the worst 5 features) and the "
                                 "adapted pixel sigma at the end (noise.adaptive_pixel)")
         p.add_argument("--json", action="store_true", help="print JSON")
         p.set_defaults(_bench=_frontend_or_consistency)
