@@ -60,6 +60,9 @@ class FrameFeatures:
             (KLT, ``recovery``), or None (zero).
         probe_x: (n,) the state mean of the KLT probe of the search prior
             (``recovery.klt_search_prior``), RANSAC's hypothesis 0; None without one.
+        noise_excess_px2: (N,) the part of each feature's measurement variance above the
+            frame-wide sigma^2 (per-feature noise, ``noise_adaptation``), px^2: it widens
+            S without making the feature more informative. None when every ratio is 1.
     """
 
     layout: int
@@ -75,6 +78,7 @@ class FrameFeatures:
     uv_search: np.ndarray | None = None
     mean_impulse: np.ndarray | None = None
     probe_x: np.ndarray | None = None
+    noise_excess_px2: np.ndarray | None = None
 
     @property
     def gates(self) -> np.ndarray:
@@ -117,8 +121,11 @@ def predict_frame(store: FeatureStore, camera: CameraModel, sigma_px: float) -> 
     pred = measurement.predict_measurements(store.state, camera)
     S = measurement.innovation_covariances(store.state, pred, sigma_px)
     n = len(pred)
+    excess = (pred.pixel_variances(sigma_px) - sigma_px**2
+              if np.any(pred.noise_ratio != 1.0) else None)
     return FrameFeatures(store.layout, store.members, pred, S, np.zeros(n, dtype=bool),
-                         empty_search(n), np.zeros(n, dtype=bool))
+                         empty_search(n), np.zeros(n, dtype=bool),
+                         noise_excess_px2=excess)
 
 
 def predict_pixels(store: FeatureStore, camera: CameraModel) -> measurement.MeasurementPrediction:

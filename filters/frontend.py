@@ -501,6 +501,8 @@ class Frontend:
             self.pixel_noise.update(frame.search.uv_px[rows] - post.uv_px, HPHt, dt_s,
                                     post.feature_ids,
                                     self._frame_sigma_px * frame.pred.noise_ratio[rows])
+        if not self.config.noise.per_feature:
+            return  # every ratio stays 1
         ids = np.asarray(state.feature_ids(), dtype=np.intp)
         self.pixel_noise.forget(ids)
         if ids.size:

@@ -92,7 +92,8 @@ def iterated_ekf_update(
         pred: ``MeasurementPrediction`` at the prior mean, with Jacobians.
         idx: (M,) rows of ``pred`` to use.
         z_px: (M, 2) measured pixels for those rows.
-        sigma_px: measurement noise standard deviation, pixels.
+        sigma_px: measurement noise standard deviation, pixels (frame-wide; scaled per
+            feature by the prediction's ``noise_ratio``).
         iterations: number of linearisations, >= 1 (1 = ``ekf_update``).
         step_tolerance: stop early when |x_{i+1} - x_i| falls below this.
     """

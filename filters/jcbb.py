@@ -263,7 +263,8 @@ def jcbb_matches(
         pred: ``MeasurementPrediction`` of N features, with Jacobians.
         z_px: (N, 2) measured pixels (rows where ``matched`` is False are ignored).
         matched: (N,) bool.
-        sigma_px: measurement noise standard deviation, pixels.
+        sigma_px: measurement noise standard deviation, pixels (frame-wide; scaled per
+            feature by the prediction's ``noise_ratio``).
     """
     rows = np.flatnonzero(np.asarray(matched, bool) & np.asarray(pred.visible, bool))
     z = np.asarray(z_px, dtype=np.float64).reshape(-1, 2)

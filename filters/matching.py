@@ -33,7 +33,8 @@ def search_frame(frame: FrameFeatures, gray: np.ndarray, store: FeatureStore,
     pred = frame.pred
     gates = frame.gates
     frame.selected = select_for_search(pred.visible, gates, max_searched,
-                                       search.gate_chi2, search.max_box_px)
+                                       search.gate_chi2, search.max_box_px,
+                                       frame.noise_excess_px2)
     rows = np.flatnonzero(frame.selected)
     ids = pred.feature_ids[rows]
     state = store.state

@@ -13,7 +13,8 @@ at infinity (rho -> 0); projection is scale invariant. R_wc is built from the *n
 quaternion, so h depends on the rotation only; the quaternion Jacobian therefore carries the
 normalisation Jacobian (I - q q^T)/|q| (zero along q itself).
 
-Everything is vectorised over the N predicted features: no per-feature Python loop.
+Everything is vectorised over the N predicted features: no per-feature Python loop (the
+state's slot and noise-ratio lookups aside).
 """
 
 from __future__ import annotations
@@ -124,7 +125,8 @@ class MeasurementPrediction:
         """(M,) the measurement noise variance (sigma_px * noise_ratio)^2 of the rows
         ``idx`` (all when None), px^2."""
         ratio = self.noise_ratio if idx is None else self.noise_ratio[idx]
-        return np.asarray((sigma_px * ratio) ** 2)
+        # sigma^2 first, as a Python float: exactly sigma_px**2 where the ratio is 1
+        return np.asarray(sigma_px**2 * ratio**2)
 
 
 def feature_columns(starts: np.ndarray, n: int) -> np.ndarray:

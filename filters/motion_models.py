@@ -249,9 +249,10 @@ class MotionModelMixture:
             if shared is not None:
                 return shared
         out = np.empty(self.n_models)
+        ratio2 = np.repeat(frame.pred.noise_ratio[rows] ** 2, 2)  # per-feature noise
         for k in range(self.n_models):
             S_k = S_joint + (HG * (var[k] - var_mix)) @ HG.T
-            S_k[np.diag_indices_from(S_k)] += r2[k] - r2_mix
+            S_k[np.diag_indices_from(S_k)] += (r2[k] - r2_mix) * ratio2
             out[k] = gaussian_log_likelihood(S_k, nu)
         return out
 

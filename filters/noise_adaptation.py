@@ -34,21 +34,22 @@ each feature i also gets its own variance from its own terms of (2),
     v_i = |r_i|^2 / (2 - tr(H_i P+ H_i^T) / sigma_i^2),
     sigma_i^2 = (n0 sigma^2 + n_i mean(v_i)) / (n0 + n_i)                       (3)
 
-(sigma_i the std the update used for it, the mean over its last ``feature_window_frames``
-observations, n_i <= that window, n0 = ``feature_prior_frames`` pulling a feature seen
-a few times towards the frame-wide sigma^2; a term whose own state took most of the
-residual, dof below 1/2, is left out). It enters the filter as R_i = sigma_i^2 I through
-``FilterState.set_pixel_noise_ratios`` (ratio sigma_i / sigma), so search gates,
-outlier rejection and the update all use it.
+(sigma_i the std the update used for it; mean(v_i) a running mean that becomes an
+exponential average of weight 1 / W once n_i reaches W = ``feature_window_frames``;
+n0 = ``feature_prior_frames`` pulls a feature seen a few times towards the frame-wide
+sigma^2; a term whose own state took most of the residual, dof below 1/2, is left out).
+It enters the filter as R_i = sigma_i^2 I through ``FilterState.set_pixel_noise_ratios``
+(ratio sigma_i / sigma), so search gates, outlier rejection and the update all use it.
 
 Measured (``filters/README.md``): the frame-wide std falls to 0.05 px on rendered
-frames and to 0.5-0.9 px on TUM teddy. The NEES rises towards its bounds and, with
+frames and ends at 0.46-0.91 px on TUM teddy. The NEES rises towards its bounds and, with
 ``per_feature``, the rendered sequences keep most of their accuracy; TUM teddy loses
 accuracy with either (its errors have a part the residuals cannot see), so the option
 is off by default.
 
-Pure numpy, no state but the running estimate; ``Frontend`` calls :meth:`update` after
-each frame's update and predicts the next frame with :attr:`sigma_pixel`.
+Pure numpy, no state but the running estimates (frame-wide, and per feature id);
+``Frontend`` calls :meth:`update` after each frame's update and predicts the next frame
+with :attr:`sigma_pixel`.
 """
 
 from __future__ import annotations
@@ -129,9 +130,10 @@ class PixelNoiseEstimator:
 
     ``sigma_pixel`` starts at the configured ``frontend.sigma_pixel`` (clipped) and moves
     towards each frame's :func:`residual_variance` with weight 1 - exp(-dt / tau). A
-    feature's variance is eq. (3) of the module docstring: the mean of its own per-frame
-    terms over its last ``feature_window_frames`` observations, shrunk towards the
-    frame-wide variance with the weight of ``feature_prior_frames`` observations.
+    feature's variance is eq. (3) of the module docstring: a running mean of its own
+    per-frame terms (an exponential average of weight 1 / ``feature_window_frames`` once
+    that many are in), shrunk towards the frame-wide variance with the weight of
+    ``feature_prior_frames`` observations.
     """
 
     def __init__(self, config: NoiseAdaptationConfig, sigma_pixel: float) -> None:

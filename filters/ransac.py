@@ -141,7 +141,8 @@ def one_point_ransac(
         S: (N, 2, 2) prior innovation covariances of ``pred``, pixels^2.
         z_px: (N, 2) measured pixels (rows where ``matched`` is False are ignored).
         matched: (N,) bool, features with a measurement this frame.
-        sigma_px: measurement noise standard deviation, pixels.
+        sigma_px: measurement noise standard deviation, pixels (frame-wide; scaled per
+            feature by the prediction's ``noise_ratio``).
         rng: seeded generator that orders the hypotheses.
         config: thresholds and hypothesis budget.
         iterated: with ``iterations`` > 1 both updates are iterated EKF updates

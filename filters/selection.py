@@ -18,7 +18,8 @@ from .gating import gate_fits
 
 
 def select_for_search(visible: np.ndarray, S: np.ndarray, max_searched: int,
-                      gate_chi2: float, max_box_px: float) -> np.ndarray:
+                      gate_chi2: float, max_box_px: float,
+                      noise_excess_px2: np.ndarray | None = None) -> np.ndarray:
     """(N,) bool: the features to search, at most ``max_searched``.
 
     Args:
@@ -27,11 +28,16 @@ def select_for_search(visible: np.ndarray, S: np.ndarray, max_searched: int,
         max_searched: the budget.
         gate_chi2: chi2(2) gate (``search.gate_chi2``).
         max_box_px: largest search box side (``search.max_box_px``).
+        noise_excess_px2: (N,) measurement variance above the frame-wide one (per-feature
+            noise), px^2, taken off the trace (twice, one per axis) so that a noisier
+            feature does not rank as a more informative one; None for none.
     """
     chosen = np.asarray(visible, dtype=bool).copy()
     if chosen.sum() <= max_searched:
         return chosen
     trace = np.trace(S, axis1=1, axis2=2)
+    if noise_excess_px2 is not None:
+        trace = trace - 2.0 * noise_excess_px2
     fits = gate_fits(S, gate_chi2, max_box_px)
     score = np.where(chosen & fits, trace, -np.inf)
     score = np.where(chosen & ~fits, -1e300, score)  # too large: last resort only

@@ -139,8 +139,9 @@ class FilterState:
         ratios = np.asarray(ratios, dtype=np.float64).reshape(-1)
         if ratios.shape[0] != len(feature_ids) or not np.all(ratios > 0):
             raise ValueError("need one positive noise ratio per feature")
+        for fid in feature_ids:
+            self.slot(int(fid))  # KeyError for an unknown id, before anything changes
         for fid, r in zip(feature_ids, ratios, strict=True):
-            self.slot(int(fid))  # KeyError for an unknown id
             self._noise_ratio[int(fid)] = float(r)
 
     def __contains__(self, feature_id: object) -> bool:

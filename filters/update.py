@@ -4,7 +4,10 @@ Each measurement row pair H_j is non-zero only in the 13 camera columns and its 
 feature's 3 or 6 columns (Davison 2007 sec. 3.5), so
 
     P H^T   = P[:, cam] Hv^T + P[:, feat_j] Hy_j^T         (n, 2M), two thin products
-    S       = H P H^T + sigma^2 I  from the rows of P H^T   (2M, 2M)
+    S       = H P H^T + R          from the rows of P H^T   (2M, 2M)
+
+with R = diag((sigma_px * noise_ratio_j)^2 I): ``sigma_px`` frame-wide, scaled per
+feature by the prediction's ``noise_ratio`` (1 unless ``noise.per_feature``).
     W       = P H^T S^-1,   dx = W nu,   P <- P - W S W^T
 
 No dense n x n H product is ever formed. The covariance update is computed as
@@ -71,7 +74,7 @@ def _gain_terms(
 def joint_innovation_covariance(
     state: FilterState, pred: MeasurementPrediction, idx: np.ndarray, sigma_px: float
 ) -> np.ndarray:
-    """S = H P H^T + sigma^2 I (2M, 2M) of the rows ``idx`` jointly, at the current P
+    """S = H P H^T + R (2M, 2M) of the rows ``idx`` jointly, at the current P
     (nothing changed). Only the rows and columns of P that H touches (the camera's and
     the M features' windows) are read, so the cost does not grow with the map."""
     idx = np.asarray(idx, dtype=np.intp).reshape(-1)

@@ -13,9 +13,12 @@ import numpy as np
 import pytest
 from monoslam.filters.config import FrontendConfig
 from monoslam.filters.estimate import Estimate, TrackingState
+from monoslam.filters.frame import predict_frame
 from monoslam.filters.frontend import FrameRejected, Frontend
 from monoslam.filters.inverse_depth import FeatureInitConfig
 from monoslam.filters.iterated import IteratedConfig
+from monoslam.filters.measurement import innovation_covariances
+from monoslam.filters.noise_adaptation import NoiseAdaptationConfig
 from monoslam.filters.relocalisation import MapSeed, Relocalisation, RelocalisationConfig
 from monoslam.filters.target import TargetSpec
 from monoslam.tools.bench_frontend import InMemorySequence
@@ -117,6 +120,35 @@ def test_bad_frames_are_rejected_and_change_nothing(smooth: InMemorySequence) ->
     # and the run continues normally afterwards
     e = fe.process(frames[5].gray, frames[5].timestamp_s, 5)
     assert e.n_measured > 10
+
+
+@pytest.mark.parametrize("per_feature", [True, False])
+def test_per_feature_noise_reaches_the_state_and_the_gates(smooth: InMemorySequence,
+                                                           per_feature: bool) -> None:
+    """``noise.adaptive_pixel`` with ``per_feature``: after 40 rendered frames the features
+    of the state carry ratios of their own (measured 0.39-0.79 of the frame-wide std, which
+    is still falling from 1 px; the clean features sit at the 0.05 px floor),
+    and the next frame's gates are H P H^T + (sigma * ratio_i)^2 I; without it every
+    ratio is 1."""
+    config = dataclasses.replace(FrontendConfig(), noise=NoiseAdaptationConfig(
+        adaptive_pixel=True, per_feature=per_feature))
+    fe = Frontend(smooth.camera, config)
+    for f in smooth.frames[:40]:
+        fe.process(f.gray, f.timestamp_s, f.index)
+    assert fe.store is not None and fe.pixel_noise is not None
+    state = fe.store.state
+    ids = np.array(state.feature_ids())
+    ratios = state.pixel_noise_ratios(ids)
+    if not per_feature:
+        np.testing.assert_array_equal(ratios, np.ones(ids.size))
+        return
+    assert ratios.min() < 0.9 and ratios.max() > 1.5 * ratios.min(), ratios
+    sigma = fe.pixel_noise.sigma_pixel
+    frame = predict_frame(fe.store, fe.camera, sigma)
+    np.testing.assert_array_equal(frame.pred.noise_ratio, ratios)
+    bare = innovation_covariances(state, frame.pred, 0.0)
+    np.testing.assert_allclose(frame.S - bare, (sigma * ratios)[:, None, None] ** 2
+                               * np.eye(2), rtol=1e-9, atol=1e-12)
 
 
 def test_blank_frames_report_lost_and_reinitialise(smooth: InMemorySequence) -> None:

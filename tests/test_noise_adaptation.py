@@ -190,7 +190,10 @@ def test_the_state_keeps_a_ratio_per_feature() -> None:
     state.remove_feature(ids[0])
     state.remove_features([ids[1]])
     np.testing.assert_array_equal(other.pixel_noise_ratios(np.array(ids)), [0.5, 2.0, 1.0])
+    # nothing of a removed feature is left for an id lookup to find
+    np.testing.assert_array_equal(state.pixel_noise_ratios(np.array(ids)), [1.0, 1.0, 1.0])
     with pytest.raises(ValueError, match="positive"):
         other.set_pixel_noise_ratios(np.array(ids[:1]), np.array([0.0]))
-    with pytest.raises(KeyError):
-        state.set_pixel_noise_ratios(np.array(ids[:1]), np.array([1.0]))
+    with pytest.raises(KeyError):  # an unknown id changes nothing, even listed last
+        other.set_pixel_noise_ratios(np.array([ids[2], 999]), np.array([3.0, 1.0]))
+    assert other.pixel_noise_ratios(np.array(ids[2:]))[0] == 1.0

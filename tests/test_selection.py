@@ -47,3 +47,15 @@ def test_fits_is_the_search_box_test_per_axis() -> None:
     S = np.array([wide, round_, np.eye(2), np.eye(2) * 4])
     chosen = select_for_search(np.ones(4, bool), S, 2, G, BOX)
     np.testing.assert_array_equal(np.flatnonzero(chosen), [1, 3])
+
+
+def test_a_noisy_feature_does_not_pass_for_an_informative_one() -> None:
+    """Per-feature noise (noise_adaptation): feature 1's S is wide because its own R is
+    (24 px^2 above the frame-wide one), not its prior; ranked by the trace less twice
+    that excess it comes after features 2 and 4 (traces 8 and 18 against 50 - 48)."""
+    sigmas = [1.0, 5.0, 2.0, 1.5, 3.0]
+    excess = np.array([0.0, 24.0, 0.0, 0.0, 0.0])
+    chosen = select_for_search(np.ones(5, bool), _S(sigmas), 2, G, BOX)
+    np.testing.assert_array_equal(np.flatnonzero(chosen), [1, 4])
+    chosen = select_for_search(np.ones(5, bool), _S(sigmas), 2, G, BOX, excess)
+    np.testing.assert_array_equal(np.flatnonzero(chosen), [2, 4])

@@ -182,7 +182,11 @@ def inlier_nis(estimates: list[Any]) -> np.ndarray:
 def true_match_errors(seq: SyntheticSequence, estimates: list[Any]) -> np.ndarray:
     """(K,) pixel distance of every inlier match from the true image of its feature, on a
     rendered sequence (:func:`true_match_errors_by_feature`, all features)."""
-    by_feature = true_match_errors_by_feature(seq, estimates)
+    return _all_errors(true_match_errors_by_feature(seq, estimates))
+
+
+def _all_errors(by_feature: dict[int, np.ndarray]) -> np.ndarray:
+    """(K,) every feature's errors, one after the other."""
     return np.concatenate(list(by_feature.values())) if by_feature else np.zeros(0)
 
 
@@ -262,7 +266,7 @@ def diagnose_run(config: FrontendConfig, *, seed: int = 3, noise_sigma: float = 
     P = np.stack([e.pose_cov_w for e in ests])
     nis = inlier_nis(ests)
     by_feature = true_match_errors_by_feature(seq, run.estimates)
-    match = (np.concatenate(list(by_feature.values())) if by_feature else np.zeros(0))
+    match = _all_errors(by_feature)
     return {
         "seed": seed, "frames": len(ests), "noise_sigma": noise_sigma,
         "position_error_mm_mean": 1e3 * float(np.mean([np.linalg.norm(d) for d, _ in errors])),
