@@ -1,7 +1,8 @@
 """Frame rates, dropped frames and irregular time steps, by the same code path (issue 11).
 
 Rendered smooth hand-held rooms (320x240, 150 frames at 30 Hz, synthesis seeds 3 and 4)
-are thinned to every 2nd, 3rd and 4th frame (15, 10, 7.5 Hz) and, separately, drop
+are thinned to every 2nd, 3rd, 4th and 6th frame (15, 10, 7.5, 5 Hz), rendered at 60 Hz,
+and, separately, drop
 frames at random (gaps of 1-4 frames, dt from 1/30 to 1/6 s). The old front end lost
 track at every 3rd frame (gates wider than the search box); with the KLT search prior,
 the clipped search and the model mixture it keeps one map in every cell.
@@ -48,14 +49,29 @@ def _summary(data: InMemorySequence) -> dict:
 
 
 @pytest.mark.parametrize("seed", SYNTH_SEEDS)
-@pytest.mark.parametrize("step", [1, 2, 3, 4])
+@pytest.mark.parametrize("step", [1, 2, 3, 4, 6])
 def test_every_kth_frame_keeps_one_map(renders: dict[int, InMemorySequence], seed: int,
                                        step: int) -> None:
+    """Every 6th frame is 5 Hz, 25 frames: all but the start frame tracked."""
     data = _subset(renders[seed], np.arange(0, 150, step))
     s = _summary(data)
     assert s["reinitialisations"] == 0 and s["lost_frames"] == 0
     assert s["tracked_fraction"] >= 0.95
-    # measured 0.54-0.74 % (seeds 3, 4; every 1st to 4th frame)
+    # measured 0.54-0.74 % (seeds 3, 4; every 1st to 4th frame), 0.78-0.88 % (every 6th)
+    assert s["ate_percent_of_path"] <= 2.0
+
+
+@pytest.mark.parametrize("seed", SYNTH_SEEDS)
+def test_a_sixty_hz_camera_keeps_one_map(seed: int) -> None:
+    """The top of the 5-60 Hz range: the same rooms rendered at 60 Hz (300 frames, 5 s).
+    Measured 0.65 / 0.55 % of the path (seeds 3, 4), 0.98 of the frames tracked."""
+    seq = generate(SynthOptions(width=320, height=240, frames=300, fps=60.0,
+                                motion="smooth", seed=seed))
+    data = InMemorySequence(seq.camera, seq.groundtruth, [
+        Frame(i, float(t), g, None, f"synth:{i}") for i, (t, g) in enumerate(seq.frames())])
+    s = _summary(data)
+    assert s["reinitialisations"] == 0 and s["lost_frames"] == 0
+    assert s["tracked_fraction"] >= 0.95
     assert s["ate_percent_of_path"] <= 2.0
 
 
