@@ -116,7 +116,6 @@ class Frontend:
         self.motion_models = MotionModelMixture(config.motion, config.sigma_pixel)
         self.pixel_noise = (PixelNoiseEstimator(config.noise, config.sigma_pixel)
                             if config.noise.adaptive_pixel else None)
-        self._frame_sigma_px = config.sigma_pixel  # the frame-wide pixel noise of this frame
         self.n_reinitialisations = 0
         self.n_relocalisations = 0
         self.n_frame_changes = 0  # re-anchored into the map's frame (change_of_frame.py)
@@ -408,7 +407,6 @@ class Frontend:
         sigma_px = self.motion_models.sigma_pixel
         if self.pixel_noise is not None:  # estimated from the residuals (noise_adaptation)
             sigma_px = self.pixel_noise.sigma_pixel
-        self._frame_sigma_px = sigma_px
         if sigma_px != cfg.sigma_pixel:  # adaptive measurement noise this frame
             cfg = dataclasses.replace(cfg, sigma_pixel=sigma_px)
             rejection = make_rejection(cfg)
@@ -456,7 +454,7 @@ class Frontend:
             self.motion_models.update(frame, found[keep], S_found[np.ix_(kept, kept)],
                                       frame.mean_impulse)
         if self.pixel_noise is not None:
-            self._adapt_pixel_noise(frame, dt_s)
+            self._adapt_pixel_noise(frame, dt_s, cfg.sigma_pixel)
         timing["update"] = (time.perf_counter() - t) * 1e3
         store.record_frame(frame.feature_ids, frame.search.searched, frame.accepted,
                            frame.search.uv_px, frame_no)
@@ -488,10 +486,11 @@ class Frontend:
                   float(np.linalg.norm(prior.omega_c)), found.n_inliers, found.parallax_px)
         return True
 
-    def _adapt_pixel_noise(self, frame: FrameFeatures, dt_s: float) -> None:
+    def _adapt_pixel_noise(self, frame: FrameFeatures, dt_s: float, sigma_px: float) -> None:
         """Feed the inliers' residuals after the update and H P+ H^T to the pixel-noise
         estimate (``noise_adaptation``, eqs. 2 and 3), and give every feature of the state
-        its noise ratio for the next frame."""
+        its noise ratio for the next frame; ``sigma_px`` is the frame-wide pixel noise std
+        the frame was updated with."""
         assert self.store is not None and self.pixel_noise is not None
         rows = np.flatnonzero(frame.accepted)
         state = self.store.state
@@ -500,7 +499,7 @@ class Frontend:
             HPHt = innovation_covariances(state, post, 0.0)
             self.pixel_noise.update(frame.search.uv_px[rows] - post.uv_px, HPHt, dt_s,
                                     post.feature_ids,
-                                    self._frame_sigma_px * frame.pred.noise_ratio[rows])
+                                    sigma_px * frame.pred.noise_ratio[rows])
         if not self.config.noise.per_feature:
             return  # every ratio stays 1
         ids = np.asarray(state.feature_ids(), dtype=np.intp)

@@ -148,13 +148,13 @@ class PixelNoiseEstimator:
         self._feature_count: dict[int, int] = {}  # id -> observations, capped at the window
         self.n_updates = 0
 
-    def _clip(self, sigma: float | np.ndarray) -> np.ndarray | float:
-        return np.clip(sigma, self.config.min_sigma_pixel, self.config.max_sigma_pixel)
+    def _clip(self, sigma: float) -> float:
+        return float(np.clip(sigma, self.config.min_sigma_pixel, self.config.max_sigma_pixel))
 
     @property
     def sigma_pixel(self) -> float:
         """The pixel noise std to predict, search and update the next frame with, px."""
-        return float(self._clip(math.sqrt(self._variance)))
+        return self._clip(math.sqrt(self._variance))
 
     def feature_ratios(self, feature_ids: np.ndarray) -> np.ndarray:
         """(N,) each feature's pixel noise std over :attr:`sigma_pixel` (1 for a feature
@@ -169,7 +169,7 @@ class PixelNoiseEstimator:
             n = self._feature_count.get(int(fid), 0)
             if n:
                 var = (n0 * var_g + n * self._feature_mean[int(fid)]) / (n0 + n)
-                out[k] = float(self._clip(math.sqrt(max(var, 0.0)))) / math.sqrt(var_g)
+                out[k] = self._clip(math.sqrt(max(var, 0.0))) / math.sqrt(var_g)
         return out
 
     def forget(self, keep_ids: np.ndarray) -> None:
@@ -211,7 +211,7 @@ class PixelNoiseEstimator:
         w = 1.0 - math.exp(-dt_s / self.config.time_constant_s)
         self._variance += w * (frame_var - self._variance)
         # the clip bounds the state too, so a long spell at a bound leaves it promptly
-        self._variance = float(self._clip(math.sqrt(max(self._variance, 0.0)))) ** 2
+        self._variance = self._clip(math.sqrt(max(self._variance, 0.0))) ** 2
         self.n_updates += 1
 
     def _update_features(self, ids: np.ndarray, r: np.ndarray, dof_i: np.ndarray) -> None:

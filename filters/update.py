@@ -5,10 +5,10 @@ feature's 3 or 6 columns (Davison 2007 sec. 3.5), so
 
     P H^T   = P[:, cam] Hv^T + P[:, feat_j] Hy_j^T         (n, 2M), two thin products
     S       = H P H^T + R          from the rows of P H^T   (2M, 2M)
+    W       = P H^T S^-1,   dx = W nu,   P <- P - W S W^T
 
 with R = diag((sigma_px * noise_ratio_j)^2 I): ``sigma_px`` frame-wide, scaled per
 feature by the prediction's ``noise_ratio`` (1 unless ``noise.per_feature``).
-    W       = P H^T S^-1,   dx = W nu,   P <- P - W S W^T
 
 No dense n x n H product is ever formed. The covariance update is computed as
 P - B B^T with B = P H^T L^-T, S = L L^T (Cholesky): B B^T equals W S W^T exactly, is

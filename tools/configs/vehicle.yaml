@@ -15,7 +15,9 @@
 # prior is narrow on purpose, and its agile twin (16 m/s^2, 2 rad/s^2) gave KITTI median
 # 0.32 % (worst 0.80 %) and teddy 1.98, 3.12, 19.6 % over the same seeds.
 # motion.multiple_model (motion_models.py) weighs a vehicle model like this one against
-# the hand-held one by the images; it was not reliably better on either sequence.
+# the hand-held (and agile) ones by the images. At 10 Hz it is no better than this file;
+# below 10 Hz it is (KITTI every 2nd / 3rd frame, seeds 0-9, medians 0.55 / 5.3 % against
+# this file's 2.7 / 13.9 %; README, Real sequences).
 frontend:
   sigma_v_init_mps: 1.0
   motion:
