@@ -12,6 +12,7 @@ from monoslam.filters.config import FrontendConfig
 from monoslam.filters.motion import MotionConfig
 from monoslam.filters.noise_adaptation import NoiseAdaptationConfig
 from monoslam.tools.bench_consistency import camera_nees, monte_carlo_nees
+from monoslam.tools.innovations import inlier_nis
 
 
 def test_adaptive_noise_brings_the_nees_near_its_bounds() -> None:
@@ -103,7 +104,7 @@ def test_the_diagnosis_compares_errors_with_the_claimed_sigmas_and_the_true_matc
         dataclasses.replace(f, uv_measured=f.uv_measured + np.array([1.0, 0.0]))
         if f.uv_measured is not None else f for f in e.features)) for e in run.estimates]
     assert np.median(bc.true_match_errors(seq, shifted)) == pytest.approx(1.0, abs=0.1)
-    nis = bc.inlier_nis(run.estimates)
+    nis = inlier_nis(run.estimates)
     assert len(nis) > 200 and 0.001 < nis.mean() < 0.2
 
     row = bc.diagnose_run(FrontendConfig(), frames=30)
@@ -111,6 +112,9 @@ def test_the_diagnosis_compares_errors_with_the_claimed_sigmas_and_the_true_matc
     assert row["position_error_mm_mean"] < 0.5 * row["position_sigma_mm_mean"]
     assert row["rotation_error_mrad_mean"] < 0.5 * row["rotation_sigma_mrad_mean"]
     assert row["true_match_error_px_rms"] == pytest.approx(np.sqrt(np.mean(errors**2)))
+    # the rendered match errors are per-feature biases: coloured innovations (measured
+    # 0.78 here, 0.86-0.93 over 200 frames of seeds 1-3; a white sequence gives ~0)
+    assert row["innovation_lag1_correlation"] > 0.5
     assert "inlier NIS" in bc.format_diagnosis([row])
     share = row["worst_5_features_share"]
     assert share is not None and 5 / row["features_scored"] < share <= 1.0

@@ -71,6 +71,10 @@ def test_smooth_sequence_within_a_percent_of_path(smooth: InMemorySequence, seed
     assert summary["tracked_fraction"] >= 0.98
     assert summary["ate_percent_of_path"] <= 0.9
     assert summary["features_measured_mean"] >= 20
+    # the innovation statistics of tools/innovations, from the run's own reports: the
+    # default 1 px is pessimistic on rendered frames (NIS far below 2)
+    assert 0 < summary["inlier_nis_mean"] < 0.5
+    assert summary["innovation_lag1_pairs"] > 1000
 
 
 def test_noise_free_run_converges_to_truth(smooth: InMemorySequence) -> None:

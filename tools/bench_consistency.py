@@ -24,6 +24,7 @@ from monoslam.filters.gating import chi2_quantile
 from monoslam.filters.geometry import quat_to_rotvec, rotmat_to_quat
 from monoslam.filters.target import TargetSpec
 from monoslam.tools.bench_frontend import InMemorySequence
+from monoslam.tools.innovations import inlier_nis, lag1_correlation
 from monoslam.tools.io.dataset_base import Frame
 from monoslam.tools.io.synth import SyntheticSequence, SynthOptions, generate
 from monoslam.tools.offline import OfflineRun, run_frontend
@@ -167,18 +168,6 @@ def format_nees(result: dict[str, Any]) -> str:
     )
 
 
-def inlier_nis(estimates: list[Any]) -> np.ndarray:
-    """(K,) normalised innovation squared nu^T S^-1 nu, nu = uv_measured - uv_predicted,
-    of every inlier (matched) feature of ``estimates``: chi2 with 2 dof for a consistent
-    filter (mean 2; somewhat less for gated inliers)."""
-    out = [float(nu @ np.linalg.solve(f.S, nu))
-           for e in estimates for f in e.features
-           if f.matched and f.S is not None and f.uv_measured is not None
-           and f.uv_predicted is not None
-           for nu in [np.asarray(f.uv_measured) - np.asarray(f.uv_predicted)]]
-    return np.array(out)
-
-
 def true_match_errors(seq: SyntheticSequence, estimates: list[Any]) -> np.ndarray:
     """(K,) pixel distance of every inlier match from the true image of its feature, on a
     rendered sequence (:func:`true_match_errors_by_feature`, all features)."""
@@ -255,7 +244,8 @@ def diagnose_run(config: FrontendConfig, *, seed: int = 3, noise_sigma: float = 
     Returns (lengths in mm, angles in mrad, pixels in px): ``position_error_mm_mean``
     (mean |delta_r_w|) against ``position_sigma_mm_mean`` (mean sqrt(tr P_rr)),
     ``rotation_error_mrad_mean`` against ``rotation_sigma_mrad_mean`` (sqrt(tr P_thth)),
-    ``inlier_nis_mean`` (:func:`inlier_nis`, 2 when consistent), ``true_match_error_px_rms``
+    ``inlier_nis_mean`` (:func:`inlier_nis`, 2 when consistent), ``innovation_lag1_correlation``
+    (:func:`lag1_correlation`, ~0 for white innovations), ``true_match_error_px_rms``
     and ``_median`` (:func:`true_match_errors`), ``adapted_sigma_pixel`` (the front end's
     at the end, None unless ``noise.adaptive_pixel``) and ``sigma_pixel`` (configured)."""
     seq, run = target_run(config, noise_sigma=noise_sigma, frames=frames, width=width,
@@ -278,6 +268,7 @@ def diagnose_run(config: FrontendConfig, *, seed: int = 3, noise_sigma: float = 
                                                                          axis1=1, axis2=2)))),
         "inlier_nis_mean": float(np.mean(nis)) if len(nis) else None,
         "inliers": len(nis),
+        "innovation_lag1_correlation": lag1_correlation(ests)[0],
         "true_match_error_px_rms": float(np.sqrt(np.mean(match**2))) if len(match) else None,
         "true_match_error_px_median": float(np.median(match)) if len(match) else None,
         "matches_scored": len(match),
@@ -296,13 +287,15 @@ def format_diagnosis(rows: list[dict[str, Any]]) -> str:
     lines = ["consistency diagnosis (rendered target runs; means over the frames after the "
              "first 10) | seed | frames | |position error| mm | sqrt(tr P_rr) mm | "
              "|rotation error| mrad | sqrt(tr P_thth) mrad | inlier NIS mean (2 if "
-             "consistent) | true match error px RMS | median | share of the squared error "
-             "in the worst 5 features | pixel sigma px (adapted at the end)"]
+             "consistent) | innovation lag-1 correlation (0 if white) | true match error "
+             "px RMS | median | share of the squared error in the worst 5 features | "
+             "pixel sigma px (adapted at the end)"]
     for r in rows:
         lines.append(
             f"  | {r['seed']} | {r['frames']} | {r['position_error_mm_mean']:.2f} | "
             f"{r['position_sigma_mm_mean']:.2f} | {r['rotation_error_mrad_mean']:.2f} | "
             f"{r['rotation_sigma_mrad_mean']:.2f} | {num(r['inlier_nis_mean'], '.3f')} | "
+            f"{num(r['innovation_lag1_correlation'], '.2f')} | "
             f"{num(r['true_match_error_px_rms'], '.3f')} | "
             f"{num(r['true_match_error_px_median'], '.3f')} | "
             f"{num(r['worst_5_features_share'], '.2f')} of {r['features_scored']} | "

@@ -27,6 +27,7 @@ from monoslam.filters.estimate import Estimate, TrackingState
 from monoslam.filters.frontend import FrameRejected, Frontend
 from monoslam.filters.relocalisation import Relocaliser
 from monoslam.filters.target import TargetSpec
+from monoslam.tools.innovations import innovation_summary
 from monoslam.tools.io.trajectory import Trajectory
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
@@ -263,6 +264,7 @@ def summarise(run: OfflineRun, groundtruth: Trajectory | None,
         "adapted_sigma_pixel": run.adapted_sigma_pixel,
         "klt_search_priors": run.klt_search_priors,
         "klt_recoveries": run.klt_recoveries,
+        **innovation_summary(est),
     }
     for stage, values in run.stage_ms().items():
         summary[f"ms_{stage}_median"] = float(np.median(values))

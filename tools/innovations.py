@@ -1,0 +1,112 @@
+"""Innovation statistics of a run: is the filter tuned for this camera?
+
+Two classical checks of a Kalman filter that need no ground truth (Mehra 1970; Bar-Shalom,
+Li and Kirubarajan 2001, sec. 5.4.2), computed from the per-frame ``Estimate`` reports,
+so they work on any dataset or live recording:
+
+- **NIS** of the inliers, ``nu^T S^-1 nu`` with ``nu = uv_measured - uv_predicted`` (px)
+  and ``S`` the (2, 2) innovation covariance at the prediction: chi2(2), mean 2 for a
+  consistent filter (a little less after gating and 1-point RANSAC, which keep the low
+  ones). Far below 2, the noise models are pessimistic (they inflate every gate).
+- **Whiteness**: for the optimal gain the innovation sequence is white (Mehra 1970,
+  sec. II). Each inlier's innovation is whitened, ``w = L^-1 nu`` with ``S = L L^T``, and
+  the lag-1 correlation coefficient is pooled over every feature matched in two
+  consecutive processed frames:
+
+      rho_1 = sum_t w_t . w_{t+1} / sqrt(sum_t |w_t|^2  sum_t |w_{t+1}|^2)       (1)
+
+  (uncentred: a bias that persists is colour too). About 0 for a tuned filter, within
+  +-1.96 / sqrt(2 n) for n pairs of independent 2-vectors; positive when the gains are too
+  small (a measurement noise too large or a process noise too small) or when the match
+  errors are biases a white R does not describe, negative when the gains are too large.
+
+Measured (README, "Consistency (NEES)"): TUM teddy at the default 1 px, NIS 0.62 and
+rho_1 0.06; rendered 640x480 frames, NIS ~0.01 and rho_1 ~0.9 whatever the pixel noise
+(0.1-1 px): there the match errors are per-feature biases.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+
+
+def _innovation(f: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """(nu (2,), S (2, 2)) of an inlier feature report, or None when it is not an inlier
+    or lacks one of its measured pixel, predicted pixel and S."""
+    if not f.matched or f.S is None or f.uv_measured is None or f.uv_predicted is None:
+        return None
+    nu = np.asarray(f.uv_measured, np.float64) - np.asarray(f.uv_predicted, np.float64)
+    return nu, np.asarray(f.S, np.float64)
+
+
+def inlier_nis(estimates: Iterable[Any]) -> np.ndarray:
+    """(K,) normalised innovation squared nu^T S^-1 nu of every inlier (matched) feature
+    of ``estimates`` (chi2 with 2 dof for a consistent filter; somewhat less for gated
+    inliers). A singular S is left out."""
+    out = []
+    for e in estimates:
+        for f in e.features:
+            item = _innovation(f)
+            if item is None:
+                continue
+            try:
+                out.append(float(item[0] @ np.linalg.solve(item[1], item[0])))
+            except np.linalg.LinAlgError:
+                continue
+    return np.array(out)
+
+
+def whitened_innovations(estimate: Any) -> dict[int, np.ndarray]:
+    """{feature id: (2,) w = L^-1 nu} of the frame's inliers, L the Cholesky factor of
+    their S (a feature whose S has none is left out)."""
+    out = {}
+    for f in estimate.features:
+        item = _innovation(f)
+        if item is None:
+            continue
+        try:
+            L = np.linalg.cholesky(item[1])
+        except np.linalg.LinAlgError:
+            continue
+        out[int(f.feature_id)] = np.linalg.solve(L, item[0])
+    return out
+
+
+def lag1_correlation(estimates: Sequence[Any]) -> tuple[float | None, int]:
+    """(rho_1 of eq. (1), n pairs): the whitened innovations of each feature in two
+    consecutive estimates of ``estimates`` (consecutive in the list: the frames the front
+    end processed, whatever their indices), pooled. (None, 0) without a pair."""
+    before: list[np.ndarray] = []
+    after: list[np.ndarray] = []
+    previous: dict[int, np.ndarray] = {}
+    for e in estimates:
+        current = whitened_innovations(e)
+        for fid, w in current.items():
+            if fid in previous:
+                before.append(previous[fid])
+                after.append(w)
+        previous = current
+    if not before:
+        return None, 0
+    a, b = np.stack(before), np.stack(after)
+    denominator = math.sqrt(float(np.sum(a * a)) * float(np.sum(b * b)))
+    if denominator == 0.0:
+        return None, len(before)
+    return float(np.sum(a * b)) / denominator, len(before)
+
+
+def innovation_summary(estimates: Sequence[Any]) -> dict[str, Any]:
+    """The run-summary keys: ``inlier_nis_mean`` (None without inliers),
+    ``innovation_lag1_correlation`` (rho_1, None without a pair) and
+    ``innovation_lag1_pairs``."""
+    nis = inlier_nis(estimates)
+    rho, pairs = lag1_correlation(estimates)
+    return {
+        "inlier_nis_mean": float(nis.mean()) if nis.size else None,
+        "innovation_lag1_correlation": rho,
+        "innovation_lag1_pairs": pairs,
+    }
