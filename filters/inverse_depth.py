@@ -41,6 +41,10 @@ class FeatureInitConfig:
     )
     rho0_inv_m: float = setting(1.0, low=1e-4, high=100.0, doc="initial inverse depth, 1/m")
     sigma_rho_inv_m: float = setting(0.5, low=1e-4, high=100.0, doc="its std, 1/m")
+    prior_max_rel_sigma: float = setting(
+        0.05, low=0.0, high=10.0,
+        doc="inverse-depth features with sigma_rho / rho below this also centre the "
+            "adaptive depth prior (0: only XYZ features)")
     linearity_threshold: float = setting(
         0.1, low=1e-4, high=10.0, doc="convert inverse depth to XYZ below this L_d (Civera 2008)"
     )

@@ -14,6 +14,7 @@ the front end's processed-frame counts.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -29,7 +30,7 @@ from .geometry import pose_matrix
 from .inverse_depth import init_inverse_depth, inverse_depth_to_xyz, linearity_indices
 from .measurement import MeasurementPrediction
 from .patches import make_appearance
-from .state import FeatureKind
+from .state import FeatureKind, FilterState
 
 if TYPE_CHECKING:
     from .config import FrontendConfig
@@ -125,18 +126,29 @@ def convert_low_linearity(store: FeatureStore, threshold: float) -> None:
         store.convert(fid, FeatureKind.XYZ, p_w, dp_dy)
 
 
-def inverse_depth_prior(pred: MeasurementPrediction,
+def inverse_depth_prior(pred: MeasurementPrediction, state: FilterState,
                         config: FrontendConfig) -> tuple[float, float]:
     """Prior (rho0, sigma_rho) of a new inverse-depth feature, 1/m.
 
     Departure from Civera et al. 2008, who use one fixed prior: a new feature most
     likely lies at the depth of the scene already mapped, so rho0 is the inverse of the
-    median depth of the visible XYZ features (the start-up target, converted
-    features, relocalisation seeds), with the configured relative spread. A prior far from
-    the scene's depth biases every new feature the same way, and the filter then explains
-    their image motion with a wrongly scaled translation (seen with a metric target start:
-    translation underestimated threefold). Without XYZ features the configured prior
-    holds (its value then sets the map's arbitrary scale).
+    median depth of the visible mapped features, with the configured relative spread.
+    "Mapped" is every XYZ feature (the start-up target, converted features,
+    relocalisation seeds) and every inverse-depth feature whose inverse depth is known to
+    ``features.prior_max_rel_sigma`` of itself (std over mean; a new feature starts at
+    ``sigma_rho_inv_m / rho0_inv_m``, 0.5). A prior far from the scene's depth biases
+    every new feature the same way, and the filter then explains their image motion with
+    a wrongly scaled translation (seen with a metric target start: translation
+    underestimated threefold). Inverse-depth features count because under forward motion
+    few become linear enough for XYZ: on a rendered ``--motion forward`` run (seed 12)
+    57 of 75 initialisations found no visible XYZ feature and fell back to the
+    configured 1 m while the camera walked from 4 m to 1 m of the wall, and the scale
+    grew by ~45 % over 300 frames. Counting them took four such runs (seeds 11-14) from
+    1.26-1.56 % to 0.41-0.58 % of the path. The threshold was chosen over 0.05 / 0.1 /
+    0.15 / 0.25 by TUM teddy's median over front-end seeds 0-9 (0.79 / 0.89 / 0.89 /
+    0.92 %, 0.83 % counting XYZ only); forward motion gains about the same with each
+    (README, "Real sequences"). Without three such features the configured prior holds
+    (its value then sets the map's arbitrary scale).
 
     ``pred`` may predate this frame's conversions: the kinds are the prediction's own
     (``pred.sizes == 3``), because the z of a feature converted to XYZ since then is that
@@ -144,21 +156,49 @@ def inverse_depth_prior(pred: MeasurementPrediction,
     current kind, as before, mixed those in: KITTI clip front-end seeds 0-9 with the
     first-velocity estimate, median / worst ATE 0.30 / 15.9 % either way; TUM teddy at
     30 / 15 / 10 Hz medians 0.77 / 0.96 / 1.23 % before, 0.88 / 0.95 / 1.02 % after, worst
-    16.3 % at 10 Hz before, 1.97 % after).
+    16.3 % at 10 Hz before, 1.97 % after). An inverse-depth feature's depth is its
+    prediction's z (depth times rho) over its current rho in ``state``.
 
     Args:
-        pred: a prediction of (some of) its features: ``p_c`` (N, 3), ``visible`` (N,),
-            ``sizes`` (N,) (3 XYZ, 6 inverse depth).
+        pred: a prediction of (some of) its features: ``feature_ids`` (N,), ``p_c``
+            (N, 3), ``visible`` (N,), ``sizes`` (N,) (3 XYZ, 6 inverse depth).
+        state: the filter state, for the inverse depths and their variances.
         config: the front-end configuration.
     """
     cfg = config.features
     if not config.adaptive_depth_prior:
         return cfg.rho0_inv_m, cfg.sigma_rho_inv_m
-    depths = pred.p_c[np.asarray(pred.visible, bool) & (pred.sizes == 3), 2]
-    if depths.size < 3:
+    visible = np.asarray(pred.visible, bool)
+    depths = [pred.p_c[visible & (pred.sizes == 3), 2]]
+    if cfg.prior_max_rel_sigma > 0:
+        depths.append(_determined_inverse_depth_depths(
+            pred, state, visible & (pred.sizes == 6), cfg.prior_max_rel_sigma))
+    all_depths = np.concatenate(depths)
+    all_depths = all_depths[all_depths > 0]
+    if all_depths.size < 3:
         return cfg.rho0_inv_m, cfg.sigma_rho_inv_m
-    rho0 = 1.0 / max(float(np.median(depths)), 1e-6)
+    rho0 = 1.0 / max(float(np.median(all_depths)), 1e-6)
     return rho0, rho0 * cfg.sigma_rho_inv_m / cfg.rho0_inv_m
+
+
+def _determined_inverse_depth_depths(pred: MeasurementPrediction, state: FilterState,
+                                     rows: np.ndarray, max_rel_sigma: float) -> np.ndarray:
+    """(K,) depths (m, along the predicting camera's z) of the inverse-depth features of
+    ``pred`` at ``rows`` (N,) bool that are still inverse depth in ``state`` with a
+    positive rho and sqrt(P_rho) / rho below ``max_rel_sigma``."""
+    out = []
+    for i in np.flatnonzero(rows):
+        fid = int(pred.feature_ids[i])
+        if fid not in state:
+            continue
+        slot = state.slot(fid)
+        if slot.kind != FeatureKind.INVERSE_DEPTH:
+            continue
+        k = slot.start + 5
+        rho = float(state.x[k])
+        if rho > 0 and math.sqrt(max(float(state.P[k, k]), 0.0)) < max_rel_sigma * rho:
+            out.append(float(pred.p_c[i, 2]) / rho)
+    return np.array(out)
 
 
 def add_new_features(
@@ -188,7 +228,7 @@ def add_new_features(
             if n_wanted <= 0:
                 return
     corners = detect_corners(gray, n_wanted, avoid, config.detection, rng)
-    rho0, sigma_rho = inverse_depth_prior(pred, config)
+    rho0, sigma_rho = inverse_depth_prior(pred, state, config)
     T_w_c = pose_matrix(state.x_v[0:3], state.x_v[3:7])
     for uv in corners[:n_wanted]:
         appearance = make_appearance(gray, uv, camera, T_w_c, config.patches)

@@ -6,6 +6,8 @@ detector, so the store, the state and the records stay consistent through every 
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -18,9 +20,11 @@ from monoslam.filters.map_management import (
     add_new_features,
     features_to_delete,
     features_to_evict,
+    inverse_depth_prior,
     manage_map,
     n_features_to_add,
 )
+from monoslam.filters.measurement import predict_measurements
 from monoslam.filters.state import CAMERA_DIM, FeatureKind, FilterState
 
 CAMERA = CameraModel(320, 240, 250.0, 250.0, 159.5, 119.5)
@@ -143,3 +147,48 @@ def test_features_out_of_view_are_evicted_first_when_given(image: np.ndarray) ->
     # without the view the age rule alone holds
     assert features_to_evict(store.records, 9, 70, cfg) == [ids[3]]
 
+
+
+def _depth_world(depths_m: list[float], rel_sigmas: list[float], xyz_depths_m: list[float]
+                 ) -> FilterState:
+    """A camera at the origin looking down z; inverse-depth features anchored there on
+    rays spread across the view at ``depths_m`` with sigma_rho / rho ``rel_sigmas``, and
+    XYZ features straight ahead at ``xyz_depths_m``."""
+    x_v = np.zeros(CAMERA_DIM)
+    x_v[3] = 1.0
+    state = FilterState(x_v, np.eye(CAMERA_DIM) * 1e-6, capacity=50)
+    for i, (d, rel) in enumerate(zip(depths_m, rel_sigmas, strict=True)):
+        theta, phi = 0.1 * (i - len(depths_m) / 2), 0.05 * i  # azimuth, elevation (rad)
+        y = np.array([0.0, 0.0, 0.0, theta, phi, 1.0 / d])
+        P = np.diag([1e-6, 1e-6, 1e-6, 1e-6, 1e-6, (rel / d) ** 2])
+        state.add_feature_with_covariance(FeatureKind.INVERSE_DEPTH, y, P)
+    for j, d in enumerate(xyz_depths_m):
+        state.add_feature_with_covariance(
+            FeatureKind.XYZ, np.array([0.05 * j, 0.0, d]), np.eye(3) * 1e-6)
+    return state
+
+
+def test_the_depth_prior_follows_the_determined_features_of_the_view() -> None:
+    """The adaptive prior (rho0 = 1 / median depth, spread sigma_rho / rho0 as configured)
+    takes XYZ features and the inverse-depth features whose rho is known to
+    ``prior_max_rel_sigma`` (0.05); a fresh feature (0.5) does not count, and with fewer
+    than three counted the configured 1 m holds. Measured on rendered forward motion:
+    ATE 1.26-1.56 % -> 0.41-0.58 % of the path (README)."""
+    config = FrontendConfig()
+    fresh = _depth_world([2.0] * 5, [0.5] * 5, [])
+    assert inverse_depth_prior(predict_measurements(fresh, CAMERA), fresh, config) == (
+        config.features.rho0_inv_m, config.features.sigma_rho_inv_m)
+    known = _depth_world([2.0, 2.5, 4.0, 3.0], [0.02, 0.04, 0.02, 0.1], [])
+    rho0, sigma = inverse_depth_prior(predict_measurements(known, CAMERA), known, config)
+    assert rho0 == pytest.approx(1 / 2.5, rel=0.02)  # median of 2, 2.5, 4 along z
+    assert sigma == pytest.approx(0.5 * rho0)
+    mixed = _depth_world([2.0, 2.0], [0.02, 0.02], [6.0, 6.0, 6.0])
+    assert inverse_depth_prior(predict_measurements(mixed, CAMERA), mixed, config)[0] == \
+        pytest.approx(1 / 6.0, rel=0.02)
+    only_xyz = dataclasses.replace(config, features=dataclasses.replace(
+        config.features, prior_max_rel_sigma=0.0))
+    assert inverse_depth_prior(predict_measurements(known, CAMERA), known, only_xyz) == (
+        config.features.rho0_inv_m, config.features.sigma_rho_inv_m)
+    fixed = dataclasses.replace(config, adaptive_depth_prior=False)
+    assert inverse_depth_prior(predict_measurements(known, CAMERA), known, fixed)[0] == \
+        config.features.rho0_inv_m
