@@ -1,8 +1,8 @@
 """Regression pins on the three real sequences of ``../shared/data`` (``make test-real``).
 
 Each figure is pinned to what the front end measured at the commit that set it (the
-figures of the README's real-sequence table, re-pinned after the first-velocity
-estimate; defaults, keyframe map on), within 5 % of its value either
+figures of the README's real-sequence table, re-pinned after the depth prior from
+determined inverse-depth features; defaults, keyframe map on), within 5 % of its value either
 way (the runs are deterministic: a change means the tracker changed). When the tracker
 is changed on purpose, re-measure with::
 
@@ -29,10 +29,10 @@ TOLERANCE = 0.05  # relative, either way
 
 # sequence folder, config file (repository-relative) or None, pinned summary figures
 PINS: dict[str, tuple[str | None, dict[str, float]]] = {
-    "tum_fr3_teddy": (None, {"tracked_fraction": 0.985, "ate_percent_of_path": 0.5824,
+    "tum_fr3_teddy": (None, {"tracked_fraction": 0.985, "ate_percent_of_path": 0.6161,
                              "reinitialisations": 0}),
     # KITTI with the defaults (README: seed-dependent)
-    "kitti06_clip": (None, {"tracked_fraction": 0.9804, "ate_percent_of_path": 0.4578,
+    "kitti06_clip": (None, {"tracked_fraction": 0.9804, "ate_percent_of_path": 0.2304,
                             "reinitialisations": 0}),
     "handheld_desk": (None, {"tracked_fraction": 0.9916, "reinitialisations": 0}),
 }
