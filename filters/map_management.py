@@ -144,11 +144,14 @@ def inverse_depth_prior(pred: MeasurementPrediction, state: FilterState,
     57 of 75 initialisations found no visible XYZ feature and fell back to the
     configured 1 m while the camera walked from 4 m to 1 m of the wall, and the scale
     grew by ~45 % over 300 frames. Counting them took four such runs (seeds 11-14) from
-    1.26-1.56 % to 0.41-0.58 % of the path. The threshold was chosen over 0.05 / 0.1 /
-    0.15 / 0.25 by TUM teddy's median over front-end seeds 0-9 (0.79 / 0.89 / 0.89 /
-    0.92 %, 0.83 % counting XYZ only); forward motion gains about the same with each
-    (README, "Real sequences"). Without three such features the configured prior holds
-    (its value then sets the map's arbitrary scale).
+    1.26-1.56 % to 0.41-0.58 % of the path; that is the change's justification. On TUM
+    teddy it is a trade within the seed spread (README, "Synthetic sequences"). The
+    threshold was chosen over 0.05 / 0.1 / 0.15 / 0.25 by teddy's median over front-end
+    seeds 0-9 (0.795 / 0.89 / 0.89 / 0.92 %, 0.83 % counting XYZ only; the smallest value
+    tried was best, so no optimum was bracketed); forward motion gains about the same with
+    each. A feature converted to XYZ on this frame is still inverse depth in ``pred`` and
+    XYZ in ``state``, so it counts in neither list (left as measured). Without three such
+    features the configured prior holds (its value then sets the map's arbitrary scale).
 
     ``pred`` may predate this frame's conversions: the kinds are the prediction's own
     (``pred.sizes == 3``), because the z of a feature converted to XYZ since then is that

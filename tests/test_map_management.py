@@ -148,7 +148,6 @@ def test_features_out_of_view_are_evicted_first_when_given(image: np.ndarray) ->
     assert features_to_evict(store.records, 9, 70, cfg) == [ids[3]]
 
 
-
 def _depth_world(depths_m: list[float], rel_sigmas: list[float], xyz_depths_m: list[float]
                  ) -> FilterState:
     """A camera at the origin looking down z; inverse-depth features anchored there on
@@ -182,11 +181,14 @@ def test_the_depth_prior_follows_the_determined_features_of_the_view() -> None:
     rho0, sigma = inverse_depth_prior(predict_measurements(known, CAMERA), known, config)
     assert rho0 == pytest.approx(1 / 2.5, rel=0.02)  # median of 2, 2.5, 4 along z
     assert sigma == pytest.approx(0.5 * rho0)
-    mixed = _depth_world([2.0, 2.0], [0.02, 0.02], [6.0, 6.0, 6.0])
+    # two of each: only together do they reach the three a prior needs (median 4 m)
+    mixed = _depth_world([2.0, 2.0], [0.02, 0.02], [6.0, 6.0])
     assert inverse_depth_prior(predict_measurements(mixed, CAMERA), mixed, config)[0] == \
-        pytest.approx(1 / 6.0, rel=0.02)
+        pytest.approx(1 / 4.0, rel=0.02)
     only_xyz = dataclasses.replace(config, features=dataclasses.replace(
         config.features, prior_max_rel_sigma=0.0))
+    assert inverse_depth_prior(predict_measurements(mixed, CAMERA), mixed, only_xyz)[0] == \
+        config.features.rho0_inv_m
     assert inverse_depth_prior(predict_measurements(known, CAMERA), known, only_xyz) == (
         config.features.rho0_inv_m, config.features.sigma_rho_inv_m)
     fixed = dataclasses.replace(config, adaptive_depth_prior=False)

@@ -20,9 +20,12 @@ so they work on any dataset or live recording:
   small (a measurement noise too large or a process noise too small) or when the match
   errors are biases a white R does not describe, negative when the gains are too large.
 
-Measured (README, "Consistency (NEES)"): TUM teddy at the default 1 px, NIS 0.62 and
+Measured (README, "Consistency (NEES)"; before the depth-prior change of
+``map_management.inverse_depth_prior``): TUM teddy at the default 1 px, NIS 0.62 and
 rho_1 0.06; rendered 640x480 frames, NIS ~0.01 and rho_1 ~0.9 whatever the pixel noise
-(0.1-1 px): there the match errors are per-feature biases.
+(0.1-1 px): there the match errors are per-feature biases. The +-1.96 / sqrt(2 n) band
+treats the pairs as independent; the features of one frame share the camera's error, so
+it is optimistic.
 """
 
 from __future__ import annotations
@@ -101,8 +104,8 @@ def lag1_correlation(estimates: Sequence[Any]) -> tuple[float | None, int]:
 
 def innovation_summary(estimates: Sequence[Any]) -> dict[str, Any]:
     """The run-summary keys: ``inlier_nis_mean`` (None without inliers),
-    ``innovation_lag1_correlation`` (rho_1, None without a pair) and
-    ``innovation_lag1_pairs``."""
+    ``innovation_lag1_correlation`` (rho_1; None without a pair, or when every paired
+    innovation is zero) and ``innovation_lag1_pairs``."""
     nis = inlier_nis(estimates)
     rho, pairs = lag1_correlation(estimates)
     return {
