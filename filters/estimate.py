@@ -10,6 +10,7 @@ tangent order (GTSAM: rotation first, body frame) convert in ``monoslam.backends
 from __future__ import annotations
 
 import enum
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -103,19 +104,32 @@ class Estimate:
         }
 
 
-def mean_inlier_nis(estimate: Estimate) -> float | None:
-    """Mean normalised innovation squared of the frame's inliers: ``nu^T S^-1 nu`` with
-    ``nu = uv_measured - uv_predicted`` (pixels) and ``S`` the (2, 2) innovation covariance
-    at the prediction, over the features ``matched`` that carry all three. chi2(2): about 2
-    for a consistent filter (1-point RANSAC keeps the low ones, so usually less). None when
-    no inlier has them."""
-    values = []
+def inlier_innovations(estimate: Estimate) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """(feature id, nu (2,), S (2, 2)) of each inlier of the frame that carries all three
+    of ``uv_measured``, ``uv_predicted`` and ``S``: ``nu = uv_measured - uv_predicted``
+    (pixels) and ``S`` the innovation covariance at the prediction."""
     for f in estimate.features:
         if f.matched and f.S is not None and f.uv_measured is not None \
                 and f.uv_predicted is not None:
             nu = np.asarray(f.uv_measured, dtype=np.float64) - np.asarray(f.uv_predicted)
-            try:
-                values.append(float(nu @ np.linalg.solve(np.asarray(f.S, np.float64), nu)))
-            except np.linalg.LinAlgError:
-                continue
+            yield int(f.feature_id), nu, np.asarray(f.S, np.float64)
+
+
+def inlier_nis_values(estimate: Estimate) -> list[float]:
+    """``nu^T S^-1 nu`` of each of :func:`inlier_innovations` (a singular S is left out):
+    chi2(2) for a consistent filter."""
+    values = []
+    for _, nu, S in inlier_innovations(estimate):
+        try:
+            values.append(float(nu @ np.linalg.solve(S, nu)))
+        except np.linalg.LinAlgError:
+            continue
+    return values
+
+
+def mean_inlier_nis(estimate: Estimate) -> float | None:
+    """Mean normalised innovation squared of the frame's inliers
+    (:func:`inlier_nis_values`). chi2(2): about 2 for a consistent filter (1-point RANSAC
+    keeps the low ones, so usually less). None when no inlier has them."""
+    values = inlier_nis_values(estimate)
     return float(np.mean(values)) if values else None

@@ -35,51 +35,31 @@ from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
+from monoslam.filters.estimate import Estimate, inlier_innovations, inlier_nis_values
 
 
-def _innovation(f: Any) -> tuple[np.ndarray, np.ndarray] | None:
-    """(nu (2,), S (2, 2)) of an inlier feature report, or None when it is not an inlier
-    or lacks one of its measured pixel, predicted pixel and S."""
-    if not f.matched or f.S is None or f.uv_measured is None or f.uv_predicted is None:
-        return None
-    nu = np.asarray(f.uv_measured, np.float64) - np.asarray(f.uv_predicted, np.float64)
-    return nu, np.asarray(f.S, np.float64)
-
-
-def inlier_nis(estimates: Iterable[Any]) -> np.ndarray:
+def inlier_nis(estimates: Iterable[Estimate]) -> np.ndarray:
     """(K,) normalised innovation squared nu^T S^-1 nu of every inlier (matched) feature
-    of ``estimates`` (chi2 with 2 dof for a consistent filter; somewhat less for gated
-    inliers). A singular S is left out."""
-    out = []
-    for e in estimates:
-        for f in e.features:
-            item = _innovation(f)
-            if item is None:
-                continue
-            try:
-                out.append(float(item[0] @ np.linalg.solve(item[1], item[0])))
-            except np.linalg.LinAlgError:
-                continue
-    return np.array(out)
+    of ``estimates`` (``filters.estimate.inlier_nis_values``: chi2 with 2 dof for a
+    consistent filter; somewhat less for gated inliers)."""
+    return np.array([v for e in estimates for v in inlier_nis_values(e)])
 
 
-def whitened_innovations(estimate: Any) -> dict[int, np.ndarray]:
-    """{feature id: (2,) w = L^-1 nu} of the frame's inliers, L the Cholesky factor of
-    their S (a feature whose S has none is left out)."""
+def whitened_innovations(estimate: Estimate) -> dict[int, np.ndarray]:
+    """{feature id: (2,) w = L^-1 nu} of the frame's inliers
+    (``filters.estimate.inlier_innovations``), L the Cholesky factor of their S (a
+    feature whose S has none is left out)."""
     out = {}
-    for f in estimate.features:
-        item = _innovation(f)
-        if item is None:
-            continue
+    for fid, nu, S in inlier_innovations(estimate):
         try:
-            L = np.linalg.cholesky(item[1])
+            L = np.linalg.cholesky(S)
         except np.linalg.LinAlgError:
             continue
-        out[int(f.feature_id)] = np.linalg.solve(L, item[0])
+        out[fid] = np.linalg.solve(L, nu)
     return out
 
 
-def lag1_correlation(estimates: Sequence[Any]) -> tuple[float | None, int]:
+def lag1_correlation(estimates: Sequence[Estimate]) -> tuple[float | None, int]:
     """(rho_1 of eq. (1), n pairs): the whitened innovations of each feature in two
     consecutive estimates of ``estimates`` (consecutive in the list: the frames the front
     end processed, whatever their indices), pooled. (None, 0) without a pair."""
@@ -102,7 +82,7 @@ def lag1_correlation(estimates: Sequence[Any]) -> tuple[float | None, int]:
     return float(np.sum(a * b)) / denominator, len(before)
 
 
-def innovation_summary(estimates: Sequence[Any]) -> dict[str, Any]:
+def innovation_summary(estimates: Sequence[Estimate]) -> dict[str, Any]:
     """The run-summary keys: ``inlier_nis_mean`` (None without inliers),
     ``innovation_lag1_correlation`` (rho_1; None without a pair, or when every paired
     innovation is zero) and ``innovation_lag1_pairs``."""
