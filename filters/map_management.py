@@ -14,7 +14,6 @@ the front end's processed-frame counts.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -189,19 +188,15 @@ def _determined_inverse_depth_depths(pred: MeasurementPrediction, state: FilterS
     """(K,) depths (m, along the predicting camera's z) of the inverse-depth features of
     ``pred`` at ``rows`` (N,) bool that are still inverse depth in ``state`` with a
     positive rho and sqrt(P_rho) / rho below ``max_rel_sigma``."""
-    out = []
-    for i in np.flatnonzero(rows):
-        fid = int(pred.feature_ids[i])
-        if fid not in state:
-            continue
-        slot = state.slot(fid)
-        if slot.kind != FeatureKind.INVERSE_DEPTH:
-            continue
-        k = slot.start + 5
-        rho = float(state.x[k])
-        if rho > 0 and math.sqrt(max(float(state.P[k, k]), 0.0)) < max_rel_sigma * rho:
-            out.append(float(pred.p_c[i, 2]) / rho)
-    return np.array(out)
+    idx = np.array([i for i in np.flatnonzero(rows) if int(pred.feature_ids[i]) in state],
+                   dtype=np.intp)
+    starts, sizes = state.feature_starts(pred.feature_ids[idx])
+    inverse_depth = sizes == FeatureKind.INVERSE_DEPTH.value
+    idx, k = idx[inverse_depth], starts[inverse_depth] + 5  # rho's index in the state
+    rho = state.x[k]
+    sigma_rho = np.sqrt(np.maximum(state.P[k, k], 0.0))
+    known = (rho > 0) & (sigma_rho < max_rel_sigma * rho)
+    return np.asarray(pred.p_c[idx[known], 2] / rho[known])
 
 
 def add_new_features(

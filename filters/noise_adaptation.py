@@ -102,7 +102,12 @@ def residual_variance(residuals_px: np.ndarray, HPHt_post: np.ndarray,
             covariance, without R), the diagonal blocks of the joint one.
         sigma_px: the pixel noise std the update used, px: one for all, or (M,) per inlier.
     """
-    r, dof_i = _residual_terms(residuals_px, HPHt_post, sigma_px)
+    return _frame_variance(*_residual_terms(residuals_px, HPHt_post, sigma_px))
+
+
+def _frame_variance(r: np.ndarray, dof_i: np.ndarray) -> float | None:
+    """Eq. (2) from :func:`_residual_terms`: sum |r_i|^2 / sum dof_i, px^2, or None when
+    the residual degrees of freedom are below one."""
     dof = float(dof_i.sum())
     if dof < 1.0:
         return None
@@ -204,10 +209,9 @@ class PixelNoiseEstimator:
         r, dof_i = _residual_terms(r, HPHt_post, sigma)
         if feature_ids is not None and self.config.per_feature:
             self._update_features(np.asarray(feature_ids).reshape(-1), r, dof_i)
-        dof = float(dof_i.sum())
-        if dof < 1.0:
+        frame_var = _frame_variance(r, dof_i)
+        if frame_var is None:
             return
-        frame_var = float(np.sum(r * r)) / dof
         w = 1.0 - math.exp(-dt_s / self.config.time_constant_s)
         self._variance += w * (frame_var - self._variance)
         # the clip bounds the state too, so a long spell at a bound leaves it promptly
