@@ -5,12 +5,25 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-real test-long lint typecheck bench clean
+.PHONY: setup demo test test-real test-long lint layers bench clean
+
+# The install is uv's (parallel downloads, a wheel cache shared by every clone), with
+# plain pip as the fallback when uv cannot be had or fails. uv reads neither pip.conf
+# nor PIP_* variables, so UV_SOURCES hands it the indexes, find-links and constraints
+# pip is set up with, and --index-strategy unsafe-best-match makes it pick the versions
+# pip picks (the newest over all indexes, where uv's default stops at the first index
+# that has the package).
+UV_SOURCES = $(BIN)/python -m pip config list 2>/dev/null \
+	| sed -n "s/^[^.]*\.\(index-url\|extra-index-url\|find-links\|constraint\)='\(.*\)'$$/\1 \2/p" \
+	| while read -r key values; do for v in $$values; do echo "--$$key $$v"; done; done \
+	| awk '!seen[$$0]++'
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	{ $(BIN)/python -m pip install --quiet uv 2>/dev/null \
+	  && $(BIN)/uv pip install --quiet --python $(BIN)/python \
+	       --index-strategy unsafe-best-match $$($(UV_SOURCES)) -e '.[dev]'; } \
+	|| $(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -18,19 +31,33 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/monoslam demo
 
+MYPY := $(BIN)/mypy filters backends service tools
+PYTEST := $(BIN)/python -m pytest -q -n auto --dist loadfile
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/mypy filters backends service tools
-	@# import-linter reads the source tree as a plain package; the editable install's
-	@# folder mapping (pyproject.toml package-dir) is not visible to it, so link one.
+	$(MYPY)
+	$(MAKE) --no-print-directory layers
+
+# import-linter reads the source tree as a plain package; the editable install's folder
+# mapping (pyproject.toml package-dir) is not visible to it, so link one.
+layers: $(STAMP)
 	rm -rf build/layers && mkdir -p build/layers/monoslam && touch build/layers/monoslam/__init__.py
 	for d in filters backends service tools; do ln -s $(CURDIR)/$$d build/layers/monoslam/$$d; done
 	cd build/layers && PYTHONPATH=. $(CURDIR)/$(BIN)/lint-imports $(CURDIR)/pyproject.toml
 
-# One worker process per core (two on the CI machine); a test file stays on one worker,
-# so its module-scoped renders and runs are made once.
-test: lint
-	$(BIN)/python -m pytest -q -n auto --dist loadfile
+# `make lint` and the suite, with mypy beside the tests rather than before them: on a
+# fresh clone (no mypy cache) it needs half a minute of one core, which the test workers
+# leave free while they wait on service processes. Its report follows the tests'; either
+# failing fails the target. One worker process per core (two on the CI machine); a test
+# file stays on one worker, so its module-scoped renders and runs are made once.
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(MAKE) --no-print-directory layers
+	@mkdir -p build; $(MYPY) > build/mypy.log 2>&1 & mypy=$$!; \
+	echo "$(PYTEST)  (mypy beside it: build/mypy.log)"; $(PYTEST); tests=$$?; \
+	wait $$mypy; typed=$$?; echo "mypy:"; cat build/mypy.log; \
+	if [ $$tests -ne 0 ]; then exit $$tests; fi; exit $$typed
 
 # Opt-in regression tier (not in `make test` or .ci/run): pins the real sequences of
 # $(MONOSLAM_DATA) (default ../shared/data) to their measured figures; skips without them.
