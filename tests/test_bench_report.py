@@ -77,3 +77,22 @@ def test_bad_input_is_named(tmp_path: Path) -> None:
         report.replace_block("no markers here", "x")
     with pytest.raises(RuntimeError, match="failed"):
         report.run_command(["info", str(tmp_path / "missing"), "--json"])
+
+
+def test_a_plot_is_kept_beside_the_json_and_linked(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    write_sequence(generate(SynthOptions(width=160, height=120, frames=20, seed=3)),
+                   data / "tiny", progress=False)
+    entry = report.Entry("tinyplot", "tiny", (("compare", report.DATA_PLACEHOLDER, "--json",
+                                               "--methods", "ekf", "--plot",
+                                               report.PLOT_PLACEHOLDER),),
+                         render=lambda r: "table", per_dataset=True)
+    results = tmp_path / "results"
+    results.mkdir()
+    record = report.measure(entry, data, results)
+    assert record["plots"] == ["tinyplot_tiny.png"]
+    assert (results / "tinyplot_tiny.png").stat().st_size > 1000
+    assert record["commands"] == [
+        "monoslam compare DATA/tiny --json --methods ekf --plot tinyplot_tiny.png"]
+    assert "![tinyplot_tiny.png](results/tinyplot_tiny.png)" in report.render_entry(entry,
+                                                                                    record)

@@ -29,7 +29,7 @@ HELP = ("generate tools/docs/RESULTS.md (and the README's results block) from sa
         "--run re-measures")
 
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
-DATA_PLACEHOLDER, JSON_PLACEHOLDER = "{data}", "{json_file}"
+DATA_PLACEHOLDER, JSON_PLACEHOLDER, PLOT_PLACEHOLDER = "{data}", "{json_file}", "{plot_file}"
 
 Renderer = Callable[[Any], str]
 
@@ -40,9 +40,11 @@ class Entry:
 
     ``commands`` are ``monoslam`` argument lists; ``{data}`` stands for a data folder and
     ``{json_file}`` for a file the command writes its JSON into (otherwise its stdout is the
-    JSON). ``per_dataset`` repeats the command for every dataset with ground truth found
-    under ``--data`` (``{data}`` is then that dataset's folder). ``render`` turns the saved
-    result (one JSON value, or a list of them for ``per_dataset``) into markdown.
+    JSON); ``{plot_file}`` for a PNG kept beside the saved JSON (``NAME.png``, or
+    ``NAME_DATASET.png`` per dataset) and linked from the document. ``per_dataset``
+    repeats the command for every dataset with ground truth found under ``--data``
+    (``{data}`` is then that dataset's folder). ``render`` turns the saved result (one
+    JSON value, or a list of them for ``per_dataset``) into markdown.
     """
 
     name: str
@@ -90,6 +92,12 @@ def _render_compare(result: dict[str, Any]) -> str:
     from monoslam.tools.compare import format_table
 
     return format_table(result)
+
+
+def _render_compares(runs: list[dict[str, Any]]) -> str:
+    """One comparison table (with its sweep) per dataset of a ``per_dataset`` entry."""
+    return "\n\n".join(f"**{run['dataset']}**\n\n{_render_compare(run['summary'])}"
+                       for run in runs)
 
 
 def _render_accuracy(result: dict[str, Any]) -> str:
@@ -159,6 +167,12 @@ ENTRIES: tuple[Entry, ...] = (
     Entry("compare_teddy", "Filter vs smoother on TUM fr3/teddy",
           (("compare", DATA_PLACEHOLDER + "/tum_fr3_teddy", "--json"),), _render_compare,
           needs_data=True),
+    Entry("sweep_data", "Filter vs smoother per unit of computation on the real sequences",
+          (("compare", DATA_PLACEHOLDER, "--sweep", "--json", "--plot", PLOT_PLACEHOLDER),),
+          _render_compares, per_dataset=True, needs_data=True,
+          about="Strasdat et al. 2010's question on real data: feature budgets 15 / 25 / 40 "
+                "x keyframe every 5 / 10 / 20 frames, ATE against the cost per frame of the "
+                "EKF alone and with iSAM2 or batch BA on its keyframes (front-end seed 0)."),
     Entry("backend", "GTSAM backend cost per keyframe",
           (("bench", "backend", "--json"),), _render_backend),
     Entry("keyframe_map", "Keyframe map: relocalisation query and a dark gap",
@@ -215,14 +229,22 @@ def run_command(argv: Sequence[str]) -> Any:
         return json.loads(proc.stdout)
 
 
-def measure(entry: Entry, data: Path) -> dict[str, Any]:
-    """Run an entry's commands; the record saved as ``results/NAME.json``."""
+def measure(entry: Entry, data: Path, results_folder: Path | None = None) -> dict[str, Any]:
+    """Run an entry's commands; the record saved as ``results/NAME.json``. Plots
+    (``{plot_file}``) are written into ``results_folder`` and listed under ``plots``."""
     commands: list[list[str]] = []
     results: list[Any] = []
+    plots: list[str] = []
     folders = datasets_with_groundtruth(data) if entry.per_dataset else [data]
     for folder in folders:
+        plot_name = (f"{entry.name}_{folder.name}.png" if entry.per_dataset
+                     else f"{entry.name}.png")
+        plot_path = (results_folder or Path(tempfile.gettempdir())) / plot_name
         for argv in entry.commands:
-            concrete = [a.replace(DATA_PLACEHOLDER, str(folder)) for a in argv]
+            concrete = [a.replace(DATA_PLACEHOLDER, str(folder))
+                        .replace(PLOT_PLACEHOLDER, str(plot_path)) for a in argv]
+            if PLOT_PLACEHOLDER in " ".join(argv):
+                plots.append(plot_name)
             result = _scrubbed(run_command(concrete), data)
             if entry.per_dataset:
                 result = {"dataset": folder.name, "summary": result}
@@ -236,12 +258,16 @@ def measure(entry: Entry, data: Path) -> dict[str, Any]:
         "load_average": [round(v, 2) for v in os.getloadavg()],
         "cores": os.cpu_count(),
         "result": results if entry.per_dataset else results[0],
+        "plots": plots,
     }
 
 
 def _shown_argument(arg: str, data: Path) -> str:
     """An argument as a user would type it: the data folder as ``DATA``, the JSON file the
-    report reads as ``RESULT.json``, shell quoting where needed (an empty value)."""
+    report reads as ``RESULT.json``, a plot as its file name, shell quoting where needed
+    (an empty value)."""
+    if arg.endswith(".png"):
+        arg = Path(arg).name
     return shlex.quote(_relative(arg, data).replace(JSON_PLACEHOLDER, "RESULT.json"))
 
 
@@ -270,6 +296,7 @@ def render_entry(entry: Entry, record: dict[str, Any]) -> str:
               f"Measured at commit `{record['commit']}` on {record['date']}, "
               f"{record['cores']} cores, load average {record['load_average'][0]:.2f}.", "",
               entry.render(record["result"]), ""]
+    lines += [f"![{name}](results/{name})\n" for name in record.get("plots", [])]
     return "\n".join(lines)
 
 
@@ -354,7 +381,7 @@ def run(args: argparse.Namespace) -> int:
                       file=sys.stderr)
                 continue
             print(f"report: measuring {entry.name} ...", file=sys.stderr, flush=True)
-            record = measure(entry, data)
+            record = measure(entry, data, results)
             path = results / f"{entry.name}.json"
             path.write_text(json.dumps(record, indent=1) + "\n")
             print(f"report: wrote {path}", file=sys.stderr)
