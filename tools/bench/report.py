@@ -126,12 +126,33 @@ def _render_sequences(runs: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def _render_unscored(run: dict[str, Any]) -> str:
+    """One row for a real sequence without ground truth: tracking and cost only."""
+    return "\n".join([
+        "| sequence | frames | tracked | re-inits | relocalisations | loops closed "
+        "| features in state | measured | ms/frame median | p99 |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        f"| {Path(str(run.get('dataset'))).name} | {run.get('frames')} "
+        f"| {_num(run.get('tracked_fraction'), '.3f')} | {run.get('reinitialisations')} "
+        f"| {run.get('relocalisations')} | {run.get('loops_closed')} "
+        f"| {_num(run.get('features_in_state_mean'), '.1f')} "
+        f"| {_num(run.get('features_measured_mean'), '.1f')} "
+        f"| {_num(run.get('ms_per_frame_median'), '.1f')} "
+        f"| {_num(run.get('ms_per_frame_p99'), '.1f')} |"])
+
+
 ENTRIES: tuple[Entry, ...] = (
     Entry("sequences", "Real sequences, defaults, front-end seed 0",
           (("run", DATA_PLACEHOLDER, "--seed", "0", "--json"),), _render_sequences,
           per_dataset=True, needs_data=True, headline=True,
           about="ATE after a Sim(3) alignment to the ground truth (scale is unobservable "
                 "monocularly); tracked is the fraction of frames with a pose."),
+    Entry("desk", "A real hand-held sequence without ground truth (handheld_desk)",
+          (("run", DATA_PLACEHOLDER + "/handheld_desk", "--fps", "30", "--seed", "0",
+            "--json"),), _render_unscored, needs_data=True,
+          about="A phone camera (Civera radial distortion) over a cluttered desk, 359 "
+                "frames: whether the defaults keep tracking on a camera they were not chosen "
+                "on, and what a frame costs as the state fills."),
     Entry("accuracy_data", "Accuracy over the real sequences and front-end seeds 0-9",
           (("bench", "accuracy", "--data", DATA_PLACEHOLDER, "--motions", "", "--seeds", "0-9",
             "--jobs", "2", "--json", JSON_PLACEHOLDER),), _render_accuracy,
