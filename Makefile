@@ -32,7 +32,9 @@ demo: $(STAMP)
 	$(BIN)/monoslam demo
 
 MYPY := $(BIN)/mypy filters backends service tools
-PYTEST := $(BIN)/python -m pytest -q -n auto --dist loadfile
+# WORKERS: pytest-xdist worker processes (auto: one per core).
+WORKERS ?= auto
+PYTEST := $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
