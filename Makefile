@@ -12,7 +12,9 @@ STAMP := $(VENV)/.installed
 # nor PIP_* variables, so UV_SOURCES hands it the indexes, find-links and constraints
 # pip is set up with, and --index-strategy unsafe-best-match makes it pick the versions
 # pip picks (the newest over all indexes, where uv's default stops at the first index
-# that has the package).
+# that has the package). --compile-bytecode writes the .pyc files at install, as pip
+# does: where PYTHONDONTWRITEBYTECODE is set, nothing writes them later, and every test's
+# service and worker process would compile numpy, scipy, gtsam, ... from source again.
 UV_SOURCES = $(BIN)/python -m pip config list 2>/dev/null \
 	| sed -n "s/^[^.]*\.\(index-url\|extra-index-url\|find-links\|constraint\)='\(.*\)'$$/\1 \2/p" \
 	| while read -r key values; do for v in $$values; do echo "--$$key $$v"; done; done \
@@ -21,7 +23,7 @@ UV_SOURCES = $(BIN)/python -m pip config list 2>/dev/null \
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	{ $(BIN)/python -m pip install --quiet uv 2>/dev/null \
-	  && $(BIN)/uv pip install --quiet --python $(BIN)/python \
+	  && $(BIN)/uv pip install --quiet --python $(BIN)/python --compile-bytecode \
 	       --index-strategy unsafe-best-match $$($(UV_SOURCES)) -e '.[dev]'; } \
 	|| $(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
