@@ -80,6 +80,8 @@ class CameraClaims:
         on_acquire: called (from :meth:`offer`'s or :meth:`tick`'s thread) when this
             instance starts owning a camera; returns False if it could not start it.
         on_release: called when this instance must stop serving a camera (rule 3).
+        on_claim: called when this instance has just claimed a camera (before it may
+            own it: the node prepares for it meanwhile).
         configured: cameras this instance may serve (empty: any camera seen).
     """
 
@@ -87,13 +89,15 @@ class CameraClaims:
                  on_acquire: Callable[[str], bool], on_release: Callable[[str], None], *,
                  configured: tuple[str, ...] = (), settle_s: float = 0.25,
                  seen_timeout_s: float = 2.0, failures: CallbackFailures | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 on_claim: Callable[[str], None] | None = None) -> None:
         self._session = session
         self._prefix = prefix
         self.zid = str(session.zid())
         self._max = max_cameras
         self._on_acquire = on_acquire
         self._on_release = on_release
+        self._on_claim = on_claim
         self._configured = configured
         self._settle_s = settle_s
         self._seen_timeout_s = seen_timeout_s
@@ -210,6 +214,25 @@ class CameraClaims:
             pending = self._pending.get(camera)
             return pending is not None and pending[1] <= self._clock()
 
+    def takeover_candidates(self) -> list[str]:
+        """Cameras another instance serves that this one would claim if their owner went
+        (wanted: seen or configured; not its own; room for one more), by name."""
+        now = self._clock()
+        with self._lock:
+            if self._closed or len(self._mine) + len(self._pending) >= self._max:
+                return []
+            return sorted(c for c in self._owners
+                          if c not in self._mine and c not in self._pending
+                          and self._others(self._owners, c) and self._wanted(c, now))
+
+    def next_due_s(self) -> float | None:
+        """Seconds until the earliest pending claim is due (0 if one is), None without
+        any: the fleet thread ticks then rather than a tick period later."""
+        now = self._clock()
+        with self._lock:
+            dues = [due for _, due in self._pending.values()]
+        return max(0.0, min(dues) - now) if dues else None
+
     def _others(self, table: dict[str, set[str]], camera: str) -> set[str]:
         return table.get(camera, set()) - {self.zid}
 
@@ -230,6 +253,11 @@ class CameraClaims:
             # outage the others' tokens come back a moment after the connection
             alone = not self._ever_others and not (self._instances - {self.zid})
             self._pending[camera] = (token, now if alone else now + self._settle_s)
+        if self._on_claim is not None:
+            try:
+                self._on_claim(camera)
+            except Exception as exc:
+                self._failures.record("claim", exc)
         self._resolve(now)
 
     def _connected(self) -> bool:

@@ -61,7 +61,13 @@ from .ros2 import COMPRESSED_IMAGE, IMAGE, POSE_STAMPED, Ros2Codec
 from .ros2_graph import GraphEntity, entity_token, graph_tokens
 from .status import ThrottledLog
 from .trajectory import Trajectory, format_tum
-from .workers import ProcessPipeline, WorkerPool, check_picklable, start_process_pipeline
+from .workers import (
+    ProcessPipeline,
+    WorkerJob,
+    WorkerPool,
+    check_picklable,
+    start_process_pipeline,
+)
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +82,7 @@ around it; such a query gets one error reply per guarded key instead."""
 """Topics with a queryable on ``<prefix>/*/<topic>``."""
 
 _FLEET_TICK_S = 0.1
+_STANDBY_RETRY_S = 2.0
 
 
 class Pipeline(Protocol):
@@ -226,6 +233,9 @@ class ServiceNode:
         self.unknown_camera_samples = 0
         self._last_frame_s: dict[str, float] = {}  # a sample's arrival per camera, s
         self.idle_released = 0
+        self._standby_busy: set[str] = set()  # cameras whose standby is being asked for
+        self._standby_tried_s: dict[str, float] = {}
+        self._queried_calibrations: dict[str, CameraModel] = {}  # for standbys
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> ServiceNode:
@@ -259,7 +269,8 @@ class ServiceNode:
         self._claims = CameraClaims(
             s, prefix, cfg.max_cameras, self._acquire, self._release,
             configured=tuple(c.name for c in cfg.cameras), settle_s=cfg.claim_settle_s,
-            seen_timeout_s=cfg.publisher_timeout_s, failures=self.failures)
+            seen_timeout_s=cfg.publisher_timeout_s, failures=self.failures,
+            on_claim=self._on_claim)
         self._claims.start()
         for entry in cfg.cameras:
             self._claims.offer(entry.name)
@@ -347,7 +358,8 @@ class ServiceNode:
                 pipeline = start_process_pipeline(
                     camera, self._pool, outputs.put, frontend=factory, config=cfg,
                     backend=self._backend, sink_factories=self._sink_factories,
-                    calibration=self._calibrations.get(camera),
+                    calibration=(self._calibrations.get(camera)
+                                 or self._queried_calibrations.get(camera)),
                     calibration_provider=self._query_calibration)
             else:
                 handlers, sinks = camera_outputs(
@@ -368,6 +380,11 @@ class ServiceNode:
             self._started.notify_all()
         log.info("camera %s: pipeline started (%s)", camera, cfg.workers)
         return True
+
+    def _on_claim(self, camera: str) -> None:
+        """Claimed, not yet owned: a standby of the camera loads its newest map now."""
+        if self._pool is not None:
+            self._pool.refresh(camera)
 
     def _release(self, camera: str) -> None:
         """Another instance serves ``camera`` now: mute and stop it (in the background:
@@ -530,15 +547,63 @@ class ServiceNode:
         claims = self._claims
         assert claims is not None
         while not self._stop.is_set():
-            claims.wake.wait(_FLEET_TICK_S)
+            due = claims.next_due_s()
+            claims.wake.wait(_FLEET_TICK_S if due is None else min(_FLEET_TICK_S, due))
             claims.wake.clear()
             if self._stop.is_set():
                 return
             try:
                 claims.tick()
                 self._release_idle()
+                self._prepare_standbys()
             except Exception as exc:  # the fleet logic must keep running
                 self.failures.record("fleet-tick", exc)
+
+    def _prepare_standbys(self) -> None:
+        """Have the spare workers prepare the front ends of the cameras this instance
+        would take over (``claims.takeover_candidates``; at most ``spare_workers`` of
+        them, by name): :mod:`monoslam.service.standby`. The calibration query runs on a
+        thread of its own (not in the fleet thread), retried every
+        ``_STANDBY_RETRY_S`` until one is known."""
+        pool, claims = self._pool, self._claims
+        if pool is None or claims is None or self._config.spare_workers == 0:
+            return
+        now = time.monotonic()
+        ready = pool.standbys
+        for camera in claims.takeover_candidates()[:self._config.spare_workers]:
+            if (camera in ready or camera in self._standby_busy
+                    or now - self._standby_tried_s.get(camera, -1e9) < _STANDBY_RETRY_S):
+                continue
+            self._standby_busy.add(camera)
+            self._standby_tried_s[camera] = now
+            threading.Thread(target=self._prepare_standby, args=(camera, pool),
+                             name=f"standby-{camera}", daemon=True).start()
+
+    def _prepare_standby(self, camera: str, pool: WorkerPool) -> None:
+        try:
+            model = self._camera_model(camera)
+            if model is None:
+                return
+            cfg = self._config
+            job = WorkerJob(camera, bind_camera(self._factory, camera, cfg), cfg,
+                            self._backend, tuple(self._sink_factories), model.to_mapping())
+            if pool.prepare(camera, job):
+                self._standby_tried_s.pop(camera, None)  # done: the next tick sees it
+        except Exception as exc:  # an optimisation: never fatal
+            self._warn.warning("standby", f"camera {camera}: no standby: "
+                               f"{type(exc).__name__}: {exc}")
+        finally:
+            self._standby_busy.discard(camera)
+
+    def _camera_model(self, camera: str) -> CameraModel | None:
+        """The calibration of ``camera`` known before serving it: configured, or
+        replied by its publisher (asked once, for a standby, and kept)."""
+        model = self._calibrations.get(camera) or self._queried_calibrations.get(camera)
+        if model is None:
+            model = self._query_calibration(camera)
+            if model is not None:
+                self._queried_calibrations[camera] = model
+        return model
 
     def _release_idle(self) -> None:
         """Give up the cameras (not configured ones) that sent no frame for

@@ -51,6 +51,7 @@ from .errors import DropReason
 from .frames import FrontendFactory, RawSample
 from .ingest import LatestSlot
 from .pipeline import CameraPipeline
+from .standby import Standby, map_file_of
 from .status import StreamStats, ThrottledLog
 from .trajectory import Trajectory
 from .warmup import warm_up
@@ -61,6 +62,9 @@ _ACK_TIMEOUT_S = 5.0
 _REQUEST_TIMEOUT_S = 2.0
 STOP_TIMEOUT_S = 1.5
 """A camera's stop, its worker's last frame, sinks and map save included, at most."""
+STANDBY_REFRESH_S = 5.0
+"""A standby front end's map file is loaded again this often while it changes (each load
+costs its map worker ~0.1-0.2 s of CPU); and when the camera's owner vanishes."""
 ORPHAN_EXIT_S = 0.6
 """A worker whose parent is gone exits this long after noticing it, at the latest (its
 map was saved after its last change already: ``service/map_link.py``)."""
@@ -154,14 +158,33 @@ def worker_main(conn: Connection, log_level: int = logging.INFO,
     gc.collect()
     gc.freeze()  # as in the service process: no full collections over library objects
     send(("ready", os.getpid()))
-    try:
-        first = conn.recv()
-    except (EOFError, OSError):
-        return
-    if first[0] != "job":
-        return
+    standby: Standby | None = None
+    while True:  # until a job: a standby front end may be prepared meanwhile
+        try:
+            if standby is not None and not conn.poll(STANDBY_REFRESH_S):
+                standby.refresh()  # idle: follow the owner's saves, now and then
+                continue
+            first = conn.recv()
+        except (EOFError, OSError):
+            if standby is not None:
+                _exit_after(ORPHAN_EXIT_S)
+                standby.close()
+            return
+        if first[0] == "prepare":
+            if standby is not None:
+                standby.close()
+            standby = _prepare(first[1])
+        elif first[0] == "refresh":  # the owner is gone: this camera may come next
+            if standby is not None:
+                standby.refresh()
+        elif first[0] == "job":
+            break
+        else:
+            return
     job: WorkerJob = first[1]
     cfg = job.config
+    frontend = (standby.factory_for(job.camera, job.frontend) if standby is not None
+                else job.frontend)
 
     def put(topic: str, payload: bytes, attachment: bytes | None) -> None:
         send(("put", topic, payload, attachment))
@@ -172,7 +195,7 @@ def worker_main(conn: Connection, log_level: int = logging.INFO,
         calibration = (CameraModel.from_mapping(job.calibration)
                        if job.calibration is not None else None)
         pipeline = CameraPipeline(
-            job.camera, job.frontend,
+            job.camera, frontend,
             limits=DecodeLimits(cfg.max_payload_bytes, cfg.max_image_pixels),
             calibration=calibration, result_handlers=handlers, sinks=sinks,
             **pipeline_settings(cfg))
@@ -217,6 +240,23 @@ def worker_main(conn: Connection, log_level: int = logging.INFO,
                 send(("closed",))
 
 
+def _prepare(job: WorkerJob) -> Standby | None:
+    """The standby front end of ``job``'s camera (:mod:`monoslam.service.standby`), None
+    when it cannot be built (logged: the camera is then built as usual if it comes)."""
+    from threadpoolctl import threadpool_limits
+
+    if job.calibration is None:
+        return None
+    try:
+        with threadpool_limits(limits=1):
+            return Standby(job.camera, job.frontend, CameraModel.from_mapping(job.calibration),
+                           map_file_of(job.frontend))
+    except Exception as exc:
+        log.warning("camera %s: no standby front end: %s: %s", job.camera,
+                    type(exc).__name__, exc)
+        return None
+
+
 def _exit_after(delay_s: float) -> None:
     """End this process ``delay_s`` from now, whatever it is doing then (no clean-up: an
     orphaned worker must not outlive its parent by more)."""
@@ -238,6 +278,7 @@ class WorkerHandle:
         self.process.start()
         child.close()
         self.pid = self.process.pid
+        self.standby_for: str | None = None  # the camera it has a front end ready for
 
     def wait_ready(self, timeout_s: float) -> bool:
         """True once the worker has started (its first message)."""
@@ -298,10 +339,54 @@ class WorkerPool:
                     return
                 self._ready.append(handle)
 
-    def take(self) -> WorkerHandle:
-        """A started worker (the spare one if ready, else a new one); refills the spare."""
+    def prepare(self, camera: str, job: WorkerJob) -> bool:
+        """Have a ready spare worker build ``job``'s front end for ``camera`` in advance
+        (:mod:`monoslam.service.standby`: a camera another instance serves, which this
+        one may take over). True when a spare has it (already, or now); False when no
+        spare without a standby of its own is ready."""
         with self._lock:
-            handle = self._ready.pop(0) if self._ready else None
+            if any(h.standby_for == camera for h in self._ready):
+                return True
+            handle = next((h for h in self._ready if h.standby_for is None), None)
+            if handle is None or self._closed:
+                return False
+            try:
+                handle.conn.send(("prepare", job))
+            except (OSError, ValueError):
+                return False
+            handle.standby_for = camera
+            return True
+
+    def refresh(self, camera: str) -> None:
+        """The owner of ``camera`` vanished: its standby (if any) loads the map file
+        again now, while the claim settles."""
+        with self._lock:
+            for h in self._ready:
+                if h.standby_for == camera:
+                    with contextlib.suppress(OSError, ValueError):
+                        h.conn.send(("refresh",))
+
+    @property
+    def standbys(self) -> list[str]:
+        """The cameras a ready spare worker has a front end prepared for."""
+        with self._lock:
+            return sorted(h.standby_for for h in self._ready if h.standby_for is not None)
+
+    def _pick(self, camera: str | None) -> WorkerHandle | None:
+        """The ready spare for ``camera``: the one prepared for it, else one prepared for
+        none, else any (its standby is then discarded). The caller holds the lock."""
+        for wanted in (camera, None):
+            for h in self._ready:
+                if h.standby_for == wanted:
+                    self._ready.remove(h)
+                    return h
+        return self._ready.pop(0) if self._ready else None
+
+    def take(self, camera: str | None = None) -> WorkerHandle:
+        """A started worker for ``camera`` (a ready spare, preferably the one prepared for
+        it, else a new one); refills the spares."""
+        with self._lock:
+            handle = self._pick(camera)
             closed = self._closed
         if handle is None:
             if closed:
@@ -411,7 +496,10 @@ class ProcessPipeline:
 
     # ------------------------------------------------------------------ worker
     def _start_worker(self) -> WorkerHandle:
-        handle = self._pool.take()
+        handle = self._pool.take(self.camera)
+        if handle.standby_for == self.camera:
+            log.info("camera %s: taking the worker with its front end prepared",
+                     self.camera)
         model = self._calibration.model
         calibration = model.to_mapping() if model is not None else None
         job = WorkerJob(self._job.camera, self._job.frontend, self._job.config,

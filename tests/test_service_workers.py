@@ -30,18 +30,23 @@ def test_worker_process_serves_poses_status_and_queries(net: Net) -> None:  # no
         publisher = ImagePublisher(net.client, PublishOptions(camera="cam0"),
                                     CAMERA)  # answers the calibration query
         assert publisher.wait_for_subscriber(5.0, threading.Event())
-        publish_source(publisher, ListSource(20, fps=30.0), PacingOptions(rate_hz=50.0))
-        assert wait_until(lambda: watcher.pose_count("cam0") >= 15, 30.0)
+        # the first frame alone: the camera's worker starts on it (under a heavy load
+        # that can outlast the start-up backlog, whose frames are then dropped as busy)
+        publisher.publish(frame_image(0), 0.0)
+        assert wait_until(lambda: watcher.pose_count("cam0") >= 1, 30.0)
+        publish_source(publisher, ListSource(19, fps=30.0, start_s=1 / 30),
+                       PacingOptions(rate_hz=50.0))
 
-        def settled() -> bool:
+        def settled() -> bool:  # every frame accounted for, every pose received
             st = watcher.status("cam0") or {}
             return (st.get("frames_received") == 20 and st["frames_processed"]
                     + st["frames_dropped"] == 20 and st["frames_processed"]
                     == watcher.pose_count("cam0"))
 
-        assert wait_until(settled, 10.0), watcher.status("cam0")
+        assert wait_until(settled, 30.0), watcher.status("cam0")
         status = watcher.status("cam0")
         assert status is not None
+        assert status["frames_processed"] >= 2  # newest frame wins: some, not all
         assert status["worker"]["pid"] != os.getpid() and status["worker"]["restarts"] == 0
         assert set(status["dropped"]) <= {"busy"}
         traj = watcher.trajectory("cam0")

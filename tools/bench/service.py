@@ -2,7 +2,7 @@
 live service over loopback zenoh (``monoslam.tools.bench.service_latency``), and instead
 of those several cameras at once (``service_cameras``), faults in a small
 deployment (``service_faults``) or frames faster than it sustains
-(``service_overload``)."""
+(``service_overload``), or the owner of a camera SIGKILLed (``service_takeover``)."""
 
 from __future__ import annotations
 
@@ -27,6 +27,11 @@ from monoslam.tools.bench.service_overload import (
     run_overload,
 )
 from monoslam.tools.bench.service_startup import StartupOptions, format_startup, run_startup
+from monoslam.tools.bench.service_takeover import (
+    TakeoverOptions,
+    format_takeover,
+    run_takeover,
+)
 
 NAME = "service"  # a subcommand of ``monoslam bench``
 HELP = "benchmark the live service: latency at 30 Hz, highest sustained rate, memory"
@@ -95,6 +100,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-cameras", type=int, default=0, metavar="N",
                         help="with --faults: cameras per instance at most (default: the "
                              "service's, 8)")
+    parser.add_argument("--takeover", action="store_true",
+                        help="instead: the instance owning a camera SIGKILLed, --runs times "
+                             "(time to the other instance's next valid pose, relocalised or "
+                             "new map, distance to the owner's trajectory)")
+    parser.add_argument("--runs", type=int, default=TakeoverOptions().runs,
+                        help=f"with --takeover: kills (default {TakeoverOptions().runs})")
     parser.add_argument("--overload", action="store_true",
                         help="instead: the highest sustained rate, then a sequence published "
                              "at twice it (poses, drops, tracking losses, re-initialisations, "
@@ -132,6 +143,11 @@ def _faults(args: argparse.Namespace) -> int:
     faults = run_faults(FaultsOptions(frontend=args.faults_frontend, instances=args.instances,
                                       max_cameras=args.max_cameras))
     return _report(format_faults(faults), asdict(faults), args.json)
+
+
+def _takeover(args: argparse.Namespace) -> int:
+    result = run_takeover(TakeoverOptions(runs=args.runs))
+    return _report(format_takeover(result), asdict(result), args.json)
 
 
 def _startup(args: argparse.Namespace) -> int:
@@ -252,6 +268,7 @@ def _viewer_on_off(args: argparse.Namespace) -> int:
 # keyframe map of --startup); none: the default latency phases.
 MODES: tuple[tuple[str, Callable[[argparse.Namespace], int]], ...] = (
     ("faults", _faults),
+    ("takeover", _takeover),
     ("startup", _startup),
     ("cameras", _cameras),
     ("overload", _overload),

@@ -1,0 +1,171 @@
+"""A spare worker's front end built in advance for a camera another instance serves:
+:class:`Standby`.
+
+Taking a camera over is slow when the new owner builds the camera's front end only then:
+with a keyframe map that is a process start (the map's worker: Python, numpy, OpenCV and
+the map's modules imported, at nice 10), the map file loaded into it, and the first,
+cold relocalisation query in it; on a loaded machine several seconds, during which the
+frames pile up and the start-up relocalisation window (frame time) runs out. So while
+another instance owns a camera this instance could take over, its spare worker process
+builds that camera's front end (``service/node.py`` asks for it, the camera's
+calibration known): the map's worker started, the map file as it is loaded, and one
+relocalisation query run on a throw-away image. When the camera is then taken over,
+the map file is loaded again into the running map worker if it changed meanwhile (the
+dying owner saved it at most ``map_save_period_s`` after each change), and the pipeline
+gets the prepared front end for its first frame instead of building one.
+
+A standby front end has processed no frame: handing it over is the same as building it
+then, minus the wait. A standby that is not used (another camera, another calibration,
+the worker stopping) is closed; its map worker saves nothing (its map never changed).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from typing import Any
+
+from monoslam.filters.camera import CameraModel
+
+from .frames import FrontendFactory, FrontendLike
+
+log = logging.getLogger(__name__)
+
+_CLOSE_TIMEOUT_S = 0.5
+
+
+def _file_signature(path: str) -> tuple[int, int] | None:
+    """(modification time ns, size) of ``path``, None when it does not exist."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_mtime_ns, st.st_size
+
+
+def _close_in_background(frontend: Any) -> None:
+    """Close an unused front end without holding up the caller (a map worker's stop)."""
+    from .map_link import close_frontend
+
+    threading.Thread(target=close_frontend, args=(frontend, _CLOSE_TIMEOUT_S),
+                     name="standby-close", daemon=True).start()
+
+
+def reload_map(frontend: Any, path: str, camera: CameraModel) -> bool:
+    """Load the map file ``path`` into a prepared :class:`~monoslam.service.map_link.
+    MappedFrontend`'s running map worker (it replaces the map it holds). True when
+    loaded; False (logged) for a file that cannot be, the front end then keeps the map it
+    had. Reaches into ``KeyframeRelocaliser``'s load bookkeeping (``_engine``,
+    ``_n_loaded``, ``_first_run_kf_id``) and ``MappedFrontend._lock``: neither has a
+    public reload."""
+    from monoslam.backends.mapping.files import load_map
+
+    relocaliser = frontend.relocaliser
+    t0 = time.perf_counter()
+    try:
+        arrays = load_map(path, camera)
+        # under the front end's lock: its status thread's calls to the map worker and
+        # this one would otherwise take each other's replies
+        with frontend._lock:
+            relocaliser._engine.load(arrays)
+    except Exception as exc:  # a bad or half-replaced file: keep the prepared map
+        log.error("standby: keyframe map %s not reloaded: %s: %s", path,
+                  type(exc).__name__, exc)
+        return False
+    log.info("standby: keyframe map reloaded from %s (%d keyframes, %.0f ms)", path,
+             len(arrays["kf_id"]), (time.perf_counter() - t0) * 1e3)
+    relocaliser._n_loaded = len(arrays["kf_id"])
+    relocaliser._first_run_kf_id = 1 + int(max(arrays["kf_id"], default=-1))
+    frontend.loaded = path
+    return True
+
+
+def warm_relocalisation(frontend: Any) -> None:
+    """One relocalisation query in the prepared map on a throw-away image (the map
+    worker's first query pays one-time costs); nothing when it holds no map."""
+    relocaliser = getattr(frontend, "relocaliser", None)
+    if relocaliser is None or not relocaliser.can_relocalise():
+        return
+    from .warmup import warmup_frames
+
+    gray = warmup_frames(1)[0]
+    try:
+        relocaliser.relocalise(gray, 0.0)
+    except Exception as exc:  # an optimisation only
+        log.debug("standby: warm-up relocalisation failed: %s", exc)
+
+
+class Standby:
+    """The front end prepared for ``camera`` (module docstring).
+
+    Args:
+        camera: the camera's name.
+        factory: the camera's front-end factory (``bind_camera``'s).
+        model: its calibration.
+        map_file: its keyframe map file ("" : none).
+    """
+
+    def __init__(self, camera: str, factory: FrontendFactory, model: CameraModel,
+                 map_file: str = "") -> None:
+        self.camera = camera
+        self.model = model
+        self._factory = factory
+        self._map_file = map_file
+        self._signature = _file_signature(map_file) if map_file else None
+        self.frontend: FrontendLike | None = factory(model)
+        warm_relocalisation(self.frontend)
+        log.info("camera %s: front end prepared for a take-over (map %s)", camera,
+                 getattr(self.frontend, "loaded", None) or "none")
+
+    def refresh(self) -> None:
+        """Load the map file again if it changed since it was last loaded (the owner
+        saves it as its map grows)."""
+        if self.frontend is None or not self._map_file:
+            return
+        now = _file_signature(self._map_file)
+        if now is not None and now != self._signature:
+            self._signature = now
+            reload_map(self.frontend, self._map_file, self.model)
+
+    def factory_for(self, camera: str, fallback: FrontendFactory) -> FrontendFactory:
+        """The factory the camera's pipeline gets: the prepared front end for its first
+        calibration when that is this one's (the map reloaded first if its file changed),
+        else ``fallback``'s. For another camera, ``fallback`` (the standby is closed)."""
+        if camera != self.camera:
+            self.close()
+            return fallback
+        self.refresh()
+        return _Prepared(self, fallback)
+
+    def take(self, model: CameraModel) -> FrontendLike | None:
+        """The prepared front end if ``model`` is its calibration (once), else None (it
+        is closed)."""
+        frontend, self.frontend = self.frontend, None
+        if frontend is not None and model != self.model:
+            _close_in_background(frontend)
+            return None
+        return frontend
+
+    def close(self) -> None:
+        frontend, self.frontend = self.frontend, None
+        if frontend is not None:
+            _close_in_background(frontend)
+
+
+class _Prepared:
+    """A front-end factory that hands out the standby's front end first."""
+
+    def __init__(self, standby: Standby, fallback: FrontendFactory) -> None:
+        self._standby = standby
+        self._fallback = fallback
+
+    def __call__(self, camera: CameraModel) -> FrontendLike:
+        prepared = self._standby.take(camera)
+        return prepared if prepared is not None else self._fallback(camera)
+
+
+def map_file_of(factory: FrontendFactory) -> str:
+    """The keyframe map file a bound front-end factory loads ("" : none)."""
+    return str(getattr(factory, "map_file", "") or "")
