@@ -9,14 +9,19 @@ its parent is still alive, on the parent's sentinel (``multiprocessing.parent_pr
 readable, at EOF, when the parent dies, however it dies). This works with every start
 method: comparing ``os.getppid()`` with the parent's pid would not, since under
 ``forkserver`` the child's parent is the fork server. It notices within ``poll_s`` while
-idle, and after the call in progress while busy.
+idle, and after the call in progress while busy. :func:`exit_with_parent` instead
+watches from a thread of its own and ends the process at once, busy or not (a camera
+worker process: ``service/workers.py``).
 """
 
 from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import os
 import queue
+import threading
+import time
 from multiprocessing.connection import wait
 from typing import Any
 
@@ -54,6 +59,29 @@ def next_message(inbox: Any, watch_parent: bool, who: str, *others: Any,
             continue
     abandon_queues(who, inbox, *others)
     return None
+
+
+def exit_with_parent(who: str, delay_s: float = 0.0) -> threading.Thread | None:
+    """End this process ``delay_s`` after its multiprocessing parent is gone, whatever
+    it is doing then (importing, warming up, blocked in a call): a daemon thread blocks
+    on the parent's sentinel (no polling), logs ``who``'s exit and calls ``os._exit``.
+    The thread, or None when this process has no multiprocessing parent. A worker with
+    an orderly stop of its own for that case (a pipe that closes) gets ``delay_s`` for
+    it."""
+    parent = mp.parent_process()
+    if parent is None:
+        return None
+    sentinel = parent.sentinel
+
+    def watch() -> None:
+        wait([sentinel])
+        log.warning("%s: its parent process is gone; exiting", who)
+        time.sleep(delay_s)
+        os._exit(0)
+
+    thread = threading.Thread(target=watch, name="orphan-guard", daemon=True)
+    thread.start()
+    return thread
 
 
 def abandon_queues(who: str, *queues: Any) -> None:

@@ -161,6 +161,11 @@ class ServiceConfig:
         doc="frames of a throw-away EKF front end each worker process runs before it is "
             "ready (its one-time costs paid before a camera arrives; 0: none)",
     )
+    standby_refresh_s: float = setting(
+        2.0, low=0.5, high=3600.0,
+        doc="a spare worker's standby of a camera another instance serves (its front end "
+            "and map built in advance for a take-over) loads the camera's map file again "
+            "this often while the file changes, s (each load costs ~0.2 s of CPU)")
     claim_settle_s: float = setting(
         0.25, low=0.0, high=10.0,
         doc="wait after claiming a camera before serving it, while other instances exist",

@@ -236,6 +236,8 @@ class ServiceNode:
         self._standby_busy: set[str] = set()  # cameras whose standby is being asked for
         self._standby_tried_s: dict[str, float] = {}
         self._queried_calibrations: dict[str, CameraModel] = {}  # for standbys
+        self._standby_cameras: frozenset[str] = frozenset()  # a spare has a standby of
+        self._newest_unserved: dict[str, RawSample] = {}  # their newest frame
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> ServiceNode:
@@ -382,9 +384,12 @@ class ServiceNode:
         return True
 
     def _on_claim(self, camera: str) -> None:
-        """Claimed, not yet owned: a standby of the camera loads its newest map now."""
+        """Claimed, not yet owned: a standby of the camera loads its newest map now and
+        relocalises the camera's newest frame."""
         if self._pool is not None:
-            self._pool.refresh(camera)
+            with self._lock:
+                newest = self._newest_unserved.pop(camera, None)
+            self._pool.refresh(camera, newest, self._limits)
 
     def _release(self, camera: str) -> None:
         """Another instance serves ``camera`` now: mute and stop it (in the background:
@@ -447,8 +452,13 @@ class ServiceNode:
                 return self._pipelines.get(camera)
         return None
 
-    def _unknown(self, camera: str) -> None:
+    def _unknown(self, camera: str, sample: RawSample | None = None) -> None:
+        """A sample of a camera this instance does not serve; the newest one of a camera
+        it has a standby for is kept (:meth:`_on_claim`)."""
         self.unknown_camera_samples += 1
+        if sample is not None and camera in self._standby_cameras:
+            with self._lock:
+                self._newest_unserved[camera] = sample
 
     def _on_image(self, sample: zenoh.Sample) -> None:
         received_ns = time.monotonic_ns()
@@ -457,7 +467,9 @@ class ServiceNode:
             return
         pipeline = self._route(camera)
         if pipeline is None:
-            self._unknown(camera)
+            self._unknown(camera, RawSample(camera, SAMPLE_MONOSLAM, sample.payload.to_bytes(),
+                                            _attachment_bytes(sample), received_ns)
+                          if camera in self._standby_cameras else None)
             return
         pipeline.submit(RawSample(camera, SAMPLE_MONOSLAM, sample.payload.to_bytes(),
                                   _attachment_bytes(sample), received_ns))
@@ -570,6 +582,7 @@ class ServiceNode:
             return
         now = time.monotonic()
         ready = pool.standbys
+        self._standby_cameras = frozenset(ready)
         for camera in claims.takeover_candidates()[:self._config.spare_workers]:
             if (camera in ready or camera in self._standby_busy
                     or now - self._standby_tried_s.get(camera, -1e9) < _STANDBY_RETRY_S):

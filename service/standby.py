@@ -9,10 +9,13 @@ frames pile up and the start-up relocalisation window (frame time) runs out. So 
 another instance owns a camera this instance could take over, its spare worker process
 builds that camera's front end (``service/node.py`` asks for it, the camera's
 calibration known): the map's worker started, the map file as it is loaded, and one
-relocalisation query run on a throw-away image. When the camera is then taken over,
-the map file is loaded again into the running map worker if it changed meanwhile (the
-dying owner saved it at most ``map_save_period_s`` after each change), and the pipeline
-gets the prepared front end for its first frame instead of building one.
+relocalisation query run on a throw-away image. When this instance claims the camera
+(its owner vanished), the map file is loaded again into the running map worker if it
+changed meanwhile (the dying owner saved it at most ``map_save_period_s`` after each
+change) and the newest frame this instance received of the camera is sent to the map
+for relocalisation at once, while the claim settles; the pipeline then gets the
+prepared front end for its first frame instead of building one, and its first frames
+take that answer (carried forward to them) instead of waiting for their own.
 
 A standby front end has processed no frame: handing it over is the same as building it
 then, minus the wait. A standby that is not used (another camera, another calibration,
@@ -29,7 +32,10 @@ from typing import Any
 
 from monoslam.filters.camera import CameraModel
 
-from .frames import FrontendFactory, FrontendLike
+from .codecs import DecodeLimits, decode_gray
+from .errors import InputError
+from .frames import SAMPLE_MONOSLAM, FrontendFactory, FrontendLike, RawSample
+from .wire import unpack_header
 
 log = logging.getLogger(__name__)
 
@@ -105,11 +111,13 @@ class Standby:
         factory: the camera's front-end factory (``bind_camera``'s).
         model: its calibration.
         map_file: its keyframe map file ("" : none).
+        refresh_s: how often the worker holding it calls :meth:`refresh` while idle, s.
     """
 
     def __init__(self, camera: str, factory: FrontendFactory, model: CameraModel,
-                 map_file: str = "") -> None:
+                 map_file: str = "", refresh_s: float = 2.0) -> None:
         self.camera = camera
+        self.refresh_s = refresh_s
         self.model = model
         self._factory = factory
         self._map_file = map_file
@@ -128,6 +136,25 @@ class Standby:
         if now is not None and now != self._signature:
             self._signature = now
             reload_map(self.frontend, self._map_file, self.model)
+
+    def relocalise(self, sample: RawSample, limits: DecodeLimits) -> None:
+        """Send the camera's newest frame (received while another instance served it)
+        to the prepared map's relocalisation channel; never waits. Its answer is taken
+        by the front end's first frames (``LiveRelocaliser``: carried forward to them,
+        if it is recent enough), so the relocalisation runs while the claim settles.
+        monoslam frames only (a ROS 2 input's frames are not sent here)."""
+        live = getattr(getattr(self.frontend, "frontend", None), "relocaliser", None)
+        if live is None or sample.kind != SAMPLE_MONOSLAM or not live.can_relocalise():
+            return
+        try:
+            header = unpack_header(sample.attachment)
+            gray = decode_gray(sample.payload, header.encoding, header.width,
+                               header.height, limits)
+        except InputError:
+            return
+        if gray.shape != (self.model.height, self.model.width):
+            return
+        live.relocalise(gray, header.stamp_ns * 1e-9)
 
     def factory_for(self, camera: str, fallback: FrontendFactory) -> FrontendFactory:
         """The factory the camera's pipeline gets: the prepared front end for its first

@@ -39,6 +39,7 @@ from multiprocessing.process import BaseProcess
 from typing import Any
 
 import numpy as np
+from monoslam.backends.orphan_guard import exit_with_parent
 from monoslam.backends.process_logging import configure_process_logging, parent_logging_level
 from monoslam.backends.worker_signals import shield_from_group_signals
 from monoslam.filters.camera import CameraModel
@@ -62,12 +63,13 @@ _ACK_TIMEOUT_S = 5.0
 _REQUEST_TIMEOUT_S = 2.0
 STOP_TIMEOUT_S = 1.5
 """A camera's stop, its worker's last frame, sinks and map save included, at most."""
-STANDBY_REFRESH_S = 5.0
-"""A standby front end's map file is loaded again this often while it changes (each load
-costs its map worker ~0.1-0.2 s of CPU); and when the camera's owner vanishes."""
 ORPHAN_EXIT_S = 0.6
-"""A worker whose parent is gone exits this long after noticing it, at the latest (its
-map was saved after its last change already: ``service/map_link.py``)."""
+"""A worker whose parent is gone exits this long after the parent's end, at the latest
+(``backends/orphan_guard.exit_with_parent``), whatever it is doing (warming up, building
+a front end); with a camera it first tries its orderly stop (front end, sinks, its map
+worker told to save and stop). Not shorter: a process that ends while its map worker's
+queue is being written can leave a half message in the pipe, on which the map worker's
+read then blocks for good."""
 
 
 @dataclass(frozen=True)
@@ -134,6 +136,9 @@ def worker_main(conn: Connection, log_level: int = logging.INFO,
 
     shield_from_group_signals()
     configure_process_logging(log_level)
+    # a hard bound, busy or not (warming up, building a front end): the pipe's EOF below
+    # starts the orderly stop, this ends the process if that takes longer
+    exit_with_parent("camera worker", ORPHAN_EXIT_S)
 
     send_lock = threading.Lock()
     parent_gone = threading.Event()
@@ -161,13 +166,12 @@ def worker_main(conn: Connection, log_level: int = logging.INFO,
     standby: Standby | None = None
     while True:  # until a job: a standby front end may be prepared meanwhile
         try:
-            if standby is not None and not conn.poll(STANDBY_REFRESH_S):
+            if standby is not None and not conn.poll(standby.refresh_s):
                 standby.refresh()  # idle: follow the owner's saves, now and then
                 continue
             first = conn.recv()
-        except (EOFError, OSError):
+        except (EOFError, OSError):  # the parent is gone (exit_with_parent bounds this)
             if standby is not None:
-                _exit_after(ORPHAN_EXIT_S)
                 standby.close()
             return
         if first[0] == "prepare":
@@ -177,6 +181,8 @@ def worker_main(conn: Connection, log_level: int = logging.INFO,
         elif first[0] == "refresh":  # the owner is gone: this camera may come next
             if standby is not None:
                 standby.refresh()
+                if first[1] is not None:
+                    standby.relocalise(first[1], DecodeLimits(first[2], first[3]))
         elif first[0] == "job":
             break
         else:
@@ -207,8 +213,7 @@ def worker_main(conn: Connection, log_level: int = logging.INFO,
                 except (EOFError, OSError):  # the parent is gone (killed, crashed)
                     log.warning("camera %s: the service process is gone; exiting",
                                 job.camera)
-                    _exit_after(ORPHAN_EXIT_S)
-                    break
+                    break  # the orderly stop, cut short by exit_with_parent
                 kind = message[0]
                 if kind == "frame":
                     _, name, n, sample_kind, attachment, received_ns = message
@@ -250,19 +255,11 @@ def _prepare(job: WorkerJob) -> Standby | None:
     try:
         with threadpool_limits(limits=1):
             return Standby(job.camera, job.frontend, CameraModel.from_mapping(job.calibration),
-                           map_file_of(job.frontend))
+                           map_file_of(job.frontend), job.config.standby_refresh_s)
     except Exception as exc:
         log.warning("camera %s: no standby front end: %s: %s", job.camera,
                     type(exc).__name__, exc)
         return None
-
-
-def _exit_after(delay_s: float) -> None:
-    """End this process ``delay_s`` from now, whatever it is doing then (no clean-up: an
-    orphaned worker must not outlive its parent by more)."""
-    timer = threading.Timer(delay_s, os._exit, args=(0,))
-    timer.daemon = True
-    timer.start()
 
 
 # ---------------------------------------------------------------------------- parent side
@@ -357,14 +354,18 @@ class WorkerPool:
             handle.standby_for = camera
             return True
 
-    def refresh(self, camera: str) -> None:
+    def refresh(self, camera: str, newest: RawSample | None = None,
+                limits: DecodeLimits | None = None) -> None:
         """The owner of ``camera`` vanished: its standby (if any) loads the map file
-        again now, while the claim settles."""
+        again now, while the claim settles, and relocalises ``newest``, the camera's
+        newest frame (decoded within ``limits``)."""
+        lim = limits or DecodeLimits(0, 0)
         with self._lock:
             for h in self._ready:
                 if h.standby_for == camera:
                     with contextlib.suppress(OSError, ValueError):
-                        h.conn.send(("refresh",))
+                        h.conn.send(("refresh", newest, lim.max_payload_bytes,
+                                     lim.max_image_pixels))
 
     @property
     def standbys(self) -> list[str]:
