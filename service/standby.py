@@ -9,11 +9,11 @@ frames pile up and the start-up relocalisation window (frame time) runs out. So 
 another instance owns a camera this instance could take over, its spare worker process
 builds that camera's front end (``service/node.py`` asks for it, the camera's
 calibration known): the map's worker started, the map file as it is loaded, and one
-relocalisation query run on a throw-away image. When this instance claims the camera
-(its owner vanished), the map file is loaded again into the running map worker if it
-changed meanwhile (the dying owner saved it at most ``map_save_period_s`` after each
-change) and the newest frame this instance received of the camera is sent to the map
-for relocalisation at once, while the claim settles; the pipeline then gets the
+relocalisation query run on a throw-away image; the map file is loaded into the running
+map worker again every ``service.standby_refresh_s`` while it changes (the owner saves
+it at most ``map_save_period_s`` after each change). When this instance claims the
+camera (its owner vanished), the newest frame it received of the camera is sent to the
+map for relocalisation at once, while the claim settles; the pipeline then gets the
 prepared front end for its first frame instead of building one, and its first frames
 take that answer (carried forward to them) instead of waiting for their own.
 
@@ -137,34 +137,53 @@ class Standby:
             self._signature = now
             reload_map(self.frontend, self._map_file, self.model)
 
-    def relocalise(self, sample: RawSample, limits: DecodeLimits) -> None:
+    def claimed(self, newest: RawSample | None, limits: DecodeLimits) -> None:
+        """This instance claimed the camera: relocalise ``newest`` (its newest frame
+        received here) in the map loaded already (at most ``refresh_s`` plus a load
+        older than the file); only with no map loaded yet, load the file first. Not
+        loaded again now: a load waits behind the relocalisation in the map worker, and
+        on a busy machine takes longer than the take-over may (the owner's keyframes of
+        those last seconds are lost instead, as those it had not saved)."""
+        if newest is None or not self.relocalise(newest, limits):
+            self.refresh()
+            if newest is not None:
+                self.relocalise(newest, limits)
+
+    def relocalise(self, sample: RawSample, limits: DecodeLimits) -> bool:
         """Send the camera's newest frame (received while another instance served it)
         to the prepared map's relocalisation channel; never waits. Its answer is taken
         by the front end's first frames (``LiveRelocaliser``: carried forward to them,
         if it is recent enough), so the relocalisation runs while the claim settles.
-        monoslam frames only (a ROS 2 input's frames are not sent here)."""
+        monoslam frames only (a ROS 2 input's frames are not sent here). True when
+        sent."""
         live = getattr(getattr(self.frontend, "frontend", None), "relocaliser", None)
         if live is None or sample.kind != SAMPLE_MONOSLAM or not live.can_relocalise():
-            return
+            return False
         try:
             header = unpack_header(sample.attachment)
             gray = decode_gray(sample.payload, header.encoding, header.width,
                                header.height, limits)
         except InputError:
-            return
+            return False
         if gray.shape != (self.model.height, self.model.width):
-            return
+            return False
         live.relocalise(gray, header.stamp_ns * 1e-9)
+        return True
 
     def factory_for(self, camera: str, fallback: FrontendFactory) -> FrontendFactory:
         """The factory the camera's pipeline gets: the prepared front end for its first
-        calibration when that is this one's (the map reloaded first if its file changed),
+        calibration when that is this one's (the map file loaded first if none was),
         else ``fallback``'s. For another camera, ``fallback`` (the standby is closed)."""
         if camera != self.camera:
             self.close()
             return fallback
-        self.refresh()
+        if not self._has_map():
+            self.refresh()
         return _Prepared(self, fallback)
+
+    def _has_map(self) -> bool:
+        relocaliser = getattr(self.frontend, "relocaliser", None)
+        return bool(relocaliser is not None and relocaliser.can_relocalise())
 
     def take(self, model: CameraModel) -> FrontendLike | None:
         """The prepared front end if ``model`` is its calibration (once), else None (it

@@ -180,9 +180,7 @@ def worker_main(conn: Connection, log_level: int = logging.INFO,
             standby = _prepare(first[1])
         elif first[0] == "refresh":  # the owner is gone: this camera may come next
             if standby is not None:
-                standby.refresh()
-                if first[1] is not None:
-                    standby.relocalise(first[1], DecodeLimits(first[2], first[3]))
+                standby.claimed(first[1], DecodeLimits(first[2], first[3]))
         elif first[0] == "job":
             break
         else:

@@ -139,10 +139,14 @@ def test_instances_divide_cameras_and_take_over_when_one_stops(port: int) -> Non
 def _serve(port: int, tmp_path: Path, zid: str) -> subprocess.Popen[bytes]:
     conf = tmp_path / f"{zid}.json5"
     conf.write_text(f'{{id: "{zid}"}}\n')  # a known zenoh id for this instance
+    # no EKF warm-up in the spare workers: these instances run no EKF
+    service = tmp_path / "serve.yaml"
+    service.write_text("service: {worker_warmup_frames: 0, status_period_s: 0.2}\n")
     return subprocess.Popen(
-        [sys.executable, "-m", "monoslam.tools.cli", "serve", "--frontend", "none", "--mode",
-         "client", "-e", f"tcp/127.0.0.1:{port}", "--no-multicast", "--zenoh-config",
-         str(conf)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        [sys.executable, "-m", "monoslam.tools.cli", "serve", "--frontend", "none",
+         "--config", str(service), "--mode", "client", "-e", f"tcp/127.0.0.1:{port}",
+         "--no-multicast", "--zenoh-config", str(conf)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def test_sigkilled_instance_cameras_are_taken_over(port: int, tmp_path: Path) -> None:

@@ -99,8 +99,8 @@ def test_standby_loads_the_owners_newest_map_and_relocalises_at_once(
             owner.close()  # saves the map
         assert (tmp_path / "cam0.npz").is_file()
         t, gray = frames[59]
-        standby.refresh()  # the claim: the newest map, the newest frame
-        standby.relocalise(_sample(gray, t, 59), DecodeLimits(10_000_000, 10_000_000))
+        # the claim: the newest map (none was loaded: first), the newest frame
+        standby.claimed(_sample(gray, t, 59), DecodeLimits(10_000_000, 10_000_000))
         taker = standby.factory_for("cam0", spec)(room.camera)
         assert taker.loaded == str(tmp_path / "cam0.npz")
         for k in range(400):  # the answer to the claim's request comes (never waited for)
