@@ -162,7 +162,7 @@ class ServiceConfig:
             "ready (its one-time costs paid before a camera arrives; 0: none)",
     )
     standby_refresh_s: float = setting(
-        3.0, low=0.5, high=3600.0,
+        4.0, low=0.5, high=3600.0,
         doc="a spare worker's standby of a camera another instance serves (its front end "
             "and map built in advance for a take-over) loads the camera's map file again "
             "this often while the file changes, s (each load costs ~0.2 s of CPU)")

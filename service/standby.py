@@ -13,9 +13,10 @@ relocalisation query run on a throw-away image; the map file is loaded into the 
 map worker again every ``service.standby_refresh_s`` while it changes (the owner saves
 it at most ``map_save_period_s`` after each change). When this instance claims the
 camera (its owner vanished), the newest frame it received of the camera is sent to the
-map for relocalisation at once, while the claim settles; the pipeline then gets the
-prepared front end for its first frame instead of building one, and its first frames
-take that answer (carried forward to them) instead of waiting for their own.
+map for relocalisation at once, while the claim settles; once this instance owns the
+camera, the pipeline gets the prepared front end instead of building one, after the
+map's answer to that request has come (at most ``CLAIM_ANSWER_WAIT_S``; the frames wait
+in order meanwhile), and its first frame takes that answer (carried forward to it).
 
 A standby front end has processed no frame: handing it over is the same as building it
 then, minus the wait. A standby that is not used (another camera, another calibration,
@@ -40,6 +41,11 @@ from .wire import unpack_header
 log = logging.getLogger(__name__)
 
 _CLOSE_TIMEOUT_S = 0.5
+CLAIM_ANSWER_WAIT_S = 1.6
+"""How long a taken-over camera's front end waits for the map's answer to the claim's
+relocalisation request before it starts anyway: with the start-up backlog's 30 frames
+(1 s at 30 Hz) its first frame is then at most ~0.6 s newer than the request's, within
+``MAX_ANSWER_AGE_S`` (1 s)."""
 
 
 def _file_signature(path: str) -> tuple[int, int] | None:
@@ -122,6 +128,7 @@ class Standby:
         self._factory = factory
         self._map_file = map_file
         self._signature = _file_signature(map_file) if map_file else None
+        self._claim_sent = False  # a relocalisation request of the claim is pending
         self.frontend: FrontendLike | None = factory(model)
         warm_relocalisation(self.frontend)
         log.info("camera %s: front end prepared for a take-over (map %s)", camera,
@@ -168,6 +175,7 @@ class Standby:
         if gray.shape != (self.model.height, self.model.width):
             return False
         live.relocalise(gray, header.stamp_ns * 1e-9)
+        self._claim_sent = True
         return True
 
     def factory_for(self, camera: str, fallback: FrontendFactory) -> FrontendFactory:
@@ -179,7 +187,33 @@ class Standby:
             return fallback
         if not self._has_map():
             self.refresh()
+        if self._claim_sent:
+            self._await_claim_answer()
         return _Prepared(self, fallback)
+
+    def _await_claim_answer(self) -> None:
+        """Wait (at most ``CLAIM_ANSWER_WAIT_S``) until the map worker has answered the
+        claim's relocalisation request: a round trip through its queue, which it reads
+        only after its relocalisation channel (twice). Meanwhile the camera's frames wait in
+        order (the start-up backlog), so the front end's first frame is about as old
+        as the request's and takes the answer (an answer about a frame more than
+        ``MAX_ANSWER_AGE_S`` older than the front end's is dropped: with the front end
+        running meanwhile on a busy machine, it would be)."""
+        refresh = getattr(self.frontend, "refresh", None)
+        if refresh is None:
+            return
+        t0 = time.perf_counter()
+        try:
+            # twice: the worker may have taken the first call from its queue before the
+            # request from its channel; it reads the channel again before the second
+            refresh(timeout_s=CLAIM_ANSWER_WAIT_S)
+            refresh(timeout_s=max(0.05, CLAIM_ANSWER_WAIT_S - (time.perf_counter() - t0)))
+        except Exception as exc:  # a slow or failed map: start without waiting more
+            log.info("camera %s: the claim's relocalisation did not come in time (%s)",
+                     self.camera, exc)
+            return
+        log.info("camera %s: the claim's relocalisation answered %.0f ms into the "
+                 "take-over", self.camera, (time.perf_counter() - t0) * 1e3)
 
     def _has_map(self) -> bool:
         relocaliser = getattr(self.frontend, "relocaliser", None)
