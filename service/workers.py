@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 from monoslam.backends.orphan_guard import exit_with_parent
 from monoslam.backends.process_logging import configure_process_logging, parent_logging_level
-from monoslam.backends.worker_signals import shield_from_group_signals
+from monoslam.backends.worker_signals import shield_from_group_signals, start_shielded
 from monoslam.filters.camera import CameraModel
 
 from .arrival import ArrivalCounter, CalibrationCache, CalibrationProvider
@@ -183,7 +183,8 @@ def worker_main(conn: Connection, log_level: int = logging.INFO,
                 standby.claimed(first[1], DecodeLimits(first[2], first[3]))
         elif first[0] == "job":
             break
-        else:
+        else:  # "close": a spare no longer needed
+            _end_children()
             return
     job: WorkerJob = first[1]
     cfg = job.config
@@ -239,8 +240,27 @@ def worker_main(conn: Connection, log_level: int = logging.INFO,
             pipeline.close(0.5)  # its threads and sinks; the map's last save is bounded too
             if shm is not None:
                 shm.close()
+            killed = _end_children()
             with contextlib.suppress(Exception):
                 send(("closed",))
+            if killed:  # a thread may still wait on the killed child: end here, at once
+                logging.shutdown()
+                os._exit(0)
+
+
+def _end_children() -> bool:
+    """Kill the child processes still alive after the orderly stop (a keyframe map's
+    worker still starting while its front end was being built, or a standby's): at exit
+    multiprocessing would SIGTERM and then wait for them, and a worker takes SIGTERM as
+    "stop within 1.5 s" (``backends/worker_signals.py``), which would hold up the stop.
+    A map worker that had anything to save was told to save and stop already. True
+    when one was killed."""
+    children = mp.active_children()
+    for child in children:
+        log.info("%s %s still running after the stop; killing it", child.name, child.pid)
+        child.kill()
+        child.join(0.5)
+    return bool(children)
 
 
 def _prepare(job: WorkerJob) -> Standby | None:
@@ -270,7 +290,7 @@ class WorkerHandle:
         self.process: BaseProcess = context.Process(
             target=worker_main, args=(child, parent_logging_level(), warmup_frames),
             name="monoslam-worker", daemon=False)
-        self.process.start()
+        start_shielded(self.process)  # no traceback from a Ctrl-C during its imports
         child.close()
         self.pid = self.process.pid
         self.standby_for: str | None = None  # the camera it has a front end ready for
