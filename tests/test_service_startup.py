@@ -159,6 +159,8 @@ def test_only_spare_workers_are_warmed_up(monkeypatch: pytest.MonkeyPatch) -> No
     started: list[int] = []
 
     class FakeHandle:
+        standby_for = None  # no front end prepared (service/standby.py)
+
         def __init__(self, context: object, warmup_frames: int) -> None:
             started.append(warmup_frames)
 
