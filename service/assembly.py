@@ -30,6 +30,8 @@ SinkFactory = Callable[[str], EstimateSink]
 
 ROS2_POSE_TOPIC = "ros2/pose"
 """Pseudo-topic of the geometry_msgs/PoseStamped CDR pose (an rmw_zenoh key)."""
+ROS2_POSE_OPTIMISED_TOPIC = "ros2/pose_optimised"
+"""The same for the optimised pose (``.../pose_optimised``)."""
 
 ResultHandler = Callable[[ProcessedFrame], None]
 
@@ -72,9 +74,13 @@ def camera_outputs(camera: str, config: ServiceConfig, put: TopicPut, *,
     def ros2_put(cdr: bytes, attachment: bytes) -> None:
         put(ROS2_POSE_TOPIC, cdr, attachment)
 
+    def ros2_put_optimised(cdr: bytes, attachment: bytes) -> None:
+        put(ROS2_POSE_OPTIMISED_TOPIC, cdr, attachment)
+
     handlers: list[ResultHandler] = [PoseOutput(
         topic_put("pose"), ros2_put if plan.ros2_pose else None,
-        ros2_codec or Ros2Codec(config.ros2_distro))]
+        ros2_codec or Ros2Codec(config.ros2_distro), put_optimised=topic_put("pose_optimised"),
+        ros2_put_optimised=ros2_put_optimised if plan.ros2_pose else None)]
     sinks: list[EstimateSink] = []
     if plan.map:
         sinks.append(MapOutput(topic_put("map"), config.map_rate_hz))

@@ -97,6 +97,7 @@ class ProcessedFrame:
         latency_ms: ``receive_to_start`` (sample received to front end start),
             ``frontend`` (its ``process`` call), ``total`` (received to result), ms.
         camera_model: the calibration the frame was processed with.
+        optimised: the frame's optimised pose (a front end with a keyframe map), or None.
         run: which front-end run it belongs to: the number changes when the front end
             starts over (created, reset, restarted stream, after an error), i.e. when the
             map and the world frame are new.
@@ -110,3 +111,4 @@ class ProcessedFrame:
     latency_ms: dict[str, float] = field(default_factory=dict)
     camera_model: CameraModel | None = None
     run: int = 0
+    optimised: Any = None  # backends/mapping/optimised.OptimisedPose, with a keyframe map

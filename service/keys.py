@@ -8,6 +8,7 @@ key                       kind        content
 ``.../image``             put         camera frames (header attachment + pixels/JPEG)
 ``.../calibration``       queryable   the publisher's camera model (JSON)
 ``.../pose``              put         one JSON pose per processed frame
+``.../pose_optimised``    put         its optimised pose (keyframe map on): source, age
 ``.../map``               put, query  the map (JSON), at a bounded rate
 ``.../status``            put         JSON status once a period
 ``.../annotated``         put         JPEG of the annotated frame (rate-limited, optional)
@@ -21,7 +22,7 @@ ROS 2 (rmw_zenoh) data keys are ``<domain>/<topic without leading '/'>/<type>/<h
 
 from __future__ import annotations
 
-TOPICS = ("image", "calibration", "pose", "map", "status", "annotated", "trajectory",
+TOPICS = ("image", "calibration", "pose", "pose_optimised", "map", "status", "annotated", "trajectory",
           "config", "reset", "backend/trajectory")
 
 ROS2_IMAGE_TYPE = "sensor_msgs::msg::dds_::Image_"

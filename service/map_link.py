@@ -3,6 +3,7 @@
     frontend = MappedFrontend.open(camera_model, frontend_config, map_config,
                                    map_file="maps/cam0.npz", save_period_s=1.0, seed=0)
     frontend.process(gray, t_s, seq)    # the EKF; the map is fed and queried from it
+    frontend.optimised_pose(estimate)   # the frame's optimised pose (optimised.py)
     frontend.status_fields()            # relocalisations, loops_closed, keyframe_map {...}
     frontend.close()                    # saves the map, stops its worker process
 
@@ -263,6 +264,12 @@ class MappedFrontend:
     def process(self, gray: np.ndarray, timestamp_s: float, frame_index: int) -> Estimate:
         estimate: Estimate = self.frontend.process(gray, timestamp_s, frame_index)
         return estimate
+
+    def optimised_pose(self, estimate: Estimate) -> Any:
+        """The optimised pose of the frame just processed
+        (``backends/mapping/optimised.OptimisedPose``), from the keyframe poses the map
+        worker had sent back by the time the front end observed it; never waits."""
+        return self.relocaliser.optimised_pose(estimate)
 
     def reset(self) -> None:
         """Reset the filter; the keyframe map stays, so the next frames relocalise in it

@@ -15,6 +15,7 @@ from monoslam.filters.estimate import Estimate, TrackingState, mean_inlier_nis
 from monoslam.filters.geometry import rotmat_to_quat
 
 POSE_SCHEMA = "monoslam/pose/1"
+POSE_OPTIMISED_SCHEMA = "monoslam/pose_optimised/1"
 MAP_SCHEMA = "monoslam/map/1"
 STATUS_SCHEMA = "monoslam/status/1"
 
@@ -88,6 +89,32 @@ def pose_message(
         "latency_ms": {k: round(float(v), 3) for k, v in latency_ms.items()},
         "sent_ns": int(sent_ns),
     }
+
+
+def optimised_pose_message(camera: str, estimate: Estimate, optimised: Any, seq: int,
+                           latency_ms: dict[str, float], sent_ns: int) -> dict[str, Any]:
+    """The optimised pose of one frame (``monoslam/<camera>/pose_optimised``): the pose
+    message's fields with the pose replaced by ``optimised``
+    (``backends/mapping/optimised.OptimisedPose``: the newest optimised keyframe composed
+    with the EKF's motion since, in the map's frame), plus ``source`` (``ekf`` while no
+    optimised keyframe applies, ``local_ba``, ``loop``, ``reanchor``), ``keyframe_age_s``
+    (frame time minus that keyframe's, s; null for ``ekf``), ``keyframe_stamp_s`` and
+    ``scale`` (map units per EKF unit). The covariance is the EKF's (null when
+    ``source`` is not ``ekf``: the optimisation gives none here)."""
+    message = pose_message(camera, estimate, seq, latency_ms, sent_ns)
+    T = np.asarray(optimised.T_w_c, dtype=np.float64)
+    valid = bool(message["valid"]) and bool(np.all(np.isfinite(T)))
+    message.update(
+        schema=POSE_OPTIMISED_SCHEMA, valid=valid,
+        position_w=_floats(T[:3, 3]) if valid else None,
+        q_wc_wxyz=_floats(rotmat_to_quat(T[:3, :3])) if valid else None,
+        pose_cov_w=message["pose_cov_w"] if optimised.source == "ekf" else None,
+        source=str(optimised.source),
+        keyframe_age_s=_round(optimised.keyframe_age_s, 6),
+        keyframe_stamp_s=optimised.keyframe_stamp_s,
+        scale=_round(float(optimised.scale), 9),
+    )
+    return message
 
 
 def map_message(camera: str, estimate: Estimate, seq: int) -> dict[str, Any]:

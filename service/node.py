@@ -27,6 +27,7 @@ import zenoh
 from monoslam.filters.camera import CameraModel
 
 from .assembly import (
+    ROS2_POSE_OPTIMISED_TOPIC,
     ROS2_POSE_TOPIC,
     OutputPlan,
     SinkFactory,
@@ -120,6 +121,8 @@ class TopicPublishers:
                 express=express)
 
         declare("pose", camera_key(prefix, camera, "pose"), "application/json", True)
+        declare("pose_optimised", camera_key(prefix, camera, "pose_optimised"),
+                "application/json", True)
         declare("status", camera_key(prefix, camera, "status"), "application/json")
         if plan.map:
             declare("map", camera_key(prefix, camera, "map"), "application/json")
@@ -132,6 +135,10 @@ class TopicPublishers:
             declare(ROS2_POSE_TOPIC,
                     ros2_key(config.ros2_domain, f"{prefix}/{camera}/pose", ROS2_POSE_TYPE,
                              ros2.type_hash(POSE_STAMPED)), "application/cdr", True)
+            declare(ROS2_POSE_OPTIMISED_TOPIC,
+                    ros2_key(config.ros2_domain, f"{prefix}/{camera}/pose_optimised",
+                             ROS2_POSE_TYPE, ros2.type_hash(POSE_STAMPED)),
+                    "application/cdr", True)
             if graph_token is not None:  # rmw_zenoh's MP token: ROS 2 tools see the topic
                 self._tokens.append(session.liveliness().declare_token(graph_token))
 

@@ -13,7 +13,7 @@ import numpy as np
 from .annotate import draw_image_annotations
 from .codecs import encode_image
 from .frames import ProcessedFrame
-from .messages import map_message, pose_message, safe_json
+from .messages import map_message, optimised_pose_message, pose_message, safe_json
 from .ros2 import Ros2Codec, new_gid, pack_rmw_attachment
 
 Put = Callable[[bytes], None]
@@ -22,29 +22,61 @@ PutWithAttachment = Callable[[bytes, bytes], None]
 
 class PoseOutput:
     """Publishes the JSON pose of every processed frame (a result handler: it runs on the
-    worker thread right after the front end, so the pose leaves without queueing)."""
+    worker thread right after the front end, so the pose leaves without queueing), and,
+    with ``put_optimised``, the frame's optimised pose when it has one (a front end with a
+    keyframe map; ``messages.optimised_pose_message``); each as a ROS 2 PoseStamped too
+    when given the ROS 2 put for it."""
 
     def __init__(self, put: Put, ros2_put: PutWithAttachment | None = None,
                  ros2_codec: Ros2Codec | None = None, frame_id: str = "world",
-                 gid: bytes | None = None) -> None:
+                 gid: bytes | None = None, put_optimised: Put | None = None,
+                 ros2_put_optimised: PutWithAttachment | None = None) -> None:
         self._put = put
-        self._ros2_put = ros2_put
+        self._put_optimised = put_optimised
         self._ros2 = ros2_codec or Ros2Codec()
         self._frame_id = frame_id
-        self._gid = gid if gid is not None else new_gid()  # this publisher's own
-        self._ros2_seq = 0
+        self._ros2_pose = (_Ros2Poses(ros2_put, self._ros2, frame_id,
+                                      gid if gid is not None else new_gid())
+                           if ros2_put is not None else None)
+        self._ros2_optimised = (_Ros2Poses(ros2_put_optimised, self._ros2, frame_id,
+                                           new_gid())
+                                if ros2_put_optimised is not None else None)
 
     def __call__(self, frame: ProcessedFrame) -> None:
         message = pose_message(frame.camera, frame.estimate, frame.seq, frame.latency_ms,
                                frame.sent_ns)
         self._put(safe_json(message))
-        if self._ros2_put is not None and message["valid"]:
-            stamp_ns = round(frame.estimate.timestamp * 1e9)
-            cdr = self._ros2.encode_pose_stamped(
-                stamp_ns, self._frame_id, np.asarray(message["position_w"]),
-                np.asarray(message["q_wc_wxyz"]))
-            self._ros2_put(cdr, pack_rmw_attachment(self._ros2_seq, time.time_ns(), self._gid))
-            self._ros2_seq += 1
+        if self._ros2_pose is not None:
+            self._ros2_pose.put(frame, message)
+        if self._put_optimised is None or frame.optimised is None:
+            return
+        optimised = optimised_pose_message(frame.camera, frame.estimate, frame.optimised,
+                                           frame.seq, frame.latency_ms, frame.sent_ns)
+        self._put_optimised(safe_json(optimised))
+        if self._ros2_optimised is not None:
+            self._ros2_optimised.put(frame, optimised)
+
+
+class _Ros2Poses:
+    """One ROS 2 PoseStamped publisher's sequence and gid (rmw_zenoh attachment)."""
+
+    def __init__(self, put: PutWithAttachment, codec: Ros2Codec, frame_id: str,
+                 gid: bytes) -> None:
+        self._put = put
+        self._codec = codec
+        self._frame_id = frame_id
+        self._gid = gid  # this publisher's own
+        self._seq = 0
+
+    def put(self, frame: ProcessedFrame, message: dict[str, object]) -> None:
+        if not message["valid"]:
+            return
+        stamp_ns = round(frame.estimate.timestamp * 1e9)
+        cdr = self._codec.encode_pose_stamped(
+            stamp_ns, self._frame_id, np.asarray(message["position_w"]),
+            np.asarray(message["q_wc_wxyz"]))
+        self._put(cdr, pack_rmw_attachment(self._seq, time.time_ns(), self._gid))
+        self._seq += 1
 
 
 def _map_signature(frame: ProcessedFrame) -> tuple[tuple[int, bool, tuple[float, ...]], ...]:

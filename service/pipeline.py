@@ -7,8 +7,10 @@ Three threads touch it, and none waits for another:
 - the decoder thread takes the newest raw sample, decodes and validates it (header,
   payload, calibration size, timestamp order) and stores the frame in a second slot;
 - the worker thread takes the newest decoded frame and runs the front end on it, records
-  the pose, calls the result handlers (the pose publisher) and offers the result to the
-  sinks (map, annotated image, backend), each behind its own bounded queue.
+  the pose, gives the frame its optimised pose (a front end with a keyframe map: from the
+  optimised keyframes its map worker had sent back by then), calls the result handlers
+  (the pose publishers) and offers the result to the sinks (map, annotated image,
+  backend), each behind its own bounded queue.
 
 So the front end always works on the newest frame, never on a backlog, and the latency of
 a pose is bounded by one decode plus one front-end step.
@@ -20,6 +22,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 from monoslam.filters.camera import CameraModel
@@ -290,13 +293,16 @@ class CameraPipeline:
             self._run += 1
             return None
         end_ns = time.monotonic_ns()
+        optimised = self._optimised_pose(estimate)
         latency = {
             "receive_to_start": (start_ns - frame.received_ns) * 1e-6,
             "frontend": (end_ns - start_ns) * 1e-6,
             "total": (end_ns - frame.received_ns) * 1e-6,
         }
+        if optimised is not None:
+            latency["optimised"] = (time.monotonic_ns() - end_ns) * 1e-6
         result = ProcessedFrame(self.camera, frame.seq, frame.sent_ns, estimate, frame.gray,
-                                latency, self._calibration.model, self._run)
+                                latency, self._calibration.model, self._run, optimised)
         T = np.asarray(estimate.T_w_c, dtype=np.float64)
         with self._lock:
             if has_pose(estimate):  # not the placeholder of a front end without a filter
@@ -313,6 +319,19 @@ class CameraPipeline:
         for sink in self.sinks:
             sink.offer(result)
         return result
+
+    def _optimised_pose(self, estimate: Any) -> Any:
+        """The frame's optimised pose from a front end with a keyframe map
+        (``MappedFrontend.optimised_pose``: what its map worker had sent back by now),
+        None for other front ends or when it fails (logged, never fatal)."""
+        optimised_pose = getattr(self._frontend, "optimised_pose", None)
+        if optimised_pose is None:
+            return None
+        try:
+            return optimised_pose(estimate)
+        except Exception as exc:  # the optimised pose is an extra: never stop the camera
+            self._warn.warning("optimised", f"camera {self.camera}: optimised pose: {exc}")
+            return None
 
     # ------------------------------------------------------------------ outputs
     def _clear_trajectory(self) -> None:

@@ -12,6 +12,12 @@ Each method is scored twice against the ground truth, Sim(3)-aligned:
 - ``ate_interp_rmse_m`` / ``rpe_interp_trans_rmse_m`` (backends): every frame, with the
   keyframe corrections interpolated in time (offline only: it uses the next keyframe).
 
+The ``isam2`` row corrects each frame by its keyframe's *final* optimised pose (after
+every later keyframe). What a live system publishes is causal: ``live_isam2`` corrects a
+frame by the newest keyframe's pose as iSAM2 had it right after that keyframe's update,
+and ``live_optimised`` is the keyframe map's causal stream (local BA and loop corrections,
+``backends/mapping/optimised.py``; ``ate_live_optimised_rmse_m`` of ``monoslam run``).
+
 Time: ``frontend_ms_per_frame`` is the EKF's wall time per frame; ``backend_ms_total`` the
 backend's (graph building, updates, optimisation); ``ms_per_frame`` their sum per frame,
 the cost of the method. ``--sweep`` repeats this over feature budgets
@@ -34,8 +40,10 @@ from monoslam.service.trajectory import Trajectory
 from monoslam.tools.config import Config
 
 METHODS = ("ekf", "isam2", "batch")
-MAP_METHODS = ("loop", "map_ba")  # need the keyframe map (monoslam.backends.mapping.offline)
-ALL_METHODS = ("ekf", "isam2", "batch", "fixed_lag", *MAP_METHODS)
+# need the keyframe map (monoslam.backends.mapping.offline, .optimised)
+MAP_METHODS = ("loop", "map_ba", "live_optimised")
+LIVE_METHODS = ("live_isam2",)  # causal: each keyframe's pose as iSAM2 had it then
+ALL_METHODS = ("ekf", "isam2", "batch", "fixed_lag", *MAP_METHODS, *LIVE_METHODS)
 log = logging.getLogger(__name__)
 
 
@@ -108,6 +116,12 @@ def compare_run(run: Any, groundtruth: Trajectory | None, backend: BackendConfig
                 entry.update(_evaluate(groundtruth, traj))
             result[method] = entry
             continue
+        if method == "live_isam2":
+            traj = _live_isam2(run, estimates, stamps, backend, entry, n_frames)
+            trajectories[method] = traj
+            entry.update(_evaluate(groundtruth, traj))
+            result[method] = entry
+            continue
         smoothed = smooth_estimates(estimates, run.camera, backend, method)
         timing = smoothed.timing.summary()
         entry.update(_evaluate(groundtruth, _trajectory(
@@ -143,6 +157,55 @@ def compare_run(run: Any, groundtruth: Trajectory | None, backend: BackendConfig
     return result
 
 
+def causal_isam2_updates(estimates: Sequence[Any], camera: Any, backend: BackendConfig
+                         ) -> tuple[list[Any], list[float]]:
+    """iSAM2 fed keyframe by keyframe as live (``backend.keyframes`` policy); after each
+    update, the new keyframe's optimised pose as a ``KeyframeUpdate`` (source ``isam2``)
+    that frames from that keyframe on may use (``backends/mapping/optimised.py``). A
+    failed update (too few landmarks yet) gives none. Returns the updates and the update
+    times, ms."""
+    import time
+
+    from monoslam.backends.mapping.optimised import KeyframeUpdate
+    from monoslam.backends.smoother.factory import make_backend
+    from monoslam.backends.smoother.graph import BackendError
+    from monoslam.backends.smoother.keyframes import select_keyframes
+    from monoslam.filters.sim3 import Sim3
+
+    optimiser = make_backend(camera, backend, "isam2")
+    updates, ms = [], []
+    for kf in select_keyframes(list(estimates), backend.keyframes):
+        t0 = time.perf_counter()
+        try:
+            optimiser.add_keyframe(kf)
+            pose = optimiser.keyframe_poses().get(kf.frame_index)
+        except BackendError:
+            pose = None
+        ms.append((time.perf_counter() - t0) * 1e3)
+        if pose is None or len(optimiser.landmarks()) == 0:
+            continue
+        C = Sim3.from_pose(pose).compose(Sim3.from_pose(kf.T_w_c).inverse())
+        updates.append(KeyframeUpdate(kf.frame_index, kf.frame_index, kf.timestamp, C, 0,
+                                      "isam2"))
+    return updates, ms
+
+
+def _live_isam2(run: Any, estimates: list[Any], stamps: np.ndarray, backend: BackendConfig,
+                entry: dict[str, Any], n_frames: int) -> Trajectory:
+    """Every frame's causal iSAM2 pose (:func:`causal_isam2_updates`). Fills ``entry``."""
+    from monoslam.backends.mapping.optimised import causal_optimised_poses
+
+    updates, ms = causal_isam2_updates(estimates, run.camera, backend)
+    total = float(sum(ms))
+    entry.update(keyframes=len(ms), backend_ms_total=total,
+                 backend_update_ms_median=float(np.median(ms)) if ms else None,
+                 backend_update_ms_p99=float(np.percentile(ms, 99)) if ms else None,
+                 ms_per_frame=entry["frontend_ms_per_frame"] + total / max(n_frames, 1),
+                 error=None if updates else "iSAM2 gave no keyframe pose")
+    poses = causal_optimised_poses(estimates, updates)
+    return _trajectory(stamps, np.stack([p.T_w_c for p in poses]))
+
+
 def _map_method(run: Any, estimates: list[Any], stamps: np.ndarray, method: str,
                 backend: BackendConfig, entry: dict[str, Any], n_frames: int
                 ) -> Trajectory | None:
@@ -165,6 +228,12 @@ def _map_method(run: Any, estimates: list[Any], stamps: np.ndarray, method: str,
         return None
     if method == "loop":
         return _trajectory(stamps, corrected_poses(estimates, arrays, changes))
+    if method == "live_optimised":
+        from monoslam.backends.mapping.optimised import causal_optimised_poses
+
+        live = causal_optimised_poses(estimates, getattr(run, "map_updates", None) or [],
+                                      changes)
+        return _trajectory(stamps, np.stack([p.T_w_c for p in live]))
     t0 = time.perf_counter()
     poses, error, n_points = bundle_adjusted_poses(estimates, arrays, run.camera, backend,
                                                    changes)

@@ -58,6 +58,9 @@ class OfflineRun:
             (``frontend.multiview_start``).
         reconstructed_frames: labels of the frames before such a start, whose Estimates
             were replaced by the reconstruction's poses (:func:`apply_start_poses`).
+        map_updates: the keyframe map's optimised keyframe poses in the order it made
+            them (``backends/mapping/optimised.KeyframeUpdate``), for the causal optimised
+            poses (:func:`live_optimised_trajectory`).
     """
 
     estimates: list[Estimate] = field(default_factory=list)
@@ -69,6 +72,7 @@ class OfflineRun:
     relocalisations: int = 0
     keyframe_map: dict[str, Any] | None = None
     map_arrays: dict[str, np.ndarray] | None = None
+    map_updates: list[Any] | None = None
     adapted_sigma_pixel: float | None = None
     klt_search_priors: int = 0
     klt_recoveries: int = 0
@@ -203,6 +207,7 @@ def finish_keyframe_map(run: OfflineRun, relocaliser: Any,
                                  f"{relocaliser.failed}")
             return
         run.map_arrays = relocaliser.export()
+        run.map_updates = relocaliser.updates()
         if save_path is not None:
             from monoslam.backends.mapping.files import save_map
 
@@ -212,18 +217,19 @@ def finish_keyframe_map(run: OfflineRun, relocaliser: Any,
 
 
 def corrected_trajectories(run: OfflineRun) -> dict[str, Trajectory]:
-    """Every started frame corrected by the keyframe map when a loop moved it: ``loop``
-    (the map's Sim(3) pose graph, keyframe corrections interpolated) and ``map_ba`` (then
-    batch BA over the map's keyframes and points; left out when BA fails). Empty when no
-    loop was closed in this run: the loops and keyframes of a loaded map (``--load-map``)
+    """Every started frame corrected by the keyframe map when its optimisations moved it:
+    ``loop`` (the map's keyframe poses after its local BAs, loop corrections and Sim(3)
+    pose graph, keyframe corrections interpolated) and ``map_ba`` (then batch BA over the
+    map's keyframes and points; left out when BA fails). Empty when nothing moved the
+    map's keyframes in this run (no local BA, loop or merge): the loops and keyframes of a loaded map (``--load-map``)
     belong to another run's frames. After a load only this run's keyframes correct the
     frames, and ``map_ba`` is left out (the map's keyframes are matched to estimates by
     frame index, which the loaded ones share with this run's). A re-anchoring (a new map
     merged into the old one, ``backends/mapping/reanchor.py``) corrects like a loop: the frames of
     the new map land in the old one's frame."""
     kmap = run.keyframe_map or {}
-    if (run.map_arrays is None or not (kmap.get("loops_closed") or kmap.get("reanchors"))
-            or run.camera is None):
+    moved = kmap.get("loops_closed") or kmap.get("reanchors") or kmap.get("local_bas")
+    if run.map_arrays is None or not moved or run.camera is None:
         return {}
     from monoslam.backends.mapping.offline import bundle_adjusted_poses, corrected_poses
     from monoslam.backends.smoother.config import BackendConfig
@@ -249,6 +255,24 @@ def corrected_trajectories(run: OfflineRun) -> dict[str, Trajectory]:
     else:
         log.warning("bundle adjustment of the keyframe map failed: %s", error)
     return out
+
+
+def live_optimised_trajectory(run: OfflineRun) -> Trajectory | None:
+    """The causal optimised pose of every started frame (``backends/mapping/optimised.py``):
+    the newest optimised keyframe the map had made from the keyframes up to that frame
+    (an inline map's answer), composed with the EKF's motion since. None without a map."""
+    if run.map_updates is None:
+        return None
+    from monoslam.backends.mapping.optimised import causal_optimised_poses
+
+    started = run.started()
+    if not started:
+        return None
+    kmap = run.keyframe_map or {}
+    poses = causal_optimised_poses(started, run.map_updates,
+                                   kmap.get("ekf_frame_change_stamps_s", ()))
+    return Trajectory.from_poses(np.array([e.timestamp for e in started]),
+                                 np.stack([p.T_w_c for p in poses]))
 
 
 def summarise(run: OfflineRun, groundtruth: Trajectory | None,
@@ -322,6 +346,17 @@ def summarise(run: OfflineRun, groundtruth: Trajectory | None,
         # the best correction the run has: BA over the loop-closed map, else the pose graph
         summary["ate_corrected_rmse_m"] = summary.get("ate_map_ba_rmse_m",
                                                       summary.get("ate_loop_rmse_m"))
+        summary["ate_live_optimised_rmse_m"] = None
+        summary["ate_live_optimised_percent_of_path"] = None
+        live = live_optimised_trajectory(run)
+        if live is not None and len(live) >= 3:
+            try:
+                res = evaluate(groundtruth, live, align="sim3")
+            except ValueError as exc:
+                log.warning("evaluation of the live optimised trajectory failed: %s", exc)
+            else:
+                summary["ate_live_optimised_rmse_m"] = res.ate_rmse
+                summary["ate_live_optimised_percent_of_path"] = res.ate_percent_of_path
     if run.keyframe_map is not None:
         summary["keyframe_map"] = run.keyframe_map
     return summary

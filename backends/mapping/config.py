@@ -124,6 +124,38 @@ class LocalMapConfig:
 
 
 @dataclass(frozen=True)
+class LocalBundleConfig:
+    """Local bundle adjustment after each keyframe (``keyframe_map.local_ba``,
+    ``backends/mapping/local_ba.py``; ORB-SLAM's local mapping, Mur-Artal et al. 2015
+    sec. VI-D): the newest keyframe and its most covisible ones move, with the points they
+    see; the other keyframes that see those points hold still."""
+
+    enabled: bool = setting(True, doc="refine the newest keyframes and their points")
+    keyframes: int = setting(10, low=1, high=200,
+                             doc="the newest keyframe and up to this many minus one of its "
+                                 "most covisible keyframes move")
+    max_points: int = setting(1000, low=10, high=100000,
+                              doc="at most this many points move (most observed first): "
+                                  "bounds the graph and its build time")
+    fixed_keyframes: int = setting(10, low=0, high=500,
+                                   doc="at most this many other keyframes (most shared "
+                                       "points first) hold the gauge")
+    iterations: int = setting(10, low=1, high=200, doc="Levenberg-Marquardt iterations")
+    time_budget_ms: float = setting(
+        60.0, low=1.0, high=1e6,
+        doc="live maps stop iterating past this (offline, lossless maps run every "
+            "iteration so that results are reproducible)")
+    sigma_pixel: float = setting(1.0, low=0.05, high=50.0, doc="reprojection noise std, px")
+    huber_k: float = setting(1.345, low=0.0, high=100.0,
+                             doc="Huber threshold in sigmas (0: plain least squares)")
+    outlier_chi2: float = setting(5.991, low=0.1, high=1000.0,
+                                  doc="an observation whose squared error over sigma^2 "
+                                      "exceeds this (chi2, 2 dof, 95 %) is detached")
+    min_observations: int = setting(2, low=2, high=100,
+                                    doc="views of a point in the window for it to move")
+
+
+@dataclass(frozen=True)
 class LoopConfig:
     """Loop detection while tracking (``keyframe_map.loops``)."""
 
@@ -188,4 +220,5 @@ class KeyframeMapConfig:
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     verification: VerificationConfig = field(default_factory=VerificationConfig)
     local_map: LocalMapConfig = field(default_factory=LocalMapConfig)
+    local_ba: LocalBundleConfig = field(default_factory=LocalBundleConfig)
     loops: LoopConfig = field(default_factory=LoopConfig)

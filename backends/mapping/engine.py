@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,12 +33,18 @@ from .ekf_frames import EkfWorldFrames
 from .files import check_arrays, from_arrays, to_arrays
 from .geometry import world_to_camera
 from .keyframe_map import KeyframeInput, KeyframeMap, MapKeyframe
+from .local_ba import local_bundle_adjust
 from .local_map import relocalise_in_local_map
 from .loop_closure import LoopConstraint, correct, detect_loop, fuse
+from .optimised import KeyframeUpdate
 from .orb_features import OrbExtractor
 from .reanchor import Anchor, agree, detect_anchor, merge
 
 log = logging.getLogger(__name__)
+UPDATE_LOG = 100_000
+"""Optimised keyframe updates kept for :meth:`MapEngine.updates` (bounded: a live map's
+memory stays flat; an offline run of 100 000 keyframes is far beyond the sequences)."""
+_NEW_UPDATES = 64  # updates kept for take_updates() when nobody takes them
 
 
 @dataclass
@@ -55,6 +62,11 @@ class EngineStats:
     loop_frames: list[tuple[int, int]] = field(default_factory=list)
     reanchors: int = 0
     reanchor_frames: list[tuple[int, int]] = field(default_factory=list)
+    local_ba_ms: list[float] = field(default_factory=list)
+    local_ba_skipped: int = 0
+    local_ba_not_run: int = 0
+    local_ba_outliers: int = 0
+    local_ba_iterations: int = 0
 
     def summary(self, kmap: KeyframeMap) -> dict[str, Any]:
         def stat(v: list[float], q: float) -> float:
@@ -72,14 +84,25 @@ class EngineStats:
             "insert_ms_total": float(sum(self.insert_ms)),
             "query_ms_median": stat(self.query_ms, 50), "query_ms_p99": stat(self.query_ms, 99),
             "bundle_adjustments": len(self.ba_ms), "ba_ms_total": float(sum(self.ba_ms)),
+            "local_bas": len(self.local_ba_ms), "local_ba_skipped": self.local_ba_skipped,
+            "local_ba_not_run": self.local_ba_not_run,
+            "local_ba_outliers": self.local_ba_outliers,
+            "local_ba_iterations": self.local_ba_iterations,
+            "local_ba_ms_median": stat(self.local_ba_ms, 50),
+            "local_ba_ms_p99": stat(self.local_ba_ms, 99),
+            "local_ba_ms_total": float(sum(self.local_ba_ms)),
         }
 
 
 class MapEngine:
     """Keyframe map + loop closure + relocalisation (see the module docstring)."""
 
-    def __init__(self, camera: CameraModel, config: KeyframeMapConfig) -> None:
+    def __init__(self, camera: CameraModel, config: KeyframeMapConfig,
+                 bounded: bool = False) -> None:
+        """``bounded``: a live map, whose local BA stops at its time budget
+        (``local_ba.time_budget_ms``); offline maps run every iteration (reproducible)."""
         self.camera = camera
+        self.bounded = bounded
         self.config = config
         self.map = KeyframeMap(camera, config)
         self.orb = OrbExtractor(camera, config.orb)
@@ -91,10 +114,17 @@ class MapEngine:
         self._last_loop_kf = -(10**9)
         self._unanchored: set[int] = set()  # segments begun beside others (reanchor.py)
         self._pending_anchor: Anchor | None = None
+        self._updates: deque[KeyframeUpdate] = deque(maxlen=UPDATE_LOG)
+        self._new_updates: list[KeyframeUpdate] = []
 
     # ------------------------------------------------------------------ keyframes
-    def add(self, inp: KeyframeInput) -> None:
+    def add(self, inp: KeyframeInput, busy: bool = False) -> None:
+        """Insert a keyframe, then close a loop or re-anchor, else run the local BA about
+        it (skipped when ``busy``: keyframes wait behind this one). Every optimisation
+        that moved the new keyframe leaves a :class:`KeyframeUpdate`."""
         t0 = time.perf_counter()
+        loops_before = self.stats.loops_corrected
+        reanchors_before = self.stats.reanchors
         self.ekf_frames.see(inp.ekf_frame)
         to_map = self.ekf_frames.to_map(inp.ekf_frame)
         segment = self._segment_for(inp)
@@ -108,7 +138,47 @@ class MapEngine:
             self._try_loop(kf.kf_id)
         if self.config.loops.reanchor and kf.segment in self._unanchored:
             self._try_anchor(kf)
+        source = ("loop" if self.stats.loops_corrected > loops_before else
+                  "reanchor" if self.stats.reanchors > reanchors_before else "")
+        if not source and self.config.local_ba.enabled and kf.kf_id in self.map.keyframes:
+            if busy:
+                self.stats.local_ba_skipped += 1
+            elif self._local_ba(kf.kf_id, t0):
+                source = "local_ba"
+        if source and kf.kf_id in self.map.keyframes:
+            self._record_update(inp, self.map.keyframes[kf.kf_id], source)
         self.stats.insert_ms.append((time.perf_counter() - t0) * 1e3)
+
+    def _local_ba(self, kf_id: int, t0: float) -> bool:
+        """The local BA about ``kf_id`` (``local_ba.py``); True when it ran."""
+        cfg = self.config.local_ba
+        deadline = t0 + cfg.time_budget_ms * 1e-3 if self.bounded else None
+        result = local_bundle_adjust(self.map, self.camera, kf_id, cfg, deadline,
+                                     self.config.orb.scale_factor)
+        if result is None:
+            self.stats.local_ba_not_run += 1
+            return False
+        self.stats.local_ba_ms.append(result.ms)
+        self.stats.local_ba_outliers += result.outliers
+        self.stats.local_ba_iterations += result.iterations
+        return True
+
+    def _record_update(self, inp: KeyframeInput, kf: MapKeyframe, source: str) -> None:
+        C = kf.S_w_c.compose(Sim3.from_pose(kf.T_w_c_ekf).inverse())
+        update = KeyframeUpdate(int(inp.frame_index), kf.frame_index, kf.timestamp_s, C,
+                                int(inp.ekf_frame), source)
+        self._updates.append(update)
+        self._new_updates.append(update)
+        del self._new_updates[:-_NEW_UPDATES]  # nobody takes them: keep the newest
+
+    def take_updates(self) -> list[KeyframeUpdate]:
+        """The updates made since the last call (the worker sends them back live)."""
+        out, self._new_updates = self._new_updates, []
+        return out
+
+    def updates(self) -> list[KeyframeUpdate]:
+        """Every update of this run, oldest first (offline: the causal optimised poses)."""
+        return list(self._updates)
 
     def _segment_for(self, inp: KeyframeInput) -> int:
         if self._reloc_segment is not None and inp.restart:

@@ -415,6 +415,18 @@ class KeyframeMap:
             if not point.observations or (point.ekf_id < 0 and len(point.observations) < 2):
                 self.remove_point(point.point_id)
 
+    def detach(self, kf_id: int, pid: int) -> None:
+        """Keyframe ``kf_id`` no longer observes point ``pid`` (an outlier of a bundle
+        adjustment); a point left with no view (triangulated: fewer than two) goes."""
+        point = self.points.get(pid)
+        if point is None or kf_id not in point.observations:
+            return
+        idx = point.observations.pop(kf_id)
+        if kf_id in self.keyframes:
+            self.keyframes[kf_id].point_ids[idx] = -1
+        if not point.observations or (point.ekf_id < 0 and len(point.observations) < 2):
+            self.remove_point(pid)
+
     def remove_point(self, pid: int) -> None:
         """Drop a point; the keypoints that observed it get -1."""
         point = self.points.pop(pid)

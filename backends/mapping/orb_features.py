@@ -36,12 +36,16 @@ class ImageFeatures:
         descriptors: (N, 32) uint8 ORB descriptors.
         ekf_ids: (N,) int64 EKF feature id of a keypoint placed at an EKF measurement,
             -1 for a detected ORB keypoint.
+        octave: (N,) int64 pyramid level a keypoint was detected at (0 for one placed at
+            an EKF measurement, whose pixel is sub-pixel accurate); None when unknown (a
+            loaded map): every keypoint counts as level 0.
     """
 
     uv_px: np.ndarray
     xy_n: np.ndarray
     descriptors: np.ndarray
     ekf_ids: np.ndarray
+    octave: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.uv_px.shape[0])
@@ -116,7 +120,8 @@ class OrbExtractor:
         rays, _ = self.camera.unproject(uv_px)
         return ImageFeatures(uv_px=uv_px, xy_n=rays[:, :2].copy(),
                              descriptors=np.ascontiguousarray(desc, dtype=np.uint8),
-                             ekf_ids=np.array(ids, dtype=np.int64)[order])
+                             ekf_ids=np.array(ids, dtype=np.int64)[order],
+                             octave=np.array([k.octave for k in kept], dtype=np.int64))
 
 
 def empty_features() -> ImageFeatures:

@@ -14,6 +14,10 @@ a keyframe to the map (``keyframe_map.worker``: ``process``, a :class:`MapWorker
 the front end is lost). A failure of the map (a bug, its worker gone) is logged once and
 switches the map off (``summary()["failed"]``); the front end is never stopped by it.
 
+``optimised_pose`` gives the frame just processed its optimised pose from the keyframe
+poses the map sent back (local BA, loop corrections: ``optimised.py``); ``updates`` lists
+all of them (offline).
+
 ``take_frame_change`` hands the front end the map's offer to move the EKF into the map's
 frame (``loops.reanchor_ekf``), once; from then on this object tags the keyframes it sends
 with the new EKF frame version (``backends/mapping/ekf_frames.py``).
@@ -37,6 +41,7 @@ from .config import KeyframeMapConfig
 from .engine import MapEngine
 from .files import load_map, save_map
 from .keyframes import KeyframeSelector
+from .optimised import KeyframeUpdate, OptimisedPose, OptimisedPoseTracker
 from .worker import MapWorker
 
 log = logging.getLogger(__name__)
@@ -65,7 +70,8 @@ class KeyframeRelocaliser:
         if config.worker == "process":
             self._engine = MapWorker(camera, config, lossless=lossless)
         else:
-            self._engine = MapEngine(camera, config)
+            self._engine = MapEngine(camera, config, bounded=not lossless)
+        self.tracker = OptimisedPoseTracker()
         self._n_sent = 0
         self._n_loaded = 0
         self._first_run_kf_id = 0  # keyframes of this run have ids from here on
@@ -104,7 +110,25 @@ class KeyframeRelocaliser:
                 self.n_dropped += 1
             else:
                 self._n_sent += 1
+        if self.failed is None:
+            self._take_updates()  # every frame: the worker's queue never fills up
         self.observe_ms.append((time.perf_counter() - t0) * 1e3)
+
+    def optimised_pose(self, estimate: Estimate) -> OptimisedPose:
+        """The optimised pose of the frame just processed (``optimised.py``): from the
+        updates the map had sent back by the time the frame was observed (never waits)."""
+        return self.tracker.pose(estimate)
+
+    def _take_updates(self) -> None:
+        try:
+            for update in self._engine.take_updates():
+                self.tracker.give(update)
+        except Exception as exc:  # the map must never stop the front end
+            self._fail(exc)
+
+    def updates(self) -> list[KeyframeUpdate]:
+        """Every optimised keyframe pose of the run (offline: the causal stream)."""
+        return self._engine.updates()
 
     def can_relocalise(self) -> bool:
         return self.failed is None and self._n_sent + self._n_loaded > 0
@@ -141,6 +165,7 @@ class KeyframeRelocaliser:
             return None
         self.ekf_frame = version
         self.selector.change_frame(S)
+        self.tracker.frame_changed(version, S)
         self.n_frame_changes += 1
         if self._last_stamp_s is not None:
             self.frame_change_stamps_s.append(self._last_stamp_s)

@@ -25,7 +25,10 @@ progress) and ignores the terminal's SIGINT and a SIGTERM to its process group (
 parent stops it: :mod:`monoslam.backends.worker_signals`). An offer to move the EKF
 into the map's frame (``MapEngine.take_frame_offer``, ``backends/mapping/ekf_frames.py``)
 made while adding a keyframe travels back on a queue of its own, read without waiting by
-:meth:`MapWorker.take_frame_offer`.
+:meth:`MapWorker.take_frame_offer`, and so do the optimised keyframe poses
+(``optimised.KeyframeUpdate``: local BA, loop corrections) by :meth:`MapWorker.take_updates`.
+A live worker skips a keyframe's local BA while more keyframes wait in its queue, and stops
+it at its time budget (``keyframe_map.local_ba``); a lossless one runs it in full.
 """
 
 from __future__ import annotations
@@ -52,6 +55,7 @@ from ..process_logging import configure_process_logging, parent_logging_level
 from ..worker_signals import shield_from_group_signals
 from .config import KeyframeMapConfig
 from .keyframe_map import KeyframeInput
+from .optimised import KeyframeUpdate
 
 log = logging.getLogger(__name__)
 _NICENESS = 10
@@ -152,12 +156,15 @@ def _relocalise_pending(engine: Any, reloc_in: Any, reloc_out: Any) -> None:
 
 def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: Any,
            log_level: int = logging.INFO, watch_parent: bool = False, offers: Any = None,
-           reloc_in: Any = None, reloc_out: Any = None, stopping: Any = None) -> None:
+           reloc_in: Any = None, reloc_out: Any = None, stopping: Any = None,
+           updates: Any = None, lossless: bool = True) -> None:
     """The worker loop; ends on "stop", once ``stopping`` (an Event) is set (the queued
     keyframes are then abandoned) or, when ``watch_parent``, once its parent is gone; the
     map is saved (``autosave`` call) before it ends. ``offers``: the queue that takes the
     engine's offers to move the EKF (``add``); ``reloc_in`` / ``reloc_out``: the
-    relocalisation channel, read before every message of ``inbox``. Calls are
+    relocalisation channel, read before every message of ``inbox``; ``updates``: the
+    queue of the optimised keyframe poses (``optimised.KeyframeUpdate``); ``lossless``:
+    an offline map (every local BA runs in full). Calls are
     ``(op, call_id, *args)``, replies ``(kind, call_id, value)``."""
     from threadpoolctl import threadpool_limits
 
@@ -168,7 +175,7 @@ def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: A
 
     threadpool_limits(1)
     cv2.setNumThreads(1)
-    engine = MapEngine(camera, config)
+    engine = MapEngine(camera, config, bounded=not lossless)
     autosave = MapAutosave("", 0.0)
     add_errors = 0
     outbox.put(("ready", -1, None))
@@ -184,7 +191,8 @@ def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: A
             # checked every 0.2 s, idle or busy (a busy worker notices after its call)
             checked_parent_s = now_s
             if not parent_alive(sentinel):
-                abandon_queues("map worker", inbox, outbox, offers, reloc_in, reloc_out)
+                abandon_queues("map worker", inbox, outbox, offers, reloc_in, reloc_out,
+                               updates)
                 autosave.flush(engine.export)  # the instance taking over loads it
                 return
         try:
@@ -196,11 +204,15 @@ def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: A
             break
         if op == "add":
             try:
-                engine.add(msg[1])
+                # a live map skips its local BA while keyframes wait (ORB-SLAM aborts it)
+                engine.add(msg[1], busy=not lossless and _waiting(inbox))
                 autosave.note_change(time.monotonic())
                 offer = engine.take_frame_offer()
                 if offer is not None and offers is not None:
                     offers.put(offer)
+                for update in engine.take_updates():
+                    if updates is not None:
+                        updates.put(update)
             except Exception:  # a bug must not kill the worker silently
                 log.exception("map worker: add")
                 add_errors += 1
@@ -213,6 +225,8 @@ def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: A
                          **autosave.counters()}
             elif op == "export":
                 reply = engine.export()
+            elif op == "updates":
+                reply = engine.updates()
             elif op == "load":
                 engine.load(msg[2])
             elif op == "autosave":
@@ -225,7 +239,17 @@ def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: A
             log.exception("map worker: %s", op)
             outbox.put(("error", call_id, f"{type(exc).__name__}: {exc}"))
     autosave.flush(engine.export)
+    if updates is not None:
+        updates.cancel_join_thread()  # a parent that stopped reading must not hang the exit
     outbox.put(("closed", -1, None))
+
+
+def _waiting(inbox: Any) -> bool:
+    """Messages wait in ``inbox`` (False where the platform cannot tell)."""
+    try:
+        return bool(inbox.qsize() > 0)
+    except NotImplementedError:
+        return False
 
 
 def _lower_priority(pid: int | None) -> None:
@@ -253,12 +277,14 @@ class MapWorker:
         self._reloc_in: Any = ctx.Queue()
         self._reloc_out: Any = ctx.Queue()
         self._stopping: Any = ctx.Event()
+        self._updates: Any = ctx.Queue()
         self._process = ctx.Process(target=_serve, args=(camera, config, self._inbox,
                                                          self._outbox,
                                                          parent_logging_level(),
                                                          True, self._offers,
                                                          self._reloc_in, self._reloc_out,
-                                                         self._stopping),
+                                                         self._stopping, self._updates,
+                                                         lossless),
                                     daemon=True, name="monoslam-keyframe-map")
         self._process.start()
         if not lossless:
@@ -416,6 +442,22 @@ class MapWorker:
             return None
         return offer
 
+    def take_updates(self) -> list[KeyframeUpdate]:
+        """The optimised keyframe poses the worker sent back since the last call; never
+        waits."""
+        out: list[KeyframeUpdate] = []
+        while True:
+            try:
+                out.append(self._updates.get_nowait())
+            except queue.Empty:
+                return out
+
+    def updates(self, timeout_s: float = 120.0) -> list[KeyframeUpdate]:
+        """Every optimised keyframe pose of the run (``MapEngine.updates``), after every
+        keyframe queued before."""
+        result: list[KeyframeUpdate] = self._call("updates", timeout_s=timeout_s)
+        return result
+
     def summary(self, timeout_s: float = 120.0) -> dict[str, Any]:
         result: dict[str, Any] = self._call("summary", timeout_s=timeout_s)
         return result
@@ -453,6 +495,7 @@ class MapWorker:
             log.warning("map worker did not stop in %.1f s; killing it", timeout_s)
             self._process.kill()  # it takes SIGTERM as "stop soon" (worker_signals.py)
             self._process.join(timeout=1.0)
-        for q in (self._inbox, self._outbox, self._offers, self._reloc_in, self._reloc_out):
+        for q in (self._inbox, self._outbox, self._offers, self._reloc_in, self._reloc_out,
+                  self._updates):
             q.cancel_join_thread()  # a stopped reader: never wait on a full pipe
             q.close()
