@@ -22,8 +22,8 @@ ROS 2 (rmw_zenoh) data keys are ``<domain>/<topic without leading '/'>/<type>/<h
 
 from __future__ import annotations
 
-TOPICS = ("image", "calibration", "pose", "pose_optimised", "map", "status", "annotated", "trajectory",
-          "config", "reset", "backend/trajectory")
+TOPICS = ("image", "calibration", "pose", "pose_optimised", "map", "status", "annotated",
+          "trajectory", "config", "reset", "backend/trajectory")
 
 ROS2_IMAGE_TYPE = "sensor_msgs::msg::dds_::Image_"
 ROS2_COMPRESSED_TYPE = "sensor_msgs::msg::dds_::CompressedImage_"

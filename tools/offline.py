@@ -221,12 +221,13 @@ def corrected_trajectories(run: OfflineRun) -> dict[str, Trajectory]:
     ``loop`` (the map's keyframe poses after its local BAs, loop corrections and Sim(3)
     pose graph, keyframe corrections interpolated) and ``map_ba`` (then batch BA over the
     map's keyframes and points; left out when BA fails). Empty when nothing moved the
-    map's keyframes in this run (no local BA, loop or merge): the loops and keyframes of a loaded map (``--load-map``)
-    belong to another run's frames. After a load only this run's keyframes correct the
-    frames, and ``map_ba`` is left out (the map's keyframes are matched to estimates by
-    frame index, which the loaded ones share with this run's). A re-anchoring (a new map
-    merged into the old one, ``backends/mapping/reanchor.py``) corrects like a loop: the frames of
-    the new map land in the old one's frame."""
+    map's keyframes in this run (no local BA, loop or merge): the loops and keyframes of
+    a loaded map (``--load-map``) belong to another run's frames. After a load only this
+    run's keyframes correct the frames, and ``map_ba`` is left out (the map's keyframes
+    are matched to estimates by frame index, which the loaded ones share with this
+    run's). A re-anchoring (a new map merged into the old one,
+    ``backends/mapping/reanchor.py``) corrects like a loop: the frames of the new map land
+    in the old one's frame."""
     kmap = run.keyframe_map or {}
     moved = kmap.get("loops_closed") or kmap.get("reanchors") or kmap.get("local_bas")
     if run.map_arrays is None or not moved or run.camera is None:

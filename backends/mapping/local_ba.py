@@ -17,9 +17,10 @@ ORB-SLAM's local mapping (Mur-Artal, Montiel and Tardos 2015, sec. VI-D) is the 
   undistorted coordinates (``xy_n``, the map's own triangulation works on them, so the
   lens model does not enter here), sigma ``local_ba.sigma_pixel`` times the ORB pyramid's
   scale to the keypoint's level (ORB-SLAM's weighting: a corner found at level l is
-  located to a pixel of that level) divided by the focal lengths, under Huber's loss (``huber_k`` sigmas); a point also gets a very weak prior at
-  its position (sigma its depth, as the backend's landmarks: ``backends/smoother/graph.py``)
-  so that a point seen along nearly one ray does not make the system singular;
+  located to a pixel of that level) divided by the focal lengths, under Huber's loss
+  (``huber_k`` sigmas); a point also gets a very weak prior at its position (sigma its
+  depth, as the backend's landmarks: ``backends/smoother/graph.py``) so that a point seen
+  along nearly one ray does not make the system singular;
 - the budget: at most ``local_ba.iterations`` Levenberg-Marquardt iterations and, when the
   caller gives a deadline (a live map), no iteration started past it. The worker skips the
   adjustment altogether when keyframes wait in its queue (``worker.py``), as ORB-SLAM
