@@ -28,6 +28,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_renamed_flag(parser, "--record", "--out TRAJ.txt (TUM) or --out-bag OUT (rosbag2)")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     parser.add_argument("--poses", type=int, metavar="N", help="stop after N poses")
+    parser.add_argument("--optimised", action="store_true",
+                        help="also take the optimised pose stream (.../pose_optimised: the "
+                             "newest optimised keyframe plus the EKF's motion since): its "
+                             "source and keyframe age on each line, and with --out recorded "
+                             "beside the poses (traj.txt -> traj_optimised.txt)")
     parser.add_argument("--key-prefix", default="monoslam", help="key prefix (default monoslam)")
     add_session_arguments(parser)
 
@@ -44,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = watch(settings_from_args(args), stop, camera=args.camera,
                        key_prefix=args.key_prefix, record=args.out, record_bag=args.out_bag,
-                       duration_s=args.duration, max_poses=args.poses, out=sys.stdout)
+                       duration_s=args.duration, max_poses=args.poses, out=sys.stdout,
+                       optimised=args.optimised)
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)

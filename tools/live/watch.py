@@ -1,6 +1,9 @@
 """``monoslam watch`` as a library function: print a live line per status message (and an
 idle line every 5 s while nothing arrives) and record the streamed trajectory as TUM files
-and/or a rosbag2 (MCAP) recording."""
+and/or a rosbag2 (MCAP) recording. With ``optimised`` it also takes the optimised pose
+stream (``monoslam/<camera>/pose_optimised``: the newest optimised keyframe composed with
+the EKF's motion since), prints its source and keyframe age on each line and records it
+beside the pose (``traj.txt`` -> ``traj_optimised.txt``)."""
 
 from __future__ import annotations
 
@@ -12,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+import numpy as np
 from monoslam.service.client import PoseWatcher, TopicSubscriber
 from monoslam.service.config import ZenohSettings
 from monoslam.service.session import link_summary, open_session
@@ -33,6 +37,8 @@ class WatchResult:
 
     poses: int = 0
     trajectories: dict[str, Trajectory] = field(default_factory=dict)
+    optimised_poses: int = 0
+    optimised_trajectories: dict[str, Trajectory] = field(default_factory=dict)
     last_status: dict[str, dict[str, Any]] = field(default_factory=dict)
     written: list[Path] = field(default_factory=list)
     link: str = ""
@@ -64,6 +70,55 @@ def format_line(status: dict[str, Any] | None, pose: dict[str, Any] | None) -> s
     return ", ".join(parts) if parts else "waiting for the service..."
 
 
+def format_optimised(message: dict[str, Any] | None) -> str:
+    """The optimised pose's part of a live line: position, source, keyframe age."""
+    if not message:
+        return "optimised: none yet"
+    p = message.get("position_w")
+    if not message.get("valid") or p is None:
+        return f"optimised: no pose ({message.get('source')})"
+    age = message.get("keyframe_age_s")
+    when = "" if age is None else f", keyframe {age:.2f} s old"
+    return (f"optimised ({p[0]:+.3f}, {p[1]:+.3f}, {p[2]:+.3f}) from "
+            f"{message.get('source')}{when}")
+
+
+class OptimisedTrack:
+    """The optimised poses streamed per camera (thread-safe: zenoh's callback thread
+    adds, the watch reads)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._rows: dict[str, list[tuple[float, list[float], list[float]]]] = {}
+        self._last: dict[str, dict[str, Any]] = {}
+        self.count = 0
+
+    def add(self, name: str, message: dict[str, Any]) -> None:
+        with self._lock:
+            self.count += 1
+            self._last[name] = message
+            p, q = message.get("position_w"), message.get("q_wc_wxyz")
+            if message.get("valid") and p is not None and q is not None:
+                self._rows.setdefault(name, []).append(
+                    (float(message.get("stamp_s", 0.0)), list(p), list(q)))
+
+    def last(self, name: str) -> dict[str, Any] | None:
+        with self._lock:
+            return self._last.get(name)
+
+    def trajectories(self) -> dict[str, Trajectory]:
+        with self._lock:
+            return {name: Trajectory(np.array([r[0] for r in rows]),
+                                     np.array([r[1] for r in rows]).reshape(-1, 3),
+                                     np.array([r[2] for r in rows]).reshape(-1, 4))
+                    for name, rows in self._rows.items()}
+
+
+def optimised_path(path: Path) -> Path:
+    """Where the optimised trajectory of a ``--out`` file goes (traj.txt -> traj_optimised.txt)."""
+    return path.with_name(f"{path.stem}_optimised{path.suffix}")
+
+
 def idle_line(key: str, waited_s: float, link: str) -> str:
     """The line printed while nothing has arrived."""
     return f"watch: nothing received on {key} for {waited_s:.0f} s ({link})"
@@ -73,7 +128,7 @@ def watch(settings: ZenohSettings, stop: threading.Event, *, camera: str = "*",
           key_prefix: str = "monoslam", record: str | None = None,
           record_bag: str | None = None, duration_s: float | None = None,
           max_poses: int | None = None, out: TextIO | None = None,
-          idle_period_s: float = IDLE_LINE_PERIOD_S) -> WatchResult:
+          idle_period_s: float = IDLE_LINE_PERIOD_S, optimised: bool = False) -> WatchResult:
     """Watch until ``stop``, ``duration_s`` or ``max_poses``; one line per status message
     (and per second of poses when the service sends no status) is written to ``out``,
     and while nothing at all arrives an idle line every ``idle_period_s``.
@@ -83,6 +138,7 @@ def watch(settings: ZenohSettings, stop: threading.Event, *, camera: str = "*",
         record_bag: rosbag2 folder written as the messages arrive (pose, map, status,
             backend snapshots; see :mod:`monoslam.tools.io.rosbag_record`); discarded,
             nothing left at the path, when no pose arrived or the watch fails.
+        optimised: also take ``.../pose_optimised`` (module docstring).
     """
     result = WatchResult()
     lock = threading.Lock()
@@ -106,6 +162,16 @@ def watch(settings: ZenohSettings, stop: threading.Event, *, camera: str = "*",
 
     holder: list[PoseWatcher] = []
     idle_print_s: dict[str, float] = {}
+    track = OptimisedTrack()
+
+    def on_optimised(_topic: str, name: str | None, payload: bytes, _received_ns: int) -> None:
+        received.set()
+        try:
+            message = json.loads(payload)
+        except ValueError:
+            return
+        if name is not None and isinstance(message, dict):
+            track.add(name, message)
 
     def on_status(m: dict[str, Any]) -> None:
         received.set()
@@ -119,7 +185,10 @@ def watch(settings: ZenohSettings, stop: threading.Event, *, camera: str = "*",
             if now - idle_print_s.get(name, -1e9) < IDLE_LINE_PERIOD_S:
                 return
             idle_print_s[name] = now
-        print(format_line(m, holder[0].last_pose(name)), file=out, flush=True)
+        line = format_line(m, holder[0].last_pose(name))
+        if optimised:
+            line += ", " + format_optimised(track.last(name))
+        print(line, file=out, flush=True)
 
     def on_bag_sample(topic: str, name: str | None, payload: bytes, _received_ns: int) -> None:
         received.set()
@@ -145,8 +214,11 @@ def watch(settings: ZenohSettings, stop: threading.Event, *, camera: str = "*",
             holder.append(watcher)
             extra = (TopicSubscriber(session, BAG_TOPICS, on_bag_sample, camera, key_prefix)
                      if recorder is not None else None)
+            optimised_sub = (TopicSubscriber(session, ("pose_optimised",), on_optimised,
+                                             camera, key_prefix) if optimised else None)
             if out is not None:
                 topics = "status, map, backend/trajectory" if extra else "status"
+                topics += ", pose_optimised" if optimised else ""
                 print(f"watch: subscribed to {pose_key} and {topics}", file=out, flush=True)
             t0 = time.monotonic()
             deadline = None if duration_s is None else t0 + duration_s
@@ -167,6 +239,8 @@ def watch(settings: ZenohSettings, stop: threading.Event, *, camera: str = "*",
             finally:
                 if extra is not None:
                     extra.close()
+                if optimised_sub is not None:
+                    optimised_sub.close()
                 watcher.close()
                 result.link = link_summary(session)
             for name in watcher.cameras:
@@ -175,6 +249,8 @@ def watch(settings: ZenohSettings, stop: threading.Event, *, camera: str = "*",
                 if status is not None:
                     result.last_status[name] = status
         result.poses = count[0]
+        result.optimised_poses = track.count
+        result.optimised_trajectories = track.trajectories()
         result.received_any = received.is_set()
         if recorder is not None:
             if result.poses:
@@ -193,4 +269,12 @@ def watch(settings: ZenohSettings, stop: threading.Event, *, camera: str = "*",
             write_tum(path, traj)
             result.written.append(path)
             log.info("camera %s: %d streamed poses recorded to %s", name, len(traj), path)
+        n = len(result.optimised_trajectories)
+        for name, traj in result.optimised_trajectories.items():
+            if not len(traj):
+                continue
+            path = optimised_path(trajectory_path(record, name, n))
+            write_tum(path, traj)
+            result.written.append(path)
+            log.info("camera %s: %d optimised poses recorded to %s", name, len(traj), path)
     return result
