@@ -3,6 +3,7 @@ ground truth of a synthetic scene: known points, known poses, pixel noise, seede
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -19,6 +20,7 @@ from tests.mapworld import inline_config, keyframe_input, smooth_sequence
 
 CAMERA = CameraModel(320, 240, 250.0, 250.0, 160.0, 120.0)
 CONFIG = KeyframeMapConfig(worker="inline")
+LOCAL_BA = dataclasses.replace(CONFIG.local_ba, enabled=True)
 N_KEYFRAMES = 16
 NOISE_PX = 0.4
 
@@ -144,7 +146,7 @@ def test_no_iteration_past_the_deadline_leaves_the_map_as_it_was() -> None:
 
 def test_the_engine_skips_its_local_ba_while_keyframes_wait() -> None:
     seq = smooth_sequence(30, seed=2)
-    engine = MapEngine(seq.camera, inline_config())
+    engine = MapEngine(seq.camera, dataclasses.replace(inline_config(), local_ba=LOCAL_BA))
     frames = list(range(0, 30, 5))
     for i in frames:
         engine.add(keyframe_input(seq, i, seq.pose(i)), busy=i == frames[-1])

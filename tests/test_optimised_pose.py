@@ -111,7 +111,8 @@ def test_the_live_stream_of_an_inline_map_is_causal_and_reproduced_offline() -> 
     base = inline_config()  # a smaller map and BA: the test is about time, not accuracy
     config = dataclasses.replace(
         base, orb=dataclasses.replace(base.orb, features=300),
-        local_ba=dataclasses.replace(base.local_ba, iterations=3, max_points=300))
+        local_ba=dataclasses.replace(base.local_ba, enabled=True, iterations=3,
+                                     max_points=300))
     reloc = KeyframeRelocaliser(seq.camera, config, lossless=True)
     live = []
     run = run_frontend(seq, FrontendConfig(), progress=False, relocaliser=reloc,

@@ -217,20 +217,20 @@ def finish_keyframe_map(run: OfflineRun, relocaliser: Any,
 
 
 def corrected_trajectories(run: OfflineRun) -> dict[str, Trajectory]:
-    """Every started frame corrected by the keyframe map when its optimisations moved it:
-    ``loop`` (the map's keyframe poses after its local BAs, loop corrections and Sim(3)
-    pose graph, keyframe corrections interpolated) and ``map_ba`` (then batch BA over the
-    map's keyframes and points; left out when BA fails). Empty when nothing moved the
-    map's keyframes in this run (no local BA, loop or merge): the loops and keyframes of
-    a loaded map (``--load-map``) belong to another run's frames. After a load only this
-    run's keyframes correct the frames, and ``map_ba`` is left out (the map's keyframes
-    are matched to estimates by frame index, which the loaded ones share with this
-    run's). A re-anchoring (a new map merged into the old one,
-    ``backends/mapping/reanchor.py``) corrects like a loop: the frames of the new map land
-    in the old one's frame."""
+    """Every started frame corrected by the keyframe map when a loop moved it: ``loop``
+    (the map's keyframe poses after its loop corrections, Sim(3) pose graph and local
+    BAs, keyframe corrections interpolated) and ``map_ba`` (then batch BA over the map's
+    keyframes and points; left out when BA fails). Empty when no loop was closed in this
+    run (``monoslam compare --methods loop`` scores the map's keyframes all the same):
+    the loops and keyframes of a loaded map (``--load-map``) belong to another run's
+    frames. After a load only this run's keyframes correct the frames, and ``map_ba`` is
+    left out (the map's keyframes are matched to estimates by frame index, which the
+    loaded ones share with this run's). A re-anchoring (a new map merged into the old
+    one, ``backends/mapping/reanchor.py``) corrects like a loop: the frames of the new map
+    land in the old one's frame."""
     kmap = run.keyframe_map or {}
-    moved = kmap.get("loops_closed") or kmap.get("reanchors") or kmap.get("local_bas")
-    if run.map_arrays is None or not moved or run.camera is None:
+    if (run.map_arrays is None or not (kmap.get("loops_closed") or kmap.get("reanchors"))
+            or run.camera is None):
         return {}
     from monoslam.backends.mapping.offline import bundle_adjusted_poses, corrected_poses
     from monoslam.backends.smoother.config import BackendConfig

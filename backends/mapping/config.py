@@ -130,7 +130,11 @@ class LocalBundleConfig:
     sec. VI-D): the newest keyframe and its most covisible ones move, with the points they
     see; the other keyframes that see those points hold still."""
 
-    enabled: bool = setting(True, doc="refine the newest keyframes and their points")
+    enabled: bool = setting(
+        False, doc="refine the newest keyframes and their points after each keyframe (off: "
+                   "on the rendered sequences the refined keyframes end farther from the "
+                   "truth than the EKF's own poses, and relocalisations in the refined map "
+                   "farther from the EKF's frame; backends/README.md)")
     keyframes: int = setting(10, low=1, high=200,
                              doc="the newest keyframe and up to this many minus one of its "
                                  "most covisible keyframes move")
