@@ -84,20 +84,17 @@ def test_local_ba_brings_noisy_keyframes_towards_the_truth() -> None:
     moving = range(N_KEYFRAMES - 6, N_KEYFRAMES)  # the newest keyframes start off
     start = {k: _perturbed(poses[k], rng, 0.01, 0.3) for k in moving}
     kmap = _map(rng, points, poses, start, point_noise_m=0.01)
-    before_pts = np.mean([np.linalg.norm(p.p_w - points[n]) for n, p in
-                          enumerate(kmap.points.values())])
     result = local_bundle_adjust(kmap, CAMERA, newest, CONFIG.local_ba)
     assert result is not None
     assert set(moving) <= set(result.moved)
     before = float(np.mean([np.linalg.norm(start[k][:3, 3] - poses[k][:3, 3])
                             for k in moving])) * 1e3
     after = _error_mm(kmap, poses, tuple(moving))
-    # measured: 14.5 mm -> 1.7 mm (the floor of 0.4 px noise on 250 points a view)
+    # measured: 14.7 mm -> 4.1 mm (0.4 px on 250 points a view fix a pose to a few mm)
     assert after < 0.3 * before, (before, after)
     for k in result.fixed:  # the rest of the map holds still
         assert np.allclose(kmap.keyframes[k].T_w_c, poses[k], atol=1e-6)
     assert result.error_after < result.error_before
-    assert before_pts > 0
 
 
 def test_a_young_map_fixes_its_two_oldest_keyframes() -> None:
