@@ -91,17 +91,16 @@ def pose_message(
     }
 
 
-def optimised_pose_message(camera: str, estimate: Estimate, optimised: Any, seq: int,
-                           latency_ms: dict[str, float], sent_ns: int) -> dict[str, Any]:
-    """The optimised pose of one frame (``monoslam/<camera>/pose_optimised``): the pose
-    message's fields with the pose replaced by ``optimised``
+def optimised_pose_message(pose: dict[str, Any], optimised: Any) -> dict[str, Any]:
+    """The optimised pose of one frame (``monoslam/<camera>/pose_optimised``): the frame's
+    pose message (:func:`pose_message`) with the pose replaced by ``optimised``
     (``backends/mapping/optimised.OptimisedPose``: the newest optimised keyframe composed
     with the EKF's motion since, in the map's frame), plus ``source`` (``ekf`` while no
     optimised keyframe applies, ``local_ba``, ``loop``, ``reanchor``), ``keyframe_age_s``
     (frame time minus that keyframe's, s; null for ``ekf``), ``keyframe_stamp_s`` and
     ``scale`` (map units per EKF unit). The covariance is the EKF's (null when
     ``source`` is not ``ekf``: the optimisation gives none here)."""
-    message = pose_message(camera, estimate, seq, latency_ms, sent_ns)
+    message = dict(pose)
     T = np.asarray(optimised.T_w_c, dtype=np.float64)
     valid = bool(message["valid"]) and bool(np.all(np.isfinite(T)))
     message.update(

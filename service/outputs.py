@@ -50,8 +50,7 @@ class PoseOutput:
             self._ros2_pose.put(frame, message)
         if self._put_optimised is None or frame.optimised is None:
             return
-        optimised = optimised_pose_message(frame.camera, frame.estimate, frame.optimised,
-                                           frame.seq, frame.latency_ms, frame.sent_ns)
+        optimised = optimised_pose_message(message, frame.optimised)
         self._put_optimised(safe_json(optimised))
         if self._ros2_optimised is not None:
             self._ros2_optimised.put(frame, optimised)
