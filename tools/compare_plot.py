@@ -60,7 +60,8 @@ def plot_compare(result: dict[str, Any], out_png: str | Path, title: str = "") -
     if ax_t.lines:
         ax_t.legend(fontsize=8)
     ax_t.set_title("trajectories, Sim(3)-aligned (top view)")
-    colours = {"ekf": "C0", "isam2": "C1", "batch": "C2", "fixed_lag": "C3"}
+    colours = {"ekf": "C0", "isam2": "C1", "batch": "C2", "fixed_lag": "C3", "loop": "C4",
+               "map_ba": "C5", "live_optimised": "C6", "live_isam2": "C7"}
     shown_methods = [m for m in ALL_METHODS if isinstance(result.get(m), dict)]
     for method in shown_methods:
         r = result.get(method)

@@ -33,9 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sweep", action="store_true",
                         help="repeat over feature budgets and keyframe intervals")
     parser.add_argument("--methods", default="ekf,isam2,batch",
-                        help="comma-separated subset of ekf,isam2,batch,fixed_lag,loop,map_ba "
-                             "(loop: the keyframe map's loop-corrected keyframes; map_ba: batch "
-                             "BA over the map's keyframes and points)")
+                        help="comma-separated subset of ekf,isam2,batch,fixed_lag,loop,map_ba,"
+                             "live_optimised,live_isam2 (loop: the keyframe map's optimised "
+                             "keyframes; map_ba: batch BA over the map's keyframes and points; "
+                             "live_optimised: the causal optimised pose the service streams; "
+                             "live_isam2: each keyframe's pose as iSAM2 had it right after "
+                             "its update, the causal form of isam2)")
     parser.add_argument("--budgets", default="15,25,40",
                         help="feature budgets of --sweep (frontend.map.target_measured)")
     parser.add_argument("--intervals", default="5,10,20",
