@@ -153,6 +153,9 @@ def test_no_subscriber_receives_a_pose_the_service_did_not_publish(port: int) ->
             received: list[bytes] = []
             sub = listener.declare_subscriber("monoslam/*/pose",
                                               lambda s: received.append(s.payload.to_bytes()))
+            optimised: list[bytes] = []
+            sub_opt = listener.declare_subscriber(
+                "monoslam/*/pose_optimised", lambda s: optimised.append(s.payload.to_bytes()))
             watcher = PoseWatcher(listener, "cam0")
             publisher = ImagePublisher(camera, PublishOptions(camera="cam0"), CAMERA)
             assert publisher.wait_for_subscriber(10.0, threading.Event())
@@ -161,10 +164,13 @@ def test_no_subscriber_receives_a_pose_the_service_did_not_publish(port: int) ->
                 for who in (viewer, camera):  # a viewer's and a camera's fake poses
                     who.put("monoslam/cam0/pose", fake)
                     who.put("monoslam/cam1/pose", fake)
+                    who.put("monoslam/cam0/pose_optimised", fake)
                     who.put("0/monoslam/cam0/pose/geometry_msgs::msg::dds_::PoseStamped_/x",
                             fake)
                 _feed(publisher, watcher, "cam0", 1, 1.0 + k)  # the service's own
             assert len(received) >= 3 and fake not in received
+            assert fake not in optimised
+            sub_opt.undeclare()
             sub.undeclare()
             publisher.close()
             watcher.close()

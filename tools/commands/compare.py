@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from monoslam.tools.bag_args import groundtruth_from_args
 from monoslam.tools.compare import ALL_METHODS, compare_dataset, format_table, public
@@ -71,7 +72,9 @@ def run(args: argparse.Namespace) -> int:
         budgets=_ints(args.budgets, "--budgets"),
         intervals=_ints(args.intervals, "--intervals"), methods=methods)
     if args.plot:
-        plot_compare(result, args.plot, title=f"monoslam compare {args.dataset}")
+        # The dataset's name, not its path: plots are shared (and committed in the results).
+        name = Path(args.dataset.rstrip("/")).name
+        plot_compare(result, args.plot, title=f"monoslam compare {name}")
     if args.rerun:
         from monoslam.tools.io.rerun_log.offline import record_comparison
 
