@@ -1,8 +1,9 @@
 """``monoslam bench service``: end-to-end latency, highest sustained rate and memory of the
 live service over loopback zenoh (``monoslam.tools.bench.service_latency``), and instead
 of those several cameras at once (``service_cameras``), faults in a small
-deployment (``service_faults``) or frames faster than it sustains
-(``service_overload``), or the owner of a camera SIGKILLed (``service_takeover``)."""
+deployment (``service_faults``), frames faster than it sustains (``service_overload``),
+the owner of a camera SIGKILLed (``service_takeover``) or the service stopped by a
+terminal's Ctrl-C (``service_stops``)."""
 
 from __future__ import annotations
 
@@ -27,6 +28,7 @@ from monoslam.tools.bench.service_overload import (
     run_overload,
 )
 from monoslam.tools.bench.service_startup import StartupOptions, format_startup, run_startup
+from monoslam.tools.bench.service_stops import StopsOptions, format_stops, run_stops
 from monoslam.tools.bench.service_takeover import (
     TakeoverOptions,
     format_takeover,
@@ -106,6 +108,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "new map, distance to the owner's trajectory)")
     parser.add_argument("--runs", type=int, default=TakeoverOptions().runs,
                         help=f"with --takeover: kills (default {TakeoverOptions().runs})")
+    parser.add_argument("--stops", type=int, metavar="N",
+                        help="instead: SIGINT to serve's process group (a terminal's "
+                             "Ctrl-C) N times: time until every process is gone, exit code, "
+                             "tracebacks in the log")
     parser.add_argument("--overload", action="store_true",
                         help="instead: the highest sustained rate, then a sequence published "
                              "at twice it (poses, drops, tracking losses, re-initialisations, "
@@ -148,6 +154,11 @@ def _faults(args: argparse.Namespace) -> int:
 def _takeover(args: argparse.Namespace) -> int:
     result = run_takeover(TakeoverOptions(runs=args.runs))
     return _report(format_takeover(result), asdict(result), args.json)
+
+
+def _stops(args: argparse.Namespace) -> int:
+    result = run_stops(StopsOptions(stops=args.stops))
+    return _report(format_stops(result), asdict(result), args.json)
 
 
 def _startup(args: argparse.Namespace) -> int:
@@ -269,6 +280,7 @@ def _viewer_on_off(args: argparse.Namespace) -> int:
 MODES: tuple[tuple[str, Callable[[argparse.Namespace], int]], ...] = (
     ("faults", _faults),
     ("takeover", _takeover),
+    ("stops", _stops),
     ("startup", _startup),
     ("cameras", _cameras),
     ("overload", _overload),
