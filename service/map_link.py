@@ -282,6 +282,14 @@ class MappedFrontend:
         return int(self.frontend.n_relocalisations)
 
     # ------------------------------------------------------------------ map
+    def reload_map(self, arrays: dict[str, np.ndarray], path: str) -> None:
+        """Replace the map held by the running map worker by ``arrays`` (loaded from
+        ``path`` with ``files.load_map``). Under this object's lock: the status thread's
+        round trips to the map worker would otherwise take this call's reply."""
+        with self._lock:
+            self.relocaliser.load(arrays)
+        self.loaded = path
+
     def refresh(self, timeout_s: float | None = None) -> dict[str, Any]:
         """Fetch the map's counters now (a round trip to its worker; with ``timeout_s``,
         at most that long, else the counters as they were)."""

@@ -69,28 +69,19 @@ def reload_map(frontend: Any, path: str, camera: CameraModel) -> bool:
     """Load the map file ``path`` into a prepared :class:`~monoslam.service.map_link.
     MappedFrontend`'s running map worker (it replaces the map it holds). True when
     loaded; False (logged) for a file that cannot be, the front end then keeps the map it
-    had. Reaches into ``KeyframeRelocaliser``'s load bookkeeping (``_engine``,
-    ``_n_loaded``, ``_first_run_kf_id``) and ``MappedFrontend._lock``: neither has a
-    public reload."""
+    had."""
     from monoslam.backends.mapping.files import load_map
 
-    relocaliser = frontend.relocaliser
     t0 = time.perf_counter()
     try:
         arrays = load_map(path, camera)
-        # under the front end's lock: its status thread's calls to the map worker and
-        # this one would otherwise take each other's replies
-        with frontend._lock:
-            relocaliser._engine.load(arrays)
+        frontend.reload_map(arrays, path)
     except Exception as exc:  # a bad or half-replaced file: keep the prepared map
         log.error("standby: keyframe map %s not reloaded: %s: %s", path,
                   type(exc).__name__, exc)
         return False
     log.info("standby: keyframe map reloaded from %s (%d keyframes, %.0f ms)", path,
              len(arrays["kf_id"]), (time.perf_counter() - t0) * 1e3)
-    relocaliser._n_loaded = len(arrays["kf_id"])
-    relocaliser._first_run_kf_id = 1 + int(max(arrays["kf_id"], default=-1))
-    frontend.loaded = path
     return True
 
 

@@ -85,10 +85,15 @@ class KeyframeRelocaliser:
         # the summary's observe_ms_* cover the last OBSERVE_SAMPLES frames.
         self.observe_ms: deque[float] = deque(maxlen=OBSERVE_SAMPLES)
         if map_file is not None:
-            arrays = load_map(map_file, camera)
-            self._engine.load(arrays)
-            self._n_loaded = len(arrays["kf_id"])
-            self._first_run_kf_id = 1 + int(max(arrays["kf_id"], default=-1))
+            self.load(load_map(map_file, camera))
+
+    def load(self, arrays: dict[str, np.ndarray]) -> None:
+        """Replace the map the engine holds by a saved one (``files.load_map``'s arrays):
+        at start-up, or later in a running worker (a standby taking a newer file).
+        Keyframes of this run are numbered after the loaded ones."""
+        self._engine.load(arrays)
+        self._n_loaded = len(arrays["kf_id"])
+        self._first_run_kf_id = 1 + int(max(arrays["kf_id"], default=-1))
 
     @property
     def mode(self) -> str:
