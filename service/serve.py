@@ -60,7 +60,8 @@ def serve(
     preloaded.update(calibrations or {})
     calibrations = preloaded
     if effective_config:
-        log.info("effective configuration:\n%s", effective_config.rstrip())
+        # at DEBUG (-v): the whole YAML drowns the start-up lines; --print-config shows it
+        log.debug("effective configuration:\n%s", effective_config.rstrip())
     with threadpool_limits(limits=1), open_session(settings) as session:
         log.info("zenoh session %s: mode %s, listen %s, connect %s, multicast %s",
                  session.zid(), settings.mode, list(settings.listen), list(settings.connect),
