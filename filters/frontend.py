@@ -673,21 +673,30 @@ class Frontend:
                             np.eye(6) * 1e6, np.zeros(3), np.zeros(3),
                             health, (), timing, False)
         x_v = state.x_v
-        rows = frame.row_of() if frame is not None else {}
         points, covs_w, kinds = map_points(state)
         reports = []
-        for slot, p_w, cov, kind in zip(state.slots(), points, covs_w, kinds):
-            r = rows.get(slot.feature_id)
-            if r is not None and frame is not None and frame.pred.visible[r]:
-                res = frame.search
-                reports.append(FeatureReport(
-                    slot.feature_id, p_w, cov, kind,
-                    uv_predicted=frame.pred.uv_px[r].copy(), S=frame.S[r].copy(),
-                    uv_measured=res.uv_px[r].copy() if res.found[r] else None,
-                    matched=bool(frame.accepted[r]), searched=bool(res.searched[r]),
-                ))
-            else:
-                reports.append(FeatureReport(slot.feature_id, p_w, cov, kind))
+        if frame is None:
+            reports = [FeatureReport(slot.feature_id, p_w, cov, kind) for slot, p_w, cov, kind
+                       in zip(state.slots(), points, covs_w, kinds)]
+        else:
+            ids = np.asarray(frame.pred.feature_ids).tolist()
+            rows = dict(zip(ids, range(len(ids))))  # frame.row_of(), from Python ints
+            res = frame.search
+            # one copy of each per-row array (the reports' rows are views of these, not of
+            # the working set), and Python bools once
+            uv_pred, S, uv_meas = frame.pred.uv_px.copy(), frame.S.copy(), res.uv_px.copy()
+            visible, found = frame.pred.visible.tolist(), res.found.tolist()
+            accepted, searched = frame.accepted.tolist(), res.searched.tolist()
+            for slot, p_w, cov, kind in zip(state.slots(), points, covs_w, kinds):
+                r = rows.get(slot.feature_id)
+                if r is not None and visible[r]:
+                    reports.append(FeatureReport(
+                        slot.feature_id, p_w, cov, kind, uv_predicted=uv_pred[r], S=S[r],
+                        uv_measured=uv_meas[r] if found[r] else None,
+                        matched=bool(accepted[r]), searched=bool(searched[r]),
+                    ))
+                else:
+                    reports.append(FeatureReport(slot.feature_id, p_w, cov, kind))
         return Estimate(
             timestamp=timestamp_s,
             frame_index=frame_index,

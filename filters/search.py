@@ -26,8 +26,9 @@ an ellipse (chi2 with 2 dof: 5.99 for 95 % as in Civera's code, 9.0 for Davison'
    ``ambiguity_radius_px`` away scoring within ``ambiguity_margin`` of the best.
 
 The features of a frame are searched together: their windows, the gate masks over the
-concatenated NCC maps, the peaks, the parabolas and the Lucas-Kanade steps are array
-operations over all of them (``_search_windows``, ``_gated_peaks``, ``subpixel``). Per
+concatenated NCC maps, the peaks, the parabolas and the Lucas-Kanade steps run over all of
+them at once (array operations, and compiled loops for the gate masks and peaks,
+``_gated_peaks``, and inside ``subpixel``). Per
 feature there is one cv2.matchTemplate call on its window (the scores stay OpenCV's), and
 the reject_ambiguous option's check. Each step keeps the arithmetic of the per-feature
 form, so the matches are bit-identical to it (``tests/test_search_vectorised.py``).
@@ -40,6 +41,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 from .configuration import setting
 from .gating import gate_fits, gate_half_extents
@@ -163,15 +165,56 @@ def _ncc_maps(gray: np.ndarray, win: _Windows, templates: Sequence[np.ndarray | 
     return np.concatenate(maps) if maps else np.zeros(0, dtype=np.float32)
 
 
+@njit(cache=True, nogil=True)
+def _gated_peaks_kernel(ncc: np.ndarray, rows: np.ndarray, ex0: np.ndarray, ey0: np.ndarray,
+                        width: np.ndarray, height: np.ndarray, offset: np.ndarray,
+                        uv_pred: np.ndarray, ia: np.ndarray, ib: np.ndarray, ic: np.ndarray,
+                        gate_chi2: float, masked: np.ndarray, peak: np.ndarray) -> None:
+    """Fills ``masked`` (E,) and ``peak`` (K,) of :func:`_gated_peaks`, one window after
+    the other in row-major order (no fast-math: every product and sum is rounded as the
+    numpy expression's, in the same order)."""
+    neg_inf = np.float32(-np.inf)
+    for k in range(rows.size):
+        f = rows[k]
+        w, h, start = width[k], height[k], offset[k]
+        u, v = uv_pred[f, 0], uv_pred[f, 1]
+        best = neg_inf
+        best_at = 0
+        nan_seen = False
+        for i in range(h):
+            dy = float(ey0[k] + i) - v
+            t_y = ic[f] * dy * dy
+            for j in range(w):
+                dx = float(ex0[k] + j) - u
+                t_x = ia[f] * dx * dx
+                b_x = 2.0 * ib[f] * dx
+                maha2 = t_x + b_x * dy
+                maha2 = maha2 + t_y
+                e = i * w + j
+                value = ncc[start + e] if maha2 <= gate_chi2 else neg_inf
+                masked[start + e] = value
+                # np.argmax: the first maximum, or the first NaN when there is one
+                if nan_seen:
+                    continue
+                if value != value:
+                    best_at = e
+                    nan_seen = True
+                elif e == 0 or value > best:
+                    best = value
+                    best_at = e
+        peak[k] = start + best_at
+
+
 def _gated_peaks(ncc: np.ndarray, win: _Windows, uv_pred: np.ndarray, ia: np.ndarray,
                  ib: np.ndarray, ic: np.ndarray, gate_chi2: float
                  ) -> tuple[np.ndarray, np.ndarray]:
     """The gated NCC maps and each window's peak.
 
     A centre d = (x - u, y - v) is inside the gate when
-    ia dx^2 + 2 ib dx dy + ic dy^2 <= gate (S^-1 = [[ia, ib], [ib, ic]]); the terms that
-    depend on x alone or on y alone are computed once per column and row of each window,
-    the product term per centre, each in the order of the expression above.
+    ia dx^2 + 2 ib dx dy + ic dy^2 <= gate (S^-1 = [[ia, ib], [ib, ic]]), evaluated as
+    ((ia dx) dx + ((2 ib) dx) dy) + (ic dy) dy, the per-feature expression's order.
+    A compiled loop over the windows (:func:`_gated_peaks_kernel`): as numpy array
+    operations over all centres it cost a dozen (E,) temporaries per frame.
 
     Args:
         ncc: (E,) float32 concatenated NCC maps of the windows (row-major each).
@@ -183,52 +226,20 @@ def _gated_peaks(ncc: np.ndarray, win: _Windows, uv_pred: np.ndarray, ia: np.nda
         peak: (K,) index into ``masked`` of each window's first maximum in row-major
         order (np.argmax of the window's map).
     """
-    K = win.rows.size
-    w, h = win.width, win.height
-    row_w = np.repeat(w, h)  # (R,) the width of each map row
-    row_win = np.repeat(np.arange(K), h)  # (R,) its window
-    first_row = np.zeros(K, dtype=np.int64)
-    first_row[1:] = np.cumsum(h)[:-1]
-    row_start = np.zeros(row_w.size, dtype=np.int64)  # (R,) each row's start in ncc
-    row_start[1:] = np.cumsum(row_w)[:-1]
-    f = win.rows[row_win]
-    dy = (win.ey0[row_win] + (np.arange(row_w.size) - first_row[row_win])) - uv_pred[f, 1]
-    t_y = ic[f] * dy * dy
-    col_win = np.repeat(np.arange(K), w)  # (X,) the columns of all windows
-    first_col = np.zeros(K, dtype=np.int64)
-    first_col[1:] = np.cumsum(w)[:-1]
-    g = win.rows[col_win]
-    dx = (win.ex0[col_win] + (np.arange(col_win.size) - first_col[col_win])) - uv_pred[g, 0]
-    t_x = ia[g] * dx * dx
-    b_x = 2.0 * ib[g] * dx
-    # per centre, in place (fresh (E,) temporaries cost page faults): t_x + b_x dy + t_y
-    elem_row = np.repeat(np.arange(row_w.size, dtype=np.int32), row_w)  # (E,)
-    col = np.take((first_col[row_win] - row_start).astype(np.int32), elem_row)
-    col += np.arange(ncc.size, dtype=np.int32)
-    maha2 = np.take(t_x, col)
-    term = np.take(b_x, col)
-    term *= np.take(dy, elem_row)
-    maha2 += term
-    maha2 += np.take(t_y, elem_row, out=term)
-    masked = np.where(maha2 <= gate_chi2, ncc, -np.inf)
-    # the first maximum: the first row holding the window's maximum, then its first
-    # maximum in that row
-    row_max = np.maximum.reduceat(masked, row_start)
-    win_max = np.maximum.reduceat(row_max, first_row)
-    peak = np.empty(K, dtype=np.int64)
-    nan = np.isnan(win_max)  # np.argmax stops at a NaN: those windows one by one
-    for k in np.flatnonzero(nan).tolist():
-        start = row_start[first_row[k]]
-        peak[k] = start + int(np.argmax(masked[start:start + w[k] * h[k]]))
-    hit = np.flatnonzero((row_max == win_max[row_win]) & ~nan[row_win])
-    leading = np.ones(hit.size, dtype=bool)
-    leading[1:] = row_win[hit[1:]] != row_win[hit[:-1]]
-    best_row = hit[leading]
-    span = np.arange(int(w.max()))
-    idx = row_start[best_row][:, None] + span[None, :]
-    inside = span[None, :] < row_w[best_row][:, None]
-    values = np.where(inside, masked[np.where(inside, idx, 0)], -np.inf)
-    peak[row_win[best_row]] = row_start[best_row] + np.argmax(values, axis=1)
+    masked = np.empty(ncc.size, dtype=np.float32)
+    peak = np.empty(win.rows.size, dtype=np.int64)
+    _gated_peaks_kernel(np.ascontiguousarray(ncc, dtype=np.float32),
+                        np.ascontiguousarray(win.rows, dtype=np.int64),
+                        np.ascontiguousarray(win.ex0, dtype=np.int64),
+                        np.ascontiguousarray(win.ey0, dtype=np.int64),
+                        np.ascontiguousarray(win.width, dtype=np.int64),
+                        np.ascontiguousarray(win.height, dtype=np.int64),
+                        np.ascontiguousarray(win.offset, dtype=np.int64),
+                        np.ascontiguousarray(uv_pred, dtype=np.float64),
+                        np.ascontiguousarray(ia, dtype=np.float64),
+                        np.ascontiguousarray(ib, dtype=np.float64),
+                        np.ascontiguousarray(ic, dtype=np.float64),
+                        float(gate_chi2), masked, peak)
     return masked, peak
 
 

@@ -15,7 +15,10 @@ the bilinear windows are those of ``cv2.getRectSubPix`` (:func:`bilinear_windows
 DECOMP_CHOLESKY)`` (:func:`cholesky_inverses`), and the matrix products are numpy's
 stacked ``matmul``, which makes the same BLAS call per feature as the 2-d product. So
 the refined pixels are bit-identical to a per-feature loop over OpenCV calls
-(``tests/test_search_vectorised.py`` keeps that loop as the reference).
+(``tests/test_search_vectorised.py`` keeps that loop as the reference). The bilinear
+sampling and the Cholesky recurrence are numba kernels (compiled without fast-math, so
+each product and sum is rounded as written): as numpy operations over the batch they
+were dozens of small array operations per frame.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import math
 
 import cv2
 import numpy as np
+from numba import njit
 
 _F32_ONE = np.float32(1.0)
 
@@ -63,21 +67,42 @@ def bilinear_windows(gray: np.ndarray, centres_uv: np.ndarray, side: int) -> np.
     w01 = a * (_F32_ONE - b)
     w10 = (_F32_ONE - a) * b
     w11 = a * b
-    ix = base[:, 0].astype(np.intp)
-    iy = base[:, 1].astype(np.intp)
-    r = np.arange(side + 1)
-    block = gray[iy[:, None, None] + r[None, :, None],
-                 ix[:, None, None] + r[None, None, :]].astype(np.float32)
-    top = (w00[:, None, None] * block[:, :-1, :-1] + w01[:, None, None] * block[:, :-1, 1:])
-    bottom = (w10[:, None, None] * block[:, 1:, :-1] + w11[:, None, None] * block[:, 1:, 1:])
-    return np.asarray(top + bottom)
+    ix = base[:, 0].astype(np.int64)
+    iy = base[:, 1].astype(np.int64)
+    h_img, w_img = gray.shape[:2]
+    if c.shape[0] and (ix.min() < 0 or iy.min() < 0 or ix.max() + side >= w_img
+                       or iy.max() + side >= h_img):
+        raise ValueError("bilinear_windows: a window reaches outside the image")
+    out = np.empty((c.shape[0], side, side), dtype=np.float32)
+    _bilinear_kernel(np.ascontiguousarray(gray), ix, iy, w00, w01, w10, w11, out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _bilinear_kernel(gray: np.ndarray, ix: np.ndarray, iy: np.ndarray, w00: np.ndarray,
+                     w01: np.ndarray, w10: np.ndarray, w11: np.ndarray,
+                     out: np.ndarray) -> None:
+    """out[k, y, x] = (w00 p00 + w01 p01) + (w10 p10 + w11 p11) in float32 (the pixels
+    of ``gray`` (H, W) uint8 at (iy + y, ix + x) and its right, lower and lower-right
+    neighbours), for the (K,) corners and weights of :func:`bilinear_windows`."""
+    side = out.shape[1]
+    for k in range(out.shape[0]):
+        a00, a01, a10, a11 = w00[k], w01[k], w10[k], w11[k]
+        for y in range(side):
+            r0 = iy[k] + y
+            for x in range(side):
+                c0 = ix[k] + x
+                top = a00 * np.float32(gray[r0, c0]) + a01 * np.float32(gray[r0, c0 + 1])
+                bottom = (a10 * np.float32(gray[r0 + 1, c0])
+                          + a11 * np.float32(gray[r0 + 1, c0 + 1]))
+                out[k, y, x] = top + bottom
 
 
 def cholesky_inverses(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Inverses of (K, m, m) symmetric positive definite matrices by the Cholesky
     recurrence of OpenCV's ``invert(..., DECOMP_CHOLESKY)`` for small matrices (L with
     reciprocal diagonal, then the forward and back substitutions against I, each sum
-    accumulated in the same order), vectorised over K.
+    accumulated in the same order), one compiled loop over K (:func:`_cholesky_kernel`).
 
     Returns:
         ok: (K,) bool, False where a pivot fell below float64 epsilon (OpenCV returns 0);
@@ -86,33 +111,47 @@ def cholesky_inverses(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     L = np.array(A, dtype=np.float64)
     K, m, _ = L.shape
     ok = np.ones(K, dtype=bool)
-    eps = np.finfo(np.float64).eps
-    for i in range(m):
-        for j in range(i):
-            s = L[:, i, j].copy()
-            for k in range(j):
-                s -= L[:, i, k] * L[:, j, k]
-            L[:, i, j] = s * L[:, j, j]
-        s = L[:, i, i].copy()
-        for k in range(i):
-            t = L[:, i, k]
-            s -= t * t
-        ok &= ~(s < eps)
-        L[:, i, i] = 1.0 / np.sqrt(np.where(ok, s, 1.0))
-    X = np.broadcast_to(np.eye(m), (K, m, m)).copy()
-    for i in range(m):  # L y = I
-        for j in range(m):
-            s = X[:, i, j].copy()
-            for k in range(i):
-                s -= L[:, i, k] * X[:, k, j]
-            X[:, i, j] = s * L[:, i, i]
-    for i in range(m - 1, -1, -1):  # L^T x = y
-        for j in range(m):
-            s = X[:, i, j].copy()
-            for k in range(m - 1, i, -1):
-                s -= L[:, k, i] * X[:, k, j]
-            X[:, i, j] = s * L[:, i, i]
+    X = np.empty((K, m, m))
+    _cholesky_kernel(L, ok, X)
     return ok, X
+
+
+@njit(cache=True, nogil=True)
+def _cholesky_kernel(L: np.ndarray, ok: np.ndarray, X: np.ndarray) -> None:
+    """Factorise each L[k] in place (lower triangle, reciprocal diagonal), set ok[k] and
+    X[k] = L[k]^-T L[k]^-1 (every sum in OpenCV's order; no fast-math)."""
+    eps = np.finfo(np.float64).eps
+    K, m = L.shape[0], L.shape[1]
+    for q in range(K):
+        good = True
+        for i in range(m):
+            for j in range(i):
+                s = L[q, i, j]
+                for k in range(j):
+                    s -= L[q, i, k] * L[q, j, k]
+                L[q, i, j] = s * L[q, j, j]
+            s = L[q, i, i]
+            for k in range(i):
+                t = L[q, i, k]
+                s -= t * t
+            if s < eps:
+                good = False
+            if not good:  # as np.where(ok, s, 1.0) once a pivot failed
+                s = 1.0
+            L[q, i, i] = 1.0 / np.sqrt(s)
+        ok[q] = good
+        for i in range(m):  # L y = I
+            for j in range(m):
+                s = 1.0 if i == j else 0.0
+                for k in range(i):
+                    s -= L[q, i, k] * X[q, k, j]
+                X[q, i, j] = s * L[q, i, i]
+        for i in range(m - 1, -1, -1):  # L^T x = y
+            for j in range(m):
+                s = X[q, i, j]
+                for k in range(m - 1, i, -1):
+                    s -= L[q, k, i] * X[q, k, j]
+                X[q, i, j] = s * L[q, i, i]
 
 
 def _lk_pseudo_inverses(templates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
