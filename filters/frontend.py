@@ -75,6 +75,7 @@ from .recovery import (
 )
 from .rejection import make_rejection, reject_and_update
 from .relocalisation import Relocalisation, Relocaliser
+from .search import compile_kernels
 from .start_map import kinds_count, start_store
 from .state import CAMERA_DIM, FeatureKind, FilterState
 from .target import TargetSpec, detect_target
@@ -140,6 +141,7 @@ class Frontend:
         # caller's frame label -> T_w_c (4, 4) of the frames before a multi-view start,
         # from its reconstruction (their Estimates were given while it was not known)
         self.start_poses: dict[int, np.ndarray] = {}
+        compile_kernels()  # once per process; microseconds after that
         self.reset()
 
     @property

@@ -371,3 +371,14 @@ def refine_translation_lk(
                                     np.asarray(uv0_px, dtype=np.float64).reshape(1, 2),
                                     iterations, max_shift_px)
     return uv[0] if ok[0] else None
+
+
+def compile_kernels() -> None:
+    """Load (or compile) the search's numba kernels now, on a tiny input: the first call
+    of a kernel in a process costs a few hundred ms (numba's start-up and the cache
+    load), which belongs to the front end's construction, not to its first frame."""
+    rng = np.random.default_rng(0)
+    gray = rng.integers(0, 256, (24, 24), dtype=np.uint8)
+    template = gray[6:13, 6:13].astype(np.float32)
+    active_search(gray, np.array([[9.0, 9.0]]), np.eye(2)[None] * 2.0, [template],
+                  SearchConfig(min_ncc=-1.0))
