@@ -219,11 +219,14 @@ class FeatureStore:
                      accepted: np.ndarray, uv_px: np.ndarray, frame: int) -> None:
         """Count one frame's outcome for (N,) features: searched (N,) bool, accepted (N,)
         bool at (N, 2) pixels, in processed frame ``frame``."""
-        for row, fid in enumerate(feature_ids):
-            rec = self._records[int(fid)]
-            if searched[row]:
+        # Python ints and bools once (indexing numpy arrays element by element is slow)
+        was_searched = np.asarray(searched, dtype=bool).tolist()
+        was_accepted = np.asarray(accepted, dtype=bool).tolist()
+        for row, fid in enumerate(np.asarray(feature_ids).tolist()):
+            rec = self._records[fid]
+            if was_searched[row]:
                 rec.attempts += 1
-            if accepted[row]:
+            if was_accepted[row]:
                 rec.matches += 1
                 rec.last_seen_frame = frame
                 rec.last_uv_px = uv_px[row].copy()

@@ -259,7 +259,8 @@ def manage_map(store: FeatureStore, frame: FrameFeatures, gray: np.ndarray,
     n_add = n_features_to_add(n_measured, len(store), cfg)
     wanted = cfg.target_measured - n_measured
     if wanted > n_add and len(store) >= cfg.max_features:
-        in_view = {int(fid) for fid, v in zip(frame.pred.feature_ids, frame.pred.visible) if v}
+        in_view = {fid for fid, v in zip(np.asarray(frame.pred.feature_ids).tolist(),
+                                         np.asarray(frame.pred.visible).tolist()) if v}
         store.remove(features_to_evict(store.records, wanted - n_add, frame_no, cfg, in_view))
         n_add = n_features_to_add(n_measured, len(store), cfg)
     if store.delayed is not None:
