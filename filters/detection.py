@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 from .configuration import ConfigError, setting
 
@@ -152,27 +153,96 @@ def _region_corners(
     # Non-maximum suppression: a corner is the maximum of its (2r+1)^2 neighbourhood
     kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
     dil = cv2.dilate(resp_full, kernel)[y0 - py0:y1 - py0, x0 - px0:x1 - px0]
-    ys, xs = np.nonzero((resp >= dil) & (resp > config.min_response))
-    if ys.size == 0:
-        return []
-    cand = np.stack([xs + x0, ys + y0], axis=1).astype(np.float64)
-    scores = resp[ys, xs]
-    # drop every candidate too close to a current feature at once (vectorised)
-    near = _near_mask(cand, avoid_uv_px, config.min_distance_px)
-    cand, scores = cand[~near], scores[~near]
-    order = np.argsort(-scores, kind="stable")
-    spacing2 = config.min_spacing_px**2
-    out: list[tuple[float, np.ndarray]] = []
     taken = np.array(taken_uv_px, dtype=np.float64).reshape(-1, 2)
-    for k in order:
-        uv = cand[k]
-        if _min_sq_distance(uv, taken) < spacing2:
+    radius = config.min_distance_px
+    use_avoid = avoid_uv_px.shape[0] > 0 and radius > 0
+    uv = np.empty((max(n_max, 0), 2))
+    score = np.empty(max(n_max, 0), dtype=np.float32)
+    n = _pick_corners(np.ascontiguousarray(resp, dtype=np.float32),
+                      np.ascontiguousarray(dil, dtype=np.float32), x0, y0,
+                      # compared in float32, as numpy compares a float32 array with a
+                      # Python float
+                      np.float32(config.min_response),
+                      np.ascontiguousarray(avoid_uv_px, dtype=np.float64).reshape(-1, 2),
+                      use_avoid, float(radius**2), taken, float(config.min_spacing_px**2),
+                      uv, score)
+    return [(float(score[k]), uv[k].copy()) for k in range(n)]
+
+
+@njit(cache=True, nogil=True)
+def _pick_corners(resp: np.ndarray, dil: np.ndarray, x0: int, y0: int,
+                  min_response: np.float32, avoid: np.ndarray, use_avoid: bool,
+                  radius2: float, taken: np.ndarray, spacing2: float, uv_out: np.ndarray,
+                  score_out: np.ndarray) -> int:
+    """The corners of one region from its response ``resp`` (h, w) and its dilation
+    ``dil`` (the box's part), box corner (x0, y0) px: the local maxima above
+    ``min_response`` (row-major), without those within ``radius2`` (squared) of an
+    ``avoid`` (M, 2) point, strongest first (a stable sort: ties keep the row-major
+    order), each kept when farther than ``spacing2`` (squared) from every ``taken``
+    (T, 2) corner and every corner kept before it; at most len(uv_out) of them. Writes
+    uv_out (K, 2) and score_out (K,) and returns how many. The squared distances are
+    du * du + dv * dv, as the numpy forms computed them."""
+    h, w = resp.shape
+    n_cand = 0
+    cand = np.empty((h * w, 2))
+    scores = np.empty(h * w, dtype=np.float32)
+    for y in range(h):
+        for x in range(w):
+            value = resp[y, x]
+            if not (value >= dil[y, x] and value > min_response):
+                continue
+            u, v = float(x + x0), float(y + y0)
+            near = False
+            if use_avoid:
+                for a in range(avoid.shape[0]):
+                    du = u - avoid[a, 0]
+                    dv = v - avoid[a, 1]
+                    if du * du + dv * dv < radius2:
+                        near = True
+                        break
+            if near:
+                continue
+            cand[n_cand, 0] = u
+            cand[n_cand, 1] = v
+            scores[n_cand] = value
+            n_cand += 1
+    if uv_out.shape[0] == 0:
+        return 0
+    order = np.argsort(-scores[:n_cand], kind="mergesort")
+    n_out = 0
+    for c in order:
+        u, v = cand[c, 0], cand[c, 1]
+        close = False
+        for t in range(taken.shape[0]):
+            du = taken[t, 0] - u
+            dv = taken[t, 1] - v
+            if du * du + dv * dv < spacing2:
+                close = True
+                break
+        if not close:
+            for t in range(n_out):
+                du = uv_out[t, 0] - u
+                dv = uv_out[t, 1] - v
+                if du * du + dv * dv < spacing2:
+                    close = True
+                    break
+        if close:
             continue
-        out.append((float(scores[k]), uv))
-        taken = np.vstack([taken, uv])
-        if len(out) >= n_max:
+        uv_out[n_out, 0] = u
+        uv_out[n_out, 1] = v
+        score_out[n_out] = scores[c]
+        n_out += 1
+        if n_out >= uv_out.shape[0]:
             break
-    return out
+    return n_out
+
+
+def compile_kernels() -> None:
+    """Load (or compile) the detection's numba kernel now, on a tiny image (see
+    ``search.compile_kernels``)."""
+    rng = np.random.default_rng(0)
+    gray = rng.integers(0, 256, (48, 48), dtype=np.uint8)
+    _region_corners(gray, (16, 16, 32, 32), np.zeros((1, 2)), [], 1, DetectionConfig())
 
 
 def _contains_any(box: tuple[int, int, int, int], points: np.ndarray) -> bool:

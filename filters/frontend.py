@@ -52,6 +52,7 @@ from .camera import CameraModel
 from .change_of_frame import transform_pose
 from .config import FrontendConfig
 from .delayed_init import DelayedInitialiser
+from .detection import compile_kernels as compile_detection_kernels
 from .estimate import Estimate, FeatureReport, TrackingState
 from .features import FeatureStore
 from .first_motion import first_motion, measured_interval_motion, velocity_prior
@@ -75,7 +76,7 @@ from .recovery import (
 )
 from .rejection import make_rejection, reject_and_update
 from .relocalisation import Relocalisation, Relocaliser
-from .search import compile_kernels
+from .search import compile_kernels as compile_search_kernels
 from .start_map import kinds_count, start_store
 from .state import CAMERA_DIM, FeatureKind, FilterState
 from .target import TargetSpec, detect_target
@@ -141,7 +142,10 @@ class Frontend:
         # caller's frame label -> T_w_c (4, 4) of the frames before a multi-view start,
         # from its reconstruction (their Estimates were given while it was not known)
         self.start_poses: dict[int, np.ndarray] = {}
-        compile_kernels()  # once per process; microseconds after that
+        # numba's kernels: loaded once per process (microseconds after that), here rather
+        # than on the first frame
+        compile_search_kernels()
+        compile_detection_kernels()
         self.reset()
 
     @property
