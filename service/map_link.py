@@ -3,6 +3,7 @@
     frontend = MappedFrontend.open(camera_model, frontend_config, map_config,
                                    map_file="maps/cam0.npz", save_period_s=1.0, seed=0)
     frontend.process(gray, t_s, seq)    # the EKF; the map is fed and queried from it
+    frontend.optimised_pose(estimate)   # the frame's optimised pose (optimised.py)
     frontend.status_fields()            # relocalisations, loops_closed, keyframe_map {...}
     frontend.close()                    # saves the map, stops its worker process
 
@@ -264,6 +265,12 @@ class MappedFrontend:
         estimate: Estimate = self.frontend.process(gray, timestamp_s, frame_index)
         return estimate
 
+    def optimised_pose(self, estimate: Estimate) -> Any:
+        """The optimised pose of the frame just processed
+        (``backends/mapping/optimised.OptimisedPose``), from the keyframe poses the map
+        worker had sent back by the time the front end observed it; never waits."""
+        return self.relocaliser.optimised_pose(estimate)
+
     def reset(self) -> None:
         """Reset the filter; the keyframe map stays, so the next frames relocalise in it
         (same world frame) when they recognise a place, else a new map starts after the
@@ -275,6 +282,14 @@ class MappedFrontend:
         return int(self.frontend.n_relocalisations)
 
     # ------------------------------------------------------------------ map
+    def reload_map(self, arrays: dict[str, np.ndarray], path: str) -> None:
+        """Replace the map held by the running map worker by ``arrays`` (loaded from
+        ``path`` with ``files.load_map``). Under this object's lock: the status thread's
+        round trips to the map worker would otherwise take this call's reply."""
+        with self._lock:
+            self.relocaliser.load(arrays)
+        self.loaded = path
+
     def refresh(self, timeout_s: float | None = None) -> dict[str, Any]:
         """Fetch the map's counters now (a round trip to its worker; with ``timeout_s``,
         at most that long, else the counters as they were)."""

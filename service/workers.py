@@ -39,8 +39,9 @@ from multiprocessing.process import BaseProcess
 from typing import Any
 
 import numpy as np
+from monoslam.backends.orphan_guard import exit_with_parent
 from monoslam.backends.process_logging import configure_process_logging, parent_logging_level
-from monoslam.backends.worker_signals import shield_from_group_signals
+from monoslam.backends.worker_signals import shield_from_group_signals, start_shielded
 from monoslam.filters.camera import CameraModel
 
 from .arrival import ArrivalCounter, CalibrationCache, CalibrationProvider
@@ -51,6 +52,7 @@ from .errors import DropReason
 from .frames import FrontendFactory, RawSample
 from .ingest import LatestSlot
 from .pipeline import CameraPipeline
+from .standby import Standby, map_file_of
 from .status import StreamStats, ThrottledLog
 from .trajectory import Trajectory
 from .warmup import warm_up
@@ -62,8 +64,12 @@ _REQUEST_TIMEOUT_S = 2.0
 STOP_TIMEOUT_S = 1.5
 """A camera's stop, its worker's last frame, sinks and map save included, at most."""
 ORPHAN_EXIT_S = 0.6
-"""A worker whose parent is gone exits this long after noticing it, at the latest (its
-map was saved after its last change already: ``service/map_link.py``)."""
+"""A worker whose parent is gone exits this long after the parent's end, at the latest
+(``backends/orphan_guard.exit_with_parent``), whatever it is doing (warming up, building
+a front end); with a camera it first tries its orderly stop (front end, sinks, its map
+worker told to save and stop). Not shorter: a process that ends while its map worker's
+queue is being written can leave a half message in the pipe, on which the map worker's
+read then blocks for good."""
 
 
 @dataclass(frozen=True)
@@ -130,6 +136,9 @@ def worker_main(conn: Connection, log_level: int = logging.INFO,
 
     shield_from_group_signals()
     configure_process_logging(log_level)
+    # a hard bound, busy or not (warming up, building a front end): the pipe's EOF below
+    # starts the orderly stop, this ends the process if that takes longer
+    exit_with_parent("camera worker", ORPHAN_EXIT_S)
 
     send_lock = threading.Lock()
     parent_gone = threading.Event()
@@ -154,14 +163,33 @@ def worker_main(conn: Connection, log_level: int = logging.INFO,
     gc.collect()
     gc.freeze()  # as in the service process: no full collections over library objects
     send(("ready", os.getpid()))
-    try:
-        first = conn.recv()
-    except (EOFError, OSError):
-        return
-    if first[0] != "job":
-        return
+    standby: Standby | None = None
+    while True:  # until a job: a standby front end may be prepared meanwhile
+        try:
+            if standby is not None and not conn.poll(standby.refresh_s):
+                standby.refresh()  # idle: follow the owner's saves, now and then
+                continue
+            first = conn.recv()
+        except (EOFError, OSError):  # the parent is gone (exit_with_parent bounds this)
+            if standby is not None:
+                standby.close()
+            return
+        if first[0] == "prepare":
+            if standby is not None:
+                standby.close()
+            standby = _prepare(first[1])
+        elif first[0] == "refresh":  # the owner is gone: this camera may come next
+            if standby is not None:
+                standby.claimed(first[1], DecodeLimits(first[2], first[3]))
+        elif first[0] == "job":
+            break
+        else:  # "close": a spare no longer needed
+            _end_children()
+            return
     job: WorkerJob = first[1]
     cfg = job.config
+    frontend = (standby.factory_for(job.camera, job.frontend) if standby is not None
+                else job.frontend)
 
     def put(topic: str, payload: bytes, attachment: bytes | None) -> None:
         send(("put", topic, payload, attachment))
@@ -172,7 +200,7 @@ def worker_main(conn: Connection, log_level: int = logging.INFO,
         calibration = (CameraModel.from_mapping(job.calibration)
                        if job.calibration is not None else None)
         pipeline = CameraPipeline(
-            job.camera, job.frontend,
+            job.camera, frontend,
             limits=DecodeLimits(cfg.max_payload_bytes, cfg.max_image_pixels),
             calibration=calibration, result_handlers=handlers, sinks=sinks,
             **pipeline_settings(cfg))
@@ -184,8 +212,7 @@ def worker_main(conn: Connection, log_level: int = logging.INFO,
                 except (EOFError, OSError):  # the parent is gone (killed, crashed)
                     log.warning("camera %s: the service process is gone; exiting",
                                 job.camera)
-                    _exit_after(ORPHAN_EXIT_S)
-                    break
+                    break  # the orderly stop, cut short by exit_with_parent
                 kind = message[0]
                 if kind == "frame":
                     _, name, n, sample_kind, attachment, received_ns = message
@@ -213,16 +240,44 @@ def worker_main(conn: Connection, log_level: int = logging.INFO,
             pipeline.close(0.5)  # its threads and sinks; the map's last save is bounded too
             if shm is not None:
                 shm.close()
+            killed = _end_children()
             with contextlib.suppress(Exception):
                 send(("closed",))
+            if killed:  # a thread may still wait on the killed child: end here, at once
+                logging.shutdown()
+                os._exit(0)
 
 
-def _exit_after(delay_s: float) -> None:
-    """End this process ``delay_s`` from now, whatever it is doing then (no clean-up: an
-    orphaned worker must not outlive its parent by more)."""
-    timer = threading.Timer(delay_s, os._exit, args=(0,))
-    timer.daemon = True
-    timer.start()
+def _end_children() -> bool:
+    """Kill the child processes still alive after the orderly stop (a keyframe map's
+    worker still starting while its front end was being built, or a standby's): at exit
+    multiprocessing would SIGTERM and then wait for them, and a worker takes SIGTERM as
+    "stop within 1.5 s" (``backends/worker_signals.py``), which would hold up the stop.
+    A map worker that had anything to save was told to save and stop already. True
+    when one was killed."""
+    children = mp.active_children()
+    for child in children:
+        log.info("%s %s still running after the stop; killing it", child.name, child.pid)
+        child.kill()
+        child.join(0.5)
+    return bool(children)
+
+
+def _prepare(job: WorkerJob) -> Standby | None:
+    """The standby front end of ``job``'s camera (:mod:`monoslam.service.standby`), None
+    when it cannot be built (logged: the camera is then built as usual if it comes)."""
+    from threadpoolctl import threadpool_limits
+
+    if job.calibration is None:
+        return None
+    try:
+        with threadpool_limits(limits=1):
+            return Standby(job.camera, job.frontend, CameraModel.from_mapping(job.calibration),
+                           map_file_of(job.frontend), job.config.standby_refresh_s)
+    except Exception as exc:
+        log.warning("camera %s: no standby front end: %s: %s", job.camera,
+                    type(exc).__name__, exc)
+        return None
 
 
 # ---------------------------------------------------------------------------- parent side
@@ -235,9 +290,10 @@ class WorkerHandle:
         self.process: BaseProcess = context.Process(
             target=worker_main, args=(child, parent_logging_level(), warmup_frames),
             name="monoslam-worker", daemon=False)
-        self.process.start()
+        start_shielded(self.process)  # no traceback from a Ctrl-C during its imports
         child.close()
         self.pid = self.process.pid
+        self.standby_for: str | None = None  # the camera it has a front end ready for
 
     def wait_ready(self, timeout_s: float) -> bool:
         """True once the worker has started (its first message)."""
@@ -298,10 +354,58 @@ class WorkerPool:
                     return
                 self._ready.append(handle)
 
-    def take(self) -> WorkerHandle:
-        """A started worker (the spare one if ready, else a new one); refills the spare."""
+    def prepare(self, camera: str, job: WorkerJob) -> bool:
+        """Have a ready spare worker build ``job``'s front end for ``camera`` in advance
+        (:mod:`monoslam.service.standby`: a camera another instance serves, which this
+        one may take over). True when a spare has it (already, or now); False when no
+        spare without a standby of its own is ready."""
         with self._lock:
-            handle = self._ready.pop(0) if self._ready else None
+            if any(h.standby_for == camera for h in self._ready):
+                return True
+            handle = next((h for h in self._ready if h.standby_for is None), None)
+            if handle is None or self._closed:
+                return False
+            try:
+                handle.conn.send(("prepare", job))
+            except (OSError, ValueError):
+                return False
+            handle.standby_for = camera
+            return True
+
+    def refresh(self, camera: str, newest: RawSample | None = None,
+                limits: DecodeLimits | None = None) -> None:
+        """The owner of ``camera`` vanished: its standby (if any) loads the map file
+        again now, while the claim settles, and relocalises ``newest``, the camera's
+        newest frame (decoded within ``limits``)."""
+        lim = limits or DecodeLimits(0, 0)
+        with self._lock:
+            for h in self._ready:
+                if h.standby_for == camera:
+                    with contextlib.suppress(OSError, ValueError):
+                        h.conn.send(("refresh", newest, lim.max_payload_bytes,
+                                     lim.max_image_pixels))
+
+    @property
+    def standbys(self) -> list[str]:
+        """The cameras a ready spare worker has a front end prepared for."""
+        with self._lock:
+            return sorted(h.standby_for for h in self._ready if h.standby_for is not None)
+
+    def _pick(self, camera: str | None) -> WorkerHandle | None:
+        """The ready spare for ``camera``: the one prepared for it, else one prepared for
+        none, else any (its standby is then discarded). The caller holds the lock."""
+        for wanted in (camera, None):
+            for h in self._ready:
+                if h.standby_for == wanted:
+                    self._ready.remove(h)
+                    return h
+        return self._ready.pop(0) if self._ready else None
+
+    def take(self, camera: str | None = None) -> WorkerHandle:
+        """A started worker for ``camera`` (a ready spare, preferably the one prepared for
+        it, else a new one); refills the spares."""
+        with self._lock:
+            handle = self._pick(camera)
             closed = self._closed
         if handle is None:
             if closed:
@@ -411,7 +515,10 @@ class ProcessPipeline:
 
     # ------------------------------------------------------------------ worker
     def _start_worker(self) -> WorkerHandle:
-        handle = self._pool.take()
+        handle = self._pool.take(self.camera)
+        if handle.standby_for == self.camera:
+            log.info("camera %s: taking the worker with its front end prepared",
+                     self.camera)
         model = self._calibration.model
         calibration = model.to_mapping() if model is not None else None
         job = WorkerJob(self._job.camera, self._job.frontend, self._job.config,
