@@ -22,15 +22,16 @@ from monoslam.filters.multiview_start import (
 )
 from monoslam.filters.sim3 import umeyama
 from monoslam.filters.triangulation import points_in_cameras
-from monoslam.tools.io.synth import SynthOptions, generate
+from monoslam.tools.io.synth import SyntheticSequence, SynthOptions, generate
 from skimage import data
 
 FRAMES = 40
 
 
-def start_on(motion: str, seed: int) -> tuple[MultiViewStart | None, np.ndarray]:
-    """Run the initialiser on the rendered sequence until it starts; the start (or None)
-    and the true poses (FRAMES, 4, 4)."""
+def rendered_start(motion: str, seed: int
+                   ) -> tuple[MultiViewStart | None, np.ndarray, SyntheticSequence]:
+    """Run the initialiser on the rendered sequence until it starts; the start (or None),
+    the true poses (FRAMES, 4, 4) and the sequence (its geometry is the truth)."""
     seq = generate(SynthOptions(width=320, height=240, frames=FRAMES, motion=motion,
                                 seed=seed))
     init = MultiViewInitialiser(seq.camera, MultiViewStartConfig(), KltConfig(), 1.0)
@@ -38,8 +39,14 @@ def start_on(motion: str, seed: int) -> tuple[MultiViewStart | None, np.ndarray]
     for i in range(FRAMES):
         found = init.process(seq.render(i), float(seq.stamps_s[i]), i)
         if found is not None:
-            return found, truth
-    return None, truth
+            return found, truth, seq
+    return None, truth, seq
+
+
+def start_on(motion: str, seed: int) -> tuple[MultiViewStart | None, np.ndarray]:
+    """:func:`rendered_start` without the sequence."""
+    start, truth, _ = rendered_start(motion, seed)
+    return start, truth
 
 
 @pytest.mark.parametrize(("motion", "seed"), [("smooth", 1), ("smooth", 3), ("forward", 1),
@@ -59,6 +66,29 @@ def test_rendered_start_within_a_second_and_two_percent(motion: str, seed: int) 
     assert np.median(depth) == pytest.approx(1.0, abs=1e-9)
     assert np.allclose(start.x_v[:3], start.T_w_c[-1, :3, 3])
     assert len(start.points_w) >= MultiViewStartConfig().min_points
+
+
+def test_rendered_start_depths_within_their_covariance() -> None:
+    """Each started point against the rendered surface seen at its pixel in the start
+    frame, in the reconstruction's gauge (first view the world, scale from the true
+    baseline): the error along the ray from the start frame's camera -- the depth, which
+    carries the map's scale -- is within the covariance the start gives it (median NEES
+    of that one degree of freedom at most chi2(1)'s median, 0.45: not over-confident),
+    and the depths are within 8 % (median)."""
+    start, truth, seq = rendered_start("smooth", 1)
+    assert start is not None
+    T_c0_w = invert_pose(truth[start.frame_indices[0]])
+    T_c0_clast = T_c0_w @ truth[start.start_frame]
+    s = np.linalg.norm(start.T_w_c[-1, :3, 3]) / np.linalg.norm(T_c0_clast[:3, 3])
+    surface_w = seq.point_on_surface(truth[start.start_frame], start.uv_px)
+    true_c0 = s * (surface_w @ T_c0_w[:3, :3].T + T_c0_w[:3, 3])
+    ray = start.points_w - start.T_w_c[-1, :3, 3]
+    dist = np.linalg.norm(ray, axis=1)
+    u = ray / dist[:, None]
+    error_along = np.einsum("ni,ni->n", u, start.points_w - true_c0)
+    var_along = np.einsum("ni,nij,nj->n", u, start.point_covariances(), u)
+    assert np.median(error_along**2 / var_along) <= 0.45
+    assert np.median(np.abs(error_along) / dist) <= 0.08
 
 
 def test_corner_tracks_follow_a_known_shift() -> None:
