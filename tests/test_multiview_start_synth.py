@@ -9,6 +9,8 @@ the frames before the start are given. Corner tracks follow a known image shift.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -22,19 +24,22 @@ from monoslam.filters.multiview_start import (
 )
 from monoslam.filters.sim3 import umeyama
 from monoslam.filters.triangulation import points_in_cameras
+from monoslam.tools.config import load_config
 from monoslam.tools.io.synth import SyntheticSequence, SynthOptions, generate
 from skimage import data
 
 FRAMES = 40
+REPO = Path(__file__).resolve().parents[1]
 
 
-def rendered_start(motion: str, seed: int
+def rendered_start(motion: str, seed: int, config: MultiViewStartConfig | None = None
                    ) -> tuple[MultiViewStart | None, np.ndarray, SyntheticSequence]:
     """Run the initialiser on the rendered sequence until it starts; the start (or None),
     the true poses (FRAMES, 4, 4) and the sequence (its geometry is the truth)."""
     seq = generate(SynthOptions(width=320, height=240, frames=FRAMES, motion=motion,
                                 seed=seed))
-    init = MultiViewInitialiser(seq.camera, MultiViewStartConfig(), KltConfig(), 1.0)
+    init = MultiViewInitialiser(seq.camera, config or MultiViewStartConfig(), KltConfig(),
+                                1.0)
     truth = np.array([seq.pose(i) for i in range(FRAMES)])
     for i in range(FRAMES):
         found = init.process(seq.render(i), float(seq.stamps_s[i]), i)
@@ -68,15 +73,12 @@ def test_rendered_start_within_a_second_and_two_percent(motion: str, seed: int) 
     assert len(start.points_w) >= MultiViewStartConfig().min_points
 
 
-def test_rendered_start_depths_within_their_covariance() -> None:
+def depth_errors_along_rays(start: MultiViewStart, truth: np.ndarray,
+                            seq: SyntheticSequence) -> tuple[np.ndarray, np.ndarray]:
     """Each started point against the rendered surface seen at its pixel in the start
     frame, in the reconstruction's gauge (first view the world, scale from the true
-    baseline): the error along the ray from the start frame's camera -- the depth, which
-    carries the map's scale -- is within the covariance the start gives it (median NEES
-    of that one degree of freedom at most chi2(1)'s median, 0.45: not over-confident),
-    and the depths are within 8 % (median)."""
-    start, truth, seq = rendered_start("smooth", 1)
-    assert start is not None
+    baseline): the NEES (N,) of its error along the ray from the start frame's camera
+    (the depth, which carries the map's scale) and that error over the distance (N,)."""
     T_c0_w = invert_pose(truth[start.frame_indices[0]])
     T_c0_clast = T_c0_w @ truth[start.start_frame]
     s = np.linalg.norm(start.T_w_c[-1, :3, 3]) / np.linalg.norm(T_c0_clast[:3, 3])
@@ -87,8 +89,38 @@ def test_rendered_start_depths_within_their_covariance() -> None:
     u = ray / dist[:, None]
     error_along = np.einsum("ni,ni->n", u, start.points_w - true_c0)
     var_along = np.einsum("ni,nij,nj->n", u, start.point_covariances(), u)
-    assert np.median(error_along**2 / var_along) <= 0.45
-    assert np.median(np.abs(error_along) / dist) <= 0.08
+    return error_along**2 / var_along, np.abs(error_along) / dist
+
+
+def test_rendered_start_depths_within_their_covariance() -> None:
+    """The depths of a rendered start are within the covariance the start gives them
+    (median NEES of that one degree of freedom at most chi2(1)'s median, 0.45: not
+    over-confident) and within 8 % (median)."""
+    start, truth, seq = rendered_start("smooth", 1)
+    assert start is not None
+    nees, rel = depth_errors_along_rays(start, truth, seq)
+    assert np.median(nees) <= 0.45
+    assert np.median(rel) <= 0.08
+
+
+def test_a_degree_of_parallax_resolves_a_biased_start() -> None:
+    """Rendered smooth seed 2, a clean camera: at the default parallax test (0.5 deg at
+    f = 250 px) the start has a depth bias several times its covariance (the
+    rotation / translation ambiguity of a short baseline, which the first-order
+    covariance does not hold); at the multi-view configuration's (ORB-SLAM's 1 deg at
+    this focal length) the depths are within their covariance."""
+    config = load_config(REPO / "tools" / "configs" / "multiview_start.yaml")
+    start, truth, seq = rendered_start("smooth", 2)
+    assert start is not None
+    nees, _ = depth_errors_along_rays(start, truth, seq)
+    assert np.median(nees) > 1.0
+    start, truth, seq = rendered_start("smooth", 2, config.frontend.multiview_start)
+    assert start is not None
+    assert start.parallax_deg >= 1.0
+    assert start.timestamps_s[-1] - start.timestamps_s[0] <= 1.0
+    nees, rel = depth_errors_along_rays(start, truth, seq)
+    assert np.median(nees) <= 0.45
+    assert np.median(rel) <= 0.08
 
 
 def test_corner_tracks_follow_a_known_shift() -> None:

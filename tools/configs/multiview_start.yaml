@@ -9,3 +9,9 @@
 frontend:
   multiview_start:
     enabled: true
+    two_view:
+      # twice the module's margin: 18 angular noise stds of a track (4.5 px of parallax
+      # at the 50th point; ORB-SLAM's 1 deg at f = 250 px). At 9 a short baseline's
+      # rotation / translation ambiguity can bias every depth by more than the
+      # first-order covariance holds (tests/test_multiview_start_synth.py).
+      min_parallax_sigmas: 18.0
