@@ -208,11 +208,16 @@ def test_taken_over_camera_relocalises_in_the_saved_map(room: Any, tmp_path: Pat
             procs[victim].send_signal(signal.SIGKILL)
             procs[victim].wait(10)
             killed_at = time.monotonic()
-            time.sleep(0.3)  # the owner's last poses in flight
-            first_new = len(poses)
-            assert wait_until(lambda: sum(1 for _, m in poses[first_new:]
+            # the owner's last poses may be in flight for a few ms after its death; the
+            # taker's cannot come before its claim (liveliness lost, claim settled)
+            taker_from_s = killed_at + 0.1
+
+            def taker_poses() -> list[tuple[float, dict[str, Any]]]:
+                return [(t, m) for t, m in list(poses) if t >= taker_from_s]
+
+            assert wait_until(lambda: sum(1 for _, m in taker_poses()
                                           if m["state"] == "tracking") >= 5, 60.0, 0.1)
-            taker = [m for _, m in poses[first_new:]]
+            taker = [m for _, m in taker_poses()]
             first_reloc = next(i for i, m in enumerate(taker) if m["relocalised"])
             # relocalised (the map worker's answer comes a few frames after the request,
             # never waited for) before any pose of a new map
@@ -222,7 +227,7 @@ def test_taken_over_camera_relocalises_in_the_saved_map(room: Any, tmp_path: Pat
             # in the owner's frame: far closer to its last pose than the path it walked
             # (a new map would start at the origin, a path length away)
             assert jump < 0.25 * path_length, (jump, path_length, last, p)
-            took_s = next(t for t, m in poses[first_new:] if m["relocalised"]) - killed_at
+            took_s = next(t for t, m in taker_poses() if m["relocalised"]) - killed_at
             # a status taken just before the relocalised frame may arrive after its pose
             assert wait_until(lambda: (watcher.status("cam0") or {}).get("instance")
                               == survivor and (watcher.status("cam0") or {}).get(
