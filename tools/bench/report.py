@@ -186,8 +186,12 @@ ENTRIES: tuple[Entry, ...] = (
     Entry("robustness", "Robustness: frame rates, jolts, dropped frames",
           (("bench", "robustness", "--json"),), _render_robustness),
     Entry("compare_teddy", "Filter vs smoother on TUM fr3/teddy",
-          (("compare", DATA_PLACEHOLDER + "/tum_fr3_teddy", "--json"),), _render_compare,
-          needs_data=True),
+          (("compare", DATA_PLACEHOLDER + "/tum_fr3_teddy", "--methods",
+            "ekf,isam2,batch,loop,map_ba,live_isam2,live_optimised", "--json"),),
+          _render_compare, needs_data=True,
+          about="After the run (isam2, batch, the keyframe map's loop-corrected keyframes, "
+                "map_ba: BA over the whole map) and as a live user gets it (live_isam2, "
+                "live_optimised: each frame's pose as published at that frame)."),
     Entry("sweep_data", "Filter vs smoother per unit of computation on the real sequences",
           (("compare", DATA_PLACEHOLDER, "--sweep", "--json", "--plot", PLOT_PLACEHOLDER),),
           _render_compares, per_dataset=True, needs_data=True,
