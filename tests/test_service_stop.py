@@ -22,6 +22,7 @@ from typing import Any
 import pytest
 from monoslam.service.client import PoseWatcher
 from monoslam.tools.io.synth import SynthOptions, generate
+from procfs import running
 from test_service_doubles import wait_until
 from test_service_fleet import client, router
 from test_service_map import StillAfterEnd
@@ -112,14 +113,6 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"  # a zombie has exited (its parent, pid 1 now, reaps it)
-
-
 @pytest.mark.timeout(240)
 def test_workers_of_a_sigkilled_service_exit(room: Any, tmp_path: Path) -> None:
     """serve SIGKILLed: its camera worker and that worker's keyframe-map worker end by
@@ -152,8 +145,8 @@ def test_workers_of_a_sigkilled_service_exit(room: Any, tmp_path: Path) -> None:
             proc.kill()
             proc.wait(10.0)
             t0 = time.monotonic()
-            assert wait_until(lambda: not any(_alive(p) for p in workers), 20.0), \
-                [p for p in workers if _alive(p)]
+            assert wait_until(lambda: not any(running(p) for p in workers), 20.0), \
+                [p for p in workers if running(p)]
             print(f"workers of the SIGKILLed service gone after {time.monotonic() - t0:.2f} s")
             watcher.close()
         finally:

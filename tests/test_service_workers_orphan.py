@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from procfs import cpu_s, running
 
 # The parent: starts one camera worker with a long warm-up, prints its pid, sleeps
 # (bounded, so a failed test leaves nothing running for long).
@@ -22,23 +23,6 @@ handle = WorkerHandle(mp.get_context("spawn"), warmup_frames=1000)
 print(handle.pid, flush=True)
 time.sleep(60)
 """
-
-
-def _running(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (FileNotFoundError, ProcessLookupError, IndexError):
-        return False
-    return state not in ("Z", "X")
-
-
-def _cpu_s(pid: int) -> float:
-    """User + system CPU time of ``pid`` so far, s (0 once it is gone)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except FileNotFoundError:
-        return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc")
@@ -52,18 +36,18 @@ def test_a_warming_up_worker_ends_with_its_killed_parent() -> None:
         deadline = time.monotonic() + 60.0
         # past its imports (about 1 s of CPU), into the warm-up (far more than 10 s of
         # CPU for 1000 frames)
-        while _cpu_s(worker_pid) < 2.0 and time.monotonic() < deadline:
+        while cpu_s(worker_pid) < 2.0 and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert _running(worker_pid)
+        assert running(worker_pid)
         parent.send_signal(signal.SIGKILL)
         parent.wait(timeout=10)
         deadline = time.monotonic() + 5.0
-        while _running(worker_pid) and time.monotonic() < deadline:
+        while running(worker_pid) and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert not _running(worker_pid), f"worker {worker_pid} outlived its parent"
+        assert not running(worker_pid), f"worker {worker_pid} outlived its parent"
     finally:
         if parent.poll() is None:
             parent.kill()
             parent.wait(timeout=10)
-        if worker_pid is not None and _running(worker_pid):
+        if worker_pid is not None and running(worker_pid):
             os.kill(worker_pid, signal.SIGKILL)

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 from monoslam.backends import orphan_guard
 from monoslam.backends.orphan_guard import next_message, parent_alive, parent_sentinel
+from procfs import running
 
 # The parent: starts one worker, waits until it answers, prints its pid, then sleeps
 # (bounded, so a failed test leaves nothing running for long).
@@ -37,15 +38,6 @@ time.sleep(60)
 """
 
 
-def _running(pid: int) -> bool:
-    """True while ``pid`` exists and is not a zombie (an orphan's reaper may be slow)."""
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (FileNotFoundError, ProcessLookupError, IndexError):
-        return False
-    return state not in ("Z", "X")
-
-
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc")
 @pytest.mark.parametrize("kind", ["map", "backend"])
 def test_worker_exits_when_its_parent_is_killed(kind: str) -> None:
@@ -55,18 +47,18 @@ def test_worker_exits_when_its_parent_is_killed(kind: str) -> None:
     try:
         assert parent.stdout is not None
         worker_pid = int(parent.stdout.readline())
-        assert _running(worker_pid)
+        assert running(worker_pid)
         parent.send_signal(signal.SIGKILL)
         parent.wait(timeout=10)
         deadline = time.monotonic() + 15.0  # it polls every 0.5 s
-        while _running(worker_pid) and time.monotonic() < deadline:
+        while running(worker_pid) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not _running(worker_pid), f"{kind} worker {worker_pid} outlived its parent"
+        assert not running(worker_pid), f"{kind} worker {worker_pid} outlived its parent"
     finally:
         if parent.poll() is None:
             parent.kill()
             parent.wait(timeout=10)
-        if worker_pid is not None and _running(worker_pid):
+        if worker_pid is not None and running(worker_pid):
             os.kill(worker_pid, signal.SIGKILL)
 
 
