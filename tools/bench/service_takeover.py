@@ -181,13 +181,13 @@ def distance_to_owner(owner: list[dict[str, Any]], first: dict[str, Any],
     idx = np.array([frame_index(m["stamp_s"], fps, n) for m in owner])
     p_owner = np.array([m["position_w"] for m in owner], dtype=np.float64)
     s = umeyama(p_owner, truth_w[idx])
-    mapped = (s.s * (s.R @ p_owner.T)).T + s.t
+    mapped = s.apply(p_owner)
     rms = float(np.sqrt(np.mean(np.sum((mapped - truth_w[idx]) ** 2, axis=1))))
     k = frame_index(first["stamp_s"], fps, n)
     same = np.flatnonzero(idx == k)
     ref = mapped[same[-1]] if same.size else truth_w[k]
     p = np.asarray(first["position_w"], dtype=np.float64)
-    return float(np.linalg.norm(s.s * (s.R @ p) + s.t - ref)), rms
+    return float(np.linalg.norm(s.apply(p) - ref)), rms
 
 
 def _serve(workdir: Path, zid: str, config: Path, port: int) -> ChildProcess:
