@@ -93,17 +93,25 @@ def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(
             for i in range(10):
                 publisher.publish(frame_image(i), 1.0 + 0.05 * i)
                 time.sleep(0.05)
-            # every frame is a pose or a counted drop (the first ones may be superseded
-            # while the camera's pipeline starts on a loaded machine)
+            # every frame that arrived is a pose or a counted drop (the first ones may be
+            # superseded while the camera's pipeline starts on a loaded machine). Frames and
+            # poses travel with congestion control DROP, so on a loaded machine zenoh may
+            # drop one on the way: the file is compared with the service's own count.
+            counts: list[tuple[int, int, int]] = []
+
             def settled() -> bool:
                 st = watcher.status("cam0") or {}
-                return (st.get("frames_received") == 10 and st["frames_processed"]
-                        + st["frames_dropped"] == 10
-                        and watcher.pose_count("cam0") == st["frames_processed"])
+                if not st.get("frames_received"):
+                    return False
+                counts.append((st["frames_received"], st["frames_processed"], st["frames_dropped"]))
+                return (st["frames_processed"] + st["frames_dropped"] == st["frames_received"]
+                        and len(counts) > 5 and len(set(counts[-5:])) == 1)
 
-            assert wait_until(settled, 10.0), watcher.status("cam0")
-            n_poses = watcher.pose_count("cam0")
-            assert n_poses >= 5
+            assert wait_until(settled, 15.0, 0.2), (
+                f"status {watcher.status('cam0')}, poses {watcher.pose_count('cam0')}")
+            frames_received, frames_processed, _ = counts[-1]
+            assert frames_received >= 8 and frames_processed >= 5, counts[-1]
+            assert watcher.pose_count("cam0") <= frames_processed
             publisher.close()
             watcher.close()
         proc.send_signal(signum)
@@ -112,7 +120,7 @@ def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, output.decode()
-    assert len(read_tum(traj)) == n_poses
+    assert len(read_tum(traj)) == frames_processed
 
 
 @pytest.mark.timeout(120)
