@@ -290,6 +290,14 @@ class MappedFrontend:
             self.relocaliser.load(arrays)
         self.loaded = path
 
+    def prioritise_map(self, urgent: bool) -> None:
+        """The map worker at this process's priority (``urgent``: a take-over waits on
+        its answer) or back at its live niceness (``MapWorker.prioritise``); logged when
+        the system refuses; nothing for an inline map."""
+        worker = self._worker
+        if worker is not None and not worker.prioritise(urgent):
+            log.debug("keyframe map worker: priority not changed (urgent %s)", urgent)
+
     def refresh(self, timeout_s: float | None = None) -> dict[str, Any]:
         """Fetch the map's counters now (a round trip to its worker; with ``timeout_s``,
         at most that long, else the counters as they were)."""

@@ -3,9 +3,14 @@
 
 from __future__ import annotations
 
+import faulthandler
 import gc
 import logging
+import multiprocessing as mp
+import os
+import sys
 import threading
+import time
 from collections.abc import Mapping, Sequence
 
 from monoslam.backends.smoother.config import BackendConfig
@@ -20,6 +25,64 @@ from .session import open_session
 from .trajectory import Trajectory, trajectory_path, write_tum
 
 log = logging.getLogger(__name__)
+
+STOP_DEADLINE_S = 10.0
+"""A stop (every camera's worker and map saved and ended, the zenoh session closed)
+takes well under 2 s; a ``serve`` still stopping this long after the stop began is
+stuck: it prints every thread's stack, kills its worker processes and exits with code
+1 (:class:`StopDeadline`) rather than hang."""
+_SIGNAL_POLL_S = 0.5
+"""The main thread waits for the stop in slices: a Python signal handler runs only in
+the main thread, and only once it wakes; a signal the kernel delivered to another
+thread (any thread that does not block it may get a process's signal) does not wake
+it."""
+_REAP_S = 1.0
+
+
+class StopDeadline:
+    """Exits the process (code 1) if the stop has not finished ``deadline_s`` after
+    :meth:`start`: logs it, prints the stack of every thread (``faulthandler``: what the
+    stop waits on) and kills the worker processes still running, so that none
+    outlives the service. :meth:`cancel` once the stop has finished."""
+
+    def __init__(self, deadline_s: float = STOP_DEADLINE_S) -> None:
+        self.deadline_s = deadline_s
+        self._timer = threading.Timer(deadline_s, self._expire)
+        self._timer.daemon = True
+
+    def start(self) -> None:
+        self._timer.start()
+
+    def cancel(self) -> None:
+        self._timer.cancel()
+
+    def _expire(self) -> None:
+        log.error("the stop did not finish within %.0f s; the stacks of its threads "
+                  "follow; killing the worker processes and exiting", self.deadline_s)
+        faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+        for child in mp.active_children():
+            child.kill()
+        sys.stderr.flush()
+        os._exit(1)
+
+
+def reap_children(timeout_s: float = _REAP_S) -> list[int]:
+    """Wait at most ``timeout_s`` for the worker processes still running, then kill
+    them; their pids. multiprocessing joins every non-daemon child at exit, without a
+    bound: a worker left running (stopped by nobody) would hold the exit for ever."""
+    deadline = time.monotonic() + timeout_s
+    left = mp.active_children()
+    for child in left:
+        child.join(max(0.0, deadline - time.monotonic()))
+    killed = [int(c.pid) for c in left if c.is_alive() and c.pid is not None]
+    for child in left:
+        if child.is_alive():
+            log.warning("%s %s still running after the stop; killing it", child.name,
+                        child.pid)
+            child.kill()
+            child.join(0.5)
+    return killed
+
 
 def freeze_startup_objects() -> None:
     """Move every object alive after start-up out of the cyclic garbage collector's reach
@@ -69,14 +132,24 @@ def serve(
         node = ServiceNode(session, config, frontend, effective_config=effective_config,
                            sink_factories=sink_factories, calibrations=calibrations,
                            backend=backend)
+        deadline = StopDeadline()
         with node:
             freeze_startup_objects()
-            stop.wait()
+            while not stop.wait(_SIGNAL_POLL_S):
+                continue
             log.info("stopping")
+            deadline.start()
         trajectories = dict(node.final_trajectories)
-    if save_trajectory:
-        for camera, traj in trajectories.items():
-            path = trajectory_path(save_trajectory, camera, len(trajectories))
-            write_tum(path, traj)
-            log.info("camera %s: %d poses saved to %s", camera, len(traj), path)
+        if save_trajectory:  # before the session closes: saved even if that hangs
+            save_trajectories(save_trajectory, trajectories)
+    reap_children()
+    deadline.cancel()
     return trajectories
+
+
+def save_trajectories(pattern: str, trajectories: Mapping[str, Trajectory]) -> None:
+    """Write each camera's trajectory (TUM) to ``trajectory_path(pattern, camera, n)``."""
+    for camera, traj in trajectories.items():
+        path = trajectory_path(pattern, camera, len(trajectories))
+        write_tum(path, traj)
+        log.info("camera %s: %d poses saved to %s", camera, len(traj), path)

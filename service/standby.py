@@ -12,11 +12,20 @@ calibration known): the map's worker started, the map file as it is loaded, and 
 relocalisation query run on a throw-away image; the map file is loaded into the running
 map worker again every ``service.standby_refresh_s`` while it changes (the owner saves
 it at most ``map_save_period_s`` after each change). When this instance claims the
-camera (its owner vanished), the newest frame it received of the camera is sent to the
-map for relocalisation at once, while the claim settles; once this instance owns the
-camera, the pipeline gets the prepared front end instead of building one, after the
-map's answer to that request has come (at most ``CLAIM_ANSWER_WAIT_S``; the frames wait
-in order meanwhile), and its first frame takes that answer (carried forward to it).
+camera (its owner vanished), the map file is loaded again if it changed since (the
+owner's last save), then the newest frame it received of the camera is sent to the map
+for relocalisation, while the claim settles; meanwhile the map's worker runs at the
+front end's priority instead of its usual nice 10 (the take-over's first pose waits on
+it). Once this instance owns the camera, the pipeline gets the prepared front end
+instead of building one, after the map's answer to that request has come (at most
+``CLAIM_ANSWER_WAIT_S``; the frames wait in order meanwhile), and its first frame takes
+that answer (carried forward to it).
+
+The claim's relocalisation must see the owner's last map: in a map up to
+``standby_refresh_s`` older, the camera's view is matched to older keyframes, whose
+points the owner's filter has drifted away from since, and the relocalised pose lands
+that drift (centimetres) away from the owner's last pose; in the last map it is matched
+to the keyframes the owner made where the camera is now.
 
 A standby front end has processed no frame: handing it over is the same as building it
 then, minus the wait. A standby that is not used (another camera, another calibration,
@@ -136,16 +145,17 @@ class Standby:
             reload_map(self.frontend, self._map_file, self.model)
 
     def claimed(self, newest: RawSample | None, limits: DecodeLimits) -> None:
-        """This instance claimed the camera: relocalise ``newest`` (its newest frame
-        received here) in the map loaded already (at most ``refresh_s`` plus a load
-        older than the file); only with no map loaded yet, load the file first. Not
-        loaded again now: a load waits behind the relocalisation in the map worker, and
-        on a busy machine takes longer than the take-over may (the owner's keyframes of
-        those last seconds are lost instead, as those it had not saved)."""
-        if newest is None or not self.relocalise(newest, limits):
-            self.refresh()
-            if newest is not None:
-                self.relocalise(newest, limits)
+        """This instance claimed the camera: load the map file again if the owner saved
+        it since it was last loaded (module docstring: the relocalisation must see the
+        owner's last keyframes), then relocalise ``newest`` (its newest frame received
+        here) in it. In that order: the map worker answers a relocalisation request
+        before the calls of its queue, so a load sent after the request would come too
+        late for it. The map worker runs at the front end's priority until the camera's
+        pipeline takes the front end (:meth:`factory_for`, after the claim's answer)."""
+        self._prioritise_map(True)
+        self.refresh()
+        if newest is not None:
+            self.relocalise(newest, limits)
 
     def relocalise(self, sample: RawSample, limits: DecodeLimits) -> bool:
         """Send the camera's newest frame (received while another instance served it)
@@ -180,6 +190,7 @@ class Standby:
             self.refresh()
         if self._claim_sent:
             self._await_claim_answer()
+        self._prioritise_map(False)  # the live map: nice 10 again (module docstring)
         return _Prepared(self, fallback)
 
     def _await_claim_answer(self) -> None:
@@ -205,6 +216,13 @@ class Standby:
             return
         log.info("camera %s: the claim's relocalisation answered %.0f ms into the "
                  "take-over", self.camera, (time.perf_counter() - t0) * 1e3)
+
+    def _prioritise_map(self, urgent: bool) -> None:
+        """The prepared map worker at the front end's priority (``urgent``) or back at
+        its live niceness (``MappedFrontend.prioritise_map``); nothing without one."""
+        prioritise = getattr(self.frontend, "prioritise_map", None)
+        if prioritise is not None:
+            prioritise(urgent)
 
     def _has_map(self) -> bool:
         relocaliser = getattr(self.frontend, "relocaliser", None)

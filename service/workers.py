@@ -282,11 +282,15 @@ def _prepare(job: WorkerJob) -> Standby | None:
 
 # ---------------------------------------------------------------------------- parent side
 class WorkerHandle:
-    """A started worker process and the parent's end of its pipe."""
+    """A started worker process and the parent's end of its pipe. Every message to the
+    worker goes through :meth:`send` (one lock: two threads writing one pipe at once
+    would interleave their bytes, and the worker would read garbage or wait for ever
+    for the rest of a message)."""
 
     def __init__(self, context: Any, warmup_frames: int = 0) -> None:
         parent, child = context.Pipe(duplex=True)
         self.conn: Connection = parent
+        self._send_lock = threading.Lock()
         self.process: BaseProcess = context.Process(
             target=worker_main, args=(child, parent_logging_level(), warmup_frames),
             name="monoslam-worker", daemon=False)
@@ -295,19 +299,29 @@ class WorkerHandle:
         self.pid = self.process.pid
         self.standby_for: str | None = None  # the camera it has a front end ready for
 
+    def send(self, message: tuple[Any, ...]) -> None:
+        """Send ``message`` to the worker; raises OSError / ValueError once the pipe is
+        closed or broken."""
+        with self._send_lock:
+            self.conn.send(message)
+
     def wait_ready(self, timeout_s: float) -> bool:
-        """True once the worker has started (its first message)."""
-        if not self.conn.poll(timeout_s):
-            return False
+        """True once the worker has started (its first message); False after
+        ``timeout_s``, or at once when the worker died or was stopped meanwhile."""
         try:
+            if not self.conn.poll(timeout_s):
+                return False
             message = self.conn.recv()
-        except (EOFError, OSError):
+        except (EOFError, OSError):  # stopped by another thread (the pool's close)
             return False
         return bool(message and message[0] == "ready")
 
     def stop(self, timeout_s: float = 5.0) -> None:
+        """Ask the worker to close, wait ``timeout_s``, then kill it: it is gone when
+        this returns (every stop of a worker ends here, so that no worker outlives the
+        service: multiprocessing joins its non-daemon children at exit, for ever)."""
         with contextlib.suppress(Exception):
-            self.conn.send(("close",))
+            self.send(("close",))
         self.process.join(timeout_s)
         if self.process.is_alive():
             self.process.kill()
@@ -332,6 +346,7 @@ class WorkerPool:
         self._lock = threading.Lock()
         self._ready: list[WorkerHandle] = []
         self._starting: WorkerHandle | None = None  # being started by the refill thread
+        self._taking: set[WorkerHandle] = set()  # being started by take() for a camera
         self._closed = False
         self._refill = threading.Thread(target=self._fill, name="worker-pool", daemon=True)
         self._refill.start()
@@ -366,7 +381,7 @@ class WorkerPool:
             if handle is None or self._closed:
                 return False
             try:
-                handle.conn.send(("prepare", job))
+                handle.send(("prepare", job))
             except (OSError, ValueError):
                 return False
             handle.standby_for = camera
@@ -382,8 +397,8 @@ class WorkerPool:
             for h in self._ready:
                 if h.standby_for == camera:
                     with contextlib.suppress(OSError, ValueError):
-                        h.conn.send(("refresh", newest, lim.max_payload_bytes,
-                                     lim.max_image_pixels))
+                        h.send(("refresh", newest, lim.max_payload_bytes,
+                                lim.max_image_pixels))
 
     @property
     def standbys(self) -> list[str]:
@@ -405,17 +420,27 @@ class WorkerPool:
         """A started worker for ``camera`` (a ready spare, preferably the one prepared for
         it, else a new one); refills the spares."""
         with self._lock:
-            handle = self._pick(camera)
-            closed = self._closed
-        if handle is None:
-            if closed:
+            if self._closed:
                 raise RuntimeError("worker pool is closed")
-            # a camera is waiting for this one: no warm-up frames (they would delay its
-            # first frame by ~0.1-0.2 s to save it less than that later)
-            handle = WorkerHandle(self._context, 0)
-            if not handle.wait_ready(self._start_timeout_s):
+            handle = self._pick(camera)
+            if handle is None:
+                # a camera is waiting for this one: no warm-up frames (they would delay
+                # its first frame by ~0.1-0.2 s to save it less than that later). Kept
+                # in _taking while it starts: a close meanwhile stops it too
+                handle = WorkerHandle(self._context, 0)
+                self._taking.add(handle)
+                started = False
+            else:
+                started = True
+        if not started:
+            ready = handle.wait_ready(self._start_timeout_s)
+            with self._lock:
+                self._taking.discard(handle)
+                closed = self._closed
+            if closed or not ready:
                 handle.stop(1.0)
-                raise RuntimeError("a camera worker process did not start")
+                raise RuntimeError("worker pool is closed" if closed
+                                   else "a camera worker process did not start")
         if self._spare and not self._refill.is_alive():
             self._refill = threading.Thread(target=self._fill, name="worker-pool",
                                             daemon=True)
@@ -439,14 +464,15 @@ class WorkerPool:
             self._closed = True
             ready, self._ready = self._ready, []
             starting, self._starting = self._starting, None
+            taking, self._taking = list(self._taking), set()
         stoppers = [threading.Thread(target=h.stop, args=(0.5,), daemon=True)
                     for h in ready]
+        stoppers += [threading.Thread(target=h.stop, args=(0.2,), daemon=True)
+                     for h in [*([starting] if starting is not None else []), *taking]]
         for t in stoppers:
             t.start()
-        if starting is not None:
-            starting.stop(0.2)
         for t in stoppers:
-            t.join(1.0)
+            t.join(2.0)  # stop() itself ends in a kill: bounded
 
 
 def merge_status(worker: dict[str, Any], parent: dict[str, Any]) -> dict[str, Any]:
@@ -496,7 +522,6 @@ class ProcessPipeline:
         self._ack = threading.Event()
         self._handover_lock = threading.Lock()
         self._calibration_sent = threading.Event()
-        self._send_lock = threading.Lock()
         self._replies: dict[int, Any] = {}
         self._reply_events: dict[int, threading.Event] = {}
         self._request_ids = itertools.count()
@@ -506,6 +531,7 @@ class ProcessPipeline:
         self.worker_restarts = 0
         self._last_worker_status: dict[str, Any] | None = None
         self._worker: WorkerHandle | None = None
+        self._worker_lock = threading.Lock()  # _worker set, or the stop taking it
         self._worker_ready = threading.Event()
         self._reader = threading.Thread(target=self._read_loop, name=f"reader-{job.camera}",
                                         daemon=True)
@@ -524,10 +550,15 @@ class ProcessPipeline:
         job = WorkerJob(self._job.camera, self._job.frontend, self._job.config,
                         self._job.backend, self._job.sink_factories, calibration)
         try:
-            handle.conn.send(("job", job))
+            handle.send(("job", job))
         except Exception:
             handle.stop(1.0)
             raise
+        with self._worker_lock:
+            if self._stopping.is_set():  # close() came while it started: not used
+                handle.stop(0.2)
+                raise RuntimeError("the camera is stopping")
+            self._worker = handle
         self._ack.set()  # the (new) worker holds no buffer
         log.info("camera %s: worker process %s", self.camera, handle.pid)
         return handle
@@ -537,8 +568,7 @@ class ProcessPipeline:
         if worker is None:
             return False
         try:
-            with self._send_lock:
-                worker.conn.send(message)
+            worker.send(message)
             return True
         except (OSError, ValueError, EOFError):
             return False
@@ -585,9 +615,11 @@ class ProcessPipeline:
             dead.stop(1.0)
         while not (self._closing.is_set() or self._stopping.is_set()):
             try:
-                self._worker = self._start_worker()
+                self._start_worker()
                 return
             except Exception as exc:
+                if self._stopping.is_set():
+                    return
                 self._warn.warning("restart", f"camera {self.camera}: no worker: {exc}")
                 time.sleep(0.5)
 
@@ -643,10 +675,14 @@ class ProcessPipeline:
     def _feed_loop(self) -> None:
         while self._worker is None and not self._raw.closed:
             try:
-                self._worker = self._start_worker()
+                self._start_worker()
             except Exception as exc:
+                if self._stopping.is_set():
+                    return
                 self._warn.warning("start", f"camera {self.camera}: no worker: {exc}")
                 time.sleep(0.5)
+        if self._worker is None:  # closed before a worker started
+            return
         self._reader.start()
         self._worker_ready.set()
         while not self._raw.closed:
@@ -711,8 +747,10 @@ class ProcessPipeline:
         self._raw.close()
         self._feeder.join(max(0.0, min(0.3, deadline - time.monotonic())))
         traj = self.trajectory(max(0.05, min(0.5, deadline - time.monotonic())))
-        if self._worker is not None:
-            self._worker.stop(max(0.05, deadline - time.monotonic()))
+        with self._worker_lock:  # a worker that starts from now on is stopped at once
+            worker = self._worker
+        if worker is not None:
+            worker.stop(max(0.05, deadline - time.monotonic()))
         self._closing.set()
         if self._reader.is_alive():
             self._reader.join(0.5)

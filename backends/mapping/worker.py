@@ -252,16 +252,26 @@ def _waiting(inbox: Any) -> bool:
         return False
 
 
+def _set_niceness(pid: int | None, niceness: int) -> bool:
+    """The scheduling niceness of process ``pid``; False when the system refused it
+    (lowering a niceness needs the privilege to: CAP_SYS_NICE or RLIMIT_NICE)."""
+    if pid is None:
+        return False
+    try:
+        os.setpriority(os.PRIO_PROCESS, pid, niceness)
+    except (OSError, AttributeError):
+        return False
+    return True
+
+
 def _lower_priority(pid: int | None) -> None:
     """Live: on a busy machine the front end, not the map, gets the CPU. Set by the
     parent right after the start, so that the worker's start-up too (~0.65 s of CPU:
     numpy, OpenCV and the map's modules imported, the engine built) runs at the lower
     priority instead of competing with the camera's first frames; its own process
     could lower it only once those imports were done."""
-    if pid is None:
-        return
     with contextlib.suppress(OSError, AttributeError):
-        os.setpriority(os.PRIO_PROCESS, pid, os.getpriority(os.PRIO_PROCESS, 0) + _NICENESS)
+        _set_niceness(pid, os.getpriority(os.PRIO_PROCESS, 0) + _NICENESS)
 
 
 class MapWorker:
@@ -306,6 +316,17 @@ class MapWorker:
 
     def alive(self) -> bool:
         return bool(self._process.is_alive())
+
+    def prioritise(self, urgent: bool) -> bool:
+        """A live worker's priority: ``urgent``, that of this process (a take-over's
+        first pose waits on the map's answer: the claim's load and relocalisation must
+        not starve at nice 10 on a busy machine), else its live niceness again (module
+        docstring). True when set; False for a lossless worker (never niced) or when the
+        system refuses (raising the priority again needs the privilege to)."""
+        if self.lossless or not self._process.is_alive():
+            return False
+        base = os.getpriority(os.PRIO_PROCESS, 0)
+        return _set_niceness(self._process.pid, base if urgent else base + _NICENESS)
 
     def add(self, inp: KeyframeInput) -> bool:
         """Queue a keyframe; False when the queue was full and it was dropped."""
