@@ -410,6 +410,14 @@ class MappedFrontend:
             },
         }
 
+    def begin_close(self) -> None:
+        """A service's stop begins: the map worker saves its map and ends now, while the
+        rest of the stop runs (``MapWorker.request_stop``); :meth:`close` waits for it.
+        Nothing for an inline map (saved by :meth:`close`)."""
+        worker = self._worker
+        if worker is not None:
+            worker.request_stop()
+
     def close(self, timeout_s: float | None = None) -> None:
         """Stop the background thread, save the map, stop the map's worker process.
         ``timeout_s`` None: the worker takes every keyframe queued before it saves and

@@ -373,7 +373,16 @@ class CameraPipeline:
         return message
 
     def close(self, timeout_s: float = 5.0) -> None:
-        """Stop the threads (the current front-end step finishes) and the sinks."""
+        """Stop the threads (the current front-end step finishes) and the sinks; a
+        keyframe map's worker begins its last save first, meanwhile
+        (``MappedFrontend.begin_close``)."""
+        begin_close = getattr(self._frontend, "begin_close", None)
+        if begin_close is not None:
+            try:
+                begin_close()
+            except Exception as exc:  # the stop goes on; close() saves or logs
+                log.error("camera %s: keyframe map: %s: %s", self.camera,
+                          type(exc).__name__, exc)
         self._raw.close()
         self._decoded.close()
         for t in self._threads:

@@ -158,3 +158,86 @@ def test_workers_of_a_sigkilled_service_exit(room: Any, tmp_path: Path) -> None:
                 os.killpg(proc.pid, signal.SIGKILL)
             session.close()
         del hub
+
+
+# --------------------------------------------------------------------------- bounded stop
+def test_pool_closed_while_it_starts_a_worker_for_a_camera_stops_that_worker() -> None:
+    """No spare ready: take() starts a worker for the camera; the pool closes before
+    that worker is ready. The worker is stopped (no process left for multiprocessing to
+    join at exit, for ever) and take() fails instead of handing it out."""
+    import multiprocessing as mp
+
+    from monoslam.service.workers import WorkerPool
+
+    before = {p.pid for p in mp.active_children()}
+    pool = WorkerPool(spare=0)
+    outcome: list[object] = []
+
+    def take() -> None:
+        try:
+            outcome.append(pool.take("cam0"))
+        except RuntimeError as exc:
+            outcome.append(exc)
+
+    taker = threading.Thread(target=take, daemon=True)
+    taker.start()
+    assert wait_until(lambda: {p.pid for p in mp.active_children()} - before, 30.0, 0.01)
+    started = [p for p in mp.active_children() if p.pid not in before]
+    pool.close()
+    taker.join(30.0)
+    assert not taker.is_alive()
+    assert len(outcome) == 1 and isinstance(outcome[0], RuntimeError), outcome
+    assert wait_until(lambda: not any(running(int(p.pid or 0)) for p in started), 10.0)
+
+
+_STUCK_STOP = """
+import multiprocessing as mp, threading, time
+from monoslam.service.serve import StopDeadline
+
+def sleep_for_ever():
+    threading.Event().wait()
+
+if __name__ == "__main__":
+    child = mp.get_context("spawn").Process(target=sleep_for_ever, daemon=False)
+    child.start()
+    print(child.pid, flush=True)
+    StopDeadline(1.0).start()
+    threading.Event().wait()  # a stop stuck for ever
+"""
+
+
+@pytest.mark.timeout(60)
+def test_a_stuck_stop_ends_the_process_and_its_workers(tmp_path: Path) -> None:
+    """A stop that cannot finish (here: the main thread waits for ever and a worker
+    process nobody stops is running) ends after StopDeadline's deadline: exit code 1,
+    the threads' stacks printed, the worker killed."""
+    script = tmp_path / "stuck.py"
+    script.write_text(_STUCK_STOP)
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, timeout=50)
+    err = proc.stderr.decode(errors="replace")
+    assert proc.returncode == 1, err
+    assert "the stop did not finish within 1 s" in err
+    assert "Thread 0x" in err and "stuck.py" in err  # faulthandler's stacks
+    child = int(proc.stdout.split()[0])
+    assert wait_until(lambda: not running(child), 10.0)
+
+
+def test_reap_children_kills_a_worker_left_running() -> None:
+    """serve's last step: a worker process still running after the stop is killed
+    (multiprocessing would join it at exit without a bound)."""
+    import multiprocessing as mp
+
+    from monoslam.service.serve import reap_children
+
+    child = mp.get_context("spawn").Process(target=_sleep_for_ever, daemon=False)
+    child.start()
+    try:
+        assert child.pid in reap_children(0.2)
+        assert not child.is_alive()
+    finally:
+        if child.is_alive():
+            child.kill()
+
+
+def _sleep_for_ever() -> None:
+    threading.Event().wait()

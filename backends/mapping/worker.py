@@ -50,7 +50,7 @@ from monoslam.filters.camera import CameraModel
 from monoslam.filters.relocalisation import Relocalisation
 from monoslam.filters.sim3 import Sim3
 
-from ..orphan_guard import abandon_queues, parent_alive, parent_sentinel
+from ..orphan_guard import abandon_queues, exit_with_parent, parent_alive, parent_sentinel
 from ..process_logging import configure_process_logging, parent_logging_level
 from ..worker_signals import shield_from_group_signals
 from .config import KeyframeMapConfig
@@ -61,6 +61,9 @@ log = logging.getLogger(__name__)
 _NICENESS = 10
 _POLL_S = 0.02  # the relocalisation channel is read at least this often while idle
 _PARENT_POLL_S = 0.2  # the parent's sentinel is checked this often
+_ORPHAN_SAVE_S = 1.0
+"""An orphaned worker ends this long after its parent, at the latest: time for the
+call in progress and the map's last save (the instance taking over loads it)."""
 
 
 class MapWorkerError(RuntimeError):
@@ -170,6 +173,11 @@ def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: A
 
     configure_process_logging(log_level)  # spawned: the root logger starts unconfigured
     shield_from_group_signals()
+    if watch_parent:
+        # the loop below notices a dead parent between two messages and saves the map;
+        # this ends the process even when it cannot (a read blocked for good on half a
+        # message its dying parent left in the inbox's pipe)
+        exit_with_parent("map worker", _ORPHAN_SAVE_S)
 
     from .engine import MapEngine
 
@@ -239,9 +247,10 @@ def _serve(camera: CameraModel, config: KeyframeMapConfig, inbox: Any, outbox: A
             log.exception("map worker: %s", op)
             outbox.put(("error", call_id, f"{type(exc).__name__}: {exc}"))
     autosave.flush(engine.export)
-    if updates is not None:
-        updates.cancel_join_thread()  # a parent that stopped reading must not hang the exit
     outbox.put(("closed", -1, None))
+    for q in (outbox, offers, reloc_out, updates):
+        if q is not None:  # a parent that stopped reading must not hang the exit
+            q.cancel_join_thread()
 
 
 def _waiting(inbox: Any) -> bool:
@@ -500,15 +509,27 @@ class MapWorker:
         except queue.Full:
             raise MapWorkerError("map worker: autosave: its queue stayed full") from None
 
+    def request_stop(self) -> None:
+        """Begin a service's stop without waiting: the worker ends after its call in
+        progress (the queued keyframes are abandoned) and saves its map, at this
+        process's priority (its last save must not starve at nice 10); :meth:`close`
+        (``drain=False``) then waits for it. The rest of the stop (the front end's last
+        frame, the sinks) runs meanwhile."""
+        if self._closed:
+            return
+        self._stopping.set()
+        self.prioritise(True)
+
     def close(self, timeout_s: float = 10.0, drain: bool = True) -> None:
         """Stop the worker: with ``drain`` after every keyframe and call queued before,
         else after its call in progress (the queued keyframes are abandoned: a service's
-        stop). It saves its map first (:meth:`autosave`); killed after ``timeout_s``."""
+        stop; :meth:`request_stop`). It saves its map first (:meth:`autosave`); killed
+        after ``timeout_s``."""
         if self._closed:
             return
-        self._closed = True
         if not drain:
-            self._stopping.set()
+            self.request_stop()
+        self._closed = True
         with contextlib.suppress(queue.Full):
             self._inbox.put(("stop",), timeout=timeout_s if drain else 0.0)
         self._process.join(timeout=timeout_s)
