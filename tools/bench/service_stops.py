@@ -7,7 +7,8 @@ and ``wait_s`` (a range: each stop a delay of its own) after the service began s
 the camera, SIGINT to the whole group (``kill -INT -PGID``, what a terminal sends).
 Measured from outside: seconds until no process of the group is left (the service, its
 camera and spare workers, their map workers), the service's exit code, whether its log
-shows a traceback or a worker restart, and the poses of the saved trajectory.
+shows a traceback or a worker restart, the poses of the saved trajectory, and how many
+map workers were killed in the stop (rather than ending after their last save).
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ from monoslam.service.session import free_loopback_port
 from monoslam.tools.bench.harness import cli, load_average, printer
 
 _BAD_LOG = ("Traceback", "ended unexpectedly", "KeyboardInterrupt")
+_MAP_KILLED = "map worker did not stop"
+"""``backends/mapping/worker.MapWorker.close``'s line: killed, maybe before its last save."""
 
 
 @dataclass(frozen=True)
@@ -43,6 +46,7 @@ class Stop:
     left: int = 0
     bad_log: list[str] = field(default_factory=list)
     poses_saved: int = -1
+    map_workers_killed: int = 0
 
 
 @dataclass
@@ -110,6 +114,7 @@ def _one_stop(o: StopsOptions, i: int, port: int, workdir: Path, config: Path,
     text = log.read_text(errors="replace")
     stop.bad_log = [k for k in _BAD_LOG if k in text]
     stop.poses_saved = _poses(out)
+    stop.map_workers_killed = text.count(_MAP_KILLED)
     return stop
 
 
@@ -147,7 +152,8 @@ def run_stops(options: StopsOptions, progress: bool = True) -> StopsResult:
 def format_stop(i: int, s: Stop) -> str:
     return (f"  stop {i + 1}: {s.processes} processes, all gone {s.gone_s:.2f} s after the "
             f"SIGINT, exit code {s.exit_code}, {s.left} left, log "
-            f"{', '.join(s.bad_log) or 'clean'}, {s.poses_saved} poses saved")
+            f"{', '.join(s.bad_log) or 'clean'}, {s.poses_saved} poses saved, "
+            f"{s.map_workers_killed} map workers killed in the stop")
 
 
 def format_stops(r: StopsResult) -> str:
@@ -162,5 +168,7 @@ def format_stops(r: StopsResult) -> str:
     if gone:
         lines.append(f"  all processes gone: median {sorted(gone)[len(gone) // 2]:.2f} s, "
                      f"worst {max(gone):.2f} s; within {o['target_s']:g} s, exit 0, no "
-                     f"traceback: {ok} of {len(r.stops)}")
+                     f"traceback: {ok} of {len(r.stops)}; a map worker killed in the "
+                     f"stop (its last save cut): {sum(s.map_workers_killed > 0 for s in r.stops)}"
+                     f" of {len(r.stops)}")
     return "\n".join(lines)
