@@ -31,11 +31,6 @@ STOP_DEADLINE_S = 10.0
 takes well under 2 s; a ``serve`` still stopping this long after the stop began is
 stuck: it prints every thread's stack, kills its worker processes and exits with code
 1 (:class:`StopDeadline`) rather than hang."""
-_SIGNAL_POLL_S = 0.5
-"""The main thread waits for the stop in slices: a Python signal handler runs only in
-the main thread, and only once it wakes; a signal the kernel delivered to another
-thread (any thread that does not block it may get a process's signal) does not wake
-it."""
 _REAP_S = 1.0
 
 
@@ -135,8 +130,11 @@ def serve(
         deadline = StopDeadline()
         with node:
             freeze_startup_objects()
-            while not stop.wait(_SIGNAL_POLL_S):
-                continue
+            # one wait, no timeout: the CLI's signal handler sets ``stop`` in this thread,
+            # and Event.set would deadlock on the Event's lock if the handler ran while
+            # this thread held it (as it does briefly on every entry and return of a
+            # wait): blocked here, it does not
+            stop.wait()
             log.info("stopping")
             deadline.start()
         trajectories = dict(node.final_trajectories)

@@ -126,6 +126,53 @@ def test_camera_map_is_saved_on_close_and_reloaded(room: Any, tmp_path: Path) ->
         second.close()
 
 
+def test_claim_relocalises_in_the_owners_last_save(room: Any, tmp_path: Path) -> None:
+    """A standby holds the owner's map as it was when it was prepared; the owner then
+    maps on and saves more keyframes. The claim loads that last save before it
+    relocalises the camera's newest frame (in the older map the relocalised pose would
+    be the owner's drift since away from its last pose)."""
+    from monoslam.backends.mapping.config import KeyframeMapConfig
+    from monoslam.backends.mapping.files import load_map
+    from monoslam.filters.config import FrontendConfig
+    from monoslam.service.codecs import DecodeLimits
+    from monoslam.service.frontends import EkfFrontendSpec
+    from monoslam.service.standby import Standby
+    from test_service_standby import _sample
+
+    frames = list(room.frames())
+
+    def mapped(frames_n: int, name: str) -> Path:
+        """The map file of an owner that tracked the first ``frames_n`` frames."""
+        service = ServiceConfig(map_dir=str(tmp_path / name), map_save_period_s=0.0)
+        owner: Any = EkfFrontendSpec(FrontendConfig(), 0, KeyframeMapConfig()).for_camera(
+            "cam0", service)(room.camera)
+        try:
+            for i in range(frames_n):
+                owner.process(frames[i][1], frames[i][0], i)
+        finally:
+            owner.close()  # saves its map
+        return tmp_path / name / "cam0.npz"
+
+    shared = tmp_path / "shared" / "cam0.npz"
+    shared.parent.mkdir()
+    mapped(40, "early").replace(shared)
+    first_save = len(load_map(shared, room.camera)["kf_id"])
+    spec = EkfFrontendSpec(FrontendConfig(), 0, KeyframeMapConfig()).for_camera(
+        "cam0", ServiceConfig(map_dir=str(shared.parent)))
+    standby = Standby("cam0", spec, room.camera, spec.map_file, refresh_s=1e6)
+    try:
+        mapped(FRAMES, "last").replace(shared)  # the owner's last save, renamed over
+        last_save = len(load_map(shared, room.camera)["kf_id"])
+        assert last_save > first_save  # the owner's last keyframes are in the file only
+        loaded: Any = standby.frontend
+        assert loaded.relocaliser.summary()["keyframes_loaded"] == first_save
+        t, gray = frames[FRAMES - 1]
+        standby.claimed(_sample(gray, t, FRAMES - 1), DecodeLimits(10_000_000, 10_000_000))
+        assert loaded.relocaliser.summary()["keyframes_loaded"] == last_save
+    finally:
+        standby.close()
+
+
 def _serve(port: int, workdir: Path, zid: str, config: Path) -> subprocess.Popen[bytes]:
     zconf = workdir / f"{zid}.json5"
     zconf.write_text(f'{{id: "{zid}"}}\n')
