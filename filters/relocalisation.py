@@ -27,6 +27,11 @@ The front end's side (``Frontend``):
   yet (a car driving on) is tracked again at once instead of coasting lost;
 - at start-up, while ``can_relocalise()`` is true (a loaded map), it tries ``relocalise``
   before starting a map of its own, so a run localises in a saved map's frame;
+- lost on frames without information (a dark gap), the filter is kept aside; when the
+  first informative frame relocalises, :func:`resume_at_pose` puts that kept filter's
+  camera at the relocalised pose and tracking goes on with the filter's own features
+  (their positions and joint covariance, in the old frame and scale), not with a new
+  filter on map points (below);
 - after every frame (after ``observe``) it calls ``take_frame_change()``: when the map has
   moved under the filter (a new map merged into an old one) and wants the filter in its
   frame, it answers once with the similarity, and the front end applies it to its whole
@@ -41,7 +46,10 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from .configuration import setting
+from .geometry import rotmat_to_quat
 from .sim3 import Sim3
+from .state import FilterState
+from .update import pose_error_jacobian
 
 if TYPE_CHECKING:
     from .estimate import Estimate
@@ -69,6 +77,12 @@ class RelocalisationConfig:
     max_seeds: int = setting(
         40, low=3, high=1000,
         doc="map points taken as XYZ features when restarting from a relocalisation",
+    )
+    resume_sigma_factor: float = setting(
+        5.0, low=1.0, high=1000.0,
+        doc="a filter kept through a dark gap resumes at the relocalised pose with the "
+            "PnP's stds times this (they count pixel noise only, not the map points' own "
+            "errors): its features, searched in gates that wide, then correct the pose",
     )
 
 
@@ -129,3 +143,65 @@ class Relocaliser(Protocol):
         """A change of world frame the front end must apply to its filter now (given once),
         or None."""
         ...
+
+
+# The kept filter's pose prior is widened to at least this many times the relocalised pose's
+# std before the pose is applied, so that the result is the relocalised pose (the prior
+# predicted over a dark gap is no information worth keeping).
+_PRIOR_OVER_MEASUREMENT = 100.0
+
+
+def resume_at_pose(state: FilterState, found: Relocalisation, config: RelocalisationConfig,
+                   sigma_v_mps: float, sigma_omega_radps: float) -> None:
+    """Put the camera of a filter kept through a dark gap at the relocalised pose.
+
+    The features keep their means; the camera's velocity becomes a rest prior (stds
+    ``sigma_v_mps``, ``sigma_omega_radps``: unknown after the gap), its pose prior is widened
+    (its rows and columns scaled, which keeps its correlations with the features) and moved
+    onto ``found.T_w_c``, and the relocalised pose, with the PnP's stds times
+    ``config.resume_sigma_factor``, is applied as an EKF measurement of the pose
+    (position r_w and world-frame rotation error, ``update.pose_error_jacobian``). With the
+    widened prior this is the limit of an EKF update by the relocalised pose: the camera is
+    at that pose with about its covariance, and each feature's covariance becomes the one
+    given the camera (the cross terms that tied it to the camera's old pose are spent).
+    The next update by the features' own measurements then corrects the pose in the
+    filter's own frame and scale (Williams, Klein and Reid 2007 restart from the map's
+    points instead; here the filter's features are the map points around the pose, with
+    their joint covariance).
+
+    Args:
+        state: the kept filter (changed in place).
+        found: the relocalisation (pose in the filter's world frame).
+        config: the ``frontend.relocalisation`` section.
+        sigma_v_mps, sigma_omega_radps: stds of the rest prior on the velocity.
+    """
+    n = state.n
+    state.replace_velocity_prior(np.zeros(3), np.zeros(3), np.diag(
+        [sigma_v_mps**2] * 3 + [sigma_omega_radps**2] * 3))
+    sigma_m = config.resume_sigma_factor * found.pose_sigma_m
+    sigma_rad = config.resume_sigma_factor * found.pose_sigma_rad
+    q_old = state.x_v[3:7]
+    q_new = rotmat_to_quat(found.T_w_c[:3, :3])
+    if float(q_new @ q_old) < 0:  # the same rotation, the sign the filter has
+        q_new = -q_new
+    P_vv = state.P_vv
+    prior_m = float(np.sqrt(max(np.max(np.diag(P_vv)[0:3]), 1e-300)))
+    # a quaternion component's std is about half the rotation std (dq = (0, dtheta / 2))
+    prior_q = float(np.sqrt(max(np.max(np.diag(P_vv)[3:7]), 1e-300)))
+    J = np.eye(n)
+    J[0:3, 0:3] *= max(1.0, _PRIOR_OVER_MEASUREMENT * sigma_m / prior_m)
+    J[3:7, 3:7] *= max(1.0, _PRIOR_OVER_MEASUREMENT * 0.5 * sigma_rad / prior_q)
+    x_new = state.x.copy()
+    x_new[0:3] = found.T_w_c[:3, 3]
+    x_new[3:7] = q_new
+    state.apply_change_of_coordinates(x_new, J)
+    # the pose measurement, its innovation zero at the moved mean: the covariance only
+    H = np.zeros((6, n))
+    H[0:3, 0:3] = np.eye(3)
+    H[3:6, 3:7] = pose_error_jacobian(q_new)
+    R = np.diag([sigma_m**2] * 3 + [sigma_rad**2] * 3)
+    PHt = state.P @ H.T
+    L = np.linalg.cholesky(H @ PHt + R)
+    B = np.linalg.solve(L, PHt.T).T  # P H^T L^-T: P - K S K^T = P - B B^T
+    state.apply_update(np.zeros(n), downdate=B)
+
