@@ -84,6 +84,14 @@ class RelocalisationConfig:
             "PnP's stds times this (they count pixel noise only, not the map points' own "
             "errors): its features, searched in gates that wide, then correct the pose",
     )
+    resume_max_rms_px: float = setting(
+        1.5, low=0.0, high=100.0,
+        doc="a filter kept through a dark gap resumes at the relocalised pose only when "
+            "the fit's RMS reprojection error is at most this; a looser fit (a real camera's "
+            "partial view of the map: its pose errs by degrees along the rotation-"
+            "translation ambiguity, beyond the features' gates) restarts the filter on "
+            "the map's points instead",
+    )
 
 
 @dataclass(frozen=True)
@@ -114,6 +122,8 @@ class Relocalisation:
         seeds: matched map points (inliers of the fit) to start the EKF's features from.
         keyframe_id: the keyframe that was recognised.
         n_inliers: inliers of the geometric verification.
+        fit_rms_px: RMS reprojection error of those inliers at ``T_w_c``, pixels (inf
+            when the map does not say).
     """
 
     T_w_c: np.ndarray
@@ -122,6 +132,7 @@ class Relocalisation:
     seeds: tuple[MapSeed, ...]
     keyframe_id: int
     n_inliers: int
+    fit_rms_px: float = float("inf")
 
 
 class Relocaliser(Protocol):
@@ -143,6 +154,13 @@ class Relocaliser(Protocol):
         """A change of world frame the front end must apply to its filter now (given once),
         or None."""
         ...
+
+
+def can_resume(found: Relocalisation, config: RelocalisationConfig) -> bool:
+    """True when a filter kept through a dark gap should resume at ``found``
+    (:func:`resume_at_pose`) rather than restart on the map's points
+    (``resume_max_rms_px``)."""
+    return bool(found.fit_rms_px <= config.resume_max_rms_px)
 
 
 # The kept filter's pose prior is widened to at least this many times the relocalised pose's

@@ -5,6 +5,8 @@ error in the filter's frame."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.geometry import quat_to_rotmat, rotmat_to_quat, rotvec_to_quat
@@ -12,6 +14,7 @@ from monoslam.filters.measurement import predict_measurements
 from monoslam.filters.relocalisation import (
     Relocalisation,
     RelocalisationConfig,
+    can_resume,
     resume_at_pose,
 )
 from monoslam.filters.state import CAMERA_DIM, FeatureKind, FilterState
@@ -105,3 +108,12 @@ def test_the_features_correct_the_relocalised_pose(rng: np.random.Generator) -> 
     assert error_after < 0.15 * error_before
     R_err = quat_to_rotmat(state.x_v[3:7]) @ T_true[:3, :3].T
     assert np.degrees(np.arccos(np.clip((np.trace(R_err) - 1) / 2, -1, 1))) < 0.15
+
+
+def test_only_a_tight_fit_resumes_the_kept_filter() -> None:
+    config = RelocalisationConfig()
+    T = np.eye(4)
+    tight = dataclasses.replace(_relocalisation(T, 0.01, 0.01), fit_rms_px=0.9)
+    loose = dataclasses.replace(tight, fit_rms_px=config.resume_max_rms_px + 0.5)
+    assert can_resume(tight, config) and not can_resume(loose, config)
+    assert not can_resume(_relocalisation(T, 0.01, 0.01), config)  # the map did not say

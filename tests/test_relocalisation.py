@@ -47,6 +47,8 @@ def test_relocalises_between_keyframes_within_the_measured_bound(seq, engine,  #
     err = np.linalg.norm(uv - np.array([s.uv_px for s in result.seeds]), axis=1)
     assert np.median(err) < 1.5
     assert all(s.sigma_w > 0 for s in result.seeds)
+    # the fit's RMS, which decides whether a filter kept through the dark resumes here
+    assert 0 < result.fit_rms_px <= engine.config.local_map.max_rms_px
 
 
 def test_rejects_a_random_image_and_another_room(engine) -> None:  # type: ignore[no-untyped-def]

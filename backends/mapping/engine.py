@@ -340,7 +340,8 @@ class MapEngine:
                                   pose_sigma_m=track.pnp.sigma_position * to_ekf.s,
                                   pose_sigma_rad=track.pnp.sigma_rotation_rad,
                                   seeds=tuple(seeds), keyframe_id=match.keyframe_id,
-                                  n_inliers=int(track.query_index.size))
+                                  n_inliers=int(track.query_index.size),
+                                  fit_rms_px=float(track.pnp.rms_px))
         finally:
             self.stats.query_ms.append((time.perf_counter() - t0) * 1e3)
 
