@@ -45,8 +45,10 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from .camera import CameraModel
 from .configuration import setting
 from .geometry import rotmat_to_quat
+from .measurement import predict_measurements
 from .sim3 import Sim3
 from .state import FilterState
 from .update import pose_error_jacobian
@@ -85,12 +87,18 @@ class RelocalisationConfig:
             "errors): its features, searched in gates that wide, then correct the pose",
     )
     resume_max_rms_px: float = setting(
-        1.5, low=0.0, high=100.0,
+        2.0, low=0.0, high=100.0,
         doc="a filter kept through a dark gap resumes at the relocalised pose only when "
             "the fit's RMS reprojection error is at most this; a looser fit (a real camera's "
             "partial view of the map: its pose errs by degrees along the rotation-"
             "translation ambiguity, beyond the features' gates) restarts the filter on "
             "the map's points instead",
+    )
+    resume_min_visible: int = setting(
+        10, low=1, high=10_000,
+        doc="... and only when at least this many of its features project into the image "
+            "at that pose (a camera moved elsewhere in the dark, a kidnap, sees none of "
+            "them: it restarts on the map's points, which hold its scale)",
     )
 
 
@@ -156,11 +164,19 @@ class Relocaliser(Protocol):
         ...
 
 
-def can_resume(found: Relocalisation, config: RelocalisationConfig) -> bool:
-    """True when a filter kept through a dark gap should resume at ``found``
-    (:func:`resume_at_pose`) rather than restart on the map's points
-    (``resume_max_rms_px``)."""
-    return bool(found.fit_rms_px <= config.resume_max_rms_px)
+def can_resume(found: Relocalisation, state: FilterState, camera: CameraModel,
+               config: RelocalisationConfig) -> bool:
+    """True when the filter ``state`` kept through a dark gap should resume at ``found``
+    (:func:`resume_at_pose`) rather than restart on the map's points: a tight fit
+    (``resume_max_rms_px``) and enough of its features in view at that pose
+    (``resume_min_visible``)."""
+    if not found.fit_rms_px <= config.resume_max_rms_px:
+        return False
+    x = state.x.copy()
+    x[0:3] = found.T_w_c[:3, 3]
+    x[3:7] = rotmat_to_quat(found.T_w_c[:3, :3])
+    pred = predict_measurements(state, camera, x=x, with_jacobians=False)
+    return int(np.count_nonzero(pred.visible)) >= config.resume_min_visible
 
 
 # The kept filter's pose prior is widened to at least this many times the relocalised pose's

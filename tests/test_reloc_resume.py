@@ -110,10 +110,15 @@ def test_the_features_correct_the_relocalised_pose(rng: np.random.Generator) -> 
     assert np.degrees(np.arccos(np.clip((np.trace(R_err) - 1) / 2, -1, 1))) < 0.15
 
 
-def test_only_a_tight_fit_resumes_the_kept_filter() -> None:
+def test_only_a_tight_fit_in_view_of_the_features_resumes(rng: np.random.Generator) -> None:
     config = RelocalisationConfig()
-    T = np.eye(4)
+    T = _pose(np.zeros(3), np.zeros(3))
+    state = _kept_filter(rng, T, _scene(rng, T, 30))
     tight = dataclasses.replace(_relocalisation(T, 0.01, 0.01), fit_rms_px=0.9)
+    assert can_resume(tight, state, CAMERA, config)
     loose = dataclasses.replace(tight, fit_rms_px=config.resume_max_rms_px + 0.5)
-    assert can_resume(tight, config) and not can_resume(loose, config)
-    assert not can_resume(_relocalisation(T, 0.01, 0.01), config)  # the map did not say
+    assert not can_resume(loose, state, CAMERA, config)
+    assert not can_resume(_relocalisation(T, 0.01, 0.01), state, CAMERA, config)  # no RMS
+    # kidnapped: the same fit, the camera turned round, none of the features in view
+    away = dataclasses.replace(tight, T_w_c=_pose(np.array([0.0, np.pi, 0.0]), np.zeros(3)))
+    assert not can_resume(away, state, CAMERA, config)
