@@ -28,10 +28,12 @@ The front end's side (``Frontend``):
 - at start-up, while ``can_relocalise()`` is true (a loaded map), it tries ``relocalise``
   before starting a map of its own, so a run localises in a saved map's frame;
 - lost on frames without information (a dark gap), the filter is kept aside; when the
-  first informative frame relocalises, :func:`resume_at_pose` puts that kept filter's
-  camera at the relocalised pose and tracking goes on with the filter's own features
-  (their positions and joint covariance, in the old frame and scale), not with a new
-  filter on map points (below);
+  first informative frame relocalises with a tight fit and the kept features in view
+  (:func:`can_resume`), :func:`resume_at_pose` puts that kept filter's camera at the
+  relocalised pose and tracking goes on with the filter's own features (their positions
+  and joint covariance, in the old frame and scale) instead of a new filter on the
+  seeds: the map's points, triangulated from two or three keyframes, are far less
+  accurate relative to each other than the filter's converged features;
 - after every frame (after ``observe``) it calls ``take_frame_change()``: when the map has
   moved under the filter (a new map merged into an old one) and wants the filter in its
   frame, it answers once with the similarity, and the front end applies it to its whole
