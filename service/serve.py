@@ -110,7 +110,10 @@ def serve(
     """Serve until ``stop`` is set; returns (and optionally saves) each camera's trajectory.
 
     BLAS is pinned to one thread for the front ends: EKF-sized products are several times
-    slower spread over threads.
+    slower spread over threads. It runs the process's ``monoslam serve``: once stopping,
+    it ends within :data:`STOP_DEADLINE_S` (:class:`StopDeadline`), and at its end it
+    kills every multiprocessing child of the process still running
+    (:func:`reap_children`).
     """
     settings = session_settings or config.zenoh
     preloaded = {c.name: load_camera(c.calibration) for c in config.cameras
