@@ -75,27 +75,32 @@ def joint_innovation_covariance(
     state: FilterState, pred: MeasurementPrediction, idx: np.ndarray, sigma_px: float
 ) -> np.ndarray:
     """S = H P H^T + R (2M, 2M) of the rows ``idx`` jointly, at the current P
-    (nothing changed). Only the rows and columns of P that H touches (the camera's and
-    the M features' windows) are read, so the cost does not grow with the map."""
+    (nothing changed). Only the rows of P that H touches (the camera's and the M
+    features' windows, R = 13 + 6M of them) are read, so the cost does not grow with the
+    map, and H is used block by block as in :func:`_gain_terms`: (P H^T) on those rows
+    from the camera columns and each feature's own window, then S from the camera rows
+    of that and each feature's own rows. The dense product with H restricted to those
+    columns gives the same S to rounding (the order of the sums differs;
+    ``tests/test_update_vectorised.py`` keeps it as the reference)."""
     idx = np.asarray(idx, dtype=np.intp).reshape(-1)
     n = state.n
     Hv, Hy, cols = _stacked_jacobians(pred, idx, n)
     M = Hy.shape[0]
     if M == 0:
         return np.zeros((0, 0))
-    rows = np.concatenate([np.arange(CAMERA_DIM), cols.reshape(-1)])  # 13 + 6M
-    # rows then columns by np.take: the same values as P[np.ix_(rows, rows)], copied row
-    # by row instead of element by element (numpy's general fancy-index path)
-    P_r = np.take(np.take(state.P, rows, axis=0), rows, axis=1)
-    # H restricted to those columns, dense (2M, 13 + 6M): the camera block, then feature j's
-    # (2, 6) block at rows 2j, columns 13 + 6j (padding columns of XYZ windows are zero in
-    # Hy). Two BLAS products on this small block: a block-sparse form changes the order of
-    # the sums, and S feeds the gating decisions and the trajectory follows it.
-    blocks = np.zeros((M, 2, M, 6))
-    ar = np.arange(M)
-    blocks[ar, :, ar, :] = Hy
-    H_r = np.hstack([Hv, blocks.reshape(2 * M, 6 * M)])
-    S = H_r @ (P_r @ H_r.T)
+    rows = np.concatenate([np.arange(CAMERA_DIM), cols.reshape(-1)])  # (R,) = 13 + 6M
+    P_rows = np.take(state.P, rows, axis=0)  # (R, n)
+    # (P H^T)[rows] = P[rows, cam] Hv^T + P[rows, feat_j] Hy_j^T for each measurement j
+    PHt = P_rows[:, :CAMERA_DIM] @ Hv.T  # (R, 2M)
+    # (R, M, 6) with R the fastest axis (numpy's layout of this gather), which einsum's
+    # loop runs along; a C-ordered gather makes the same einsum twenty times slower
+    P_feat = P_rows[:, cols]
+    PHt += np.einsum("rmk,mik->rmi", P_feat, Hy).reshape(rows.size, 2 * M)
+    # S = H (P H^T): the camera rows, plus each feature's own 6 rows (XYZ windows meet
+    # zero columns of Hy)
+    S = Hv @ PHt[:CAMERA_DIM]
+    S += np.einsum("mik,mkc->mic", Hy, PHt[CAMERA_DIM:].reshape(M, 6, 2 * M)).reshape(
+        2 * M, 2 * M)
     S = 0.5 * (S + S.T)
     S[np.diag_indices(2 * M)] += np.repeat(pred.pixel_variances(sigma_px, idx), 2)
     return np.asarray(S)
