@@ -62,6 +62,7 @@ from .health import HealthMonitor, blind_search, carries_information
 from .map_management import add_new_features, manage_map
 from .map_points import map_points
 from .matching import search_frame
+from .measurement import compile_kernels as compile_measurement_kernels
 from .measurement import innovation_covariances, predict_measurements
 from .motion_models import MotionModelMixture
 from .multiview_start import MultiViewInitialiser
@@ -146,6 +147,7 @@ class Frontend:
         # than on the first frame
         compile_search_kernels()
         compile_detection_kernels()
+        compile_measurement_kernels()
         self.reset()
 
     @property

@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .camera import CameraModel
 from .geometry import quat_normalise_jacobian, quat_to_rotmat
@@ -183,34 +184,126 @@ def project_features(
     """The measurement model on plain arrays (no state): features ``Y`` (N, 6) (XYZ rows
     use columns 0:3) seen from camera ``x_v`` (13,).
 
+    The chain up to the camera frame and its Jacobians is one compiled loop over the
+    features (:func:`_camera_chain_kernel`), the projection the camera model's, and the
+    chain rule duv/dpc dpc/d(x_v, y) a second loop (:func:`_pixel_jacobians_kernel`): as
+    array operations they were some fifty small numpy calls per prediction. The sums are
+    those of the array form in another order (equal to rounding;
+    ``tests/test_measurement_kernels.py`` keeps the array form as the reference).
+
     Returns:
         uv_px (N, 2), visible (N,), p_c (N, 3), dh_dxv (N, 2, 13), dh_dy (N, 2, 6);
         the Jacobians are empty (0,) arrays when ``with_jacobians`` is False.
     """
-    q = x_v[3:7]
+    x_v = np.ascontiguousarray(x_v, dtype=np.float64).reshape(CAMERA_DIM)
+    Y = np.ascontiguousarray(Y, dtype=np.float64).reshape(-1, 6)
     N = Y.shape[0]
-    is_id = np.asarray(is_inverse_depth, dtype=bool)
-    R_b, rho_b, d_b, v_w_b, p_c_b = _camera_points(x_v[None], Y[None], is_id)
-    R, rho, d, v_w, p_c = R_b[0], rho_b[0], d_b[0], v_w_b[0], p_c_b[0]
-    theta, phi = Y[:, 3], Y[:, 4]
+    is_id = np.ascontiguousarray(is_inverse_depth, dtype=np.bool_).reshape(N)
+    q = x_v[3:7]
+    R = quat_to_rotmat(q)
+    # drotate_dq's (w, u) with u -> -u (R^T v), and the normalisation Jacobian of q
+    qn = q / np.linalg.norm(q)
+    p_c = np.empty((N, 3))
+    dpc_dxv = np.empty((N, 3, 7)) if with_jacobians else np.empty((0, 3, 7))
+    dpc_dy = np.empty((N, 3, 6)) if with_jacobians else np.empty((0, 3, 6))
+    _camera_chain_kernel(x_v, R, qn, quat_normalise_jacobian(q), Y, is_id, with_jacobians,
+                         p_c, dpc_dxv, dpc_dy)
     uv, duv_dpc = camera.project(p_c)
     visible = _visible(p_c, uv, camera, margin_px)
     if not with_jacobians:
         return uv, visible, p_c, _EMPTY, _EMPTY
-    Rt = R.T
-    dpc_dy = np.zeros((N, 3, 6))
-    dpc_dy[:, :, 0:3] = rho[:, None, None] * Rt
-    dm_dth, dm_dph = ddirection_dangles(theta, phi)
-    dpc_dy[:, :, 3] = np.where(is_id[:, None], dm_dth @ R, 0.0)
-    dpc_dy[:, :, 4] = np.where(is_id[:, None], dm_dph @ R, 0.0)
-    dpc_dy[:, :, 5] = np.where(is_id[:, None], d @ R, 0.0)
-    dpc_dxv = np.zeros((N, 3, 7))
-    dpc_dxv[:, :, 0:3] = -dpc_dy[:, :, 0:3]
-    dpc_dxv[:, :, 3:7] = drotate_dq(q, v_w, transpose=True)
     dh_dxv = np.zeros((N, 2, CAMERA_DIM))
-    dh_dxv[:, :, 0:7] = duv_dpc @ dpc_dxv
-    dh_dy = duv_dpc @ dpc_dy
+    dh_dy = np.empty((N, 2, 6))
+    _pixel_jacobians_kernel(np.ascontiguousarray(duv_dpc), dpc_dxv, dpc_dy, dh_dxv, dh_dy)
     return uv, visible, p_c, dh_dxv, dh_dy
+
+
+@njit(cache=True, nogil=True)
+def _camera_chain_kernel(x_v: np.ndarray, R: np.ndarray, qn: np.ndarray, Nq: np.ndarray,
+                         Y: np.ndarray, is_id: np.ndarray, with_jacobians: bool,
+                         p_c: np.ndarray, dpc_dxv: np.ndarray, dpc_dy: np.ndarray) -> None:
+    """Per feature i of ``Y`` (N, 6): p_c[i] = R^T (rho d + m) (``_camera_points``) and,
+    with Jacobians, dpc_dy[i] (3, 6) = [rho R^T, R^T dm/dtheta, R^T dm/dphi, R^T d]
+    (XYZ: [R^T, 0, 0, 0]) and dpc_dxv[i] (3, 7) = [-rho R^T, drotate_dq(q, v_w, True)].
+    R (3, 3) = R(q / |q|), qn (4,) = q / |q|, Nq (4, 4) the Jacobian of q / |q|."""
+    w = qn[0]
+    # drotate_dq with transpose: u -> -u, and the result times sign = -1
+    u0, u1, u2 = -qn[1], -qn[2], -qn[3]
+    Ju = np.empty((3, 3))
+    J = np.empty((3, 4))
+    for i in range(Y.shape[0]):
+        if is_id[i]:
+            rho = Y[i, 5]
+            th, ph = Y[i, 3], Y[i, 4]
+            ct, st, cp, sp = np.cos(th), np.sin(th), np.cos(ph), np.sin(ph)
+            m0, m1, m2 = cp * st, -sp, cp * ct
+        else:
+            rho = 1.0
+            m0 = m1 = m2 = 0.0
+        d0, d1, d2 = Y[i, 0] - x_v[0], Y[i, 1] - x_v[1], Y[i, 2] - x_v[2]
+        v0, v1, v2 = rho * d0 + m0, rho * d1 + m1, rho * d2 + m2
+        for k in range(3):
+            p_c[i, k] = v0 * R[0, k] + v1 * R[1, k] + v2 * R[2, k]
+        if not with_jacobians:
+            continue
+        for k in range(3):
+            for j in range(3):
+                dpc_dy[i, k, j] = rho * R[j, k]
+                dpc_dxv[i, k, j] = -(rho * R[j, k])
+        if is_id[i]:
+            # dm/dtheta = (cp ct, 0, -cp st), dm/dphi = (-sp st, -cp, -sp ct)
+            a0, a2 = cp * ct, -cp * st
+            b0, b1, b2 = -sp * st, -cp, -sp * ct
+            for k in range(3):
+                dpc_dy[i, k, 3] = a0 * R[0, k] + 0.0 * R[1, k] + a2 * R[2, k]
+                dpc_dy[i, k, 4] = b0 * R[0, k] + b1 * R[1, k] + b2 * R[2, k]
+                dpc_dy[i, k, 5] = d0 * R[0, k] + d1 * R[1, k] + d2 * R[2, k]
+        else:
+            for k in range(3):
+                dpc_dy[i, k, 3] = 0.0
+                dpc_dy[i, k, 4] = 0.0
+                dpc_dy[i, k, 5] = 0.0
+        # drotate_dq(q, v_w, transpose=True): d/dw = 2 (w v + u x v),
+        # d/du = 2 ((u.v) I + u v^T - v u^T - w [v]x), times sign, then times Nq
+        J[0, 0] = 2.0 * (w * v0 + (u1 * v2 - u2 * v1))
+        J[1, 0] = 2.0 * (w * v1 + (u2 * v0 - u0 * v2))
+        J[2, 0] = 2.0 * (w * v2 + (u0 * v1 - u1 * v0))
+        uv_dot = v0 * u0 + v1 * u1 + v2 * u2
+        uu = (u0, u1, u2)
+        vv = (v0, v1, v2)
+        for r in range(3):
+            for c in range(3):
+                diag = 2.0 * uv_dot if r == c else 0.0
+                Ju[r, c] = diag + 2.0 * (uu[r] * vv[c] - vv[r] * uu[c])
+        Ju[0, 1] += 2.0 * w * v2
+        Ju[0, 2] -= 2.0 * w * v1
+        Ju[1, 0] -= 2.0 * w * v2
+        Ju[1, 2] += 2.0 * w * v0
+        Ju[2, 0] += 2.0 * w * v1
+        Ju[2, 1] -= 2.0 * w * v0
+        for r in range(3):
+            for c in range(3):
+                J[r, c + 1] = -Ju[r, c]
+        for r in range(3):
+            for c in range(4):
+                dpc_dxv[i, r, 3 + c] = (J[r, 0] * Nq[0, c] + J[r, 1] * Nq[1, c]
+                                        + J[r, 2] * Nq[2, c] + J[r, 3] * Nq[3, c])
+
+
+@njit(cache=True, nogil=True)
+def _pixel_jacobians_kernel(duv_dpc: np.ndarray, dpc_dxv: np.ndarray, dpc_dy: np.ndarray,
+                            dh_dxv: np.ndarray, dh_dy: np.ndarray) -> None:
+    """dh_dxv[i, :, 0:7] = duv_dpc[i] dpc_dxv[i] and dh_dy[i] = duv_dpc[i] dpc_dy[i]
+    ((N, 2, 3) times (N, 3, 7) and (N, 3, 6); dh_dxv's columns 7:13 stay as given)."""
+    for i in range(duv_dpc.shape[0]):
+        for r in range(2):
+            a0, a1, a2 = duv_dpc[i, r, 0], duv_dpc[i, r, 1], duv_dpc[i, r, 2]
+            for c in range(7):
+                dh_dxv[i, r, c] = a0 * dpc_dxv[i, 0, c] + a1 * dpc_dxv[i, 1, c] \
+                    + a2 * dpc_dxv[i, 2, c]
+            for c in range(6):
+                dh_dy[i, r, c] = a0 * dpc_dy[i, 0, c] + a1 * dpc_dy[i, 1, c] \
+                    + a2 * dpc_dy[i, 2, c]
 
 
 def predict_measurements(
@@ -250,26 +343,84 @@ def innovation_covariances(
     noise_ratio_i)^2 I.
 
     H_i touches only the camera block and feature i's block, so
-    S_i = Hv Pvv Hv^T + Hv Pvy Hy^T + (.)^T + Hy Pyy Hy^T, all gathered per feature.
+    S_i = Hv Pvv Hv^T + Hv Pvy Hy^T + (.)^T + Hy Pyy Hy^T, read from P in place per
+    feature (:func:`_innovation_kernel`; the array form's sums in another order).
     """
     N = len(pred)
     if N == 0:
         return np.zeros((0, 2, 2))
-    P = state.P
-    Hv = pred.dh_dxv  # (N, 2, 13)
-    Hy = pred.dh_dy  # (N, 2, 6)
     cols = feature_columns(pred.starts, state.n)  # (N, 6)
-    P_vy = P[:CAMERA_DIM][:, cols].transpose(1, 0, 2)  # (N, 13, 6)
-    P_yy = P[cols[:, :, None], cols[:, None, :]]  # (N, 6, 6)
-    HvPvv = Hv @ P[:CAMERA_DIM, :CAMERA_DIM]  # (N, 2, 13)
-    cross = Hv @ P_vy @ Hy.transpose(0, 2, 1)  # (N, 2, 2)
-    S = (
-        HvPvv @ Hv.transpose(0, 2, 1)
-        + cross + cross.transpose(0, 2, 1)
-        + Hy @ P_yy @ Hy.transpose(0, 2, 1)
-    )
-    S = 0.5 * (S + S.transpose(0, 2, 1))
-    r2 = pred.pixel_variances(sigma_px)
-    S[:, 0, 0] += r2
-    S[:, 1, 1] += r2
+    S = np.empty((N, 2, 2))
+    _innovation_kernel(state.P, np.ascontiguousarray(pred.dh_dxv),
+                       np.ascontiguousarray(pred.dh_dy), cols,
+                       np.ascontiguousarray(pred.pixel_variances(sigma_px), dtype=np.float64),
+                       S)
     return S
+
+
+@njit(cache=True, nogil=True)
+def _innovation_kernel(P: np.ndarray, Hv: np.ndarray, Hy: np.ndarray, cols: np.ndarray,
+                       r2: np.ndarray, S: np.ndarray) -> None:
+    """S[i] (2, 2) = Hv Pvv Hv^T + C + C^T + Hy Pyy Hy^T with C = (Hv P[cam, cols_i]) Hy^T,
+    symmetrised as 0.5 (S + S^T), plus r2[i] on the diagonal; Hv (N, 2, 13), Hy (N, 2, 6),
+    cols (N, 6) each feature's state columns."""
+    A = np.empty((2, 13))
+    B = np.empty((2, 6))
+    C = np.empty((2, 6))
+    s = np.empty((2, 2))
+    x = np.empty((2, 2))
+    y = np.empty((2, 2))
+    for i in range(Hv.shape[0]):
+        for r in range(2):
+            for c in range(13):
+                acc = 0.0
+                for k in range(13):
+                    acc += Hv[i, r, k] * P[k, c]
+                A[r, c] = acc
+            for c in range(6):
+                acc = 0.0
+                for k in range(13):
+                    acc += Hv[i, r, k] * P[k, cols[i, c]]
+                B[r, c] = acc
+                acc = 0.0
+                for k in range(6):
+                    acc += Hy[i, r, k] * P[cols[i, k], cols[i, c]]
+                C[r, c] = acc
+        for r in range(2):
+            for c in range(2):
+                a = 0.0
+                for k in range(13):
+                    a += A[r, k] * Hv[i, c, k]
+                b = 0.0
+                e = 0.0
+                for k in range(6):
+                    b += B[r, k] * Hy[i, c, k]
+                    e += C[r, k] * Hy[i, c, k]
+                x[r, c] = b
+                s[r, c] = a
+                y[r, c] = e
+        for r in range(2):  # ((Hv Pvv Hv^T + X) + X^T) + Hy Pyy Hy^T, the array form's order
+            for c in range(2):
+                s[r, c] = ((s[r, c] + x[r, c]) + x[c, r]) + y[r, c]
+        off = 0.5 * (s[0, 1] + s[1, 0])
+        S[i, 0, 0] = s[0, 0] + r2[i]
+        S[i, 1, 1] = s[1, 1] + r2[i]
+        S[i, 0, 1] = off
+        S[i, 1, 0] = off
+
+
+def compile_kernels() -> None:
+    """Load (or compile) the measurement model's numba kernels now, on a tiny input (the
+    first call in a process costs numba's start-up and the cache load)."""
+    x_v = np.zeros(CAMERA_DIM)
+    x_v[3] = 1.0
+    Y = np.array([[0.0, 0.0, 1.0, 0.0, 0.0, 1.0], [0.0, 0.0, 2.0, 0.0, 0.0, 0.0]])
+    p_c = np.empty((2, 3))
+    dxv, dy = np.empty((2, 3, 7)), np.empty((2, 3, 6))
+    _camera_chain_kernel(x_v, np.eye(3), x_v[3:7].copy(), np.eye(4), Y,
+                         np.array([True, False]), True, p_c, dxv, dy)
+    dh_dxv, dh_dy = np.zeros((2, 2, CAMERA_DIM)), np.empty((2, 2, 6))
+    _pixel_jacobians_kernel(np.ones((2, 2, 3)), dxv, dy, dh_dxv, dh_dy)
+    P = np.eye(CAMERA_DIM + 9)
+    _innovation_kernel(P, dh_dxv, dh_dy, np.minimum(13 + np.arange(6), 21)[None].repeat(2, 0),
+                       np.ones(2), np.empty((2, 2, 2)))
