@@ -31,7 +31,9 @@ them at once (array operations, and compiled loops for the gate masks and peaks,
 ``_gated_peaks``, and inside ``subpixel``). Per
 feature there is one cv2.matchTemplate call on its window (the scores stay OpenCV's), and
 the reject_ambiguous option's check. Each step keeps the arithmetic of the per-feature
-form, so the matches are bit-identical to it (``tests/test_search_vectorised.py``).
+form, so the integer peaks, scores and parabolas are bit-identical to it, and the
+Lucas-Kanade refinement's sums run in another order (``subpixel``): the matches equal
+the per-feature form's to rounding (``tests/test_search_vectorised.py``).
 """
 
 from __future__ import annotations

@@ -6,19 +6,16 @@ Two refinements of an integer NCC peak (``search``):
   neighbours, in x and in y separately;
 - :func:`refine_translations_lk`: Lucas-Kanade (1981) translation with an affine brightness
   change, in the inverse-compositional form (Baker & Matthews 2004), Gauss-Newton steps
-  run for all features in lock step (a feature that converged, diverged or left the image
-  drops out; the others go on).
+  per feature until it converged, diverged or left the image.
 
-Every step is the arithmetic of the single-feature form it replaces, element for element:
-the bilinear windows are those of ``cv2.getRectSubPix`` (:func:`bilinear_windows`), the
-4x4 normal matrices are inverted by the Cholesky recurrence of ``cv2.invert(...,
-DECOMP_CHOLESKY)`` (:func:`cholesky_inverses`), and the matrix products are numpy's
-stacked ``matmul``, which makes the same BLAS call per feature as the 2-d product. So
-the refined pixels are bit-identical to a per-feature loop over OpenCV calls
-(``tests/test_search_vectorised.py`` keeps that loop as the reference). The bilinear
-sampling and the Cholesky recurrence are numba kernels (compiled without fast-math, so
-each product and sum is rounded as written): as numpy operations over the batch they
-were dozens of small array operations per frame.
+The bilinear windows are those of ``cv2.getRectSubPix`` (:func:`bilinear_windows`) and
+the 4x4 normal matrices are inverted by the Cholesky recurrence of ``cv2.invert(...,
+DECOMP_CHOLESKY)`` (:func:`cholesky_inverses`), bit for bit; the Lucas-Kanade steps of
+all features run in one numba loop (compiled without fast-math, so each product and sum
+is rounded as written), whose products M^T M, (M^T M)^-1 M^T and pinv w sum in another
+order than the per-feature form's BLAS calls: the refined pixels equal those of a
+per-feature loop over OpenCV calls to rounding (``tests/test_search_vectorised.py``
+keeps that loop as the reference).
 """
 
 from __future__ import annotations
@@ -154,6 +151,145 @@ def _cholesky_kernel(L: np.ndarray, ok: np.ndarray, X: np.ndarray) -> None:
                 X[q, i, j] = s * L[q, i, i]
 
 
+def refine_translations_lk(
+    gray: np.ndarray,
+    templates: np.ndarray,
+    uv0_px: np.ndarray,
+    iterations: int = 5,
+    max_shift_px: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel positions of K templates near their NCC peaks by Lucas-Kanade.
+
+    The image window W(x) = I(uv + x) is modelled as a T(x + delta) + b, linearised as
+    a T + (a delta_x) T_x + (a delta_y) T_y + b: linear in (a, a delta, b) with a design
+    matrix M = [T, T_x, T_y, 1] over the inner (s-2)^2 pixels built from the template
+    alone, so its pseudo-inverse (M^T M)^-1 M^T is computed once (the 4x4 inverse by
+    OpenCV's Cholesky recurrence, :func:`cholesky_inverses`) and each step costs one
+    bilinear window sample (:func:`bilinear_windows`' arithmetic); the template's centre
+    then sits at uv - delta. Brightness gain and bias give the invariance of the zero-mean
+    NCC that found the integer peak. The NCC surface of a small patch is not a paraboloid
+    (the 3-point parabola vertex is off by 0.1-0.2 px rms on textured patches); this
+    refinement is within a few hundredths of a pixel.
+
+    One compiled loop over the features (:func:`_lk_kernel`), each run to its own end (a
+    feature's steps never depended on the others'). For a uint8 image the windows, the
+    inverse and every decision are those of the per-feature OpenCV form; the products
+    M^T M, (M^T M)^-1 M^T and pinv w are sums in another order than numpy's BLAS calls
+    (equal to rounding; ``tests/test_search_vectorised.py`` keeps the OpenCV loop as the
+    reference). Other image dtypes take the array form, window by window through
+    ``cv2.getRectSubPix`` (:func:`_refine_translations_lk_arrays`).
+
+    Args:
+        gray: (H, W) image.
+        templates: (K, s, s) float32 templates centred on their features (s >= 5, one
+            size); the gradients use central differences, so the fit runs over the inner
+            (s-2, s-2) pixels.
+        uv0_px: (K, 2) starts (the NCC peaks).
+        iterations: Gauss-Newton steps at most.
+        max_shift_px: a feature whose estimate moves farther from its start fails.
+    Returns:
+        uv_px: (K, 2) refined (u, v) (the last estimate where not ok); ok: (K,) bool, False
+        where the refinement diverged, left the image or the template was flat.
+    """
+    uv0 = np.asarray(uv0_px, dtype=np.float64).reshape(-1, 2)
+    K = uv0.shape[0]
+    if K == 0:
+        return uv0.copy(), np.zeros(0, dtype=bool)
+    if gray.dtype != np.uint8:
+        return _refine_translations_lk_arrays(gray, templates, uv0, iterations, max_shift_px)
+    t = np.ascontiguousarray(templates, dtype=np.float64)
+    uv = uv0.copy()
+    ok = np.empty(K, dtype=np.bool_)
+    _lk_kernel(np.ascontiguousarray(gray), t, uv0, int(iterations), float(max_shift_px),
+               uv, ok)
+    return uv, ok
+
+
+@njit(cache=True, nogil=True)
+def _lk_kernel(gray: np.ndarray, t: np.ndarray, uv0: np.ndarray, iterations: int,
+               max_shift_px: float, uv: np.ndarray, ok: np.ndarray) -> None:
+    """:func:`refine_translations_lk` for a uint8 ``gray``: templates ``t`` (K, s, s)
+    float64, starts ``uv0`` (K, 2); fills ``uv`` (K, 2) (holding the starts on entry)
+    and ``ok`` (K,)."""
+    K, s = t.shape[0], t.shape[1]
+    s_in = s - 2
+    n_px = s_in * s_in
+    half = s_in // 2 + 1
+    h_img, w_img = gray.shape[0], gray.shape[1]
+    M = np.empty((n_px, 4))
+    MtM = np.empty((1, 4, 4))
+    good = np.empty(1, dtype=np.bool_)
+    inv = np.empty((1, 4, 4))
+    pinv = np.empty((4, n_px))
+    win = np.empty(n_px)
+    c = np.empty(3)
+    offset = np.float32((s_in - 1) * 0.5)
+    one = np.float32(1.0)
+    for q in range(K):
+        for y in range(s_in):
+            for x in range(s_in):
+                e = y * s_in + x
+                M[e, 0] = t[q, y + 1, x + 1]
+                M[e, 1] = 0.5 * (t[q, y + 1, x + 2] - t[q, y + 1, x])
+                M[e, 2] = 0.5 * (t[q, y + 2, x + 1] - t[q, y, x + 1])
+                M[e, 3] = 1.0
+        for i in range(4):
+            for j in range(4):
+                acc = 0.0
+                for e in range(n_px):
+                    acc += M[e, i] * M[e, j]
+                MtM[0, i, j] = acc
+        _cholesky_kernel(MtM, good, inv)
+        ok[q] = good[0]
+        if not good[0]:
+            continue
+        for i in range(4):
+            for e in range(n_px):
+                pinv[i, e] = (inv[0, i, 0] * M[e, 0] + inv[0, i, 1] * M[e, 1]
+                              + inv[0, i, 2] * M[e, 2] + inv[0, i, 3] * M[e, 3])
+        u, v = uv0[q, 0], uv0[q, 1]
+        for _ in range(iterations):
+            if not (half <= u and u <= w_img - 1 - half and half <= v
+                    and v <= h_img - 1 - half):
+                ok[q] = False
+                break
+            # bilinear_windows: the corner and its fractions in float32
+            cu = np.float32(u) - offset
+            cv = np.float32(v) - offset
+            bu, bv = np.floor(cu), np.floor(cv)
+            a_, b_ = cu - bu, cv - bv
+            w00 = (one - a_) * (one - b_)
+            w01 = a_ * (one - b_)
+            w10 = (one - a_) * b_
+            w11 = a_ * b_
+            ix, iy = int(bu), int(bv)
+            for y in range(s_in):
+                r0 = iy + y
+                for x in range(s_in):
+                    c0 = ix + x
+                    top = w00 * np.float32(gray[r0, c0]) + w01 * np.float32(gray[r0, c0 + 1])
+                    bottom = (w10 * np.float32(gray[r0 + 1, c0])
+                              + w11 * np.float32(gray[r0 + 1, c0 + 1]))
+                    win[y * s_in + x] = np.float64(top + bottom)
+            for i in range(3):
+                acc = 0.0
+                for e in range(n_px):
+                    acc += pinv[i, e] * win[e]
+                c[i] = acc
+            gain = c[0]
+            if not gain > 1e-6:  # the window does not look like the template
+                ok[q] = False
+                break
+            du, dv = c[1] / gain, c[2] / gain
+            u, v = u - du, v - dv
+            uv[q, 0], uv[q, 1] = u, v
+            if math.hypot(u - uv0[q, 0], v - uv0[q, 1]) > max_shift_px:
+                ok[q] = False
+                break
+            if abs(du) + abs(dv) < 5e-3:
+                break
+
+
 def _lk_pseudo_inverses(templates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The design matrices M = [T, T_x, T_y, 1] over the inner (s-2)^2 pixels of (K, s, s)
     templates and their pseudo-inverses (M^T M)^-1 M^T, (K, 4, (s-2)^2); ok (K,) False
@@ -172,41 +308,13 @@ def _lk_pseudo_inverses(templates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ok, MtM_inv @ Mt
 
 
-def refine_translations_lk(
-    gray: np.ndarray,
-    templates: np.ndarray,
-    uv0_px: np.ndarray,
-    iterations: int = 5,
-    max_shift_px: float = 1.0,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Sub-pixel positions of K templates near their NCC peaks by Lucas-Kanade.
-
-    The image window W(x) = I(uv + x) is modelled as a T(x + delta) + b, linearised as
-    a T + (a delta_x) T_x + (a delta_y) T_y + b: linear in (a, a delta, b) with a design
-    matrix [T, T_x, T_y, 1] built from the template alone, so its pseudo-inverse is
-    computed once and each step costs one bilinear window sample; the template's centre
-    then sits at uv - delta. Brightness gain and bias give the invariance of the zero-mean
-    NCC that found the integer peak. The NCC surface of a small patch is not a paraboloid
-    (the 3-point parabola vertex is off by 0.1-0.2 px rms on textured patches); this
-    refinement is within a few hundredths of a pixel.
-
-    Args:
-        gray: (H, W) image.
-        templates: (K, s, s) float32 templates centred on their features (s >= 5, one
-            size); the gradients use central differences, so the fit runs over the inner
-            (s-2, s-2) pixels.
-        uv0_px: (K, 2) starts (the NCC peaks).
-        iterations: Gauss-Newton steps at most.
-        max_shift_px: a feature whose estimate moves farther from its start fails.
-    Returns:
-        uv_px: (K, 2) refined (u, v) (the last estimate where not ok); ok: (K,) bool, False
-        where the refinement diverged, left the image or the template was flat.
-    """
-    uv0 = np.asarray(uv0_px, dtype=np.float64).reshape(-1, 2)
-    K = uv0.shape[0]
+def _refine_translations_lk_arrays(gray: np.ndarray, templates: np.ndarray, uv0: np.ndarray,
+                                   iterations: int, max_shift_px: float
+                                   ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`refine_translations_lk` as array operations over the features in lock step
+    (a feature that converged, diverged or left the image drops out), for images other
+    than uint8 (windows by ``cv2.getRectSubPix``)."""
     uv = uv0.copy()
-    if K == 0:
-        return uv, np.zeros(0, dtype=bool)
     ok, pinv = _lk_pseudo_inverses(templates)
     s_in = np.shape(templates)[1] - 2
     half = s_in // 2 + 1

@@ -1,10 +1,12 @@
-"""The batched active search equals the per-feature search it replaced, bit for bit.
+"""The batched active search equals the per-feature search it replaced.
 
 The reference below is the straightforward form (one Python iteration per feature around
 cv2.matchTemplate, the parabola, cv2.getRectSubPix / cv2.invert in Lucas-Kanade, and
 cv2.warpPerspective + normalise_patch per template); the batched code must give the same
-matches, scores and sub-pixel positions on random seeded images, gates and templates
-(``filters/search.py``, ``filters/subpixel.py``, ``filters/patches.py``)."""
+matches and scores bit for bit, and the same sub-pixel positions: bit for bit without
+Lucas-Kanade, to 1e-9 px with it (its compiled loop sums the products in another order),
+on random seeded images, gates and templates (``filters/search.py``,
+``filters/subpixel.py``, ``filters/patches.py``)."""
 
 from __future__ import annotations
 
@@ -207,10 +209,14 @@ def _scene(seed: int, n: int = 40):
 
 
 def _assert_same(a: SearchResult, b: SearchResult) -> None:
+    """The same matches, scores bit for bit, pixels to 1e-9 px (the Lucas-Kanade sums run
+    in another order than the per-feature BLAS calls; without LK they are bit-identical,
+    which :func:`test_batched_search_without_lk_is_bit_identical` checks)."""
     for name in ("found", "searched", "ambiguous"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
     assert np.array_equal(a.score, b.score, equal_nan=True)
-    assert np.array_equal(a.uv_px, b.uv_px, equal_nan=True)
+    assert np.array_equal(np.isnan(a.uv_px), np.isnan(b.uv_px))
+    assert np.allclose(a.uv_px, b.uv_px, rtol=0.0, atol=1e-9, equal_nan=True)
 
 
 CONFIGS = [SearchConfig(), SearchConfig(subpixel="parabola"), SearchConfig(subpixel="none"),
@@ -225,6 +231,16 @@ def test_batched_search_equals_the_per_feature_search(seed: int, config: SearchC
     expected = _ref_search(cur, uv_pred, S, templates, config)
     assert expected.found.sum() >= 5  # the scene exercises the matching path
     _assert_same(active_search(cur, uv_pred, S, templates, config), expected)
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("subpixel", ["parabola", "none"])
+def test_batched_search_without_lk_is_bit_identical(seed: int, subpixel: str) -> None:
+    cur, uv_pred, S, templates = _scene(seed)
+    config = SearchConfig(subpixel=subpixel)
+    got = active_search(cur, uv_pred, S, templates, config)
+    expected = _ref_search(cur, uv_pred, S, templates, config)
+    assert np.array_equal(got.uv_px, expected.uv_px, equal_nan=True)
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -263,7 +279,7 @@ def test_lk_refinement_equals_the_per_feature_loop() -> None:
         assert (ref is not None) == ok[k]
         if ref is not None:
             n_ok += 1
-            assert np.array_equal(ref, refined[k])
+            assert np.allclose(ref, refined[k], rtol=0.0, atol=1e-9)
     assert 0.3 * K < n_ok < K
 
 
