@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from numba import njit
 
 from .camera import CameraModel
 from .configuration import ConfigError, setting
@@ -437,8 +438,9 @@ def predict_templates(
     """The templates to search for in this frame, all features at once.
 
     The same warp as :func:`warp_patch` (plane through p_w with normal n_w, distortion to
-    first order at the feature), with the 3x3 algebra batched over the features so that
-    only OpenCV's warp of each small reference patch (and its moments) runs per feature.
+    first order at the feature), with the 3x3 algebra compiled over the features
+    (:func:`template_warps`) so that only OpenCV's warp of each small reference patch (and
+    its moments) runs per feature in Python.
 
     Args:
         appearances: N stored appearances (from :func:`make_appearance` with this camera).
@@ -456,32 +458,63 @@ def predict_templates(
     templates = [a.descriptor for a in appearances]
     if n == 0 or not config.warp:
         return templates, warped
-    p_w = np.asarray(p_w, dtype=np.float64).reshape(n, 3)
+    A, ok = template_warps(appearances, camera, T_w_c_cur, p_w, config.max_scale_change)
+    rows = np.flatnonzero(ok)
+    if rows.size == 0:
+        return templates, warped
+    # the per-feature step: OpenCV's warp of each small reference patch and the moments
+    # of the result (cv2's own sums: normalise_patch's); the normalisation is batched
+    out, mean, std = [], np.empty(rows.size), np.empty(rows.size)
+    sides = np.empty(rows.size, dtype=np.int64)
+    for k, i in enumerate(rows.tolist()):
+        size = sides[k] = appearances[i].descriptor.shape[0]
+        out.append(cv2.warpPerspective(appearances[i].reference, A[i], (size, size),
+                                       flags=cv2.INTER_LINEAR,
+                                       borderMode=cv2.BORDER_REPLICATE))
+        m, sd = cv2.meanStdDev(out[-1])
+        mean[k], std[k] = m[0, 0], sd[0, 0]
+    for side in np.unique(sides).tolist():  # one batch per template size
+        g = np.flatnonzero(sides == side)
+        batch = _standardise(np.stack([out[k] for k in g.tolist()]), mean[g], std[g])
+        for k, t in zip(g.tolist(), batch, strict=True):
+            templates[rows[k]] = t
+    warped[rows] = True
+    return templates, warped
+
+
+def template_warps(
+    appearances: Sequence[FeatureAppearance],
+    camera: CameraModel,
+    T_w_c_cur: np.ndarray,
+    p_w: np.ndarray,
+    max_scale_change: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The warps of :func:`predict_templates`: (N, 3, 3) maps A of reference-patch pixels
+    to template pixels, and (N,) bool where a sensible warp exists (a plane through p_w
+    with normal n_w not through the reference centre, the point in front of the current
+    camera, the template's footprint inside the reference patch, the local scale change
+    within ``max_scale_change``; A is undefined elsewhere). ``p_w`` (N, 3), a non-finite
+    row a point at infinity.
+
+    The 3x3 algebra per feature is two compiled loops (:func:`_plane_homographies_kernel`,
+    :func:`_template_warps_kernel`); the first-order distortion at the feature in the
+    current view sits between them for a camera with distortion. The products sum in
+    another order than the array form's (equal to rounding;
+    ``tests/test_patches_kernels.py`` keeps it as the reference)."""
+    n = len(appearances)
+    p_w = np.ascontiguousarray(p_w, dtype=np.float64).reshape(n, 3)
     geometry = np.stack([a.warp_geometry for a in appearances])  # (N, 26)
-
-    def part(a: int, b: int, *shape: int) -> np.ndarray:
-        return np.ascontiguousarray(geometry[:, a:b]).reshape(n, *shape)
-
-    R_wr, t_wr, n_r = part(0, 9, 3, 3), part(9, 12, 3), part(12, 15, 3)
-    uv_ref, G_ref = part(15, 17, 2), part(17, 26, 3, 3)
-    R_cw = T_w_c_cur[:3, :3].T
-    R_cr = np.einsum("ij,njk->nik", R_cw, R_wr)
-    t_cr = (t_wr - T_w_c_cur[:3, 3]) @ R_cw.T
-    finite = np.all(np.isfinite(p_w), axis=1)
-    p_r = np.einsum("nji,nj->ni", R_wr, np.where(finite[:, None], p_w, 0.0) - t_wr)
-    d_r = np.einsum("ni,ni->n", n_r, p_r)
-    plane = finite & (np.abs(d_r) > 1e-12)
-    ok = plane | ~finite  # a finite point on a plane through the centre has no warp
-    z_cur = (np.where(finite[:, None], p_w, 0.0) - T_w_c_cur[:3, 3]) @ R_cw[2]
-    ok &= ~finite | (z_cur > 1e-9)  # behind the current camera: no warp
-    inv_d = np.where(plane, 1.0 / np.where(plane, d_r, 1.0), 0.0)
-    # X_c = (R_cr + t_cr n_r^T / d_r) X_r (module docstring); rho <= 0: R_cr only
-    M = R_cr + t_cr[:, :, None] * (n_r * inv_d[:, None])[:, None, :]
-    K = camera.K
-    K_inv = np.linalg.inv(K)
-    H = K @ M @ K_inv  # ideal pixels, (N, 3, 3)
+    T = np.asarray(T_w_c_cur, dtype=np.float64)
+    K = np.ascontiguousarray(camera.K, dtype=np.float64)
+    H = np.empty((n, 3, 3))
+    ok = np.empty(n, dtype=np.bool_)
+    _plane_homographies_kernel(geometry, p_w, np.ascontiguousarray(T[:3, :3].T),
+                               np.ascontiguousarray(T[:3, 3]), K,
+                               np.ascontiguousarray(np.linalg.inv(K)), H, ok)
+    uv_ref = np.ascontiguousarray(geometry[:, 15:17])
     if camera.has_distortion:
         # where the ideal homography sends the feature, then the distortion there
+        G_ref = np.ascontiguousarray(geometry[:, 17:26]).reshape(n, 3, 3)
         x_ideal = np.einsum("nij,nj->ni", H @ G_ref, np.c_[uv_ref, np.ones(n)])
         z_ok = np.abs(x_ideal[:, 2]) > 1e-12
         ok &= z_ok
@@ -494,61 +527,132 @@ def predict_templates(
         A_cur[:, :2, :2] = J
         A_cur[:, :2, 2] = md * (camera.fx, camera.fy) + K[:2, 2] - np.einsum(
             "nij,nj->ni", J, uv_ideal)
-        H = A_cur @ H @ G_ref
-    x = np.einsum("nij,nj->ni", H, np.c_[uv_ref, np.ones(n)])
-    ok &= np.abs(x[:, 2]) > 1e-12
-    uv_cur = x[:, :2] / np.where(ok, x[:, 2], 1.0)[:, None]
+        H = np.ascontiguousarray(A_cur @ H @ G_ref)
     S_ref = np.array([a.reference.shape[0] for a in appearances], dtype=np.float64)
     s_cur = np.array([a.descriptor.shape[0] for a in appearances], dtype=np.float64)
-    c_ref, c_cur = (S_ref - 1) / 2.0, (s_cur - 1) / 2.0
-    # reference-patch pixels -> template pixels: translate, H, translate back
-    T_ref = np.tile(np.eye(3), (n, 1, 1))
-    T_ref[:, :2, 2] = uv_ref - c_ref[:, None]
-    T_cur = np.tile(np.eye(3), (n, 1, 1))
-    T_cur[:, :2, 2] = c_cur[:, None] - uv_cur
-    A = T_cur @ H @ T_ref
-    det = np.linalg.det(A)
-    ok &= np.isfinite(det) & (np.abs(det) > 1e-12)
-    A_inv = np.linalg.inv(np.where(ok[:, None, None], A, np.eye(3)))
-    # footprint of each template's corners in its reference patch
-    e = s_cur - 1.0
-    zeros, ones = np.zeros(n), np.ones(n)
-    corners = np.stack([np.stack([zeros, e, e, zeros], axis=1),
-                        np.stack([zeros, zeros, e, e], axis=1),
-                        np.stack([ones, ones, ones, ones], axis=1)], axis=1)  # (N, 3, 4)
-    back = A_inv @ corners
-    w_ok = np.all(back[:, 2] > 1e-12, axis=1)
-    ok &= w_ok
-    bxy = back[:, :2] / np.where(w_ok[:, None], back[:, 2], 1.0)[:, None, :]
-    ok &= (bxy.min(axis=(1, 2)) >= 0.0) & (bxy.max(axis=(1, 2)) <= S_ref - 1)
-    # local scale: sqrt |det| of the derivative of A^-1 at the template centre
-    xc = np.einsum("nij,nj->ni", A_inv, np.stack([c_cur, c_cur, ones], axis=1))
-    w = np.where(np.abs(xc[:, 2]) > 1e-12, xc[:, 2], 1.0)
-    D = (A_inv[:, :2, :2] * w[:, None, None]
-         - xc[:, :2, None] * A_inv[:, 2, None, :2]) / (w**2)[:, None, None]
-    scale = np.sqrt(np.abs(D[:, 0, 0] * D[:, 1, 1] - D[:, 0, 1] * D[:, 1, 0]))
-    ok &= (scale >= 1.0 / config.max_scale_change) & (scale <= config.max_scale_change)
-    rows = np.flatnonzero(ok)
-    if rows.size == 0:
-        return templates, warped
-    # the per-feature step: OpenCV's warp of each small reference patch and the moments
-    # of the result (cv2's own sums: normalise_patch's); the normalisation is batched
-    out, mean, std = [], np.empty(rows.size), np.empty(rows.size)
-    for k, i in enumerate(rows.tolist()):
-        size = appearances[i].descriptor.shape[0]
-        out.append(cv2.warpPerspective(appearances[i].reference, A[i], (size, size),
-                                       flags=cv2.INTER_LINEAR,
-                                       borderMode=cv2.BORDER_REPLICATE))
-        m, sd = cv2.meanStdDev(out[-1])
-        mean[k], std[k] = m[0, 0], sd[0, 0]
-    sides = s_cur[rows]
-    for side in np.unique(sides).tolist():  # one batch per template size
-        g = np.flatnonzero(sides == side)
-        batch = _standardise(np.stack([out[k] for k in g.tolist()]), mean[g], std[g])
-        for k, t in zip(g.tolist(), batch, strict=True):
-            templates[rows[k]] = t
-    warped[rows] = True
-    return templates, warped
+    A = np.empty((n, 3, 3))
+    _template_warps_kernel(H, uv_ref, S_ref, s_cur, float(max_scale_change), ok, A)
+    return A, ok
+
+
+@njit(cache=True, nogil=True)
+def _plane_homographies_kernel(geometry: np.ndarray, p_w: np.ndarray, R_cw: np.ndarray,
+                               t_w_cur: np.ndarray, K: np.ndarray, K_inv: np.ndarray,
+                               H: np.ndarray, ok: np.ndarray) -> None:
+    """Per feature (``geometry`` rows as ``FeatureAppearance.warp_geometry``): the ideal
+    plane homography H = K (R_cr + t_cr n_r^T / d_r) K^-1 (R_cr alone for a point at
+    infinity, a non-finite ``p_w`` row) and ok: the plane misses the reference centre
+    (|d_r| > 1e-12) and the point is in front of the current camera (z > 1e-9)."""
+    M = np.empty((3, 3))
+    KM = np.empty((3, 3))
+    t_cr = np.empty(3)
+    for q in range(geometry.shape[0]):
+        g = geometry[q]
+        finite = np.isfinite(p_w[q, 0]) and np.isfinite(p_w[q, 1]) and np.isfinite(p_w[q, 2])
+        for i in range(3):
+            # R_cr = R_cw R_wr, t_cr = R_cw (t_wr - t_cur); R_wr row-major in g[0:9]
+            for j in range(3):
+                M[i, j] = R_cw[i, 0] * g[j] + R_cw[i, 1] * g[3 + j] + R_cw[i, 2] * g[6 + j]
+            t_cr[i] = (R_cw[i, 0] * (g[9] - t_w_cur[0]) + R_cw[i, 1] * (g[10] - t_w_cur[1])
+                       + R_cw[i, 2] * (g[11] - t_w_cur[2]))
+        good = True
+        if finite:
+            d0, d1, d2 = p_w[q, 0] - g[9], p_w[q, 1] - g[10], p_w[q, 2] - g[11]
+            d_r = 0.0
+            for i in range(3):  # n_r . (R_wr^T (p - t_wr))
+                d_r += g[12 + i] * (g[i] * d0 + g[3 + i] * d1 + g[6 + i] * d2)
+            z_cur = ((p_w[q, 0] - t_w_cur[0]) * R_cw[2, 0] + (p_w[q, 1] - t_w_cur[1]) * R_cw[2, 1]
+                     + (p_w[q, 2] - t_w_cur[2]) * R_cw[2, 2])
+            good = abs(d_r) > 1e-12 and z_cur > 1e-9
+            if abs(d_r) > 1e-12:
+                inv_d = 1.0 / d_r
+                for i in range(3):
+                    for j in range(3):
+                        M[i, j] += t_cr[i] * (g[12 + j] * inv_d)
+        ok[q] = good
+        for i in range(3):
+            for j in range(3):
+                KM[i, j] = K[i, 0] * M[0, j] + K[i, 1] * M[1, j] + K[i, 2] * M[2, j]
+        for i in range(3):
+            for j in range(3):
+                H[q, i, j] = (KM[i, 0] * K_inv[0, j] + KM[i, 1] * K_inv[1, j]
+                              + KM[i, 2] * K_inv[2, j])
+
+
+@njit(cache=True, nogil=True)
+def _template_warps_kernel(H: np.ndarray, uv_ref: np.ndarray, S_ref: np.ndarray,
+                           s_cur: np.ndarray, max_scale: float, ok: np.ndarray,
+                           A: np.ndarray) -> None:
+    """From each homography H (N, 3, 3) of image pixels: A = T_cur H T_ref (reference-patch
+    pixels of side S_ref to template pixels of side s_cur, the template centred where H
+    puts uv_ref), and ``ok`` (in and out) cleared where H sends the feature to infinity,
+    A is singular, a template corner maps outside the reference patch or behind it, or
+    the local scale sqrt |det d(A^-1)| at the template centre leaves
+    [1 / max_scale, max_scale]."""
+    TH = np.empty((3, 3))
+    Ai = np.empty((3, 3))
+    for q in range(H.shape[0]):
+        u, v = uv_ref[q, 0], uv_ref[q, 1]
+        x0 = H[q, 0, 0] * u + H[q, 0, 1] * v + H[q, 0, 2]
+        x1 = H[q, 1, 0] * u + H[q, 1, 1] * v + H[q, 1, 2]
+        x2 = H[q, 2, 0] * u + H[q, 2, 1] * v + H[q, 2, 2]
+        if not abs(x2) > 1e-12:
+            ok[q] = False
+            x2 = 1.0
+        uc, vc = x0 / x2, x1 / x2
+        c_ref, c_cur = (S_ref[q] - 1.0) / 2.0, (s_cur[q] - 1.0) / 2.0
+        # T_cur = [[1, 0, c_cur - uc], [0, 1, c_cur - vc], [0, 0, 1]],
+        # T_ref = [[1, 0, u - c_ref], [0, 1, v - c_ref], [0, 0, 1]]
+        tx, ty = c_cur - uc, c_cur - vc
+        for j in range(3):
+            TH[0, j] = H[q, 0, j] + tx * H[q, 2, j]
+            TH[1, j] = H[q, 1, j] + ty * H[q, 2, j]
+            TH[2, j] = H[q, 2, j]
+        rx, ry = u - c_ref, v - c_ref
+        for i in range(3):
+            A[q, i, 0] = TH[i, 0]
+            A[q, i, 1] = TH[i, 1]
+            A[q, i, 2] = TH[i, 0] * rx + TH[i, 1] * ry + TH[i, 2]
+        a, b, c = A[q, 0, 0], A[q, 0, 1], A[q, 0, 2]
+        d, e, f = A[q, 1, 0], A[q, 1, 1], A[q, 1, 2]
+        g, h, k = A[q, 2, 0], A[q, 2, 1], A[q, 2, 2]
+        c00, c01, c02 = e * k - f * h, f * g - d * k, d * h - e * g
+        det = a * c00 + b * c01 + c * c02
+        if not (np.isfinite(det) and abs(det) > 1e-12):
+            ok[q] = False
+            continue
+        Ai[0, 0], Ai[0, 1], Ai[0, 2] = c00 / det, (c * h - b * k) / det, (b * f - c * e) / det
+        Ai[1, 0], Ai[1, 1], Ai[1, 2] = c01 / det, (a * k - c * g) / det, (c * d - a * f) / det
+        Ai[2, 0], Ai[2, 1], Ai[2, 2] = c02 / det, (b * g - a * h) / det, (a * e - b * d) / det
+        # the footprint of the template's corners in the reference patch
+        last = s_cur[q] - 1.0
+        for corner in range(4):
+            cx = last if corner == 1 or corner == 2 else 0.0
+            cy = last if corner >= 2 else 0.0
+            bw = Ai[2, 0] * cx + Ai[2, 1] * cy + Ai[2, 2]
+            if not bw > 1e-12:
+                ok[q] = False
+                break
+            bx = (Ai[0, 0] * cx + Ai[0, 1] * cy + Ai[0, 2]) / bw
+            by = (Ai[1, 0] * cx + Ai[1, 1] * cy + Ai[1, 2]) / bw
+            if bx < 0.0 or by < 0.0 or bx > S_ref[q] - 1.0 or by > S_ref[q] - 1.0:
+                ok[q] = False
+                break
+        if not ok[q]:
+            continue
+        # local scale: sqrt |det| of the derivative of A^-1 at the template centre
+        xc0 = Ai[0, 0] * c_cur + Ai[0, 1] * c_cur + Ai[0, 2]
+        xc1 = Ai[1, 0] * c_cur + Ai[1, 1] * c_cur + Ai[1, 2]
+        w = Ai[2, 0] * c_cur + Ai[2, 1] * c_cur + Ai[2, 2]
+        if not abs(w) > 1e-12:
+            w = 1.0
+        w2 = w * w
+        D00 = (Ai[0, 0] * w - xc0 * Ai[2, 0]) / w2
+        D01 = (Ai[0, 1] * w - xc0 * Ai[2, 1]) / w2
+        D10 = (Ai[1, 0] * w - xc1 * Ai[2, 0]) / w2
+        D11 = (Ai[1, 1] * w - xc1 * Ai[2, 1]) / w2
+        scale = np.sqrt(abs(D00 * D11 - D01 * D10))
+        ok[q] = ok[q] and 1.0 / max_scale <= scale <= max_scale
 
 
 def predict_template(
