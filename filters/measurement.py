@@ -136,21 +136,6 @@ def feature_columns(starts: np.ndarray, n: int) -> np.ndarray:
     return np.minimum(starts[:, None] + np.arange(6)[None, :], n - 1)
 
 
-def _camera_points(x_v: np.ndarray, Y: np.ndarray, is_id: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The measurement model up to the camera frame for H cameras ``x_v`` (H, 13) and
-    each camera's C features ``Y`` (H, C, 6) (``is_id`` (C,): inverse depth, else XYZ in
-    columns 0:3). Returns R_wc (H, 3, 3), rho (H, C) (1 for XYZ), d = p0 - r or p - r
-    (H, C, 3), the world vector v_w = rho d + m (H, C, 3) and p_c = R^T v_w (H, C, 3)."""
-    R = quat_to_rotmat(x_v[:, 3:7])
-    rho = np.where(is_id, Y[..., 5], 1.0)
-    d = Y[..., :3] - x_v[:, None, 0:3]
-    m = np.where(is_id[:, None], direction_from_angles(Y[..., 3], Y[..., 4]), 0.0)
-    v_w = rho[..., None] * d + m
-    p_c = v_w @ R  # rows: R^T v
-    return R, rho, d, v_w, p_c
-
-
 def _visible(p_c: np.ndarray, uv: np.ndarray, camera: CameraModel,
              margin_px: float) -> np.ndarray:
     """(N,) in front (for inverse depth: the rho-scaled direction, valid for rho -> 0)
@@ -164,10 +149,15 @@ def project_hypotheses(x_v: np.ndarray, Y: np.ndarray, is_inverse_depth: np.ndar
                        ) -> tuple[np.ndarray, np.ndarray]:
     """Pixels of the same C features under H alternative states (1-point RANSAC's
     hypotheses): cameras ``x_v`` (H, 13), features ``Y`` (H, C, 6). The model of
-    :func:`project_features` without Jacobians, batched over H. Returns uv_px (H, C, 2)
-    and visible (H, C)."""
+    :func:`project_features` without Jacobians (the same compiled chain per hypothesis),
+    batched over H. Returns uv_px (H, C, 2) and visible (H, C)."""
+    x_v = np.ascontiguousarray(x_v, dtype=np.float64).reshape(-1, CAMERA_DIM)
     H, C = Y.shape[0], Y.shape[1]
-    _, _, _, _, p_c = _camera_points(x_v, Y, np.asarray(is_inverse_depth, dtype=bool))
+    Y = np.ascontiguousarray(Y, dtype=np.float64).reshape(H, C, 6)
+    is_id = np.ascontiguousarray(is_inverse_depth, dtype=np.bool_).reshape(C)
+    R = np.ascontiguousarray(quat_to_rotmat(x_v[:, 3:7]))
+    p_c = np.empty((H, C, 3))
+    _hypotheses_kernel(x_v, R, Y, is_id, p_c)
     flat = p_c.reshape(H * C, 3)
     uv, _ = camera.project(flat)
     return uv.reshape(H, C, 2), _visible(flat, uv, camera, margin_px).reshape(H, C)
@@ -222,7 +212,8 @@ def project_features(
 def _camera_chain_kernel(x_v: np.ndarray, R: np.ndarray, qn: np.ndarray, Nq: np.ndarray,
                          Y: np.ndarray, is_id: np.ndarray, with_jacobians: bool,
                          p_c: np.ndarray, dpc_dxv: np.ndarray, dpc_dy: np.ndarray) -> None:
-    """Per feature i of ``Y`` (N, 6): p_c[i] = R^T (rho d + m) (``_camera_points``) and,
+    """Per feature i of ``Y`` (N, 6): p_c[i] = R^T (rho d + m), with rho = 1 and m = 0 for
+    XYZ rows, d = p0 - r (p - r), m = m(theta, phi) (module docstring), and,
     with Jacobians, dpc_dy[i] (3, 6) = [rho R^T, R^T dm/dtheta, R^T dm/dphi, R^T d]
     (XYZ: [R^T, 0, 0, 0]) and dpc_dxv[i] (3, 7) = [-rho R^T, drotate_dq(q, v_w, True)].
     R (3, 3) = R(q / |q|), qn (4,) = q / |q|, Nq (4, 4) the Jacobian of q / |q|."""
@@ -288,6 +279,20 @@ def _camera_chain_kernel(x_v: np.ndarray, R: np.ndarray, qn: np.ndarray, Nq: np.
             for c in range(4):
                 dpc_dxv[i, r, 3 + c] = (J[r, 0] * Nq[0, c] + J[r, 1] * Nq[1, c]
                                         + J[r, 2] * Nq[2, c] + J[r, 3] * Nq[3, c])
+
+
+@njit(cache=True, nogil=True)
+def _hypotheses_kernel(x_v: np.ndarray, R: np.ndarray, Y: np.ndarray, is_id: np.ndarray,
+                       p_c: np.ndarray) -> None:
+    """p_c[h] (C, 3) of the features Y[h] (C, 6) seen from camera x_v[h] (13,) with
+    R[h] = R(q_h / |q_h|), by :func:`_camera_chain_kernel` without Jacobians."""
+    no_q = np.zeros(4)
+    no_Nq = np.zeros((4, 4))
+    no_dxv = np.empty((0, 3, 7))
+    no_dy = np.empty((0, 3, 6))
+    for h in range(x_v.shape[0]):
+        _camera_chain_kernel(x_v[h], R[h], no_q, no_Nq, Y[h], is_id, False, p_c[h],
+                             no_dxv, no_dy)
 
 
 @njit(cache=True, nogil=True)
@@ -421,6 +426,8 @@ def compile_kernels() -> None:
                          np.array([True, False]), True, p_c, dxv, dy)
     dh_dxv, dh_dy = np.zeros((2, 2, CAMERA_DIM)), np.empty((2, 2, 6))
     _pixel_jacobians_kernel(np.ones((2, 2, 3)), dxv, dy, dh_dxv, dh_dy)
+    _hypotheses_kernel(x_v[None], np.eye(3)[None], Y[None], np.array([True, False]),
+                       np.empty((1, 2, 3)))
     P = np.eye(CAMERA_DIM + 9)
     _innovation_kernel(P, dh_dxv, dh_dy, np.minimum(13 + np.arange(6), 21)[None].repeat(2, 0),
                        np.ones(2), np.empty((2, 2, 2)))

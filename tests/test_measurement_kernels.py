@@ -22,6 +22,7 @@ from monoslam.filters.measurement import (
     innovation_covariances,
     predict_measurements,
     project_features,
+    project_hypotheses,
 )
 from monoslam.filters.state import CAMERA_DIM
 from threadpoolctl import threadpool_limits
@@ -171,3 +172,23 @@ def test_innovation_covariances_equal_the_array_form(seed: int) -> None:
     H[:, pred.starts[i]:pred.starts[i] + pred.sizes[i]] = pred.dh_dy[i][:, :pred.sizes[i]]
     dense = H @ state.P @ H.T + np.eye(2) * pred.pixel_variances(SIGMA_PX)[i]
     assert _close(S[i], 0.5 * (dense + dense.T), 1e-10)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_hypotheses_are_projected_as_each_state_alone(seed: int) -> None:
+    """project_hypotheses (1-point RANSAC's support) against project_features of each
+    hypothesis' camera on its own, and against the array form."""
+    camera = CAMERAS["radtan"]
+    rng = np.random.default_rng(seed)
+    Y0, is_id = _random_features(rng, 30)
+    H = 7
+    x_v = np.zeros((H, CAMERA_DIM))
+    x_v[:, 0:3] = rng.normal(0.0, 0.1, (H, 3))
+    x_v[:, 3:7] = np.array([1.0, 0.0, 0.0, 0.0]) + rng.normal(0.0, 0.1, (H, 4))
+    Y = Y0[None] + rng.normal(0.0, 1e-3, (H, 30, 6))
+    uv, visible = project_hypotheses(x_v, Y, is_id, camera, 1.0)
+    for h in range(H):
+        got = project_features(x_v[h], Y[h], is_id, camera, False, 1.0)
+        ref = _ref_project_features(x_v[h], Y[h], is_id, camera, 1.0)
+        assert _close(uv[h], got[0]) and _close(uv[h], ref[0])
+        assert np.array_equal(visible[h], got[1]) and np.array_equal(visible[h], ref[1])
