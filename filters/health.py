@@ -86,8 +86,32 @@ def frame_contrast(gray: np.ndarray) -> float:
 
 def carries_information(gray: np.ndarray, config: HealthConfig) -> bool:
     """False for a (H, W) uint8 frame with nothing to match: its block contrast
-    (:func:`frame_contrast`) below ``min_contrast``."""
-    return frame_contrast(gray) >= config.min_contrast
+    (:func:`frame_contrast`) below ``min_contrast``.
+
+    The decision is :func:`frame_contrast`'s, mostly without computing it: the variance of
+    all N block means is at least k / N times the variance of any k of them (the sum of
+    squared deviations over all blocks from their mean exceeds that over k of them from
+    theirs), so when every ``_SAMPLE_STEP``-th row of blocks alone shows enough spread the
+    frame carries information; only a frame that this sample does not settle (dim,
+    uniform, or an image size that is not a multiple of the block) takes the full
+    computation."""
+    threshold = config.min_contrast
+    h, w = gray.shape
+    b = CONTRAST_BLOCK_PX
+    rows_b = h // b
+    if h % b == 0 and w % b == 0 and rows_b >= 2 * _SAMPLE_STEP and threshold > 0:
+        # the sampled block rows' pixels, contiguous: the same block means as the full
+        # INTER_AREA resize (blocks of an exact integer scale are averaged one by one)
+        band = np.ascontiguousarray(gray.reshape(rows_b, b, w)[::_SAMPLE_STEP]).reshape(-1, w)
+        sample = cv2.resize(band, (w // b, band.shape[0] // b), interpolation=cv2.INTER_AREA)
+        var_bound = float(sample.var()) * sample.size / (rows_b * (w // b))
+        if var_bound >= threshold**2 * (1.0 + 1e-9):  # margin for the rounding of var
+            return True
+    return frame_contrast(gray) >= threshold
+
+
+# rows of blocks sampled by carries_information's shortcut: a quarter of them
+_SAMPLE_STEP = 4
 
 
 def blind_search(searched: np.ndarray, found: np.ndarray, S: np.ndarray, gate_chi2: float,

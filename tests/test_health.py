@@ -3,6 +3,7 @@ without information (black, saturated, uniform; blind searches)."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from monoslam.filters.estimate import TrackingState
 from monoslam.filters.health import (
@@ -136,3 +137,25 @@ def test_a_search_is_blind_only_with_nothing_found_in_enough_tight_gates() -> No
     assert blind_search(unsearched, marked, tight, chi2, cfg)
     off = HealthConfig(blind_gate_px=0.0)
     assert not blind_search(searched, nothing, tight, chi2, off)
+
+
+def test_carries_information_decides_as_the_full_block_contrast() -> None:
+    """The sampled shortcut never changes the decision of frame_contrast >= min_contrast:
+    textured, dim, noisy-uniform, half-black frames and contrasts right at the threshold,
+    at a block-multiple size and at one that is not."""
+    cfg = HealthConfig()
+    rng = np.random.default_rng(5)
+    decided = []
+    for shape in ((480, 640), (370, 1226)):
+        for k in range(60):
+            amplitude = [0.0, 0.5, 1.0, 1.3, 2.0, 8.0, 60.0][k % 7]
+            base = rng.normal(0.0, 1.0, (shape[0] // 8 + 1, shape[1] // 8 + 1))
+            img = 100.0 + amplitude * cv2.resize(base, shape[::-1], interpolation=cv2.INTER_NEAREST)
+            img += rng.normal(0.0, 2.0, shape)
+            if k % 5 == 0:
+                img[: shape[0] // 2] = 0.0  # half the frame black
+            gray = np.clip(img, 0, 255).astype(np.uint8)
+            want = frame_contrast(gray) >= cfg.min_contrast
+            assert carries_information(gray, cfg) == want
+            decided.append(want)
+    assert any(decided) and not all(decided)
