@@ -80,6 +80,7 @@ from .relocalisation import Relocalisation, Relocaliser
 from .search import compile_kernels as compile_search_kernels
 from .start_map import kinds_count, start_store
 from .state import CAMERA_DIM, FeatureKind, FilterState
+from .state import compile_kernels as compile_state_kernels
 from .target import TargetSpec, detect_target
 from .update import joint_innovation_covariance, pose_covariance_w
 
@@ -148,6 +149,7 @@ class Frontend:
         compile_search_kernels()
         compile_detection_kernels()
         compile_measurement_kernels()
+        compile_state_kernels()
         self.reset()
 
     @property

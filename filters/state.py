@@ -18,6 +18,7 @@ import enum
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 CAMERA_DIM = 13
 CAM = slice(0, CAMERA_DIM)
@@ -67,6 +68,30 @@ class _SlotTable:
         order = np.argsort(ids, kind="stable")
         return _SlotTable(_readonly(ids), _readonly(starts), _readonly(sizes),
                           _readonly(ids[order]), _readonly(order))
+
+
+@njit(cache=True, nogil=True)
+def _compact_in_place(P: np.ndarray, x: np.ndarray, keep: np.ndarray, n: int) -> None:
+    """x[:m] = x[keep], P[:m, :m] = P[keep][:, keep] for the first n rows and columns of
+    the storage (m = keep.size, ``keep`` ascending and unique), then zeros in x[m:n] and
+    in P's rows and columns m:n. In place and in one pass: entry (i, j) is written from
+    (keep[i], keep[j]), never before it in row-major order (keep[i] >= i, keep[j] >= j),
+    so no source is overwritten before it is read; the values are copies (numpy's
+    P[np.ix_(keep, keep)])."""
+    m = keep.size
+    for i in range(m):
+        x[i] = x[keep[i]]
+        src = keep[i]
+        for j in range(m):
+            P[i, j] = P[src, keep[j]]
+    for i in range(m, n):
+        x[i] = 0.0
+    for i in range(m):
+        for j in range(m, n):
+            P[i, j] = 0.0
+    for i in range(m, n):
+        for j in range(n):
+            P[i, j] = 0.0
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -266,18 +291,19 @@ class FilterState:
         if shift == 0:
             return
         n = self._n
-        self._reserve(n + shift)
-        tail_old = slice(start + old_size, n)
-        tail_new = slice(start + new_size, n + shift)
-        # numpy copies overlapping slices correctly (it buffers when memory overlaps)
-        self._x[tail_new] = self._x[tail_old]
-        self._P[tail_new, :n] = self._P[tail_old, :n]
-        self._P[: n + shift, tail_new] = self._P[: n + shift, tail_old]
-        self._n = n + shift
-        if shift < 0:
-            self._x[self._n : n] = 0.0
-            self._P[self._n : n, :n] = 0.0
-            self._P[:n, self._n : n] = 0.0
+        if shift < 0:  # drop the block's last -shift rows and columns, in place
+            keep = np.r_[0 : start + new_size, start + old_size : n].astype(np.intp)
+            _compact_in_place(self._P, self._x, keep, n)
+            self._n = n + shift
+        else:
+            self._reserve(n + shift)
+            tail_old = slice(start + old_size, n)
+            tail_new = slice(start + new_size, n + shift)
+            # numpy copies overlapping slices correctly (it buffers when memory overlaps)
+            self._x[tail_new] = self._x[tail_old]
+            self._P[tail_new, :n] = self._P[tail_old, :n]
+            self._P[: n + shift, tail_new] = self._P[: n + shift, tail_old]
+            self._n = n + shift
         moved = []
         for s in self._slots:
             if s.start > start:
@@ -365,12 +391,7 @@ class FilterState:
             [np.arange(CAMERA_DIM)] + [np.arange(s.start, s.start + s.size) for s in keep_slots]
         )
         m = keep.size
-        self._x[:m] = self._x[keep]
-        # rows then columns (np.take): P[np.ix_(keep, keep)]'s values, copied row by row
-        self._P[:m, :m] = np.take(np.take(self._P[:n, :n], keep, axis=0), keep, axis=1)
-        self._x[m:n] = 0.0
-        self._P[m:n, :n] = 0.0
-        self._P[:n, m:n] = 0.0
+        _compact_in_place(self._P, self._x, keep.astype(np.intp), n)
         self._n = m
         self._slots = []
         start = CAMERA_DIM
@@ -399,16 +420,15 @@ class FilterState:
         n = self._n
         rows = J @ self._P[slot.sl, :n]  # (k2, n)
         P_new = rows[:, slot.sl] @ J.T
-        # everything except the old block, in the order it will have after resizing
-        rest = np.r_[0 : slot.start, slot.start + k : n]
-        rows_rest = rows[:, rest]
         self._resize_block(slot.start, k, k2)
         n2 = self._n
-        new = slice(slot.start, slot.start + k2)
-        rest2 = np.r_[0 : slot.start, slot.start + k2 : n2]
+        a, b = slot.start, slot.start + k2  # the new block; the rest before and after it
+        new = slice(a, b)
         self._x[new] = y_new
-        self._P[new, rest2] = rows_rest
-        self._P[rest2, new] = rows_rest.T
+        self._P[new, :a] = rows[:, :a]
+        self._P[new, b:n2] = rows[:, a + k : n]
+        self._P[:a, new] = rows[:, :a].T
+        self._P[b:n2, new] = rows[:, a + k : n].T
         self._P[new, new] = 0.5 * (P_new + P_new.T)
         new_slot = FeatureSlot(feature_id, kind, slot.start)
         self._by_id[feature_id] = new_slot
@@ -494,3 +514,10 @@ class FilterState:
         # part that would otherwise grow over thousands of updates
         P += P.T
         P *= 0.5
+
+
+def compile_kernels() -> None:
+    """Load (or compile) the state's numba kernel now (the first call in a process costs
+    numba's start-up and the cache load)."""
+    P, x = np.eye(4), np.ones(4)
+    _compact_in_place(P, x, np.array([0, 2], dtype=np.intp), 4)
