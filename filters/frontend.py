@@ -82,6 +82,7 @@ from .start_map import kinds_count, start_store
 from .state import CAMERA_DIM, FeatureKind, FilterState
 from .state import compile_kernels as compile_state_kernels
 from .target import TargetSpec, detect_target
+from .update import compile_kernels as compile_update_kernels
 from .update import joint_innovation_covariance, pose_covariance_w
 
 log = logging.getLogger(__name__)
@@ -150,6 +151,7 @@ class Frontend:
         compile_detection_kernels()
         compile_measurement_kernels()
         compile_state_kernels()
+        compile_update_kernels()
         self.reset()
 
     @property

@@ -29,6 +29,7 @@ form used here, so it is not used.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from .geometry import quat_right_matrix
 from .measurement import MeasurementPrediction, feature_columns
@@ -69,6 +70,40 @@ def _gain_terms(
     S[np.diag_indices(2 * M)] += np.repeat(pred.pixel_variances(sigma_px, idx), 2)
     L = np.linalg.cholesky(S)
     return PHt, L
+
+
+def lower_triangular_inverse(L: np.ndarray) -> np.ndarray:
+    """L^-1 (m, m) of a lower-triangular (m, m) L with a non-zero diagonal (the Cholesky
+    factor of S): row by row forward substitution, X[i, :i] = -(L[i, :i] X[:i, :i]) /
+    L[i, i], one compiled loop (:func:`_lower_triangular_inverse_kernel`). A sixth of
+    the arithmetic of the general inverse (LU and m right-hand sides) numpy.linalg.inv
+    makes, and equal to it to rounding (the sums run in another order;
+    ``tests/test_update_vectorised.py``)."""
+    L = np.ascontiguousarray(L, dtype=np.float64)
+    X = np.zeros_like(L)
+    _lower_triangular_inverse_kernel(L, X)
+    return X
+
+
+@njit(cache=True, nogil=True)
+def _lower_triangular_inverse_kernel(L: np.ndarray, X: np.ndarray) -> None:
+    """X (m, m), zero on entry, becomes L^-1: row i from the rows above it, the inner loop
+    along a row (contiguous)."""
+    for i in range(L.shape[0]):
+        inv = 1.0 / L[i, i]
+        for k in range(i):
+            lik = L[i, k]
+            for j in range(k + 1):
+                X[i, j] -= lik * X[k, j]
+        for j in range(i):
+            X[i, j] *= inv
+        X[i, i] = inv
+
+
+def compile_kernels() -> None:
+    """Load (or compile) the update's numba kernel now (the first call in a process costs
+    numba's start-up and the cache load)."""
+    lower_triangular_inverse(np.eye(2))
 
 
 def joint_innovation_covariance(
@@ -127,7 +162,7 @@ def kalman_correction(
         return np.zeros(state.n)
     nu = _innovation(pred, idx, z_px)
     PHt, L = _gain_terms(state, pred, idx, sigma_px)
-    Linv = np.linalg.inv(L)
+    Linv = lower_triangular_inverse(L)
     return np.asarray(PHt @ (Linv.T @ (Linv @ nu)))
 
 
@@ -192,7 +227,7 @@ def ekf_update(
         return
     nu = _innovation(pred, idx, z_px)
     PHt, L = _gain_terms(state, pred, idx, sigma_px)
-    Linv = np.linalg.inv(L)
+    Linv = lower_triangular_inverse(L)
     B = PHt @ Linv.T  # (n, 2M): W S W^T = B B^T
     dx = B @ (Linv @ nu)
     state.apply_update(dx, downdate=B)

@@ -13,7 +13,11 @@ import numpy as np
 import pytest
 from monoslam.filters.measurement import predict_measurements
 from monoslam.filters.state import CAMERA_DIM
-from monoslam.filters.update import ekf_update, joint_innovation_covariance
+from monoslam.filters.update import (
+    ekf_update,
+    joint_innovation_covariance,
+    lower_triangular_inverse,
+)
 from threadpoolctl import threadpool_limits
 
 from tests.test_ransac import CAMERA, SIGMA_PX
@@ -72,3 +76,15 @@ def test_update_downdate_is_bit_identical_to_the_dense_product(seed: int) -> Non
     # a full update, then a larger state: the buffer grows
     ekf_update(state, pred, rows, scene.z_px[rows], SIGMA_PX)
     assert np.array_equal(state.P, state.P.T)
+
+
+@pytest.mark.parametrize("m", [1, 2, 7, 50, 116])
+def test_lower_triangular_inverse_equals_the_general_inverse(m: int) -> None:
+    rng = np.random.default_rng(m)
+    A = rng.normal(size=(m, m))
+    L = np.linalg.cholesky(A @ A.T + m * np.eye(m))
+    X = lower_triangular_inverse(L)
+    ref = np.linalg.inv(L)
+    assert np.all(np.abs(X - ref) <= 1e-12 * np.abs(ref).max())
+    assert not np.triu(X, 1).any()  # lower triangular, exactly
+    assert np.allclose(X @ L, np.eye(m), atol=1e-12)
