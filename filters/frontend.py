@@ -67,6 +67,7 @@ from .measurement import innovation_covariances, predict_measurements
 from .motion_models import MotionModelMixture
 from .multiview_start import MultiViewInitialiser
 from .noise_adaptation import PixelNoiseEstimator
+from .patches import compile_kernels as compile_patch_kernels
 from .patches import make_appearance
 from .recovery import (
     KltContext,
@@ -152,6 +153,7 @@ class Frontend:
         compile_measurement_kernels()
         compile_state_kernels()
         compile_update_kernels()
+        compile_patch_kernels()
         self.reset()
 
     @property

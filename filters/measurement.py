@@ -185,7 +185,8 @@ def project_features(
         uv_px (N, 2), visible (N,), p_c (N, 3), dh_dxv (N, 2, 13), dh_dy (N, 2, 6);
         the Jacobians are empty (0,) arrays when ``with_jacobians`` is False.
     """
-    x_v = np.ascontiguousarray(x_v, dtype=np.float64).reshape(CAMERA_DIM)
+    # a writable copy: a read-only view (state.x) would be another numba signature
+    x_v = np.array(x_v, dtype=np.float64).reshape(CAMERA_DIM)
     Y = np.ascontiguousarray(Y, dtype=np.float64).reshape(-1, 6)
     N = Y.shape[0]
     is_id = np.ascontiguousarray(is_inverse_depth, dtype=np.bool_).reshape(N)
@@ -428,6 +429,8 @@ def compile_kernels() -> None:
     _pixel_jacobians_kernel(np.ones((2, 2, 3)), dxv, dy, dh_dxv, dh_dy)
     _hypotheses_kernel(x_v[None], np.eye(3)[None], Y[None], np.array([True, False]),
                        np.empty((1, 2, 3)))
-    P = np.eye(CAMERA_DIM + 9)
+    # P as innovation_covariances passes it: FilterState.P, a read-only strided view
+    P = np.eye(CAMERA_DIM + 12)[: CAMERA_DIM + 9, : CAMERA_DIM + 9]
+    P.flags.writeable = False
     _innovation_kernel(P, dh_dxv, dh_dy, np.minimum(13 + np.arange(6), 21)[None].repeat(2, 0),
                        np.ones(2), np.empty((2, 2, 2)))

@@ -667,3 +667,17 @@ def predict_template(
     p = np.full((1, 3), np.nan) if p_w is None else np.asarray(p_w, float).reshape(1, 3)
     templates, _ = predict_templates([appearance], camera, T_w_c_cur, p, config)
     return templates[0]
+
+
+def compile_kernels() -> None:
+    """Load (or compile) the template warps' numba kernels now, on a tiny input (the first
+    call in a process costs numba's start-up and the cache load)."""
+    geometry = np.zeros((1, 26))
+    geometry[0, [0, 4, 8]] = 1.0  # R_wr = I
+    geometry[0, 14] = 1.0  # n_r = z
+    geometry[0, 15:17] = 15.0
+    H, ok, A = np.empty((1, 3, 3)), np.empty(1, dtype=np.bool_), np.empty((1, 3, 3))
+    _plane_homographies_kernel(geometry, np.array([[0.0, 0.0, 2.0]]), np.eye(3), np.zeros(3),
+                               np.eye(3), np.eye(3), H, ok)
+    _template_warps_kernel(H, np.ascontiguousarray(geometry[:, 15:17]), np.array([31.0]),
+                           np.array([13.0]), 3.0, ok, A)
