@@ -69,7 +69,10 @@ class Estimate:
         omega_c: (3,) angular velocity in the camera frame, rad/s.
         state: tracking health.
         features: every feature in the state (and those reported in initialisation).
-        timing_ms: per-stage wall time of this frame, e.g. predict/search/update/map.
+        timing_ms: per-stage wall time of this frame, e.g. predict/search/update/map,
+            ``total``; and ``cpu``, the CPU time the front end's thread spent on the frame
+            (on a shared, loaded machine wall times grow with the other processes' load,
+            CPU times much less).
         reinitialised: True on the frame where the filter was restarted with a new map.
         relocalised: True on the frame where the filter was restarted from a
             relocalisation in the map's world frame (``filters.relocalisation``).

@@ -206,6 +206,7 @@ class Frontend:
         frame_no = self.n_processed
         timing: dict[str, float] = {}
         t0 = time.perf_counter()
+        cpu0 = time.thread_time()
         reinitialised = relocalised = False
         frame: FrameFeatures | None = None
         informative = carries_information(gray, self.config.health)
@@ -248,9 +249,10 @@ class Frontend:
         t_out = time.perf_counter()
         estimate = self._estimate(timestamp_s, frame_index, frame, health, reinitialised,
                                   relocalised, timing)
-        # the Estimate holds this very dict: the last two entries land in it too
+        # the Estimate holds this very dict: the last entries land in it too
         timing["output"] = (time.perf_counter() - t_out) * 1e3
         timing["total"] = (time.perf_counter() - t0) * 1e3
+        timing["cpu"] = (time.thread_time() - cpu0) * 1e3
         self._last_t = timestamp_s
         self._prev_gray = gray
         self._last_T_w_c = estimate.T_w_c

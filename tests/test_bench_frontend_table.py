@@ -50,3 +50,16 @@ def test_markdown_has_the_bound_row_and_the_table_and_reads_older_results() -> N
     text = format_bench(new)
     assert "| 120 (bound) | 10.0 | 5.0 | 3.00 | 3.00 | 100.0 |" in text
     assert "| 20-39 | 2 | 30.0 | 5.0 | 2.00 |" in text
+
+
+def test_cpu_times_print_when_every_row_has_them() -> None:
+    def with_cpu(ms: float) -> dict[str, float]:
+        return {**_stats(ms), "cpu_median_ms": ms / 2, "cpu_p99_ms": ms}
+
+    result = {"frames": 3, "size": "8x8", "default": with_cpu(1.0),
+              "budgets": {"25": with_cpu(2.0)}, "bound": {"features": 120, **with_cpu(4.0)}}
+    text = format_bench(result)
+    assert "| cpu | 0.50 | 1.00 |" in text
+    assert "| 25 | 1.00 | 2.00 |" in text and "| 120 (bound) | 2.00 | 4.00 |" in text
+    old = {**result, "budgets": {"25": _stats(2.0)}}  # a row saved before cpu existed
+    assert "cpu median ms" not in format_bench(old)

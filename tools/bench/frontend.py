@@ -20,7 +20,7 @@ from monoslam.tools.config import add_config_arguments, config_from_args
 from monoslam.tools.io.dataset_base import InMemorySequence
 from monoslam.tools.offline import OfflineRun, run_frontend
 
-STAGES = ("predict", "search", "update", "map", "output", "total")
+STAGES = ("predict", "search", "update", "map", "output", "total", "cpu")
 
 
 def rendered_sequence(
@@ -146,7 +146,8 @@ def format_bench(result: dict[str, Any]) -> str:
         "| stage | median ms | p99 ms |",
         "|---|---|---|",
     ]
-    lines += [f"| {s} | {d[f'{s}_median_ms']:.2f} | {d[f'{s}_p99_ms']:.2f} |" for s in STAGES]
+    lines += [f"| {s} | {d[f'{s}_median_ms']:.2f} | {d[f'{s}_p99_ms']:.2f} |" for s in STAGES
+              if f"{s}_median_ms" in d]  # results saved before "cpu" existed lack it
     lines += [
         "",
         f"features in state {d['features_in_state']:.1f}, measured per frame "
@@ -158,6 +159,20 @@ def format_bench(result: dict[str, Any]) -> str:
     lines += [_row(str(n), s) for n, s in result["budgets"].items()]
     if "bound" in result:
         lines.append(_row(f"{result['bound']['features']} (bound)", result["bound"]))
+    budget_rows = [(str(n), s) for n, s in result["budgets"].items()]
+    if "bound" in result:
+        budget_rows.append((f"{result['bound']['features']} (bound)", result["bound"]))
+    if all("cpu_median_ms" in s for _, s in budget_rows):
+        lines += [
+            "",
+            "CPU time of the front end's thread per frame (less inflated by other processes' "
+            "load than the wall times above)",
+            "",
+            "| feature budget | cpu median ms | cpu p99 ms |",
+            "|---|---|---|",
+        ]
+        lines += [f"| {label} | {s['cpu_median_ms']:.2f} | {s['cpu_p99_ms']:.2f} |"
+                  for label, s in budget_rows]
     if result.get("state_size"):
         lines += [
             "",
