@@ -291,9 +291,12 @@ def _hypotheses_kernel(x_v: np.ndarray, R: np.ndarray, Y: np.ndarray, is_id: np.
     no_Nq = np.zeros((4, 4))
     no_dxv = np.empty((0, 3, 7))
     no_dy = np.empty((0, 3, 6))
+    # a runtime bool, not the literal False: the call then reuses the kernel's compiled
+    # bool signature instead of compiling a literal-specialised copy (seconds, once)
+    with_jacobians = no_dxv.shape[0] > 0
     for h in range(x_v.shape[0]):
-        _camera_chain_kernel(x_v[h], R[h], no_q, no_Nq, Y[h], is_id, False, p_c[h],
-                             no_dxv, no_dy)
+        _camera_chain_kernel(x_v[h], R[h], no_q, no_Nq, Y[h], is_id, with_jacobians,
+                             p_c[h], no_dxv, no_dy)
 
 
 @njit(cache=True, nogil=True)
