@@ -77,7 +77,7 @@ from .recovery import (
     needs_recovery,
 )
 from .rejection import make_rejection, reject_and_update
-from .relocalisation import Relocalisation, Relocaliser
+from .relocalisation import Relocalisation, Relocaliser, can_resume, resume_at_pose
 from .search import compile_kernels as compile_search_kernels
 from .start_map import kinds_count, start_store
 from .state import CAMERA_DIM, FeatureKind, FilterState
@@ -347,6 +347,18 @@ class Frontend:
             found = (self.relocaliser.relocalise(gray, timestamp_s)
                      if self.relocaliser is not None and self.relocaliser.can_relocalise()
                      else None)
+            if found is not None and can_resume(found, store.state, self.camera,
+                                                self.config.relocalisation):
+                # the kept filter, its camera at the relocalised pose: its own features
+                # go on in the old frame and scale
+                self.store = store
+                resume_at_pose(store.state, found, self.config.relocalisation,
+                               self.config.sigma_v_init_mps, self.config.sigma_omega_init_radps)
+                self._relocalise_until_s = None
+                self._started = True
+                self.n_relocalisations += 1
+                previous_t = lost_t if self._last_t is None else self._last_t
+                return True, False, timestamp_s - previous_t
             if found is not None:
                 self._start_from_relocalisation(gray, frame_no, found)
                 return True, False, None
