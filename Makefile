@@ -20,12 +20,21 @@ UV_SOURCES = $(BIN)/python -m pip config list 2>/dev/null \
 	| while read -r key values; do for v in $$values; do echo "--$$key $$v"; done; done \
 	| awk '!seen[$$0]++'
 
+# The front end's numba kernels are compiled once, at install, into numba's cache beside
+# their sources (cache=True), as --compile-bytecode does for the .pyc files: compiled on
+# first use instead, every process of a fresh clone (each test worker, each service
+# worker process) would spend ten seconds and more of CPU compiling the same kernels
+# until one of them had written the cache. A kernel whose source changes later is
+# compiled again on its first use.
+WARM_KERNELS = $(BIN)/python -c 'from monoslam.service.warmup import warm_up; warm_up(5)'
+
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	{ $(BIN)/python -m pip install --quiet uv 2>/dev/null \
 	  && $(BIN)/uv pip install --quiet --python $(BIN)/python --compile-bytecode \
 	       --index-strategy unsafe-best-match $$($(UV_SOURCES)) -e '.[dev]'; } \
 	|| $(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(WARM_KERNELS)
 	touch $(STAMP)
 
 setup: $(STAMP)
