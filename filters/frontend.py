@@ -62,10 +62,12 @@ from .health import HealthMonitor, blind_search, carries_information
 from .map_management import add_new_features, manage_map
 from .map_points import map_points
 from .matching import search_frame
+from .measurement import compile_kernels as compile_measurement_kernels
 from .measurement import innovation_covariances, predict_measurements
 from .motion_models import MotionModelMixture
 from .multiview_start import MultiViewInitialiser
 from .noise_adaptation import PixelNoiseEstimator
+from .patches import compile_kernels as compile_patch_kernels
 from .patches import make_appearance
 from .recovery import (
     KltContext,
@@ -75,11 +77,13 @@ from .recovery import (
     needs_recovery,
 )
 from .rejection import make_rejection, reject_and_update
-from .relocalisation import Relocalisation, Relocaliser
+from .relocalisation import Relocalisation, Relocaliser, can_resume, resume_at_pose
 from .search import compile_kernels as compile_search_kernels
 from .start_map import kinds_count, start_store
 from .state import CAMERA_DIM, FeatureKind, FilterState
+from .state import compile_kernels as compile_state_kernels
 from .target import TargetSpec, detect_target
+from .update import compile_kernels as compile_update_kernels
 from .update import joint_innovation_covariance, pose_covariance_w
 
 log = logging.getLogger(__name__)
@@ -146,6 +150,10 @@ class Frontend:
         # than on the first frame
         compile_search_kernels()
         compile_detection_kernels()
+        compile_measurement_kernels()
+        compile_state_kernels()
+        compile_update_kernels()
+        compile_patch_kernels()
         self.reset()
 
     @property
@@ -198,6 +206,7 @@ class Frontend:
         frame_no = self.n_processed
         timing: dict[str, float] = {}
         t0 = time.perf_counter()
+        cpu0 = time.thread_time()
         reinitialised = relocalised = False
         frame: FrameFeatures | None = None
         informative = carries_information(gray, self.config.health)
@@ -240,9 +249,10 @@ class Frontend:
         t_out = time.perf_counter()
         estimate = self._estimate(timestamp_s, frame_index, frame, health, reinitialised,
                                   relocalised, timing)
-        # the Estimate holds this very dict: the last two entries land in it too
+        # the Estimate holds this very dict: the last entries land in it too
         timing["output"] = (time.perf_counter() - t_out) * 1e3
         timing["total"] = (time.perf_counter() - t0) * 1e3
+        timing["cpu"] = (time.thread_time() - cpu0) * 1e3
         self._last_t = timestamp_s
         self._prev_gray = gray
         self._last_T_w_c = estimate.T_w_c
@@ -337,6 +347,18 @@ class Frontend:
             found = (self.relocaliser.relocalise(gray, timestamp_s)
                      if self.relocaliser is not None and self.relocaliser.can_relocalise()
                      else None)
+            if found is not None and can_resume(found, store.state, self.camera,
+                                                self.config.relocalisation):
+                # the kept filter, its camera at the relocalised pose: its own features
+                # go on in the old frame and scale
+                self.store = store
+                resume_at_pose(store.state, found, self.config.relocalisation,
+                               self.config.sigma_v_init_mps, self.config.sigma_omega_init_radps)
+                self._relocalise_until_s = None
+                self._started = True
+                self.n_relocalisations += 1
+                previous_t = lost_t if self._last_t is None else self._last_t
+                return True, False, timestamp_s - previous_t
             if found is not None:
                 self._start_from_relocalisation(gray, frame_no, found)
                 return True, False, None

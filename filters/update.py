@@ -29,6 +29,7 @@ form used here, so it is not used.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from .geometry import quat_right_matrix
 from .measurement import MeasurementPrediction, feature_columns
@@ -71,31 +72,70 @@ def _gain_terms(
     return PHt, L
 
 
+def lower_triangular_inverse(L: np.ndarray) -> np.ndarray:
+    """L^-1 (m, m) of a lower-triangular (m, m) L with a non-zero diagonal (the Cholesky
+    factor of S): row by row forward substitution, X[i, :i] = -(L[i, :i] X[:i, :i]) /
+    L[i, i], one compiled loop (:func:`_lower_triangular_inverse_kernel`). A sixth of
+    the arithmetic of the general inverse (LU and m right-hand sides) numpy.linalg.inv
+    makes, and equal to it to rounding (the sums run in another order;
+    ``tests/test_update_vectorised.py``)."""
+    L = np.ascontiguousarray(L, dtype=np.float64)
+    X = np.zeros_like(L)
+    _lower_triangular_inverse_kernel(L, X)
+    return X
+
+
+@njit(cache=True, nogil=True)
+def _lower_triangular_inverse_kernel(L: np.ndarray, X: np.ndarray) -> None:
+    """X (m, m), zero on entry, becomes L^-1: row i from the rows above it, the inner loop
+    along a row (contiguous)."""
+    for i in range(L.shape[0]):
+        inv = 1.0 / L[i, i]
+        for k in range(i):
+            lik = L[i, k]
+            for j in range(k + 1):
+                X[i, j] -= lik * X[k, j]
+        for j in range(i):
+            X[i, j] *= inv
+        X[i, i] = inv
+
+
+def compile_kernels() -> None:
+    """Load (or compile) the update's numba kernel now (the first call in a process costs
+    numba's start-up and the cache load)."""
+    lower_triangular_inverse(np.eye(2))
+
+
 def joint_innovation_covariance(
     state: FilterState, pred: MeasurementPrediction, idx: np.ndarray, sigma_px: float
 ) -> np.ndarray:
     """S = H P H^T + R (2M, 2M) of the rows ``idx`` jointly, at the current P
-    (nothing changed). Only the rows and columns of P that H touches (the camera's and
-    the M features' windows) are read, so the cost does not grow with the map."""
+    (nothing changed). Only the rows of P that H touches (the camera's and the M
+    features' windows, R = 13 + 6M of them) are read, so the cost does not grow with the
+    map, and H is used block by block as in :func:`_gain_terms`: (P H^T) on those rows
+    from the camera columns and each feature's own window, then S from the camera rows
+    of that and each feature's own rows. The dense product with H restricted to those
+    columns gives the same S to rounding (the order of the sums differs;
+    ``tests/test_update_vectorised.py`` keeps it as the reference)."""
     idx = np.asarray(idx, dtype=np.intp).reshape(-1)
     n = state.n
     Hv, Hy, cols = _stacked_jacobians(pred, idx, n)
     M = Hy.shape[0]
     if M == 0:
         return np.zeros((0, 0))
-    rows = np.concatenate([np.arange(CAMERA_DIM), cols.reshape(-1)])  # 13 + 6M
-    # rows then columns by np.take: the same values as P[np.ix_(rows, rows)], copied row
-    # by row instead of element by element (numpy's general fancy-index path)
-    P_r = np.take(np.take(state.P, rows, axis=0), rows, axis=1)
-    # H restricted to those columns, dense (2M, 13 + 6M): the camera block, then feature j's
-    # (2, 6) block at rows 2j, columns 13 + 6j (padding columns of XYZ windows are zero in
-    # Hy). Two BLAS products on this small block: a block-sparse form changes the order of
-    # the sums, and S feeds the gating decisions and the trajectory follows it.
-    blocks = np.zeros((M, 2, M, 6))
-    ar = np.arange(M)
-    blocks[ar, :, ar, :] = Hy
-    H_r = np.hstack([Hv, blocks.reshape(2 * M, 6 * M)])
-    S = H_r @ (P_r @ H_r.T)
+    rows = np.concatenate([np.arange(CAMERA_DIM), cols.reshape(-1)])  # (R,) = 13 + 6M
+    P_rows = np.take(state.P, rows, axis=0)  # (R, n)
+    # (P H^T)[rows] = P[rows, cam] Hv^T + P[rows, feat_j] Hy_j^T for each measurement j
+    PHt = P_rows[:, :CAMERA_DIM] @ Hv.T  # (R, 2M)
+    # (R, M, 6) with R the fastest axis (numpy's layout of this gather), which einsum's
+    # loop runs along; a C-ordered gather makes the same einsum twenty times slower
+    P_feat = P_rows[:, cols]
+    PHt += np.einsum("rmk,mik->rmi", P_feat, Hy).reshape(rows.size, 2 * M)
+    # S = H (P H^T): the camera rows, plus each feature's own 6 rows (XYZ windows meet
+    # zero columns of Hy)
+    S = Hv @ PHt[:CAMERA_DIM]
+    S += np.einsum("mik,mkc->mic", Hy, PHt[CAMERA_DIM:].reshape(M, 6, 2 * M)).reshape(
+        2 * M, 2 * M)
     S = 0.5 * (S + S.T)
     S[np.diag_indices(2 * M)] += np.repeat(pred.pixel_variances(sigma_px, idx), 2)
     return np.asarray(S)
@@ -122,7 +162,7 @@ def kalman_correction(
         return np.zeros(state.n)
     nu = _innovation(pred, idx, z_px)
     PHt, L = _gain_terms(state, pred, idx, sigma_px)
-    Linv = np.linalg.inv(L)
+    Linv = lower_triangular_inverse(L)
     return np.asarray(PHt @ (Linv.T @ (Linv @ nu)))
 
 
@@ -187,7 +227,7 @@ def ekf_update(
         return
     nu = _innovation(pred, idx, z_px)
     PHt, L = _gain_terms(state, pred, idx, sigma_px)
-    Linv = np.linalg.inv(L)
+    Linv = lower_triangular_inverse(L)
     B = PHt @ Linv.T  # (n, 2M): W S W^T = B B^T
     dx = B @ (Linv @ nu)
     state.apply_update(dx, downdate=B)
