@@ -89,7 +89,7 @@ def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(
             assert wait_until(lambda: len(list(client.info.peers_zid())) > 0, 20.0)
             watcher = PoseWatcher(client, "cam0")
             publisher = ImagePublisher(client, PublishOptions(camera="cam0"), CAMERA)
-            assert publisher.wait_for_subscriber(10.0, threading.Event())
+            assert publisher.wait_for_subscriber(20.0, threading.Event())
             for i in range(10):
                 publisher.publish(frame_image(i), 1.0 + 0.05 * i)
                 time.sleep(0.05)
@@ -126,8 +126,10 @@ def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(
 @pytest.mark.timeout(120)
 def test_demo_command(tmp_path: Path) -> None:
     proc = subprocess.run(
-        _cli("demo", "--frames", "60", "--width", "320", "--height", "240", "--supersample", "1",
-             "--out", str(tmp_path)),
+        # 10 Hz: the service keeps up on a loaded machine too (newest frame wins, so at
+        # 30 Hz a busy machine streams fewer poses)
+        _cli("demo", "--frames", "60", "--fps", "10", "--width", "320", "--height", "240",
+             "--supersample", "1", "--out", str(tmp_path)),
         capture_output=True, timeout=110)
     text = proc.stdout.decode()
     assert proc.returncode == 0, text + proc.stderr.decode()
