@@ -20,12 +20,11 @@ UV_SOURCES = $(BIN)/python -m pip config list 2>/dev/null \
 	| while read -r key values; do for v in $$values; do echo "--$$key $$v"; done; done \
 	| awk '!seen[$$0]++'
 
-# The front end's numba kernels are compiled once, at install, into numba's cache beside
-# their sources (cache=True), as --compile-bytecode does for the .pyc files: compiled on
-# first use instead, every process of a fresh clone (each test worker, each service
-# worker process) would spend ten seconds and more of CPU compiling the same kernels
-# until one of them had written the cache. A kernel whose source changes later is
-# compiled again on its first use.
+# The front end's numba kernels are compiled into numba's cache beside their sources
+# (cache=True) by one process before the demo or the tests start (a second or two once
+# cached): compiled on first use instead, every process of a fresh clone (each test
+# worker, each service worker process) would spend ten seconds and more of CPU compiling
+# the same kernels until one of them had written the cache.
 WARM_KERNELS = $(BIN)/python -c 'from monoslam.service.warmup import warm_up; warm_up(5)'
 
 $(STAMP): pyproject.toml
@@ -34,12 +33,12 @@ $(STAMP): pyproject.toml
 	  && $(BIN)/uv pip install --quiet --python $(BIN)/python --compile-bytecode \
 	       --index-strategy unsafe-best-match $$($(UV_SOURCES)) -e '.[dev]'; } \
 	|| $(BIN)/python -m pip install --quiet -e '.[dev]'
-	$(WARM_KERNELS)
 	touch $(STAMP)
 
 setup: $(STAMP)
 
 demo: $(STAMP)
+	$(WARM_KERNELS)
 	$(BIN)/monoslam demo
 
 MYPY := $(BIN)/mypy filters backends service tools
@@ -65,8 +64,9 @@ layers: $(STAMP)
 # failing fails the target. One worker process per core (two on the CI machine); a test
 # file stays on one worker, so its module-scoped renders and runs are made once.
 test: $(STAMP)
-	$(BIN)/ruff check .
-	$(MAKE) --no-print-directory layers
+	@$(WARM_KERNELS) & warm=$$!; echo "ruff and layers (kernels compiled beside them)"; \
+	$(BIN)/ruff check . && $(MAKE) --no-print-directory layers; checks=$$?; \
+	wait $$warm; exit $$checks
 	@mkdir -p build; $(MYPY) > build/mypy.log 2>&1 & mypy=$$!; \
 	echo "$(PYTEST)  (mypy beside it: build/mypy.log)"; $(PYTEST); tests=$$?; \
 	wait $$mypy; typed=$$?; echo "mypy:"; cat build/mypy.log; \
