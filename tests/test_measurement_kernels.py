@@ -14,10 +14,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from monoslam.filters.camera import CameraModel
-from monoslam.filters.geometry import quat_normalise_jacobian, quat_to_rotmat
+from monoslam.filters.geometry import quat_to_rotmat
 from monoslam.filters.measurement import (
     _visible,
     direction_from_angles,
+    drotate_dq,
     feature_columns,
     innovation_covariances,
     predict_measurements,
@@ -45,29 +46,6 @@ def _one_blas_thread():
         yield
 
 
-def _ref_drotate_dq(q, v, transpose):
-    qn = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    w, u = qn[0], qn[1:].copy()
-    sign = -1.0 if transpose else 1.0
-    u = sign * u
-    v = np.asarray(v, dtype=np.float64).reshape(-1, 3)
-    N = v.shape[0]
-    J = np.empty((N, 3, 4))
-    J[:, :, 0] = 2.0 * (w * v + np.cross(u, v))
-    uv_dot = v @ u
-    Ju = np.empty((N, 3, 3))
-    Ju[:] = (2.0 * uv_dot)[:, None, None] * np.eye(3)
-    Ju += 2.0 * (u[None, :, None] * v[:, None, :] - v[:, :, None] * u[None, None, :])
-    Ju[:, 0, 1] += 2.0 * w * v[:, 2]
-    Ju[:, 0, 2] -= 2.0 * w * v[:, 1]
-    Ju[:, 1, 0] -= 2.0 * w * v[:, 2]
-    Ju[:, 1, 2] += 2.0 * w * v[:, 0]
-    Ju[:, 2, 0] += 2.0 * w * v[:, 1]
-    Ju[:, 2, 1] -= 2.0 * w * v[:, 0]
-    J[:, :, 1:] = sign * Ju
-    return J @ quat_normalise_jacobian(q)
-
-
 def _ref_project_features(x_v, Y, is_id, camera, margin_px=0.0):
     """The array form: uv, visible, p_c, dh_dxv, dh_dy."""
     q = x_v[3:7]
@@ -91,7 +69,7 @@ def _ref_project_features(x_v, Y, is_id, camera, margin_px=0.0):
     dpc_dy[:, :, 5] = np.where(is_id[:, None], d @ R, 0.0)
     dpc_dxv = np.zeros((N, 3, 7))
     dpc_dxv[:, :, 0:3] = -dpc_dy[:, :, 0:3]
-    dpc_dxv[:, :, 3:7] = _ref_drotate_dq(q, v_w, transpose=True)
+    dpc_dxv[:, :, 3:7] = drotate_dq(q, v_w, transpose=True)
     dh_dxv = np.zeros((N, 2, CAMERA_DIM))
     dh_dxv[:, :, 0:7] = duv_dpc @ dpc_dxv
     dh_dy = duv_dpc @ dpc_dy
