@@ -4,15 +4,13 @@ reads its pipe's end."""
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
-from procfs import cpu_s, running
+from procfs import cpu_s, kill_parent_and_wait_for_worker, reap, running
 
 # The parent: starts one camera worker with a long warm-up, prints its pid, sleeps
 # (bounded, so a failed test leaves nothing running for long).
@@ -39,15 +37,7 @@ def test_a_warming_up_worker_ends_with_its_killed_parent() -> None:
         while cpu_s(worker_pid) < 2.0 and time.monotonic() < deadline:
             time.sleep(0.05)
         assert running(worker_pid)
-        parent.send_signal(signal.SIGKILL)
-        parent.wait(timeout=10)
-        deadline = time.monotonic() + 5.0
-        while running(worker_pid) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert not running(worker_pid), f"worker {worker_pid} outlived its parent"
+        assert kill_parent_and_wait_for_worker(parent, worker_pid, 5.0, 0.05), \
+            f"worker {worker_pid} outlived its parent"
     finally:
-        if parent.poll() is None:
-            parent.kill()
-            parent.wait(timeout=10)
-        if worker_pid is not None and running(worker_pid):
-            os.kill(worker_pid, signal.SIGKILL)
+        reap(parent, worker_pid)

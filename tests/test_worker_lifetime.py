@@ -4,7 +4,6 @@ keyframe map's MapWorker and the BackendWorker."""
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -13,7 +12,7 @@ from pathlib import Path
 import pytest
 from monoslam.backends import orphan_guard
 from monoslam.backends.orphan_guard import next_message, parent_alive, parent_sentinel
-from procfs import running
+from procfs import kill_parent_and_wait_for_worker, reap, running
 
 # The parent: starts one worker, waits until it answers, prints its pid, then sleeps
 # (bounded, so a failed test leaves nothing running for long).
@@ -48,18 +47,11 @@ def test_worker_exits_when_its_parent_is_killed(kind: str) -> None:
         assert parent.stdout is not None
         worker_pid = int(parent.stdout.readline())
         assert running(worker_pid)
-        parent.send_signal(signal.SIGKILL)
-        parent.wait(timeout=10)
-        deadline = time.monotonic() + 15.0  # it polls every 0.5 s
-        while running(worker_pid) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert not running(worker_pid), f"{kind} worker {worker_pid} outlived its parent"
+        # it polls every 0.5 s
+        assert kill_parent_and_wait_for_worker(parent, worker_pid, 15.0, 0.1), \
+            f"{kind} worker {worker_pid} outlived its parent"
     finally:
-        if parent.poll() is None:
-            parent.kill()
-            parent.wait(timeout=10)
-        if worker_pid is not None and running(worker_pid):
-            os.kill(worker_pid, signal.SIGKILL)
+        reap(parent, worker_pid)
 
 
 class _FakeParent:
