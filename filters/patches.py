@@ -513,26 +513,38 @@ def template_warps(
                                np.ascontiguousarray(np.linalg.inv(K)), H, ok)
     uv_ref = np.ascontiguousarray(geometry[:, 15:17])
     if camera.has_distortion:
-        # where the ideal homography sends the feature, then the distortion there
         G_ref = np.ascontiguousarray(geometry[:, 17:26]).reshape(n, 3, 3)
-        x_ideal = np.einsum("nij,nj->ni", H @ G_ref, np.c_[uv_ref, np.ones(n)])
-        z_ok = np.abs(x_ideal[:, 2]) > 1e-12
-        ok &= z_ok
-        uv_ideal = x_ideal[:, :2] / np.where(z_ok, x_ideal[:, 2], 1.0)[:, None]
-        m_cur = (uv_ideal - K[:2, 2]) / np.array([camera.fx, camera.fy])
-        md, dmd_dm = camera.distort(m_cur)
-        F = np.diag([camera.fx, camera.fy])
-        J = F @ dmd_dm @ np.linalg.inv(F)
-        A_cur = np.tile(np.eye(3), (n, 1, 1))
-        A_cur[:, :2, :2] = J
-        A_cur[:, :2, 2] = md * (camera.fx, camera.fy) + K[:2, 2] - np.einsum(
-            "nij,nj->ni", J, uv_ideal)
-        H = np.ascontiguousarray(A_cur @ H @ G_ref)
+        H = np.ascontiguousarray(distorted_homographies(camera, H, G_ref, uv_ref, ok))
     S_ref = np.array([a.reference.shape[0] for a in appearances], dtype=np.float64)
     s_cur = np.array([a.descriptor.shape[0] for a in appearances], dtype=np.float64)
     A = np.empty((n, 3, 3))
     _template_warps_kernel(H, uv_ref, S_ref, s_cur, float(max_scale_change), ok, A)
     return A, ok
+
+
+def distorted_homographies(camera: CameraModel, H: np.ndarray, G_ref: np.ndarray,
+                           uv_ref: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """The ideal-image homographies (N, 3, 3) ``H`` composed with the lenses (the batched
+    :func:`_distortion_affine`, in the float order of the array path): ``G_ref``
+    (N, 3, 3) takes the reference patch to the ideal image, and the distortion is
+    linearised where the ideal homography sends each feature's reference pixel
+    ``uv_ref`` (N, 2) (the affine map of the distortion there). Clears ``ok`` (N,) where
+    that pixel goes to infinity. Returns (N, 3, 3)."""
+    n = H.shape[0]
+    K = camera.K
+    x_ideal = np.einsum("nij,nj->ni", H @ G_ref, np.c_[uv_ref, np.ones(n)])
+    z_ok = np.abs(x_ideal[:, 2]) > 1e-12
+    ok &= z_ok
+    uv_ideal = x_ideal[:, :2] / np.where(z_ok, x_ideal[:, 2], 1.0)[:, None]
+    m_cur = (uv_ideal - K[:2, 2]) / np.array([camera.fx, camera.fy])
+    md, dmd_dm = camera.distort(m_cur)
+    F = np.diag([camera.fx, camera.fy])
+    J = F @ dmd_dm @ np.linalg.inv(F)
+    A_cur = np.tile(np.eye(3), (n, 1, 1))
+    A_cur[:, :2, :2] = J
+    A_cur[:, :2, 2] = md * (camera.fx, camera.fy) + K[:2, 2] - np.einsum(
+        "nij,nj->ni", J, uv_ideal)
+    return A_cur @ H @ G_ref
 
 
 @njit(cache=True, nogil=True)

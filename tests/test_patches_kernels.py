@@ -18,6 +18,7 @@ from monoslam.filters.camera import CameraModel
 from monoslam.filters.geometry import pose_matrix, rotvec_to_quat
 from monoslam.filters.patches import (
     PatchConfig,
+    distorted_homographies,
     make_appearance,
     normalise_patch,
     predict_templates,
@@ -56,20 +57,8 @@ def _ref_template_warps(appearances, camera, T_w_c_cur, p_w, max_scale_change):
     M = R_cr + t_cr[:, :, None] * (n_r * inv_d[:, None])[:, None, :]
     K = camera.K
     H = K @ M @ np.linalg.inv(K)
-    if camera.has_distortion:
-        x_ideal = np.einsum("nij,nj->ni", H @ G_ref, np.c_[uv_ref, np.ones(n)])
-        z_ok = np.abs(x_ideal[:, 2]) > 1e-12
-        ok &= z_ok
-        uv_ideal = x_ideal[:, :2] / np.where(z_ok, x_ideal[:, 2], 1.0)[:, None]
-        m_cur = (uv_ideal - K[:2, 2]) / np.array([camera.fx, camera.fy])
-        md, dmd_dm = camera.distort(m_cur)
-        F = np.diag([camera.fx, camera.fy])
-        J = F @ dmd_dm @ np.linalg.inv(F)
-        A_cur = np.tile(np.eye(3), (n, 1, 1))
-        A_cur[:, :2, :2] = J
-        A_cur[:, :2, 2] = md * (camera.fx, camera.fy) + K[:2, 2] - np.einsum(
-            "nij,nj->ni", J, uv_ideal)
-        H = A_cur @ H @ G_ref
+    if camera.has_distortion:  # the lens step is shared; the kernels replace the rest
+        H = distorted_homographies(camera, H, G_ref, uv_ref, ok)
     x = np.einsum("nij,nj->ni", H, np.c_[uv_ref, np.ones(n)])
     ok &= np.abs(x[:, 2]) > 1e-12
     uv_cur = x[:, :2] / np.where(ok, x[:, 2], 1.0)[:, None]
