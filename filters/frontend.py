@@ -354,9 +354,7 @@ class Frontend:
                 self.store = store
                 resume_at_pose(store.state, found, self.config.relocalisation,
                                self.config.sigma_v_init_mps, self.config.sigma_omega_init_radps)
-                self._relocalise_until_s = None
-                self._started = True
-                self.n_relocalisations += 1
+                self._count_relocalisation()
                 previous_t = lost_t if self._last_t is None else self._last_t
                 return True, False, timestamp_s - previous_t
             if found is not None:
@@ -499,6 +497,12 @@ class Frontend:
                  found.model, found.parallax_deg, n_xyz, n_inverse, len(self.store))
         return True
 
+    def _count_relocalisation(self) -> None:
+        """A filter placed in the map (restarted or resumed): relocalising ends."""
+        self._relocalise_until_s = None
+        self._started = True
+        self.n_relocalisations += 1
+
     def _start_from_relocalisation(self, gray: np.ndarray, frame_no: int,
                                    found: Relocalisation) -> None:
         """Williams, Klein and Reid 2007: restart the EKF at the relocalised pose in the
@@ -519,9 +523,7 @@ class Frontend:
             store.add(FeatureKind.XYZ, seed.point_w, np.zeros((3, CAMERA_DIM)), np.eye(3),
                       np.eye(3) * seed.sigma_w**2, appearance, seed.uv_px, frame_no)
         self._top_up(store, gray, frame_no)
-        self._relocalise_until_s = None
-        self._started = True
-        self.n_relocalisations += 1
+        self._count_relocalisation()
         log.info("frame %d: relocalised on keyframe %d (%d inliers, %d seeds)", frame_no,
                  found.keyframe_id, found.n_inliers, len(store))
 
