@@ -51,8 +51,17 @@ class CameraModel:
     cy: float
     distortion_model: str = "none"
     distortion: tuple[float, ...] = field(default=())
+    rolling_shutter_readout_s: float = 0.0
+    """Time from the first row's exposure to one row after the last's, s (a datasheet
+    property of the sensor; 0: global shutter). Row r is exposed at
+    t_frame + (r - (height - 1) / 2) * readout / height: a frame's timestamp is when its
+    centre line was exposed."""
 
     def __post_init__(self) -> None:
+        readout = float(self.rolling_shutter_readout_s)
+        if not (np.isfinite(readout) and readout >= 0.0):
+            raise ConfigError(f"camera.rolling_shutter_readout_s: must be >= 0 s, got {readout}")
+        object.__setattr__(self, "rolling_shutter_readout_s", readout)
         if self.width <= 0 or self.height <= 0:
             raise ConfigError(f"camera: image size {self.width}x{self.height} must be positive")
         if not (self.fx > 0 and self.fy > 0):
@@ -87,6 +96,11 @@ class CameraModel:
     def has_distortion(self) -> bool:
         return self.distortion_model != "none"
 
+    @property
+    def rolling_shutter(self) -> bool:
+        """True when the camera declares a readout time (rows exposed one after another)."""
+        return self.rolling_shutter_readout_s > 0.0
+
     def scaled(self, factor: float) -> CameraModel:
         """The same camera for an image resized by ``factor`` (pixel-domain coefficients of
         the ``davison`` and ``civera`` models are scaled accordingly)."""
@@ -104,14 +118,16 @@ class CameraModel:
             cy=(self.cy + 0.5) * factor - 0.5,
             distortion_model=self.distortion_model,
             distortion=coeffs,
+            rolling_shutter_readout_s=self.rolling_shutter_readout_s,
         )
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> CameraModel:
         """Parse either monoslam's ``camera.yaml`` (keys width height fx fy cx cy and
         optionally ``distortion`` [list], ``distortion_model``, or Civera's K1 K2 dx_mm
-        dy_mm) or an OpenCV calibration file (camera_matrix, distortion_coefficients,
-        image_width, image_height, optional distortion_model) already parsed to a dict."""
+        dy_mm, and ``rolling_shutter_readout_s``: absent, 0, a global shutter) or an
+        OpenCV calibration file (camera_matrix, distortion_coefficients, image_width,
+        image_height, optional distortion_model) already parsed to a dict."""
         try:
             if "camera_matrix" in data:
                 return cls._from_opencv(data)
@@ -127,7 +143,7 @@ class CameraModel:
     def _from_monoslam(cls, d: Mapping[str, Any]) -> CameraModel:
         known = {
             "width", "height", "fx", "fy", "cx", "cy", "distortion", "distortion_model",
-            "K1", "K2", "dx_mm", "dy_mm", "depth_scale", "name",
+            "K1", "K2", "dx_mm", "dy_mm", "depth_scale", "name", "rolling_shutter_readout_s",
         }
         unknown = sorted(set(d) - known)
         if unknown:
@@ -159,6 +175,7 @@ class CameraModel:
             width=int(d["width"]), height=int(d["height"]),
             fx=float(d["fx"]), fy=float(d["fy"]), cx=float(d["cx"]), cy=float(d["cy"]),
             distortion_model=model, distortion=coeffs,
+            rolling_shutter_readout_s=float(d.get("rolling_shutter_readout_s", 0.0)),
         )
 
     @classmethod
@@ -183,12 +200,16 @@ class CameraModel:
         )
 
     def to_mapping(self) -> dict[str, Any]:
-        """The ``camera.yaml`` form of this camera."""
-        return {
+        """The ``camera.yaml`` form of this camera (the readout only for a rolling shutter,
+        so a global-shutter camera's file is as it always was)."""
+        out: dict[str, Any] = {
             "width": self.width, "height": self.height,
             "fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy,
             "distortion_model": self.distortion_model, "distortion": list(self.distortion),
         }
+        if self.rolling_shutter:
+            out["rolling_shutter_readout_s"] = self.rolling_shutter_readout_s
+        return out
 
     # ---------------------------------------------------------------- distortion link
     def distort(self, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

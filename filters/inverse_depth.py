@@ -8,11 +8,13 @@ inverse depth along that ray, p_w = p0 + m(theta, phi) / rho.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
+from . import rolling_shutter
 from .camera import CameraModel
 from .configuration import setting
 from .geometry import quat_to_rotmat
@@ -108,13 +110,17 @@ def init_inverse_depth(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """A new inverse-depth point from one (distorted) pixel (Civera 2008 sec. III-C).
 
-    y = (r_w, theta(h_w), phi(h_w), rho0) with h_w = R_wc unproject(uv).
+    y = (r_w, theta(h_w), phi(h_w), rho0) with h_w = R_wc unproject(uv). With a rolling
+    shutter the pixel's row was exposed at t(v) (``rolling_shutter``): the anchor and
+    the ray are the camera's at that time (:func:`_init_rolling`).
 
     Returns:
         y (6,), dy_dxv (6, 13), dy_dm (6, 3) with m = (u, v, rho), R_m (3, 3) =
         diag(sigma_px^2, sigma_px^2, sigma_rho^2); ready for ``FilterState.add_feature``.
     """
     x_v = np.asarray(x_v, dtype=np.float64)
+    if camera.rolling_shutter:
+        return _init_rolling(x_v, uv_px, camera, rho0, sigma_rho, sigma_px)
     q = x_v[3:7]
     R = quat_to_rotmat(q)
     ray_c, dray_duv = camera.unproject(np.asarray(uv_px, dtype=np.float64).reshape(1, 2))
@@ -129,6 +135,29 @@ def init_inverse_depth(
     dy_dm[3:5, 0:2] = dang_dh @ R @ dray_duv[0]
     dy_dm[5, 2] = 1.0
     R_m = np.diag([sigma_px**2, sigma_px**2, sigma_rho**2])
+    return y, dy_dxv, dy_dm, R_m
+
+
+def _init_rolling(x_v: np.ndarray, uv_px: np.ndarray, camera: CameraModel, rho0: float,
+                  sigma_rho: float, sigma_px: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`init_inverse_depth` from the camera ``x_v`` (13,) moved on to the exposure
+    time t(v) of the pixel's row (``rolling_shutter.extrapolate_cameras``):
+    y = g(x_v(t(v)), u, v, rho0), so dy/dx_v = dg/dpose dpose/dx_v (velocity columns
+    included) and dy/dv gains dg/dpose dpose/dt dt/dv (dt/dv = T / H inside the image)."""
+    uv = np.asarray(uv_px, dtype=np.float64).reshape(2)
+    t = rolling_shutter.row_times_s(uv[1:2], camera)
+    r_w, q, dpose_dxv, dpose_dt = rolling_shutter.extrapolate_cameras(x_v[None], t, True)
+    x_t = x_v.copy()
+    x_t[0:3], x_t[3:7] = r_w[0], q[0]
+    y, dy_dpose, dy_dm, R_m = init_inverse_depth(
+        x_t, uv, dataclasses.replace(camera, rolling_shutter_readout_s=0.0), rho0, sigma_rho,
+        sigma_px)
+    dy_dpose = dy_dpose[:, 0:7]  # the global-shutter g depends on the pose only
+    dy_dxv = dy_dpose @ dpose_dxv[0]
+    half = 0.5 * (camera.height - 1)
+    if abs(uv[1] - half) < half:  # inside the exposed rows: t follows v
+        dy_dm[:, 1] += (dy_dpose @ dpose_dt[0]) * rolling_shutter.seconds_per_row(camera)
     return y, dy_dxv, dy_dm, R_m
 
 

@@ -13,6 +13,12 @@ at infinity (rho -> 0); projection is scale invariant. R_wc is built from the *n
 quaternion, so h depends on the rotation only; the quaternion Jacobian therefore carries the
 normalisation Jacobian (I - q q^T)/|q| (zero along q itself).
 
+With a rolling shutter (``CameraModel.rolling_shutter``) each point is seen from the camera
+at its row's exposure time t, the pose extrapolated by the state's velocities
+(``rolling_shutter``): h = h(x_v(t), y) at the fixed point t = t(h_v), and the Jacobians
+include the velocity columns (v_w through r(t), omega_c through q(t)) and the row's
+dependence of t (implicit function theorem). With a global shutter none of this runs.
+
 Everything is vectorised over the N predicted features: no per-feature Python loop (the
 state's slot and noise-ratio lookups aside).
 """
@@ -24,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from . import rolling_shutter
 from .camera import CameraModel
 from .geometry import quat_normalise_jacobian, quat_to_rotmat
 from .state import CAMERA_DIM, FilterState
@@ -155,6 +162,10 @@ def project_hypotheses(x_v: np.ndarray, Y: np.ndarray, is_inverse_depth: np.ndar
     H, C = Y.shape[0], Y.shape[1]
     Y = np.ascontiguousarray(Y, dtype=np.float64).reshape(H, C, 6)
     is_id = np.ascontiguousarray(is_inverse_depth, dtype=np.bool_).reshape(C)
+    if camera.rolling_shutter:
+        uv, flat, _, _ = _project_rolling(np.repeat(x_v, C, axis=0), Y.reshape(H * C, 6),
+                                          np.tile(is_id, H), camera, False)
+        return uv.reshape(H, C, 2), _visible(flat, uv, camera, margin_px).reshape(H, C)
     R = np.ascontiguousarray(quat_to_rotmat(x_v[:, 3:7]))
     p_c = np.empty((H, C, 3))
     _hypotheses_kernel(x_v, R, Y, is_id, p_c)
@@ -181,6 +192,9 @@ def project_features(
     those of the array form in another order (equal to rounding;
     ``tests/test_measurement_kernels.py`` keeps the array form as the reference).
 
+    With a rolling shutter (module docstring) p_c is the point in the camera at its
+    row's exposure time.
+
     Returns:
         uv_px (N, 2), visible (N,), p_c (N, 3), dh_dxv (N, 2, 13), dh_dy (N, 2, 6);
         the Jacobians are empty (0,) arrays when ``with_jacobians`` is False.
@@ -190,6 +204,10 @@ def project_features(
     Y = np.ascontiguousarray(Y, dtype=np.float64).reshape(-1, 6)
     N = Y.shape[0]
     is_id = np.ascontiguousarray(is_inverse_depth, dtype=np.bool_).reshape(N)
+    if camera.rolling_shutter:
+        uv, p_c, dh_dxv, dh_dy = _project_rolling(np.repeat(x_v[None], N, axis=0), Y, is_id,
+                                                  camera, with_jacobians)
+        return uv, _visible(p_c, uv, camera, margin_px), p_c, dh_dxv, dh_dy
     q = x_v[3:7]
     R = quat_to_rotmat(q)
     # drotate_dq's (w, u) with u -> -u (R^T v), and the normalisation Jacobian of q
@@ -207,6 +225,83 @@ def project_features(
     dh_dy = np.empty((N, 2, 6))
     _pixel_jacobians_kernel(np.ascontiguousarray(duv_dpc), dpc_dxv, dpc_dy, dh_dxv, dh_dy)
     return uv, visible, p_c, dh_dxv, dh_dy
+
+
+def _project_rolling(x_v: np.ndarray, Y: np.ndarray, is_id: np.ndarray, camera: CameraModel,
+                     with_jacobians: bool
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels of M points ``Y`` (M, 6) (``is_id`` (M,)), each seen by its own camera
+    ``x_v`` (M, 13) at its row's exposure time (``rolling_shutter.solve_row_times``: the
+    rows at t = 0, at a first estimate, then the prediction at the fixed point).
+
+    Returns:
+        uv_px (M, 2), p_c (M, 3), dh_dxv (M, 2, 13), dh_dy (M, 2, 6) (the Jacobians
+        empty (0,) without ``with_jacobians``): dh/dx = dh/dx|_t + dh/dt dt/dx.
+    """
+    M = x_v.shape[0]
+    uv0 = _project_at_times(x_v, np.zeros(M), Y, is_id, camera, False)[0]
+    t_s, free = rolling_shutter.solve_row_times(
+        lambda t: _project_at_times(x_v, t, Y, is_id, camera, False)[0][:, 1],
+        uv0[:, 1], camera)
+    uv, p_c, dh_dxv, dh_dy, duv_dt = _project_at_times(x_v, t_s, Y, is_id, camera,
+                                                       with_jacobians)
+    if with_jacobians:
+        dt_dxv = rolling_shutter.implicit_time_gradient(dh_dxv[:, 1], duv_dt[:, 1], free,
+                                                        camera)
+        dt_dy = rolling_shutter.implicit_time_gradient(dh_dy[:, 1], duv_dt[:, 1], free, camera)
+        dh_dxv = dh_dxv + duv_dt[:, :, None] * dt_dxv[:, None, :]
+        dh_dy = dh_dy + duv_dt[:, :, None] * dt_dy[:, None, :]
+    return uv, p_c, dh_dxv, dh_dy
+
+
+def _project_at_times(x_v: np.ndarray, t_s: np.ndarray, Y: np.ndarray, is_id: np.ndarray,
+                      camera: CameraModel, with_jacobians: bool
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels of M points ``Y`` (M, 6) seen by cameras ``x_v`` (M, 13) moved on by
+    ``t_s`` (M,) s (``rolling_shutter.extrapolate_cameras``), by the compiled chain of
+    :func:`project_features` per point.
+
+    Returns:
+        uv_px (M, 2), p_c (M, 3), and with Jacobians (else empty (0,)) dh_dxv (M, 2, 13)
+        and dh_dy (M, 2, 6) with t held, and duv_dt (M, 2), the pixels' rate, px/s.
+    """
+    r_w, q, dpose_dxv, dpose_dt = rolling_shutter.extrapolate_cameras(x_v, t_s,
+                                                                      with_jacobians)
+    M = x_v.shape[0]
+    norm = np.linalg.norm(q, axis=1)
+    qn = q / norm[:, None]
+    # quat_normalise_jacobian per point: (I - qn qn^T) / |q|
+    Nq = (np.eye(4)[None] - qn[:, :, None] * qn[:, None, :]) / norm[:, None, None]
+    m = M if with_jacobians else 0
+    p_c = np.empty((M, 3))
+    dpc_dxv, dpc_dy = np.empty((m, 3, 7)), np.empty((m, 3, 6))
+    _posed_chain_kernel(np.ascontiguousarray(r_w), np.ascontiguousarray(quat_to_rotmat(q)),
+                        qn, Nq, Y, is_id, p_c, dpc_dxv, dpc_dy)
+    uv, duv_dpc = camera.project(p_c)
+    if not with_jacobians:
+        return uv, p_c, _EMPTY, _EMPTY, _EMPTY
+    dh_pose = np.zeros((M, 2, CAMERA_DIM))
+    dh_dy = np.empty((M, 2, 6))
+    _pixel_jacobians_kernel(np.ascontiguousarray(duv_dpc), dpc_dxv, dpc_dy, dh_pose, dh_dy)
+    dh_dpose = dh_pose[:, :, 0:7]
+    dh_dxv = np.einsum("mrk,mkc->mrc", dh_dpose, dpose_dxv)
+    duv_dt = np.einsum("mrk,mk->mr", dh_dpose, dpose_dt)
+    return uv, p_c, dh_dxv, dh_dy, duv_dt
+
+
+@njit(cache=True, nogil=True)
+def _posed_chain_kernel(r_w: np.ndarray, R: np.ndarray, qn: np.ndarray, Nq: np.ndarray,
+                        Y: np.ndarray, is_id: np.ndarray, p_c: np.ndarray,
+                        dpc_dxv: np.ndarray, dpc_dy: np.ndarray) -> None:
+    """:func:`_camera_chain_kernel` for M points each with its own camera: position
+    r_w[i] (3,), R[i] (3, 3), qn[i] (4,), Nq[i] (4, 4); with Jacobians when ``dpc_dxv``
+    (M, 3, 7) and ``dpc_dy`` (M, 3, 6) have rows (else (0, 3, 7), (0, 3, 6))."""
+    with_jacobians = dpc_dxv.shape[0] > 0
+    for i in range(Y.shape[0]):
+        j = i if with_jacobians else 0
+        _camera_chain_kernel(r_w[i], R[i], qn[i], Nq[i], Y[i:i + 1], is_id[i:i + 1],
+                             with_jacobians, p_c[i:i + 1], dpc_dxv[j:j + 1],
+                             dpc_dy[j:j + 1])
 
 
 @njit(cache=True, nogil=True)
@@ -432,6 +527,13 @@ def compile_kernels() -> None:
     _pixel_jacobians_kernel(np.ones((2, 2, 3)), dxv, dy, dh_dxv, dh_dy)
     _hypotheses_kernel(x_v[None], np.eye(3)[None], Y[None], np.array([True, False]),
                        np.empty((1, 2, 3)))
+    for jac in (True, False):
+        m = 2 if jac else 0
+        _posed_chain_kernel(np.zeros((2, 3)), np.repeat(np.eye(3)[None], 2, axis=0),
+                            np.repeat(x_v[None, 3:7], 2, axis=0),
+                            np.repeat(np.eye(4)[None], 2, axis=0), Y, np.array([True, False]),
+                            np.empty((2, 3)), np.empty((m, 3, 7)), np.empty((m, 3, 6)))
+    rolling_shutter.compile_kernels()
     # P as innovation_covariances passes it: FilterState.P, a read-only strided view
     P = np.eye(CAMERA_DIM + 12)[: CAMERA_DIM + 9, : CAMERA_DIM + 9]
     P.flags.writeable = False

@@ -86,7 +86,8 @@ with or without it):
 Files written by :func:`write_sequence`: ``rgb/<t>.png`` (8-bit grey; ``rgb/<t>.jpg``,
 the JPEG file itself, with ``sensor.jpeg_quality``), ``rgb.txt``, ``groundtruth.txt`` (TUM,
 camera-to-world), ``camera.yaml`` (``CameraModel.to_mapping()`` of the calibration: the
-rendering camera, or with a calibration error the camera off by it), ``synth.yaml`` (the
+rendering camera, or with a calibration error the camera off by it; with a rolling
+shutter its ``rolling_shutter_readout_s``), ``synth.yaml`` (the
 options), and ``target.yaml`` with ``target``.
 """
 
@@ -309,8 +310,9 @@ class SyntheticSequence:
         camera: the camera as calibrated, as ``camera.yaml`` gives it to the filter: the
             rendering camera, or with ``sensor``'s calibration error the camera that
             differs from it by exactly that error (so a run on this object, like a run on
-            the written folder, is given the wrong calibration). Geometric truth
-            (projections, :meth:`surface_at`) uses ``render_camera``.
+            the written folder, is given the wrong calibration); with a rolling shutter
+            it declares the sensor's readout (``rolling_shutter_readout_s``). Geometric
+            truth (projections, :meth:`surface_at`) uses ``render_camera``.
         groundtruth: T_w_c at every frame timestamp (with a rolling shutter: when the
             image's centre line was exposed, :mod:`monoslam.tools.io.synth_sensor`).
         scene: the room geometry and textures.
@@ -329,7 +331,12 @@ class SyntheticSequence:
         sensor = options.sensor
         calibration_error = (sensor.focal_error != 0 or sensor.k1_error != 0
                              or any(sensor.principal_error_px))
-        self.camera = calibrated_camera(camera, sensor) if calibration_error else camera
+        calibrated = calibrated_camera(camera, sensor) if calibration_error else camera
+        # the readout is a datasheet property the filter is told exactly (unlike the
+        # intrinsics, it is not estimated by a calibration)
+        self.camera = (dataclasses.replace(calibrated,
+                                           rolling_shutter_readout_s=sensor.readout_ms / 1000.0)
+                       if sensor.rolling else calibrated)
         self.motion = motion
         self.scene = scene
         self.target = target
