@@ -196,5 +196,6 @@ def compile_kernels() -> None:
     """Load (or compile) this module's numba kernel now, on a tiny input."""
     x_v = np.zeros((1, 13))
     x_v[0, 3] = 1.0
-    extrapolate_cameras(x_v, np.zeros(1), True)
-    extrapolate_cameras(x_v, np.zeros(1), False)
+    for m in (1, 0):  # with and without Jacobians
+        _extrapolation_kernel(x_v, np.zeros(1), np.empty((1, 7)), np.zeros((m, 7, 13)),
+                              np.empty((m, 7)))
