@@ -7,6 +7,7 @@ none of it."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 import pytest
@@ -65,6 +66,21 @@ def features(x_v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return Y, np.array([False, False, False, True, True, True])
 
 
+def pose_after(x_v: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+    """(7,) motion.f_cv's pose after t_s[0] s."""
+    return f_cv(x_v, float(t_s[0]))[0:7]
+
+
+def pixel_of(x_v: np.ndarray, inverse_depth: bool, y: np.ndarray) -> np.ndarray:
+    """(1, 2) compensated pixel of feature y (6,)."""
+    return project_features(x_v, y[None], np.array([inverse_depth]), ROLLING, False)[0]
+
+
+def new_feature_at(x_v: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """(6,) the inverse-depth feature of pixel m (2,) seen from x_v."""
+    return init_inverse_depth(x_v, m, ROLLING, 0.5, 0.5)[0]
+
+
 # ------------------------------------------------------------------ the convention
 def test_row_times_are_the_renderers() -> None:
     """Row v is exposed (v - (H - 1) / 2) T / H after the frame's timestamp, the
@@ -94,7 +110,7 @@ def test_extrapolation_is_the_motion_models_step() -> None:
         np.testing.assert_allclose(r_w[i], ref[0:3], atol=1e-15)
         np.testing.assert_allclose(q[i], ref[3:7], atol=1e-15)
         np.testing.assert_allclose(dpose_dxv[i], df_dxv(x_v[i], float(t[i]))[0:7], atol=1e-14)
-        num = central_jacobian(lambda s, i=i: f_cv(x_v[i], float(s[0]))[0:7], t[i:i + 1])
+        num = central_jacobian(functools.partial(pose_after, x_v[i]), t[i:i + 1])
         np.testing.assert_allclose(dpose_dt[i], num[:, 0], atol=1e-8)
 
 
@@ -258,9 +274,7 @@ def test_jacobians_match_central_differences() -> None:
     # off the centre line the pixels move with the velocities (px per m/s, per rad/s)
     assert np.abs(dh_dxv[1:, :, 7:13]).max(axis=(1, 2)).min() > 1.0
     for i in range(6):
-        num_y = central_jacobian(
-            lambda y, i=i: project_features(x_v, y[None], is_id[i:i + 1], ROLLING,
-                                            False)[0], Y[i])
+        num_y = central_jacobian(functools.partial(pixel_of, x_v, bool(is_id[i])), Y[i])
         size = 6 if is_id[i] else 3
         np.testing.assert_allclose(dh_dy[i, :, :size], num_y[:, :size],
                                    atol=2e-6 * np.abs(num_y).max())
@@ -297,11 +311,9 @@ def test_a_new_feature_is_predicted_back_at_its_pixel() -> None:
                                     ROLLING, False)[0][0]
             # the fixed point's residual: measured 5e-4 px at 0.5 m
             np.testing.assert_allclose(back, uv_px, atol=2e-3)
-        num_v = central_jacobian(
-            lambda x, uv_px=uv_px: init_inverse_depth(x, uv_px, ROLLING, 0.5, 0.5)[0], x_v)
+        num_v = central_jacobian(functools.partial(new_feature_at, m=uv_px), x_v)
         np.testing.assert_allclose(dy_dxv, num_v, atol=1e-7)
-        num_m = central_jacobian(lambda m: init_inverse_depth(x_v, m, ROLLING, 0.5, 0.5)[0],
-                                 uv_px)
+        num_m = central_jacobian(functools.partial(new_feature_at, x_v), uv_px)
         np.testing.assert_allclose(dy_dm[:, 0:2], num_m, atol=1e-7)
     # a global shutter anchors it at the camera
     y = init_inverse_depth(x_v, np.array([40.0, 20.0]), GLOBAL, 0.5, 0.5)[0]
