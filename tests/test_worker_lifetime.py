@@ -111,3 +111,27 @@ def test_a_healthy_worker_waits_for_its_message_under_any_start_method(method: s
         child.join(timeout=10)
         if child.is_alive():
             child.kill()
+
+
+@pytest.mark.timeout(60)
+def test_a_call_to_a_dead_worker_with_a_full_queue_fails_at_once() -> None:
+    """The status thread's call must not wait its whole timeout for room in the queue of a
+    worker that is gone: it would hold the status (and a stop) for two minutes."""
+    import signal
+
+    from monoslam.backends.mapping.config import KeyframeMapConfig
+    from monoslam.backends.mapping.worker import MapWorker, MapWorkerError
+    from test_service_doubles import CAMERA
+
+    worker = MapWorker(CAMERA, KeyframeMapConfig(queue_size=1))
+    try:
+        assert worker.pid is not None
+        os.kill(worker.pid, signal.SIGKILL)
+        worker._process.join(10.0)
+        worker._inbox.put_nowait(("summary", -1))  # the queue is full now
+        started = time.monotonic()
+        with pytest.raises(MapWorkerError, match="gone"):
+            worker.summary(timeout_s=30.0)
+        assert time.monotonic() - started < 5.0
+    finally:
+        worker.close(timeout_s=0.5, drain=False)

@@ -370,10 +370,15 @@ class MapWorker:
             raise MapWorkerError(f"MapWorker.{op} after close()")
         call_id = next(self._call_ids)
         deadline = time.monotonic() + timeout_s
-        try:
-            self._inbox.put((op, call_id, *args), timeout=timeout_s)
-        except queue.Full:
-            raise MapWorkerError(f"map worker: {op}: its queue stayed full") from None
+        while True:  # wait for room in slices: a worker that is gone never makes room
+            try:
+                self._inbox.put((op, call_id, *args), timeout=0.5)
+                break
+            except queue.Full:
+                if not self._process.is_alive():
+                    raise MapWorkerError("the map worker process is gone") from None
+                if time.monotonic() > deadline:
+                    raise MapWorkerError(f"map worker: {op}: its queue stayed full") from None
         while True:
             try:
                 kind, reply_id, value = self._outbox.get(timeout=0.1)
