@@ -76,12 +76,21 @@ def test_viewer_against_a_loopback_service(net: Net, tmp_path: Path) -> None:  #
         time.sleep(0.5)  # a new session's first samples can be lost (service/README.md)
         publish_source(publisher, ListSource(30, fps=30.0), PacingOptions(rate_hz=60.0))
 
+        # poses travel with congestion control DROP: on a loaded machine zenoh may drop one
+        # on its way to one subscriber and not the other, so each subscriber's drawing is
+        # checked against what that subscriber received, once the counts stop changing
+        counts_seen: list[tuple[int, int, int]] = []
+
         def settled() -> bool:
             st = watcher.status("cam0") or {}
-            return (st.get("frames_processed", 0) == watcher.pose_count("cam0") > 0
-                    and viewer.counts.logged["pose"] == watcher.pose_count("cam0"))
+            counts_seen.append((st.get("frames_processed", 0), watcher.pose_count("cam0"),
+                                viewer.counts.logged["pose"]))
+            return (counts_seen[-1][0] > 0 and len(counts_seen) > 5
+                    and len(set(counts_seen[-5:])) == 1)
 
-        assert wait_until(settled, 10.0)
+        assert wait_until(settled, 15.0, 0.2), counts_seen[-1:]
+        processed, watched, drawn = counts_seen[-1]
+        assert processed >= drawn >= 20 and processed >= watched >= 20, counts_seen[-1]
         snapshot = {"camera": "cam0", "kind": "isam2", "frame_indices": [0, 3, 6],
                     "stamps_s": [0.0, 0.1, 0.2],
                     "T_w_c": np.tile(np.eye(4), (3, 1, 1)).tolist(),
@@ -103,8 +112,8 @@ def test_viewer_against_a_loopback_service(net: Net, tmp_path: Path) -> None:  #
     assert counts.cameras == ["cam0"] and counts.dropped == 0
     assert counts.logged["map"] == len(maps) > 0 and counts.logged["annotated"] > 0
     rows = rows_by_entity(path)
-    assert rows["/world/cam0/camera"] == watcher.pose_count("cam0") >= 20
-    assert rows["/plots/cam0/latency_ms/end_to_end"] == watcher.pose_count("cam0")
+    assert rows["/world/cam0/camera"] == counts.logged["pose"] >= 20
+    assert rows["/plots/cam0/latency_ms/end_to_end"] == counts.logged["pose"]
     assert rows["/world/cam0/map/xyz"] == len(maps)  # the map at its publish rate
     # each map drawn in the image at its frame's pose (calibration from the publisher)
     assert rows["/world/cam0/camera/image/features/predicted"] == len(maps)
