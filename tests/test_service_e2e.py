@@ -126,12 +126,12 @@ def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(
 @pytest.mark.timeout(120)
 def test_demo_command(tmp_path: Path) -> None:
     proc = subprocess.run(
-        # 10 Hz: the service keeps up on a loaded machine too (newest frame wins, so at
+        # 20 Hz: the service keeps up on a loaded machine too (newest frame wins, so at
         # 30 Hz a busy machine streams fewer poses)
-        _cli("demo", "--frames", "60", "--fps", "10", "--width", "320", "--height", "240",
+        _cli("demo", "--frames", "40", "--fps", "20", "--width", "320", "--height", "240",
              "--supersample", "1", "--out", str(tmp_path)),
         capture_output=True, timeout=110)
     text = proc.stdout.decode()
     assert proc.returncode == 0, text + proc.stderr.decode()
     assert "ATE (Sim(3) aligned)" in text and "frames out (poses)" in text
-    assert len(read_tum(tmp_path / "streamed.txt")) > 30
+    assert len(read_tum(tmp_path / "streamed.txt")) > 20
