@@ -127,13 +127,16 @@ def test_a_live_map_worker_starts_at_the_lower_priority() -> None:
     own = os.getpriority(os.PRIO_PROCESS, 0)
     live = MapWorker(CAMERA, KeyframeMapConfig())
     lossless = MapWorker(CAMERA, KeyframeMapConfig(), lossless=True)
+    set_apart = MapWorker(CAMERA, KeyframeMapConfig(worker_niceness=3))
     try:
         assert live.pid is not None and lossless.pid is not None
         assert os.getpriority(os.PRIO_PROCESS, live.pid) == min(own + 10, 19)
         assert os.getpriority(os.PRIO_PROCESS, lossless.pid) == own  # offline: not lowered
+        assert os.getpriority(os.PRIO_PROCESS, set_apart.pid) == min(own + 3, 19)
     finally:  # not waiting for their start-up to finish (terminated after 0.5 s)
         live.close(timeout_s=0.5)
         lossless.close(timeout_s=0.5)
+        set_apart.close(timeout_s=0.5)
 
 
 def test_startup_bench_times_a_cold_and_a_warm_front_end() -> None:

@@ -205,6 +205,9 @@ class KeyframeMapConfig:
     worker: str = setting("process", choices=("process", "inline"),
                           doc="where the map runs: its own process or the caller's thread")
     queue_size: int = setting(16, low=1, high=10000, doc="keyframes waiting for the worker")
+    worker_niceness: int = setting(10, low=0, high=19,
+                                   doc="a live map worker process runs this much nicer than "
+                                       "its front end (0: at the same priority)")
     vocabulary_words: int = setting(500, low=16, high=100000,
                                     doc="words of the k-majority vocabulary")
     vocabulary_min_keyframes: int = setting(4, low=1, high=10000,

@@ -14,10 +14,11 @@ end never waits behind queued keyframes: ``submit_relocalisation`` sends a reque
 without waiting (one in flight; a request made meanwhile replaces the one waiting to be
 sent: the newest wins) and ``take_relocalisation`` returns an answer once it has come.
 The synchronous ``relocalise`` (offline runs) is built on the two. The worker has one
-OpenCV and one BLAS thread; live (not lossless) it runs at a lower priority (nice 10, set
-by the parent right after the start, so that its own start-up runs at it too): on a
-loaded machine the front end keeps the CPU and the map falls behind instead (its queue
-absorbs that, then keyframes are dropped). A lossless worker keeps the normal priority: the
+OpenCV and one BLAS thread; live (not lossless) it runs at a lower priority (nice 10 by
+default, ``KeyframeMapConfig.worker_niceness``; set by the parent right after the start,
+so that its own start-up runs at it too): on a loaded machine the front end keeps the
+CPU and the map falls behind instead (its queue absorbs that, then keyframes are
+dropped). A lossless worker keeps the normal priority: the
 front end waits for it when its queue is full, and a starved worker would stall the run.
 The worker ends by itself when its parent process dies (SIGKILL included:
 :mod:`monoslam.backends.orphan_guard`: within a poll slice, 0.2 s, plus the call in
@@ -58,7 +59,6 @@ from .keyframe_map import KeyframeInput
 from .optimised import KeyframeUpdate
 
 log = logging.getLogger(__name__)
-_NICENESS = 10
 _POLL_S = 0.02  # the relocalisation channel is read at least this often while idle
 _PARENT_POLL_S = 0.2  # the parent's sentinel is checked this often
 _ORPHAN_SAVE_S = 1.0
@@ -273,14 +273,15 @@ def _set_niceness(pid: int | None, niceness: int) -> bool:
     return True
 
 
-def _lower_priority(pid: int | None) -> None:
-    """Live: on a busy machine the front end, not the map, gets the CPU. Set by the
+def _lower_priority(pid: int | None, niceness: int) -> None:
+    """Live: on a busy machine the front end, not the map, gets the CPU (``niceness``
+    above this process's: ``KeyframeMapConfig.worker_niceness``). Set by the
     parent right after the start, so that the worker's start-up too (~0.65 s of CPU:
     numpy, OpenCV and the map's modules imported, the engine built) runs at the lower
     priority instead of competing with the camera's first frames; its own process
     could lower it only once those imports were done."""
     with contextlib.suppress(OSError, AttributeError):
-        _set_niceness(pid, os.getpriority(os.PRIO_PROCESS, 0) + _NICENESS)
+        _set_niceness(pid, min(os.getpriority(os.PRIO_PROCESS, 0) + niceness, 19))
 
 
 class MapWorker:
@@ -290,6 +291,7 @@ class MapWorker:
                  lossless: bool = False) -> None:
         ctx = mp.get_context("spawn")
         self.lossless = lossless
+        self._niceness = config.worker_niceness
         self._inbox: Any = ctx.Queue(maxsize=config.queue_size)
         self._outbox: Any = ctx.Queue()
         self._offers: Any = ctx.Queue()
@@ -307,7 +309,7 @@ class MapWorker:
                                     daemon=True, name="monoslam-keyframe-map")
         self._process.start()
         if not lossless:
-            _lower_priority(self._process.pid)
+            _lower_priority(self._process.pid, config.worker_niceness)
         self._ready = False
         self._closed = False
         self._call_ids = itertools.count()
@@ -335,7 +337,8 @@ class MapWorker:
         if self.lossless or not self._process.is_alive():
             return False
         base = os.getpriority(os.PRIO_PROCESS, 0)
-        return _set_niceness(self._process.pid, base if urgent else base + _NICENESS)
+        live = min(base + self._niceness, 19)
+        return _set_niceness(self._process.pid, base if urgent else live)
 
     def add(self, inp: KeyframeInput) -> bool:
         """Queue a keyframe; False when the queue was full and it was dropped."""
