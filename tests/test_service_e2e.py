@@ -72,10 +72,8 @@ def _cli(*args: str) -> list[str]:
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
-def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(
-    tmp_path: Path, signum: int
-) -> None:
+def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(tmp_path: Path) -> None:
+    """SIGTERM (SIGINT and a whole process group: tests/test_service_stop.py)."""
     from test_service_doubles import CAMERA
 
     port = free_port()
@@ -114,7 +112,7 @@ def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(
             assert watcher.pose_count("cam0") <= frames_processed
             publisher.close()
             watcher.close()
-        proc.send_signal(signum)
+        proc.send_signal(signal.SIGTERM)
         output, _ = proc.communicate(timeout=20)
     finally:
         if proc.poll() is None:
