@@ -58,18 +58,22 @@ layers: $(STAMP)
 	for d in filters backends service tools; do ln -s $(CURDIR)/$$d build/layers/monoslam/$$d; done
 	cd build/layers && PYTHONPATH=. $(CURDIR)/$(BIN)/lint-imports $(CURDIR)/pyproject.toml
 
-# `make lint` and the suite, with mypy beside the tests rather than before them: on a
-# fresh clone (no mypy cache) it needs half a minute of one core, which the test workers
-# leave free while they wait on service processes. Its report follows the tests'; either
-# failing fails the target. One worker process per core (two on the CI machine); a test
-# file stays on one worker, so its module-scoped renders and runs are made once.
+# `make lint` and the suite, with mypy beside the rest rather than before it: on a fresh
+# clone (no mypy cache) it needs half a minute of one core. It starts first, on the core
+# that the kernels' compilation (one process) leaves free, and goes on beside the test
+# workers, which leave CPU free while they wait on service processes. Its report follows
+# the tests'; any step failing fails the target. One worker process per core (two on the
+# CI machine); a test file stays on one worker, so its module-scoped renders and runs are
+# made once.
 test: $(STAMP)
-	@$(WARM_KERNELS) & warm=$$!; echo "ruff and layers (kernels compiled beside them)"; \
-	$(BIN)/ruff check . && $(MAKE) --no-print-directory layers; checks=$$?; \
-	wait $$warm; exit $$checks
 	@mkdir -p build; $(MYPY) > build/mypy.log 2>&1 & mypy=$$!; \
-	echo "$(PYTEST)  (mypy beside it: build/mypy.log)"; $(PYTEST); tests=$$?; \
+	$(WARM_KERNELS) & warm=$$!; echo "ruff and layers (mypy and the kernels' compilation beside them)"; \
+	$(BIN)/ruff check . && $(MAKE) --no-print-directory layers; checks=$$?; \
+	wait $$warm; tests=0; \
+	if [ $$checks -eq 0 ]; then echo "$(PYTEST)  (mypy beside it: build/mypy.log)"; \
+	  $(PYTEST); tests=$$?; fi; \
 	wait $$mypy; typed=$$?; echo "mypy:"; cat build/mypy.log; \
+	if [ $$checks -ne 0 ]; then exit $$checks; fi; \
 	if [ $$tests -ne 0 ]; then exit $$tests; fi; exit $$typed
 
 # Opt-in regression tier (not in `make test` or .ci/run): pins the real sequences of
