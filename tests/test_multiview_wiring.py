@@ -139,11 +139,13 @@ def test_known_target_start_is_unchanged() -> None:
 
 
 def test_pure_rotation_gives_up_and_the_single_frame_map_goes_on() -> None:
-    frames = 75  # max_wait_s (2 s) at 30 Hz, and some after
+    frames = 45  # max_wait_s (1 s here) at 30 Hz, and some after
     seq = generate(SynthOptions(width=320, height=240, frames=frames, motion="rotation",
                                 seed=1))
     data = InMemorySequence.from_rendered(seq)
-    frontend = Frontend(data.camera, ON, seed=0)
+    config = dataclasses.replace(ON, multiview_start=dataclasses.replace(
+        ON.multiview_start, max_wait_s=1.0))
+    frontend = Frontend(data.camera, config, seed=0)
     estimates = [frontend.process(f.gray, f.timestamp_s, f.index) for f in data.frames]
     assert frontend.n_multiview_starts == 0 and not frontend.start_poses
     assert frontend.n_reinitialisations == 0
