@@ -25,6 +25,7 @@ import numpy as np
 from . import measurement
 from .camera import CameraModel
 from .features import FeatureStore
+from .gain_terms import SharedGain
 from .search import SearchResult
 
 
@@ -63,6 +64,8 @@ class FrameFeatures:
         noise_excess_px2: (N,) the part of each feature's measurement variance above the
             frame-wide sigma^2 (per-feature noise, ``noise_adaptation``), px^2: it widens
             S without making the feature more informative. None when every ratio is 1.
+        shared_gain: P H^T and S of the found matches at the predicted state, computed
+            once for the motion models and the update (``gain_terms``); None before.
     """
 
     layout: int
@@ -79,6 +82,7 @@ class FrameFeatures:
     mean_impulse: np.ndarray | None = None
     probe_x: np.ndarray | None = None
     noise_excess_px2: np.ndarray | None = None
+    shared_gain: SharedGain | None = None
 
     @property
     def gates(self) -> np.ndarray:

@@ -57,6 +57,7 @@ from .estimate import Estimate, FeatureReport, TrackingState
 from .features import FeatureStore
 from .first_motion import first_motion, measured_interval_motion, velocity_prior
 from .frame import FrameFeatures, predict_frame, predict_pixels
+from .gain_terms import shared_gain
 from .geometry import pose_matrix, rotmat_to_quat
 from .health import HealthMonitor, blind_search, carries_information
 from .map_management import add_new_features, manage_map
@@ -84,7 +85,7 @@ from .state import CAMERA_DIM, FeatureKind, FilterState
 from .state import compile_kernels as compile_state_kernels
 from .target import TargetSpec, detect_target
 from .update import compile_kernels as compile_update_kernels
-from .update import joint_innovation_covariance, pose_covariance_w
+from .update import pose_covariance_w
 
 log = logging.getLogger(__name__)
 
@@ -610,11 +611,15 @@ class Frontend:
 
         t = time.perf_counter()
         found = np.flatnonzero(frame.search.found & frame.pred.visible)
+        # P H^T and S of every match at the prior, once: the motion models' likelihoods
+        # and the update of the inliers take theirs from them (``gain_terms``)
+        frame.shared_gain = (shared_gain(state, frame.pred, found, cfg.sigma_pixel)
+                             if found.size else None)
         # the model likelihoods assume the state was predicted with the mixed noise; a
         # measured interval was predicted without it, so it does not weigh the models
-        S_found = (joint_innovation_covariance(state, frame.pred, found, cfg.sigma_pixel)
-                   if self.motion_models.n_models > 1 and found.size >= 2 and not measured
-                   else None)
+        S_found = (frame.shared_gain.S
+                   if frame.shared_gain is not None and self.motion_models.n_models > 1
+                   and found.size >= 2 and not measured else None)
         reject_and_update(frame, state, self.camera, rejection, self._rng)
         if S_found is not None:
             keep = frame.accepted[found]

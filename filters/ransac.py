@@ -49,6 +49,7 @@ import numpy as np
 
 from .camera import CameraModel
 from .configuration import ConfigError, setting
+from .gain_terms import SharedGain
 from .gating import chi2_quantile
 from .gating import nis as gated_nis
 from .iterated import IteratedConfig, iterated_ekf_update
@@ -169,6 +170,7 @@ def one_point_ransac(
     config: RansacConfig,
     iterated: IteratedConfig | None = None,
     hypothesis_x: np.ndarray | None = None,
+    shared_gain: SharedGain | None = None,
 ) -> RansacResult:
     """1-point RANSAC, low-innovation update, rescue and second update (modifies ``state``).
 
@@ -188,6 +190,8 @@ def one_point_ransac(
         hypothesis_x: (n,) a whole-state mean tried before the single-match hypotheses
             (the KLT probe's, module docstring); a single-match hypothesis replaces it
             only with strictly more support. Not counted in ``hypotheses``.
+        shared_gain: the gain terms of the matches at the predicted state
+            (``gain_terms.shared_gain``): the first update takes its inliers' from it.
     """
     z_px = np.asarray(z_px, dtype=np.float64).reshape(-1, 2)
     N = z_px.shape[0]
@@ -197,8 +201,8 @@ def one_point_ransac(
             iterated_ekf_update(state, camera, p, rows, z, sigma_px,
                                 iterations=iterated.iterations,
                                 step_tolerance=iterated.step_tolerance)
-        else:
-            ekf_update(state, p, rows, z, sigma_px)
+        else:  # the shared terms hold for the first update only (state unchanged)
+            ekf_update(state, p, rows, z, sigma_px, shared_gain)
 
     matched = np.asarray(matched, bool) & np.asarray(pred.visible, bool)
     nu = np.where(matched[:, None], z_px - pred.uv_px, 0.0)

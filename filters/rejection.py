@@ -91,7 +91,7 @@ class _SingleUpdate(_Strategy):
                                 iterations=self.iterated.iterations,
                                 step_tolerance=self.iterated.step_tolerance)
         elif rows.size:
-            ekf_update(state, frame.pred, rows, z, self.sigma_px)
+            ekf_update(state, frame.pred, rows, z, self.sigma_px, frame.shared_gain)
         return rows
 
 
@@ -127,7 +127,7 @@ class RansacRejection(_Strategy):
         probe_x = frame.probe_x if self.config.probe_hypothesis else None
         res = one_point_ransac(state, camera, frame.pred, frame.S, frame.search.uv_px,
                                matched, self.sigma_px, rng, self.config, self.iterated,
-                               hypothesis_x=probe_x)
+                               hypothesis_x=probe_x, shared_gain=frame.shared_gain)
         return np.asarray(res.inliers, dtype=int)
 
 

@@ -129,12 +129,22 @@ class FilterState:
         self._next_id = int(first_feature_id)
         self._table: _SlotTable | None = None  # array view of the slots, built on demand
         self._buffer = np.empty(0)  # scratch of _square_buffer
+        self._version = 0  # counts the writes of x, P and the layout (``version``)
 
     # ------------------------------------------------------------------ read access
     @property
     def n(self) -> int:
         """Current state dimension."""
         return self._n
+
+    @property
+    def version(self) -> int:
+        """Changes with every write of x, P, the layout or the noise ratios: terms
+        computed from the state at one version hold while it is unchanged."""
+        return self._version
+
+    def _written(self) -> None:
+        self._version += 1
 
     @property
     def capacity(self) -> int:
@@ -195,6 +205,7 @@ class FilterState:
 
     def set_pixel_noise_ratios(self, feature_ids: np.ndarray, ratios: np.ndarray) -> None:
         """Set the features' noise ratios ((N,) ids of features in the state, (N,) > 0)."""
+        self._written()
         ratios = np.asarray(ratios, dtype=np.float64).reshape(-1)
         if ratios.shape[0] != len(feature_ids) or not np.all(ratios > 0):
             raise ValueError("need one positive noise ratio per feature")
@@ -265,6 +276,7 @@ class FilterState:
     def restore_camera_rows(self, x_v: np.ndarray, P_v_rows: np.ndarray) -> None:
         """Undo predictions: put back what :meth:`camera_rows` returned. The layout must
         not have changed since."""
+        self._written()
         if P_v_rows.shape != (CAMERA_DIM, self._n):
             raise ValueError("the state layout changed since camera_rows() was taken")
         self._x[:CAMERA_DIM] = x_v
@@ -287,6 +299,7 @@ class FilterState:
     def _resize_block(self, start: int, old_size: int, new_size: int) -> None:
         """Make the block at ``start`` ``new_size`` wide, shifting everything after it.
         Contents of the (new) block are left undefined; slots after it are shifted."""
+        self._written()
         shift = new_size - old_size
         if shift == 0:
             return
@@ -338,6 +351,7 @@ class FilterState:
         Returns:
             the new feature's stable id.
         """
+        self._written()
         k = kind.value
         y = np.asarray(y, dtype=np.float64).reshape(k)
         J_v = np.asarray(dy_dxv, dtype=np.float64).reshape(k, CAMERA_DIM)
@@ -370,6 +384,7 @@ class FilterState:
 
     def remove_feature(self, feature_id: int) -> None:
         """Delete a feature and its rows/columns (marginalisation of a Gaussian)."""
+        self._written()
         slot = self.slot(feature_id)
         self._resize_block(slot.start, slot.size, 0)
         self._slots = [s for s in self._slots if s.feature_id != feature_id]
@@ -380,6 +395,7 @@ class FilterState:
     def remove_features(self, feature_ids: list[int]) -> None:
         """Delete several features at once: one compaction of x and P instead of one
         shift of everything behind each removed block (O(n^2) memory traffic each)."""
+        self._written()
         gone = {int(f) for f in feature_ids}
         if not gone:
             return
@@ -413,6 +429,7 @@ class FilterState:
 
         ``P_new,rest = J P_y,rest`` and ``P_new,new = J P_yy J^T`` with J = dynew_dy (k2, k).
         """
+        self._written()
         slot = self.slot(feature_id)
         k, k2 = slot.size, kind.value
         J = np.asarray(dynew_dy, dtype=np.float64).reshape(k2, k)
@@ -439,6 +456,7 @@ class FilterState:
         """A change of coordinates of the whole state: x <- x_new (n,), P <- J P J^T with
         J (n, n) the Jacobian of the map (e.g. a change of world frame,
         ``change_of_frame.py``). The layout (slots, ids) is unchanged."""
+        self._written()
         n = self._n
         x_new = np.asarray(x_new, dtype=np.float64).reshape(n)
         J = np.asarray(J, dtype=np.float64).reshape(n, n)
@@ -453,6 +471,7 @@ class FilterState:
         get zero cross-covariance with the rest of the state. Meant for a velocity that
         has not been predicted or updated since the map started (then it is correlated
         with nothing and this replaces one prior by another, first_motion)."""
+        self._written()
         P_vel = np.asarray(P_vel, dtype=np.float64).reshape(6, 6)
         vel = slice(7, CAMERA_DIM)
         n = self._n
@@ -470,6 +489,7 @@ class FilterState:
         Only the camera rows and columns change (Davison 2007 sec. 3.4): the map is static.
         F, Q: (13, 13).
         """
+        self._written()
         n = self._n
         self._x[:CAMERA_DIM] = x_v_new
         P = self._P
@@ -490,6 +510,7 @@ class FilterState:
         ``P <- P - B B^T`` computed in place (the Kalman form P - W S W^T with
         B = W L, S = L L^T), or neither (mean only). P stays exactly symmetric.
         """
+        self._written()
         if P_new is not None and downdate is not None:
             raise ValueError("give either P_new or downdate, not both")
         n = self._n

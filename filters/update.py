@@ -10,6 +10,9 @@ feature's 3 or 6 columns (Davison 2007 sec. 3.5), so
 with R = diag((sigma_px * noise_ratio_j)^2 I): ``sigma_px`` frame-wide, scaled per
 feature by the prediction's ``noise_ratio`` (1 unless ``noise.per_feature``).
 
+P H^T and S are ``gain_terms.gain_terms``; a frame computes them once for all its
+matches (``gain_terms.SharedGain``) and an update of a subset takes its columns.
+
 No dense n x n H product is ever formed. The covariance update is computed as
 P - B B^T with B = P H^T L^-T, S = L L^T (Cholesky): B B^T equals W S W^T exactly, is
 exactly symmetric (numpy maps B @ B.T to BLAS syrk), and subtracting it costs one
@@ -31,6 +34,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from .gain_terms import SharedGain, gain_terms
 from .geometry import quat_right_matrix
 from .measurement import MeasurementPrediction, feature_columns
 from .state import CAMERA_DIM, FilterState
@@ -47,29 +51,15 @@ def _stacked_jacobians(
 
 
 def _gain_terms(
-    state: FilterState, pred: MeasurementPrediction, idx: np.ndarray, sigma_px: float
+    state: FilterState, pred: MeasurementPrediction, idx: np.ndarray, sigma_px: float,
+    shared: SharedGain | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """P H^T (n, 2M) and the lower Cholesky factor L of S (2M, 2M)."""
-    if pred.dh_dxv.ndim != 3:
-        raise ValueError("the prediction was made without Jacobians")
-    starts, _ = state.feature_starts(pred.feature_ids[idx])
-    if not np.array_equal(starts, pred.starts[idx]):
-        raise ValueError("the prediction is stale: features moved in the state since")
-    P = state.P
-    n = state.n
-    Hv, Hy, cols = _stacked_jacobians(pred, idx, n)
-    M = Hy.shape[0]
-    # P[:, cam] Hv^T  +  P[:, feat_j] Hy_j^T   for each measurement j
-    PHt = P[:, :CAMERA_DIM] @ Hv.T  # (n, 2M)
-    P_feat = P[:, cols]  # (n, M, 6)
-    PHt += np.einsum("nmk,mik->nmi", P_feat, Hy).reshape(n, 2 * M)
-    # S = H (P H^T): the camera rows of PHt, plus each feature's own rows
-    S = Hv @ PHt[:CAMERA_DIM]  # (2M, 2M)
-    S += np.einsum("mik,mkc->mic", Hy, PHt[cols]).reshape(2 * M, 2 * M)
-    S = 0.5 * (S + S.T)
-    S[np.diag_indices(2 * M)] += np.repeat(pred.pixel_variances(sigma_px, idx), 2)
-    L = np.linalg.cholesky(S)
-    return PHt, L
+    """P H^T (n, 2M) and the lower Cholesky factor L of S (2M, 2M) of the rows ``idx``:
+    taken from ``shared`` when it holds them (``gain_terms.SharedGain.restricted``),
+    else computed (``gain_terms.gain_terms``)."""
+    terms = shared.restricted(state, pred, idx, sigma_px) if shared is not None else None
+    PHt, S = terms if terms is not None else gain_terms(state, pred, idx, sigma_px)
+    return PHt, np.linalg.cholesky(S)
 
 
 def lower_triangular_inverse(L: np.ndarray) -> np.ndarray:
@@ -219,14 +209,17 @@ def ekf_update(
     idx: np.ndarray,
     z_px: np.ndarray,
     sigma_px: float,
+    shared: SharedGain | None = None,
 ) -> None:
     """Batch EKF update with the measurements ``z_px`` (M, 2) of the rows ``idx`` (M,) of
-    ``pred`` (which must carry Jacobians, predicted from the current state layout)."""
+    ``pred`` (which must carry Jacobians, predicted from the current state layout).
+    ``shared``: the frame's gain terms of a superset of ``idx`` at this state
+    (``gain_terms.shared_gain``), used when they still hold."""
     idx = np.asarray(idx, dtype=np.intp).reshape(-1)
     if idx.size == 0:
         return
     nu = _innovation(pred, idx, z_px)
-    PHt, L = _gain_terms(state, pred, idx, sigma_px)
+    PHt, L = _gain_terms(state, pred, idx, sigma_px, shared)
     Linv = lower_triangular_inverse(L)
     B = PHt @ Linv.T  # (n, 2M): W S W^T = B B^T
     dx = B @ (Linv @ nu)
