@@ -20,6 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from .downdate import compile_kernels as compile_downdate_kernels
+from .downdate import downdate_in_place
+
 CAMERA_DIM = 13
 CAM = slice(0, CAMERA_DIM)
 
@@ -524,6 +527,8 @@ class FilterState:
             # The product goes to a buffer kept across updates: a fresh n x n array
             # costs a page fault per 4 KiB on every update.
             B = np.asarray(downdate, dtype=np.float64)
+            if downdate_in_place(self._P, n, B):  # BLAS syrk into P (``downdate``)
+                return
             BBt = self._square_buffer(n)
             np.matmul(B, B.T, out=BBt)
             P -= BBt
@@ -542,3 +547,4 @@ def compile_kernels() -> None:
     numba's start-up and the cache load)."""
     P, x = np.eye(4), np.ones(4)
     _compact_in_place(P, x, np.array([0, 2], dtype=np.intp), 4)
+    compile_downdate_kernels()
