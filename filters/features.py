@@ -26,7 +26,7 @@ Frames are counted by the front end (processed frames, not the caller's frame in
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
 
@@ -176,6 +176,15 @@ class FeatureStore:
                 dynew_dy: np.ndarray) -> None:
         """Change a feature's parametrisation in place (``FilterState.reparametrise``)."""
         self.state.reparametrise(feature_id, kind, y_new, dynew_dy)
+        self.layout += 1
+
+    def convert_many(self, changes: Sequence[tuple[int, FeatureKind, np.ndarray, np.ndarray]]
+                     ) -> None:
+        """Several :meth:`convert` calls ``(id, kind, y_new, dynew_dy)`` at once, one
+        compaction (``FilterState.reparametrise_many``)."""
+        if not changes:
+            return
+        self.state.reparametrise_many(changes)
         self.layout += 1
 
     def change_frame(self, change: Sim3) -> None:

@@ -122,11 +122,12 @@ def convert_low_linearity(store: FeatureStore, threshold: float) -> None:
     var_rho = state.P[starts + 5, starts + 5]
     linearity = linearity_indices(Y, var_rho, state.x_v[0:3])
     store.remove(ids[Y[:, 5] <= 0.0].tolist())
-    # slots move as features change size: look each one up anew
+    # one compaction for all of them (a feature's y does not change with the others')
+    changes = []
     for fid in ids[(Y[:, 5] > 0.0) & (linearity < threshold)].tolist():
-        y = state.x[state.slot(fid).sl]
-        p_w, dp_dy = inverse_depth_to_xyz(y)
-        store.convert(fid, FeatureKind.XYZ, p_w, dp_dy)
+        p_w, dp_dy = inverse_depth_to_xyz(state.x[state.slot(fid).sl])
+        changes.append((fid, FeatureKind.XYZ, p_w, dp_dy))
+    store.convert_many(changes)
 
 
 def inverse_depth_prior(pred: MeasurementPrediction, state: FilterState,

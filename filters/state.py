@@ -15,6 +15,7 @@ can add a feature without its cross-covariances (the OpenVINS ``StateHelper`` id
 from __future__ import annotations
 
 import enum
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -453,6 +454,62 @@ class FilterState:
         new_slot = FeatureSlot(feature_id, kind, slot.start)
         self._by_id[feature_id] = new_slot
         self._slots = [new_slot if s.feature_id == feature_id else s for s in self._slots]
+        self._layout_changed()
+
+    def reparametrise_many(
+        self, changes: Sequence[tuple[int, FeatureKind, np.ndarray, np.ndarray]]
+    ) -> None:
+        """Several :meth:`reparametrise` calls ``(feature_id, kind, y_new, dynew_dy)``, in
+        the order given, with one compaction of x and P instead of one per feature.
+
+        Each feature's new rows J P_y,rest are formed and written where its block starts
+        as :meth:`reparametrise` does, but the rows its block gives up stay in place
+        (unread by the later features: J reads only its own block, and what the others
+        write there is dropped) until one compaction drops all of them at the end. Every
+        entry is the same product as in the one-by-one form (``tests/test_speed7_map_kernels.py``
+        compares the two). A change that widens a block runs one by one."""
+        if not changes:
+            return
+        ids = [fid for fid, _, _, _ in changes]
+        if len(set(ids)) != len(ids):
+            raise ValueError("a feature is reparametrised twice")
+        if any(kind.value > self.slot(fid).size for fid, kind, _, _ in changes):
+            for change in changes:
+                self.reparametrise(*change)
+            return
+        self._written()
+        n = self._n
+        P, x = self._P, self._x
+        kinds: dict[int, FeatureKind] = {}
+        dead = np.zeros(n, dtype=bool)  # rows and columns given up
+        for feature_id, kind, y_new, dynew_dy in changes:
+            slot = self.slot(feature_id)
+            k, k2 = slot.size, kind.value
+            J = np.asarray(dynew_dy, dtype=np.float64).reshape(k2, k)
+            a, e = slot.start, slot.start + k  # the old block; the new one is a : a + k2
+            rows = J @ P[a:e, :n]  # (k2, n)
+            P_new = rows[:, a:e] @ J.T
+            new = slice(a, a + k2)
+            x[new] = np.asarray(y_new, dtype=np.float64).reshape(k2)
+            P[new, :a] = rows[:, :a]
+            P[new, e:n] = rows[:, e:n]
+            P[:a, new] = rows[:, :a].T
+            P[e:n, new] = rows[:, e:n].T
+            P[new, new] = 0.5 * (P_new + P_new.T)
+            dead[a + k2:e] = True
+            kinds[feature_id] = kind
+        keep = np.flatnonzero(~dead).astype(np.intp)
+        _compact_in_place(P, x, keep, n)
+        self._n = keep.size
+        start = CAMERA_DIM
+        slots = []
+        for s in self._slots:
+            kind = kinds.get(s.feature_id, s.kind)
+            moved = FeatureSlot(s.feature_id, kind, start)
+            slots.append(moved)
+            self._by_id[s.feature_id] = moved
+            start += kind.value
+        self._slots = slots
         self._layout_changed()
 
     def apply_change_of_coordinates(self, x_new: np.ndarray, J: np.ndarray) -> None:

@@ -43,7 +43,8 @@ def _ref_map_points(state: FilterState):
 
 
 class _Store:
-    """What convert_low_linearity uses of a FeatureStore: the state, remove, convert."""
+    """What convert_low_linearity uses of a FeatureStore: the state, remove, convert,
+    convert_many."""
 
     def __init__(self, state: FilterState) -> None:
         self.state = state
@@ -54,6 +55,9 @@ class _Store:
 
     def convert(self, fid: int, kind: FeatureKind, y, J) -> None:
         self.state.reparametrise(fid, kind, y, J)
+
+    def convert_many(self, changes) -> None:
+        self.state.reparametrise_many(changes)
 
 
 def _ref_convert(store: _Store, threshold: float) -> None:
