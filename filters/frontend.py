@@ -57,6 +57,7 @@ from .estimate import Estimate, FeatureReport, TrackingState
 from .features import FeatureStore
 from .first_motion import first_motion, measured_interval_motion, velocity_prior
 from .frame import FrameFeatures, predict_frame, predict_pixels
+from .gain_terms import compile_kernels as compile_gain_kernels
 from .gain_terms import shared_gain
 from .geometry import pose_matrix, rotmat_to_quat
 from .health import HealthMonitor, blind_search, carries_information
@@ -154,6 +155,7 @@ class Frontend:
         compile_measurement_kernels()
         compile_state_kernels()
         compile_update_kernels()
+        compile_gain_kernels()
         compile_patch_kernels()
         self.reset()
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .measurement import MeasurementPrediction, feature_columns
 from .state import CAMERA_DIM, FilterState
@@ -45,14 +46,39 @@ def gain_terms(
     M = Hy.shape[0]
     # P[:, cam] Hv^T  +  P[:, feat_j] Hy_j^T   for each measurement j
     PHt = P[:, :CAMERA_DIM] @ Hv.T  # (n, 2M)
-    P_feat = P[:, cols]  # (n, M, 6)
-    PHt += np.einsum("nmk,mik->nmi", P_feat, Hy).reshape(n, 2 * M)
+    _add_feature_columns(P, np.ascontiguousarray(cols, dtype=np.intp),
+                         np.ascontiguousarray(Hy, dtype=np.float64), PHt)
     # S = H (P H^T): the camera rows of PHt, plus each feature's own rows
     S = Hv @ PHt[:CAMERA_DIM]  # (2M, 2M)
     S += np.einsum("mik,mkc->mic", Hy, PHt[cols]).reshape(2 * M, 2 * M)
     S = 0.5 * (S + S.T)
     S[np.diag_indices(2 * M)] += np.repeat(pred.pixel_variances(sigma_px, idx), 2)
     return PHt, S
+
+
+@njit(cache=True, nogil=True)
+def _add_feature_columns(P: np.ndarray, cols: np.ndarray, Hy: np.ndarray,
+                         PHt: np.ndarray) -> None:
+    """PHt[:, 2j + i] += sum_k P[:, cols[j, k]] Hy[j, i, k]: each measurement's own
+    feature columns, P (n, n), cols (M, 6), Hy (M, 2, 6), PHt (n, 2M). Row by row of P,
+    so the six columns of each window are read from a row in cache, where the array form
+    (``np.einsum("nmk,mik->nmi", P[:, cols], Hy)``) first gathers an (n, M, 6) copy. The
+    same sums in the same order (k = 0..5 from 0.0, then one addition) as that einsum;
+    ``tests/test_speed7_shared_gain.py`` keeps it as the reference."""
+    for r in range(PHt.shape[0]):
+        for j in range(cols.shape[0]):
+            for i in range(2):
+                acc = 0.0
+                for k in range(6):
+                    acc += P[r, cols[j, k]] * Hy[j, i, k]
+                PHt[r, 2 * j + i] += acc
+
+
+def compile_kernels() -> None:
+    """Load (or compile) the numba kernel now."""
+    P = np.eye(7)
+    _add_feature_columns(P, np.arange(6, dtype=np.intp)[None], np.ones((1, 2, 6)),
+                         np.zeros((7, 2)))
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from monoslam.filters.gain_terms import gain_terms, shared_gain
+from monoslam.filters.gain_terms import _add_feature_columns, gain_terms, shared_gain
 from monoslam.filters.measurement import innovation_covariances, predict_measurements
 from monoslam.filters.ransac import RansacConfig, one_point_ransac
 from monoslam.filters.state import CAMERA_DIM, FeatureKind
@@ -36,6 +36,22 @@ def _dense_PHt(state, pred, idx):
     for j in range(idx.size):
         np.add.at(H[2 * j:2 * j + 2], (slice(None), cols[j]), pred.dh_dy[idx][j])
     return np.asarray(state.P) @ H.T
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_feature_columns_kernel_equals_the_einsum(seed: int) -> None:
+    scene, rng = _mixed_scene(seed, 0.0)
+    state = scene.state
+    pred = predict_measurements(state, CAMERA)
+    idx = np.sort(rng.choice(len(pred), 5 + 5 * seed, replace=False))
+    cols = np.minimum(pred.starts[idx][:, None] + np.arange(6), state.n - 1)
+    Hy = pred.dh_dy[idx]
+    base = rng.normal(size=(state.n, 2 * idx.size))
+    ref = base + np.einsum("nmk,mik->nmi", np.asarray(state.P)[:, cols], Hy).reshape(
+        state.n, 2 * idx.size)
+    got = base.copy()
+    _add_feature_columns(np.asarray(state.P), cols.astype(np.intp), Hy, got)
+    assert _close(got, ref)
 
 
 def _close(a, b):
