@@ -136,6 +136,24 @@ def _row(label: str, s: dict[str, Any]) -> str:
             f"{s['total_median_ms']:.2f} | {s['total_p99_ms']:.2f} | {s['fps']:.1f} |")
 
 
+def stage_table(rows: list[tuple[str, dict[str, Any]]]) -> list[str]:
+    """Markdown lines: the median ms of each stage (``timing_ms``) per feature budget,
+    where the front end's time goes as the map grows; the stages each row has (none:
+    no table)."""
+    stages = [s for s in STAGES if rows and all(f"{s}_median_ms" in r for _, r in rows)]
+    if not stages:
+        return []
+    return [
+        "",
+        "median ms per stage by feature budget (wall; cpu: the front end's thread)",
+        "",
+        "| feature budget | " + " | ".join(stages) + " |",
+        "|---|" + "---|" * len(stages),
+        *(f"| {label} | " + " | ".join(f"{r[f'{s}_median_ms']:.2f}" for s in stages) + " |"
+          for label, r in rows),
+    ]
+
+
 def format_bench(result: dict[str, Any]) -> str:
     """Markdown tables of a :func:`bench_frontend` result (results saved before the bound
     row and the state-size table existed print without them)."""
@@ -173,6 +191,7 @@ def format_bench(result: dict[str, Any]) -> str:
         ]
         lines += [f"| {label} | {s['cpu_median_ms']:.2f} | {s['cpu_p99_ms']:.2f} |"
                   for label, s in budget_rows]
+    lines += stage_table(budget_rows)
     if result.get("state_size"):
         lines += [
             "",
