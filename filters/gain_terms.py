@@ -109,6 +109,8 @@ class SharedGain:
         if np.any(at >= self.rows.size) or not np.array_equal(
                 self.rows[np.minimum(at, self.rows.size - 1)], idx):
             return None
+        if idx.size == self.rows.size:  # every row: the terms themselves (read-only)
+            return self.PHt, self.S
         c2 = (2 * at[:, None] + np.arange(2)).reshape(-1)  # (2M,) columns of the rows
         return self.PHt[:, c2], self.S[np.ix_(c2, c2)]
 
@@ -119,4 +121,6 @@ def shared_gain(state: FilterState, pred: MeasurementPrediction, rows: np.ndarra
     every consumer at this state (:meth:`SharedGain.restricted`)."""
     rows = np.sort(np.asarray(rows, dtype=np.intp).reshape(-1))
     PHt, S = gain_terms(state, pred, rows, sigma_px)
+    PHt.flags.writeable = False  # handed out as they are (SharedGain.restricted)
+    S.flags.writeable = False
     return SharedGain(state, pred, rows, float(sigma_px), state.version, PHt, S)

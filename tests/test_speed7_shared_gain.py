@@ -75,6 +75,7 @@ def test_a_subset_of_the_shared_terms_equals_the_subset_computed_alone(seed: int
         PHt, S = gain_terms(state, pred, idx, SIGMA_PX)
         assert _close(got[0], PHt) and _close(got[1], S)
         assert np.array_equal(got[1], got[1].T)
+        assert not (got[0].flags.writeable or got[1].flags.writeable) or size < rows.size
 
 
 def test_the_shared_terms_refuse_what_they_do_not_hold() -> None:
