@@ -475,7 +475,8 @@ def predict_templates(
         mean[k], std[k] = m[0, 0], sd[0, 0]
     for side in np.unique(sides).tolist():  # one batch per template size
         g = np.flatnonzero(sides == side)
-        batch = _standardise(np.stack([out[k] for k in g.tolist()]), mean[g], std[g])
+        # np.array of the list: the copy np.stack makes, without its per-array steps
+        batch = _standardise(np.array([out[k] for k in g.tolist()]), mean[g], std[g])
         for k, t in zip(g.tolist(), batch, strict=True):
             templates[rows[k]] = t
     warped[rows] = True
@@ -503,7 +504,7 @@ def template_warps(
     ``tests/test_patches_kernels.py`` keeps it as the reference)."""
     n = len(appearances)
     p_w = np.ascontiguousarray(p_w, dtype=np.float64).reshape(n, 3)
-    geometry = np.stack([a.warp_geometry for a in appearances])  # (N, 26)
+    geometry = np.array([a.warp_geometry for a in appearances], dtype=np.float64)  # (N, 26)
     T = np.asarray(T_w_c_cur, dtype=np.float64)
     K = np.ascontiguousarray(camera.K, dtype=np.float64)
     H = np.empty((n, 3, 3))

@@ -328,8 +328,9 @@ def active_search(
     if config.subpixel == "lk":
         for r in np.unique(radius[rows]).tolist():  # one batch per template size
             g = np.flatnonzero(radius[rows] == r)
-            tmpl = np.stack([np.asarray(templates[i], dtype=np.float32)
-                             for i in rows[g].tolist()])
+            # np.array of the list: the copy np.stack makes, without its per-array steps
+            tmpl = np.array([np.asarray(templates[i], dtype=np.float32)
+                             for i in rows[g].tolist()], dtype=np.float32)
             refined, ok = refine_translations_lk(gray, tmpl, uv_peak[g], config.lk_iterations)
             uv_peak[g[ok]] = refined[ok]
     found[rows] = True
