@@ -62,3 +62,22 @@ def test_without_blas_the_caller_runs_the_numpy_form(monkeypatch) -> None:
     # and a non-contiguous storage is left to the caller too
     monkeypatch.undo()
     assert not downdate_in_place(np.asfortranarray(storage), 10, rng.normal(size=(10, 3)))
+
+
+@pytest.mark.parametrize("blas", [True, False])
+def test_the_state_update_downdates_either_way(monkeypatch, blas: bool) -> None:
+    from monoslam.filters.state import CAMERA_DIM, FeatureKind, FilterState
+
+    if not blas:
+        monkeypatch.setattr(downdate, "_DSYRK", None)
+    rng = np.random.default_rng(3)
+    state = FilterState(np.r_[np.zeros(3), 1.0, np.zeros(9)], np.eye(CAMERA_DIM) * 1e-2,
+                        capacity=40)
+    for _ in range(4):
+        state.add_feature(FeatureKind.INVERSE_DEPTH, rng.normal(size=6),
+                          rng.normal(size=(6, CAMERA_DIM)) * 0.1, np.eye(6), np.eye(6) * 1e-2)
+    B = rng.normal(size=(state.n, 5)) * 1e-3
+    ref = np.asarray(state.P) - B @ B.T
+    state.apply_update(np.zeros(state.n), downdate=B)
+    assert np.allclose(state.P, ref, rtol=1e-9, atol=1e-15)
+    assert np.array_equal(state.P, state.P.T)
