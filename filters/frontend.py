@@ -613,15 +613,16 @@ class Frontend:
 
         t = time.perf_counter()
         found = np.flatnonzero(frame.search.found & frame.pred.visible)
-        # P H^T and S of every match at the prior, once: the motion models' likelihoods
-        # and the update of the inliers take theirs from them (``gain_terms``)
-        frame.shared_gain = (shared_gain(state, frame.pred, found, cfg.sigma_pixel)
-                             if found.size else None)
         # the model likelihoods assume the state was predicted with the mixed noise; a
         # measured interval was predicted without it, so it does not weigh the models
-        S_found = (frame.shared_gain.S
-                   if frame.shared_gain is not None and self.motion_models.n_models > 1
-                   and found.size >= 2 and not measured else None)
+        weigh_models = self.motion_models.n_models > 1 and found.size >= 2 and not measured
+        # P H^T and S of every match at the prior, once: the motion models' likelihoods
+        # and a plain (not iterated) update of the inliers take theirs from them
+        # (``gain_terms``)
+        frame.shared_gain = (shared_gain(state, frame.pred, found, cfg.sigma_pixel)
+                             if found.size and (weigh_models or cfg.iterated.iterations <= 1)
+                             else None)
+        S_found = frame.shared_gain.S if weigh_models and frame.shared_gain is not None else None
         reject_and_update(frame, state, self.camera, rejection, self._rng)
         if S_found is not None:
             keep = frame.accepted[found]
