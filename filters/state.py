@@ -15,10 +15,14 @@ can add a feature without its cross-covariances (the OpenVINS ``StateHelper`` id
 from __future__ import annotations
 
 import enum
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
+
+from .downdate import compile_kernels as compile_downdate_kernels
+from .downdate import downdate_in_place
 
 CAMERA_DIM = 13
 CAM = slice(0, CAMERA_DIM)
@@ -129,12 +133,22 @@ class FilterState:
         self._next_id = int(first_feature_id)
         self._table: _SlotTable | None = None  # array view of the slots, built on demand
         self._buffer = np.empty(0)  # scratch of _square_buffer
+        self._version = 0  # counts the writes of x, P and the layout (``version``)
 
     # ------------------------------------------------------------------ read access
     @property
     def n(self) -> int:
         """Current state dimension."""
         return self._n
+
+    @property
+    def version(self) -> int:
+        """Changes with every write of x, P, the layout or the noise ratios: terms
+        computed from the state at one version hold while it is unchanged."""
+        return self._version
+
+    def _written(self) -> None:
+        self._version += 1
 
     @property
     def capacity(self) -> int:
@@ -195,6 +209,7 @@ class FilterState:
 
     def set_pixel_noise_ratios(self, feature_ids: np.ndarray, ratios: np.ndarray) -> None:
         """Set the features' noise ratios ((N,) ids of features in the state, (N,) > 0)."""
+        self._written()
         ratios = np.asarray(ratios, dtype=np.float64).reshape(-1)
         if ratios.shape[0] != len(feature_ids) or not np.all(ratios > 0):
             raise ValueError("need one positive noise ratio per feature")
@@ -265,6 +280,7 @@ class FilterState:
     def restore_camera_rows(self, x_v: np.ndarray, P_v_rows: np.ndarray) -> None:
         """Undo predictions: put back what :meth:`camera_rows` returned. The layout must
         not have changed since."""
+        self._written()
         if P_v_rows.shape != (CAMERA_DIM, self._n):
             raise ValueError("the state layout changed since camera_rows() was taken")
         self._x[:CAMERA_DIM] = x_v
@@ -287,6 +303,7 @@ class FilterState:
     def _resize_block(self, start: int, old_size: int, new_size: int) -> None:
         """Make the block at ``start`` ``new_size`` wide, shifting everything after it.
         Contents of the (new) block are left undefined; slots after it are shifted."""
+        self._written()
         shift = new_size - old_size
         if shift == 0:
             return
@@ -338,6 +355,7 @@ class FilterState:
         Returns:
             the new feature's stable id.
         """
+        self._written()
         k = kind.value
         y = np.asarray(y, dtype=np.float64).reshape(k)
         J_v = np.asarray(dy_dxv, dtype=np.float64).reshape(k, CAMERA_DIM)
@@ -370,6 +388,7 @@ class FilterState:
 
     def remove_feature(self, feature_id: int) -> None:
         """Delete a feature and its rows/columns (marginalisation of a Gaussian)."""
+        self._written()
         slot = self.slot(feature_id)
         self._resize_block(slot.start, slot.size, 0)
         self._slots = [s for s in self._slots if s.feature_id != feature_id]
@@ -380,6 +399,7 @@ class FilterState:
     def remove_features(self, feature_ids: list[int]) -> None:
         """Delete several features at once: one compaction of x and P instead of one
         shift of everything behind each removed block (O(n^2) memory traffic each)."""
+        self._written()
         gone = {int(f) for f in feature_ids}
         if not gone:
             return
@@ -413,6 +433,7 @@ class FilterState:
 
         ``P_new,rest = J P_y,rest`` and ``P_new,new = J P_yy J^T`` with J = dynew_dy (k2, k).
         """
+        self._written()
         slot = self.slot(feature_id)
         k, k2 = slot.size, kind.value
         J = np.asarray(dynew_dy, dtype=np.float64).reshape(k2, k)
@@ -435,10 +456,67 @@ class FilterState:
         self._slots = [new_slot if s.feature_id == feature_id else s for s in self._slots]
         self._layout_changed()
 
+    def reparametrise_many(
+        self, changes: Sequence[tuple[int, FeatureKind, np.ndarray, np.ndarray]]
+    ) -> None:
+        """Several :meth:`reparametrise` calls ``(feature_id, kind, y_new, dynew_dy)``, in
+        the order given, with one compaction of x and P instead of one per feature.
+
+        Each feature's new rows J P_y,rest are formed and written where its block starts
+        as :meth:`reparametrise` does, but the rows its block gives up stay in place
+        (unread by the later features: J reads only its own block, and what the others
+        write there is dropped) until one compaction drops all of them at the end. Every
+        entry is the same product as in the one-by-one form (``tests/test_speed7_map_kernels.py``
+        compares the two). A change that widens a block runs one by one."""
+        if not changes:
+            return
+        ids = [fid for fid, _, _, _ in changes]
+        if len(set(ids)) != len(ids):
+            raise ValueError("a feature is reparametrised twice")
+        if any(kind.value > self.slot(fid).size for fid, kind, _, _ in changes):
+            for change in changes:
+                self.reparametrise(*change)
+            return
+        self._written()
+        n = self._n
+        P, x = self._P, self._x
+        kinds: dict[int, FeatureKind] = {}
+        dead = np.zeros(n, dtype=bool)  # rows and columns given up
+        for feature_id, kind, y_new, dynew_dy in changes:
+            slot = self.slot(feature_id)
+            k, k2 = slot.size, kind.value
+            J = np.asarray(dynew_dy, dtype=np.float64).reshape(k2, k)
+            a, e = slot.start, slot.start + k  # the old block; the new one is a : a + k2
+            rows = J @ P[a:e, :n]  # (k2, n)
+            P_new = rows[:, a:e] @ J.T
+            new = slice(a, a + k2)
+            x[new] = np.asarray(y_new, dtype=np.float64).reshape(k2)
+            P[new, :a] = rows[:, :a]
+            P[new, e:n] = rows[:, e:n]
+            P[:a, new] = rows[:, :a].T
+            P[e:n, new] = rows[:, e:n].T
+            P[new, new] = 0.5 * (P_new + P_new.T)
+            dead[a + k2:e] = True
+            kinds[feature_id] = kind
+        keep = np.flatnonzero(~dead).astype(np.intp)
+        _compact_in_place(P, x, keep, n)
+        self._n = keep.size
+        start = CAMERA_DIM
+        slots = []
+        for s in self._slots:
+            kind = kinds.get(s.feature_id, s.kind)
+            moved = FeatureSlot(s.feature_id, kind, start)
+            slots.append(moved)
+            self._by_id[s.feature_id] = moved
+            start += kind.value
+        self._slots = slots
+        self._layout_changed()
+
     def apply_change_of_coordinates(self, x_new: np.ndarray, J: np.ndarray) -> None:
         """A change of coordinates of the whole state: x <- x_new (n,), P <- J P J^T with
         J (n, n) the Jacobian of the map (e.g. a change of world frame,
         ``change_of_frame.py``). The layout (slots, ids) is unchanged."""
+        self._written()
         n = self._n
         x_new = np.asarray(x_new, dtype=np.float64).reshape(n)
         J = np.asarray(J, dtype=np.float64).reshape(n, n)
@@ -453,6 +531,7 @@ class FilterState:
         get zero cross-covariance with the rest of the state. Meant for a velocity that
         has not been predicted or updated since the map started (then it is correlated
         with nothing and this replaces one prior by another, first_motion)."""
+        self._written()
         P_vel = np.asarray(P_vel, dtype=np.float64).reshape(6, 6)
         vel = slice(7, CAMERA_DIM)
         n = self._n
@@ -470,6 +549,7 @@ class FilterState:
         Only the camera rows and columns change (Davison 2007 sec. 3.4): the map is static.
         F, Q: (13, 13).
         """
+        self._written()
         n = self._n
         self._x[:CAMERA_DIM] = x_v_new
         P = self._P
@@ -490,6 +570,7 @@ class FilterState:
         ``P <- P - B B^T`` computed in place (the Kalman form P - W S W^T with
         B = W L, S = L L^T), or neither (mean only). P stays exactly symmetric.
         """
+        self._written()
         if P_new is not None and downdate is not None:
             raise ValueError("give either P_new or downdate, not both")
         n = self._n
@@ -503,6 +584,8 @@ class FilterState:
             # The product goes to a buffer kept across updates: a fresh n x n array
             # costs a page fault per 4 KiB on every update.
             B = np.asarray(downdate, dtype=np.float64)
+            if downdate_in_place(self._P, n, B):  # BLAS syrk into P (``downdate``)
+                return
             BBt = self._square_buffer(n)
             np.matmul(B, B.T, out=BBt)
             P -= BBt
@@ -521,3 +604,4 @@ def compile_kernels() -> None:
     numba's start-up and the cache load)."""
     P, x = np.eye(4), np.ones(4)
     _compact_in_place(P, x, np.array([0, 2], dtype=np.intp), 4)
+    compile_downdate_kernels()
