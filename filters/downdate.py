@@ -8,7 +8,7 @@ dsyrk (scipy's ``cython_blas``, through its function pointer) accumulates
 triangle onto the other: two passes, no buffer. Each entry is P_ij - sum_k B_ik B_jk as
 in numpy's form, and the mirror makes P exactly symmetric as before. The two agree to
 rounding, and bit for bit where BLAS sums an entry in one block of k (k = 2M up to a few
-hundred; ``tests/test_speed7_downdate.py`` compares it with ``P - B @ B.T``). Without
+hundred; ``tests/test_covariance_downdate.py`` compares it with ``P - B @ B.T``). Without
 scipy the numpy form runs (``FilterState.apply_update``).
 
 dsyrk is Fortran: the C-ordered (n, n) block of P inside its (capacity, capacity)

@@ -13,7 +13,7 @@ the sub-block of S of the whole set: a frame computes them once for all its matc
 (:meth:`SharedGain.restricted`): the motion models' likelihoods (the joint S of the
 accepted matches), the outlier rejection's update (the inliers). Each element is the
 same sum of the same products as when the subset is computed on its own, so the subset
-equals the direct terms to rounding (``tests/test_speed7_shared_gain.py`` keeps the
+equals the direct terms to rounding (``tests/test_shared_gain.py`` keeps the
 direct form as the reference).
 """
 
@@ -64,7 +64,7 @@ def _add_feature_columns(P: np.ndarray, cols: np.ndarray, Hy: np.ndarray,
     so the six columns of each window are read from a row in cache, where the array form
     (``np.einsum("nmk,mik->nmi", P[:, cols], Hy)``) first gathers an (n, M, 6) copy. The
     same sums in the same order (k = 0..5 from 0.0, then one addition) as that einsum;
-    ``tests/test_speed7_shared_gain.py`` keeps it as the reference."""
+    ``tests/test_shared_gain.py`` keeps it as the reference."""
     for r in range(PHt.shape[0]):
         for j in range(cols.shape[0]):
             for i in range(2):

@@ -466,7 +466,7 @@ class FilterState:
         as :meth:`reparametrise` does, but the rows its block gives up stay in place
         (unread by the later features: J reads only its own block, and what the others
         write there is dropped) until one compaction drops all of them at the end. Every
-        entry is the same product as in the one-by-one form (``tests/test_speed7_map_kernels.py``
+        entry is the same product as in the one-by-one form (``tests/test_conversion_compaction.py``
         compares the two). A change that widens a block runs one by one."""
         if not changes:
             return
