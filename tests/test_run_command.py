@@ -57,12 +57,14 @@ def test_timings_has_a_row_per_frame_and_agrees_with_the_summary(
     summary = json.loads(captured.out)
     assert f"wrote {timings}" in captured.err
     lines = timings.read_text().splitlines()
-    assert lines[0] == "frame,ms,features_in_state,features_measured"
+    assert lines[0] == "frame,ms,features_in_state,features_measured,cpu_ms"
     rows = np.array([[float(v) for v in line.split(",")] for line in lines[1:]])
-    assert rows.shape == (12, 4)
+    assert rows.shape == (12, 5)
     assert rows[:, 0].tolist() == list(range(12))
     assert np.all(rows[:, 1] > 0)
     assert np.median(rows[:, 1]) == pytest.approx(summary["ms_per_frame_median"], abs=1e-3)
     assert rows[:, 2].mean() == pytest.approx(summary["features_in_state_mean"])
     assert rows[:, 3].mean() == pytest.approx(summary["features_measured_mean"])
     assert np.all(rows[:, 3] <= rows[:, 2])
+    # the thread's CPU time: positive, and never much above the wall time it was spent in
+    assert np.all(rows[:, 4] > 0) and np.all(rows[:, 4] <= rows[:, 1] + 1.0)

@@ -42,7 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "loop was closed)")
     parser.add_argument("--timings", metavar="FILE.csv",
                         help="write one row per processed frame: frame,ms,features_in_state,"
-                             "features_measured (ms: the front end's time of that frame)")
+                             "features_measured,cpu_ms (ms: the front end's wall time of that "
+                             "frame; cpu_ms: its thread's CPU time, which other processes on "
+                             "the machine do not inflate)")
     parser.add_argument("--video", metavar="OUT.mp4", help="write an annotated video")
     parser.add_argument("--video-fps", type=float, default=30.0, help="frame rate of --video")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -102,17 +104,21 @@ def check_output_paths(args: argparse.Namespace) -> None:
                              f"does not exist")
 
 
-TIMINGS_HEADER = "frame,ms,features_in_state,features_measured"
+TIMINGS_HEADER = "frame,ms,features_in_state,features_measured,cpu_ms"
 
 
 def write_timings(path: str | Path, result: OfflineRun) -> None:
     """One CSV row per processed frame (``result.estimates`` and ``result.ms_per_frame``
-    are aligned): frame index, front-end milliseconds, features in the state, features
-    measured."""
+    are aligned): frame index, front-end milliseconds (wall), features in the state,
+    features measured, the front end thread's CPU milliseconds (``Estimate.timing_ms``
+    "cpu"; empty where the estimate has none). On a shared machine the wall time of a frame
+    grows with the load (the keyframe map's worker process included); the CPU time is the
+    front end's own cost, so cost against state size is read from it."""
     rows = [TIMINGS_HEADER]
     for estimate, ms in zip(result.estimates, result.ms_per_frame):
+        cpu_ms = estimate.timing_ms.get("cpu")
         rows.append(f"{estimate.frame_index},{ms:.3f},{estimate.n_features_in_state},"
-                    f"{estimate.n_measured}")
+                    f"{estimate.n_measured},{'' if cpu_ms is None else f'{cpu_ms:.3f}'}")
     Path(path).write_text("\n".join(rows) + "\n")
 
 
