@@ -57,6 +57,8 @@ from .estimate import Estimate, FeatureReport, TrackingState
 from .features import FeatureStore
 from .first_motion import first_motion, measured_interval_motion, velocity_prior
 from .frame import FrameFeatures, predict_frame, predict_pixels
+from .gain_terms import compile_kernels as compile_gain_kernels
+from .gain_terms import shared_gain
 from .geometry import pose_matrix, rotmat_to_quat
 from .health import HealthMonitor, blind_search, carries_information
 from .map_management import add_new_features, manage_map
@@ -84,7 +86,7 @@ from .state import CAMERA_DIM, FeatureKind, FilterState
 from .state import compile_kernels as compile_state_kernels
 from .target import TargetSpec, detect_target
 from .update import compile_kernels as compile_update_kernels
-from .update import joint_innovation_covariance, pose_covariance_w
+from .update import pose_covariance_w
 
 log = logging.getLogger(__name__)
 
@@ -153,6 +155,7 @@ class Frontend:
         compile_measurement_kernels()
         compile_state_kernels()
         compile_update_kernels()
+        compile_gain_kernels()
         compile_patch_kernels()
         self.reset()
 
@@ -612,9 +615,14 @@ class Frontend:
         found = np.flatnonzero(frame.search.found & frame.pred.visible)
         # the model likelihoods assume the state was predicted with the mixed noise; a
         # measured interval was predicted without it, so it does not weigh the models
-        S_found = (joint_innovation_covariance(state, frame.pred, found, cfg.sigma_pixel)
-                   if self.motion_models.n_models > 1 and found.size >= 2 and not measured
-                   else None)
+        weigh_models = self.motion_models.n_models > 1 and found.size >= 2 and not measured
+        # P H^T and S of every match at the prior, once: the motion models' likelihoods
+        # and a plain (not iterated) update of the inliers take theirs from them
+        # (``gain_terms``)
+        frame.shared_gain = (shared_gain(state, frame.pred, found, cfg.sigma_pixel)
+                             if found.size and (weigh_models or cfg.iterated.iterations <= 1)
+                             else None)
+        S_found = frame.shared_gain.S if weigh_models and frame.shared_gain is not None else None
         reject_and_update(frame, state, self.camera, rejection, self._rng)
         if S_found is not None:
             keep = frame.accepted[found]

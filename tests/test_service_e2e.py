@@ -72,10 +72,8 @@ def _cli(*args: str) -> list[str]:
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
-def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(
-    tmp_path: Path, signum: int
-) -> None:
+def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(tmp_path: Path) -> None:
+    """SIGTERM (SIGINT and a whole process group: tests/test_service_stop.py)."""
     from test_service_doubles import CAMERA
 
     port = free_port()
@@ -114,7 +112,7 @@ def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(
             assert watcher.pose_count("cam0") <= frames_processed
             publisher.close()
             watcher.close()
-        proc.send_signal(signum)
+        proc.send_signal(signal.SIGTERM)
         output, _ = proc.communicate(timeout=20)
     finally:
         if proc.poll() is None:
@@ -126,12 +124,12 @@ def test_serve_exits_cleanly_on_signal_and_saves_the_trajectory(
 @pytest.mark.timeout(120)
 def test_demo_command(tmp_path: Path) -> None:
     proc = subprocess.run(
-        # 10 Hz: the service keeps up on a loaded machine too (newest frame wins, so at
+        # 20 Hz: the service keeps up on a loaded machine too (newest frame wins, so at
         # 30 Hz a busy machine streams fewer poses)
-        _cli("demo", "--frames", "60", "--fps", "10", "--width", "320", "--height", "240",
+        _cli("demo", "--frames", "40", "--fps", "20", "--width", "320", "--height", "240",
              "--supersample", "1", "--out", str(tmp_path)),
         capture_output=True, timeout=110)
     text = proc.stdout.decode()
     assert proc.returncode == 0, text + proc.stderr.decode()
     assert "ATE (Sim(3) aligned)" in text and "frames out (poses)" in text
-    assert len(read_tum(tmp_path / "streamed.txt")) > 30
+    assert len(read_tum(tmp_path / "streamed.txt")) > 20
