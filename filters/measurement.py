@@ -162,15 +162,14 @@ def project_hypotheses(x_v: np.ndarray, Y: np.ndarray, is_inverse_depth: np.ndar
     H, C = Y.shape[0], Y.shape[1]
     Y = np.ascontiguousarray(Y, dtype=np.float64).reshape(H, C, 6)
     is_id = np.ascontiguousarray(is_inverse_depth, dtype=np.bool_).reshape(C)
-    if camera.rolling_shutter:
-        uv, flat, _, _ = _project_rolling(np.repeat(x_v, C, axis=0), Y.reshape(H * C, 6),
-                                          np.tile(is_id, H), camera, False)
-        return uv.reshape(H, C, 2), _visible(flat, uv, camera, margin_px).reshape(H, C)
     R = np.ascontiguousarray(quat_to_rotmat(x_v[:, 3:7]))
     p_c = np.empty((H, C, 3))
     _hypotheses_kernel(x_v, R, Y, is_id, p_c)
     flat = p_c.reshape(H * C, 3)
     uv, _ = camera.project(flat)
+    if camera.rolling_shutter:  # from the global-shutter rows (module docstring)
+        uv, flat, _, _ = _project_rolling(np.repeat(x_v, C, axis=0), Y.reshape(H * C, 6),
+                                          np.tile(is_id, H), camera, False, uv[:, 1])
     return uv.reshape(H, C, 2), _visible(flat, uv, camera, margin_px).reshape(H, C)
 
 
@@ -204,20 +203,22 @@ def project_features(
     Y = np.ascontiguousarray(Y, dtype=np.float64).reshape(-1, 6)
     N = Y.shape[0]
     is_id = np.ascontiguousarray(is_inverse_depth, dtype=np.bool_).reshape(N)
-    if camera.rolling_shutter:
-        uv, p_c, dh_dxv, dh_dy = _project_rolling(np.repeat(x_v[None], N, axis=0), Y, is_id,
-                                                  camera, with_jacobians)
-        return uv, _visible(p_c, uv, camera, margin_px), p_c, dh_dxv, dh_dy
+    # with a rolling shutter, the global-shutter rows without Jacobians first
+    jacobians_here = with_jacobians and not camera.rolling_shutter
     q = x_v[3:7]
     R = quat_to_rotmat(q)
     # drotate_dq's (w, u) with u -> -u (R^T v), and the normalisation Jacobian of q
     qn = q / np.linalg.norm(q)
     p_c = np.empty((N, 3))
-    dpc_dxv = np.empty((N, 3, 7)) if with_jacobians else np.empty((0, 3, 7))
-    dpc_dy = np.empty((N, 3, 6)) if with_jacobians else np.empty((0, 3, 6))
-    _camera_chain_kernel(x_v, R, qn, quat_normalise_jacobian(q), Y, is_id, with_jacobians,
+    dpc_dxv = np.empty((N, 3, 7)) if jacobians_here else np.empty((0, 3, 7))
+    dpc_dy = np.empty((N, 3, 6)) if jacobians_here else np.empty((0, 3, 6))
+    _camera_chain_kernel(x_v, R, qn, quat_normalise_jacobian(q), Y, is_id, jacobians_here,
                          p_c, dpc_dxv, dpc_dy)
     uv, duv_dpc = camera.project(p_c)
+    if camera.rolling_shutter:
+        uv, p_c, dh_dxv, dh_dy = _project_rolling(np.repeat(x_v[None], N, axis=0), Y, is_id,
+                                                  camera, with_jacobians, uv[:, 1])
+        return uv, _visible(p_c, uv, camera, margin_px), p_c, dh_dxv, dh_dy
     visible = _visible(p_c, uv, camera, margin_px)
     if not with_jacobians:
         return uv, visible, p_c, _EMPTY, _EMPTY
@@ -228,21 +229,19 @@ def project_features(
 
 
 def _project_rolling(x_v: np.ndarray, Y: np.ndarray, is_id: np.ndarray, camera: CameraModel,
-                     with_jacobians: bool
+                     with_jacobians: bool, v0_px: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Pixels of M points ``Y`` (M, 6) (``is_id`` (M,)), each seen by its own camera
-    ``x_v`` (M, 13) at its row's exposure time (``rolling_shutter.solve_row_times``: the
-    rows at t = 0, at a first estimate, then the prediction at the fixed point).
+    ``x_v`` (M, 13) at its row's exposure time (``rolling_shutter.solve_row_times``: from
+    the rows ``v0_px`` (M,) at t = 0, the global shutter's, the rows at a first estimate,
+    then the prediction at the fixed point).
 
     Returns:
         uv_px (M, 2), p_c (M, 3), dh_dxv (M, 2, 13), dh_dy (M, 2, 6) (the Jacobians
         empty (0,) without ``with_jacobians``): dh/dx = dh/dx|_t + dh/dt dt/dx.
     """
-    M = x_v.shape[0]
-    uv0 = _project_at_times(x_v, np.zeros(M), Y, is_id, camera, False)[0]
     t_s, free = rolling_shutter.solve_row_times(
-        lambda t: _project_at_times(x_v, t, Y, is_id, camera, False)[0][:, 1],
-        uv0[:, 1], camera)
+        lambda t: _project_at_times(x_v, t, Y, is_id, camera, False)[0][:, 1], v0_px, camera)
     uv, p_c, dh_dxv, dh_dy, duv_dt = _project_at_times(x_v, t_s, Y, is_id, camera,
                                                        with_jacobians)
     if with_jacobians:
@@ -268,11 +267,13 @@ def _project_at_times(x_v: np.ndarray, t_s: np.ndarray, Y: np.ndarray, is_id: np
     r_w, q, dpose_dxv, dpose_dt = rolling_shutter.extrapolate_cameras(x_v, t_s,
                                                                       with_jacobians)
     M = x_v.shape[0]
-    norm = np.linalg.norm(q, axis=1)
-    qn = q / norm[:, None]
-    # quat_normalise_jacobian per point: (I - qn qn^T) / |q|
-    Nq = (np.eye(4)[None] - qn[:, :, None] * qn[:, None, :]) / norm[:, None, None]
     m = M if with_jacobians else 0
+    qn, Nq = np.empty((m, 4)), np.empty((m, 4, 4))
+    if with_jacobians:
+        norm = np.linalg.norm(q, axis=1)
+        qn = q / norm[:, None]
+        # quat_normalise_jacobian per point: (I - qn qn^T) / |q|
+        Nq = (np.eye(4)[None] - qn[:, :, None] * qn[:, None, :]) / norm[:, None, None]
     p_c = np.empty((M, 3))
     dpc_dxv, dpc_dy = np.empty((m, 3, 7)), np.empty((m, 3, 6))
     _posed_chain_kernel(np.ascontiguousarray(r_w), np.ascontiguousarray(quat_to_rotmat(q)),
@@ -295,13 +296,27 @@ def _posed_chain_kernel(r_w: np.ndarray, R: np.ndarray, qn: np.ndarray, Nq: np.n
                         dpc_dxv: np.ndarray, dpc_dy: np.ndarray) -> None:
     """:func:`_camera_chain_kernel` for M points each with its own camera: position
     r_w[i] (3,), R[i] (3, 3), qn[i] (4,), Nq[i] (4, 4); with Jacobians when ``dpc_dxv``
-    (M, 3, 7) and ``dpc_dy`` (M, 3, 6) have rows (else (0, 3, 7), (0, 3, 6))."""
+    (M, 3, 7) and ``dpc_dy`` (M, 3, 6) have rows (else (0, 3, 7), (0, 3, 6), and qn, Nq
+    are not read). Without Jacobians its first lines, p_c = R^T (rho d + m), inline: a
+    call per point costs more than the point."""
     with_jacobians = dpc_dxv.shape[0] > 0
     for i in range(Y.shape[0]):
-        j = i if with_jacobians else 0
-        _camera_chain_kernel(r_w[i], R[i], qn[i], Nq[i], Y[i:i + 1], is_id[i:i + 1],
-                             with_jacobians, p_c[i:i + 1], dpc_dxv[j:j + 1],
-                             dpc_dy[j:j + 1])
+        if with_jacobians:
+            _camera_chain_kernel(r_w[i], R[i], qn[i], Nq[i], Y[i:i + 1], is_id[i:i + 1],
+                                 True, p_c[i:i + 1], dpc_dxv[i:i + 1], dpc_dy[i:i + 1])
+            continue
+        if is_id[i]:
+            rho, th, ph = Y[i, 5], Y[i, 3], Y[i, 4]
+            cp = np.cos(ph)
+            m0, m1, m2 = cp * np.sin(th), -np.sin(ph), cp * np.cos(th)
+        else:
+            rho = 1.0
+            m0 = m1 = m2 = 0.0
+        v0 = rho * (Y[i, 0] - r_w[i, 0]) + m0
+        v1 = rho * (Y[i, 1] - r_w[i, 1]) + m1
+        v2 = rho * (Y[i, 2] - r_w[i, 2]) + m2
+        for k in range(3):
+            p_c[i, k] = v0 * R[i, 0, k] + v1 * R[i, 1, k] + v2 * R[i, 2, k]
 
 
 @njit(cache=True, nogil=True)
@@ -527,11 +542,10 @@ def compile_kernels() -> None:
     _pixel_jacobians_kernel(np.ones((2, 2, 3)), dxv, dy, dh_dxv, dh_dy)
     _hypotheses_kernel(x_v[None], np.eye(3)[None], Y[None], np.array([True, False]),
                        np.empty((1, 2, 3)))
-    for jac in (True, False):
-        m = 2 if jac else 0
+    for m in (2, 0):  # with and without Jacobians
         _posed_chain_kernel(np.zeros((2, 3)), np.repeat(np.eye(3)[None], 2, axis=0),
-                            np.repeat(x_v[None, 3:7], 2, axis=0),
-                            np.repeat(np.eye(4)[None], 2, axis=0), Y, np.array([True, False]),
+                            np.repeat(x_v[None, 3:7], m, axis=0),
+                            np.repeat(np.eye(4)[None], m, axis=0), Y, np.array([True, False]),
                             np.empty((2, 3)), np.empty((m, 3, 7)), np.empty((m, 3, 6)))
     rolling_shutter.compile_kernels()
     # P as innovation_covariances passes it: FilterState.P, a read-only strided view
