@@ -37,8 +37,8 @@ def _mapped_frontend(tmp_path: Path, camera: Any) -> Any:
     from monoslam.service.frontends import EkfFrontendSpec
 
     service = ServiceConfig(map_dir=str(tmp_path), map_save_period_s=0.5)
-    kmap = KeyframeMapConfig(worker_niceness=0)  # as test_service_doubles.MAP_NOT_NICED
-    spec = EkfFrontendSpec(FrontendConfig(), 0, kmap).for_camera("cam0", service)
+    spec = EkfFrontendSpec(FrontendConfig(), 0, KeyframeMapConfig()).for_camera("cam0",
+                                                                                service)
     return spec(camera)
 
 

@@ -14,12 +14,6 @@ from monoslam.service.wire import FrameHeader, pack_header
 
 CAMERA = CameraModel(64, 48, 50.0, 50.0, 31.5, 23.5)
 
-# A live map worker runs at nice 10 (KeyframeMapConfig.worker_niceness), so that a loaded
-# machine keeps the camera's CPU. Beside the suite's other test worker it starves, and a
-# test that waits for the map's keyframes or saves waits for the other tests: these run
-# it at the front end's priority (the lowered priority has a test of its own).
-MAP_NOT_NICED = "keyframe_map: {worker_niceness: 0}\n"
-
 
 class FakeFrontend:
     """Moves 1 cm along x per second of timestamp; takes ``delay_s`` per frame; raises on

@@ -21,7 +21,7 @@ from monoslam.service.image_publisher import ImagePublisher, PublishOptions
 from monoslam.service.messages import map_message, mean_inlier_nis, pose_message
 from monoslam.tools.demo import stop_process
 from monoslam.tools.io.synth import SynthOptions, generate
-from test_service_doubles import MAP_NOT_NICED, wait_until
+from test_service_doubles import wait_until
 from test_service_fleet import client, router
 from test_service_net import free_port
 
@@ -95,8 +95,8 @@ def test_camera_map_is_saved_on_close_and_reloaded(room: Any, tmp_path: Path) ->
     from monoslam.service.frontends import EkfFrontendSpec
 
     service = ServiceConfig(map_dir=str(tmp_path), map_save_period_s=0.0)
-    kmap = KeyframeMapConfig(worker_niceness=0)  # as MAP_NOT_NICED
-    spec = EkfFrontendSpec(FrontendConfig(), 0, kmap).for_camera("cam0", service)
+    spec = EkfFrontendSpec(FrontendConfig(), 0, KeyframeMapConfig()).for_camera("cam0",
+                                                                                service)
     (tmp_path / "cam0.npz").write_bytes(b"not a map")
     frames = list(room.frames())
     first: Any = spec(room.camera)
@@ -140,12 +140,11 @@ def test_claim_relocalises_in_the_owners_last_save(room: Any, tmp_path: Path) ->
     from test_service_standby import _sample
 
     frames = list(room.frames())
-    kmap = KeyframeMapConfig(worker_niceness=0)  # as MAP_NOT_NICED
 
     def mapped(frames_n: int, name: str) -> Path:
         """The map file of an owner that tracked the first ``frames_n`` frames."""
         service = ServiceConfig(map_dir=str(tmp_path / name), map_save_period_s=0.0)
-        owner: Any = EkfFrontendSpec(FrontendConfig(), 0, kmap).for_camera(
+        owner: Any = EkfFrontendSpec(FrontendConfig(), 0, KeyframeMapConfig()).for_camera(
             "cam0", service)(room.camera)
         try:
             for i in range(frames_n):
@@ -158,7 +157,7 @@ def test_claim_relocalises_in_the_owners_last_save(room: Any, tmp_path: Path) ->
     shared.parent.mkdir()
     mapped(40, "early").replace(shared)
     first_save = len(load_map(shared, room.camera)["kf_id"])
-    spec = EkfFrontendSpec(FrontendConfig(), 0, kmap).for_camera(
+    spec = EkfFrontendSpec(FrontendConfig(), 0, KeyframeMapConfig()).for_camera(
         "cam0", ServiceConfig(map_dir=str(shared.parent)))
     standby = Standby("cam0", spec, room.camera, spec.map_file, refresh_s=1e6)
     try:
@@ -222,7 +221,7 @@ def test_taken_over_camera_relocalises_in_the_saved_map(room: Any, tmp_path: Pat
     maps = tmp_path / "maps"
     config = tmp_path / "serve.yaml"
     config.write_text(f"service: {{map_dir: '{maps}', map_save_period_s: 0.5, "
-                      "status_period_s: 0.2, map_rate_hz: 0}\n" + MAP_NOT_NICED)
+                      "status_period_s: 0.2, map_rate_hz: 0}\n")
     poses: list[tuple[float, dict[str, Any]]] = []
 
     def on_pose(message: dict[str, Any]) -> None:

@@ -83,8 +83,8 @@ def test_standby_loads_the_owners_newest_map_and_relocalises_at_once(
     from monoslam.service.frontends import EkfFrontendSpec
 
     service = ServiceConfig(map_dir=str(tmp_path), map_save_period_s=0.0)
-    kmap = KeyframeMapConfig(worker_niceness=0)  # as test_service_doubles.MAP_NOT_NICED
-    spec = EkfFrontendSpec(FrontendConfig(), 0, kmap).for_camera("cam0", service)
+    spec = EkfFrontendSpec(FrontendConfig(), 0, KeyframeMapConfig()).for_camera("cam0",
+                                                                                service)
     frames = list(room.frames())
     standby = Standby("cam0", spec, room.camera, spec.map_file)
     taker: Any = None

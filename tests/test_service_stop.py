@@ -23,7 +23,7 @@ import pytest
 from monoslam.service.client import PoseWatcher
 from monoslam.tools.io.synth import SynthOptions, generate
 from procfs import running
-from test_service_doubles import MAP_NOT_NICED, wait_until
+from test_service_doubles import wait_until
 from test_service_fleet import client, router
 from test_service_map import StillAfterEnd
 from test_service_net import free_port
@@ -53,7 +53,7 @@ def test_serve_stops_cleanly_and_saves(room: Any, tmp_path: Path, sig: int,
     maps = tmp_path / "maps"
     config = tmp_path / "serve.yaml"
     config.write_text(f"service: {{map_dir: '{maps}', map_save_period_s: 0.5, "
-                      "status_period_s: 0.2, map_rate_hz: 0}\n" + MAP_NOT_NICED)
+                      "status_period_s: 0.2, map_rate_hz: 0}\n")
     traj = tmp_path / "traj.tum"
     log_path = tmp_path / "serve.log"
     with router(port) as hub:
@@ -120,7 +120,7 @@ def test_workers_of_a_sigkilled_service_exit(room: Any, tmp_path: Path) -> None:
     port = free_port()
     config = tmp_path / "serve.yaml"
     config.write_text(f"service: {{map_dir: '{tmp_path / 'maps'}', status_period_s: 0.2, "
-                      "map_rate_hz: 0}\n" + MAP_NOT_NICED)
+                      "map_rate_hz: 0}\n")
     with router(port) as hub:
         proc = subprocess.Popen(
             [sys.executable, "-m", "monoslam.tools.cli", "serve", "--config", str(config),
