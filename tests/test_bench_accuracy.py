@@ -109,3 +109,17 @@ def test_ranges_and_the_quick_suite() -> None:
     full = resolve_suite(argparse.Namespace(**{**vars(given), "quick": False}))
     assert full.seeds == (4,) and full.render_seeds == (1, 2, 3, 4, 5)
     assert "car" in full.motions and full.frames == 150
+
+
+def test_the_render_cache_key_follows_the_written_format(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A change to what the writer puts beside the images (camera.yaml's keys) must not
+    hand back folders written before it."""
+    from monoslam.tools.bench import accuracy
+    from monoslam.tools.io import synth
+    from monoslam.tools.io.synth import SynthOptions
+
+    options = SynthOptions(frames=5, seed=1)
+    key = accuracy.cache_key(options)
+    assert key == accuracy.cache_key(options)
+    monkeypatch.setattr(synth, "WRITTEN_FORMAT", synth.WRITTEN_FORMAT + 1)
+    assert accuracy.cache_key(options) != key

@@ -134,8 +134,12 @@ def rendered_suite(motions: Sequence[str], cameras: Sequence[str], seeds: Sequen
 
 
 def cache_key(options: Any) -> str:
-    """A folder name that changes with any option (a hash of all of them)."""
-    text = json.dumps(dataclasses.asdict(options), sort_keys=True, default=str)
+    """A folder name that changes with any option (a hash of all of them) and with what
+    the writer writes beside the images (``synth.WRITTEN_FORMAT``)."""
+    from monoslam.tools.io.synth import WRITTEN_FORMAT
+
+    text = json.dumps({"options": dataclasses.asdict(options), "format": WRITTEN_FORMAT},
+                      sort_keys=True, default=str)
     digest = hashlib.sha256(text.encode()).hexdigest()[:12]
     return f"{options.motion}-{options.seed}-{digest}"
 

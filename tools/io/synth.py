@@ -695,6 +695,13 @@ def check_target_visible(seq: SyntheticSequence, target: ChessboardTarget,
 
 
 # -------------------------------------------------------------------- writing
+WRITTEN_FORMAT = 2
+"""Version of what :func:`write_sequence` writes beside the images (camera.yaml's keys,
+the ground truth, target.yaml). A folder cache keyed by the options alone would hand back
+an older sequence's files after a change here; keys include this number, which changes
+with any such change."""
+
+
 def write_sequence(seq: SyntheticSequence, out_dir: str | Path, progress: bool = True,
                    overwrite: bool = False) -> Path:
     """Render every frame and write the TUM-format folder of the module docstring.
