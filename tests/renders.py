@@ -12,6 +12,8 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 
+import numpy as np
+from monoslam.filters.camera import CameraModel
 from monoslam.tools.io.dataset_base import InMemorySequence
 from monoslam.tools.io.synth import SyntheticSequence, SynthOptions, generate
 
@@ -22,6 +24,16 @@ class Rendered:
 
     sequence: SyntheticSequence
     data: InMemorySequence
+
+    @property
+    def camera(self) -> CameraModel:
+        """The sequence's camera (``SyntheticSequence.camera``)."""
+        return self.sequence.camera
+
+    def frames(self) -> list[tuple[float, np.ndarray]]:
+        """(timestamp_s, (H, W) uint8 read-only) of every frame, as
+        ``SyntheticSequence.frames`` yields them, without rendering them again."""
+        return [(frame.timestamp_s, frame.gray) for frame in self.data.frames]
 
 
 @functools.cache

@@ -19,7 +19,9 @@ from typing import Any
 import numpy as np
 import pytest
 from monoslam.service.config import ServiceConfig
-from monoslam.tools.io.synth import SynthOptions, generate
+from monoslam.tools.io.synth import SynthOptions
+
+from tests.renders import rendered
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="SIGSTOP")
 
@@ -28,7 +30,8 @@ FRAMES = 90
 
 @pytest.fixture(scope="module")
 def room() -> Any:
-    return generate(SynthOptions(width=320, height=240, frames=FRAMES, motion="smooth", seed=3))
+    # rendered once per test process, shared with the other service files (tests/renders.py)
+    return rendered(SynthOptions(width=320, height=240, frames=FRAMES, motion="smooth", seed=3))
 
 
 def _mapped_frontend(tmp_path: Path, camera: Any) -> Any:

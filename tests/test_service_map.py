@@ -20,10 +20,12 @@ from monoslam.service.config import CameraEntry, ServiceConfig
 from monoslam.service.image_publisher import ImagePublisher, PublishOptions
 from monoslam.service.messages import map_message, mean_inlier_nis, pose_message
 from monoslam.tools.demo import stop_process
-from monoslam.tools.io.synth import SynthOptions, generate
+from monoslam.tools.io.synth import SynthOptions
 from test_service_doubles import wait_until
 from test_service_fleet import client, router
 from test_service_net import free_port
+
+from tests.renders import rendered
 
 
 def test_map_file_per_camera() -> None:
@@ -83,7 +85,8 @@ FRAMES = 90
 
 @pytest.fixture(scope="module")
 def room() -> Any:
-    return generate(SynthOptions(width=320, height=240, frames=FRAMES, motion="smooth", seed=3))
+    # rendered once per test process, shared with the other service files (tests/renders.py)
+    return rendered(SynthOptions(width=320, height=240, frames=FRAMES, motion="smooth", seed=3))
 
 
 def test_camera_map_is_saved_on_close_and_reloaded(room: Any, tmp_path: Path) -> None:

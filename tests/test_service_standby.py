@@ -15,8 +15,10 @@ from monoslam.service.codecs import DecodeLimits
 from monoslam.service.frames import SAMPLE_MONOSLAM, RawSample
 from monoslam.service.standby import Standby
 from monoslam.service.wire import FrameHeader, pack_header
-from monoslam.tools.io.synth import SynthOptions, generate
+from monoslam.tools.io.synth import SynthOptions
 from test_service_doubles import CAMERA, FakeFrontend
+
+from tests.renders import rendered
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -61,7 +63,8 @@ FRAMES = 90
 
 @pytest.fixture(scope="module")
 def room() -> Any:
-    return generate(SynthOptions(width=320, height=240, frames=FRAMES, motion="smooth", seed=3))
+    # rendered once per test process, shared with the other service files (tests/renders.py)
+    return rendered(SynthOptions(width=320, height=240, frames=FRAMES, motion="smooth", seed=3))
 
 
 def _sample(gray: Any, stamp_s: float, seq: int) -> RawSample:

@@ -21,19 +21,22 @@ from typing import Any
 
 import pytest
 from monoslam.service.client import PoseWatcher
-from monoslam.tools.io.synth import SynthOptions, generate
+from monoslam.tools.io.synth import SynthOptions
 from procfs import running
 from test_service_doubles import wait_until
 from test_service_fleet import client, router
 from test_service_map import StillAfterEnd
 from test_service_net import free_port
 
+from tests.renders import rendered
+
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="process groups")
 
 
 @pytest.fixture(scope="module")
 def room() -> Any:
-    return generate(SynthOptions(width=320, height=240, frames=90, motion="smooth", seed=3))
+    # rendered once per test process, shared with the other service files (tests/renders.py)
+    return rendered(SynthOptions(width=320, height=240, frames=90, motion="smooth", seed=3))
 
 
 def _group_alive(pgid: int) -> bool:
