@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -145,3 +146,20 @@ def test_the_service_bench_config_is_a_config_that_round_trips(options: BenchOpt
     assert (config.service.map_rate_hz, config.service.annotated_rate_hz) == (
         (2.0, 5.0) if options.viewer else (0.0, 0.0))
     assert config.keyframe_map.enabled == (options.keyframe_map != "off")
+
+
+@pytest.mark.timeout(120)
+def test_a_publisher_process_feed_is_ready_and_streams(tmp_path: Path) -> None:
+    """The harness waits for each `monoslam publish` child's "publishing" line (logged at
+    INFO, so the child runs with -v) before it starts the service; the frames then flow."""
+    from monoslam.service.config import ServiceConfig
+    from monoslam.tools.bench.harness import CameraFeed, running_service
+    from monoslam.tools.config import Config
+    from test_service_doubles import wait_until
+
+    feed = CameraFeed("cam0", source="synthetic:frames=12,width=96,height=72,seed=1")
+    config = Config(service=ServiceConfig(status_period_s=0.2, map_rate_hz=0.0))
+    with running_service(config, [feed], frontend="none", workdir=tmp_path,
+                         timeout_s=60.0) as run:
+        assert wait_until(lambda: run.watcher.pose_count("cam0") >= 6, 30.0, 0.1), \
+            run.publisher_processes["cam0"].log_path.read_text()

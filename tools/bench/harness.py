@@ -165,8 +165,11 @@ def running_service(config: Config, feeds: Sequence[CameraFeed], *, frontend: st
     try:
         for feed in feeds:
             if feed.source is not None:
+                # -v: `publish` logs at WARNING by default, and its "publishing" line (INFO)
+                # is the sign that its frames are ready and its session is open
                 processes[feed.name] = ChildProcess(
-                    workdir, feed.name, "publish", feed.source, "-e", f"tcp/127.0.0.1:{port}",
+                    workdir, feed.name, "-v", "publish", feed.source, "-e",
+                    f"tcp/127.0.0.1:{port}",
                     "--no-multicast", "--zenoh-config", str(retry), "--camera", feed.name,
                     "--encoding", feed.encoding, "--wait-subscriber", str(timeout_s))
         for proc in processes.values():  # its frames ready, its session open, waiting
