@@ -157,7 +157,9 @@ def test_a_publisher_process_feed_is_ready_and_streams(tmp_path: Path) -> None:
     from monoslam.tools.config import Config
     from test_service_doubles import wait_until
 
-    feed = CameraFeed("cam0", source="synthetic:frames=12,width=96,height=72,seed=1")
+    # 3 s of frames: the bench's watcher subscribes after the service starts, so the first
+    # poses may come before it does
+    feed = CameraFeed("cam0", source="synthetic:frames=90,width=96,height=72,seed=1")
     config = Config(service=ServiceConfig(status_period_s=0.2, map_rate_hz=0.0))
     with running_service(config, [feed], frontend="none", workdir=tmp_path,
                          timeout_s=60.0) as run:
