@@ -174,12 +174,10 @@ def format_bench(result: dict[str, Any]) -> str:
         "| feature budget | in state | measured | median ms | p99 ms | fps |",
         "|---|---|---|---|---|---|",
     ]
-    lines += [_row(str(n), s) for n, s in result["budgets"].items()]
-    if "bound" in result:
-        lines.append(_row(f"{result['bound']['features']} (bound)", result["bound"]))
     budget_rows = [(str(n), s) for n, s in result["budgets"].items()]
     if "bound" in result:
         budget_rows.append((f"{result['bound']['features']} (bound)", result["bound"]))
+    lines += [_row(label, s) for label, s in budget_rows]
     if all("cpu_median_ms" in s for _, s in budget_rows):
         lines += [
             "",
