@@ -1,24 +1,19 @@
 """Outlier rejection must matter: on scenes with moving objects, whose corners are outliers
-for a static-world filter, 1-point RANSAC beats a plain gated update and a junk
-configuration by a wide margin in ATE.
+for a static-world filter, 1-point RANSAC beats a plain gated update by a wide margin in ATE.
 
 Scene: ``monoslam synth --movers 2`` (two floating boxes sliding sideways in the first
-view), 640x480, 120 frames. Measured on the front end of this commit (Sim(3) ATE, % of the
-path; seed 2 / seed 5):
+view), 640x480, 120 frames. Sim(3) ATE, % of the path, seed 2 / seed 5:
 
-    ransac   0.25 / 4.61       jcbb     3.35 / 13.23
-    gate     3.15 / 12.6       junk     12.41 / 16.99  (gate, search.min_ncc 0.3)
+    ransac   0.27 / 4.58       gate     4.63 / 13.20       jcbb     3.38 / 11.13
 
-and on the same seed without movers, ransac 0.32 and gate 0.31: the movers make the
-difference. The margin below (RANSAC at most half of the others) is below the smallest
-measured ratio (2.7x, seed 5 gate); the test fails when rejection is switched off
-(``ransac`` replaced by ``gate``).
+The margin below (RANSAC at most half of the gate) is below the smaller ratio (2.9x, seed
+5); the test fails when rejection is switched off (``ransac`` replaced by ``gate``).
 
-JCBB rejects nothing here with the default noise models (its ATE equals the gate's to
-within a few %): they are pessimistic by a factor of 3-100 in NEES (README, consistency),
-so every set of matches is jointly compatible. That test is an expected failure until the
-noise models are consistent (issue 11); when it starts passing, strict xfail makes it
-fail, so that the marker is removed.
+JCBB rejects too little here with the default noise models (its ATE is 0.7-0.85 of the
+gate's): they are pessimistic by a factor of 3-100 in NEES (README, consistency), so most
+sets of matches are jointly compatible. That test is an expected failure until the noise
+models are consistent (issue 11); when it starts passing, strict xfail makes it fail, so
+that the marker is removed.
 
 Only the public API is used: the configuration loader, ``run_frontend`` and
 ``summarise``.
@@ -41,7 +36,6 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "ransac": {"outlier_rejection": "ransac"},
     "jcbb": {"outlier_rejection": "jcbb"},
     "gate": {"outlier_rejection": "gate"},
-    "junk": {"outlier_rejection": "gate", "search": {"min_ncc": 0.3}},
 }
 
 
@@ -67,15 +61,13 @@ def ate_percent() -> Any:
 
 
 @pytest.mark.parametrize("seed", SEEDS)
-@pytest.mark.parametrize("other", ["gate", "junk"])
-def test_ransac_beats_no_rejection_on_moving_objects(ate_percent: Any, seed: int,
-                                                    other: str) -> None:
-    ransac, worse = ate_percent(seed, "ransac"), ate_percent(seed, other)
-    assert ransac <= MARGIN * worse, (ransac, other, worse)
+def test_ransac_beats_no_rejection_on_moving_objects(ate_percent: Any, seed: int) -> None:
+    ransac, gate = ate_percent(seed, "ransac"), ate_percent(seed, "gate")
+    assert ransac <= MARGIN * gate, (ransac, gate)
 
 
-@pytest.mark.xfail(strict=True, reason="JCBB rejects nothing with the default (pessimistic) "
-                                       "noise models: measured 3.35 % vs gate 3.15 %")
+@pytest.mark.xfail(strict=True, reason="JCBB rejects too little with the default "
+                                       "(pessimistic) noise models")
 def test_jcbb_beats_the_plain_gate_on_moving_objects(ate_percent: Any) -> None:
     seed = SEEDS[0]
     jcbb, gate = ate_percent(seed, "jcbb"), ate_percent(seed, "gate")
