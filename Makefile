@@ -42,10 +42,8 @@ demo: $(STAMP)
 	$(BIN)/monoslam demo
 
 MYPY := $(BIN)/mypy filters backends service tools
-# WORKERS: pytest-xdist worker processes: one per core and one more. The service tests
-# spend much of their wall time waiting on the service processes they start (a core left
-# idle), and the extra worker runs another file in that time.
-WORKERS ?= $(shell echo $$(( $$(nproc 2>/dev/null || echo 1) + 1 )))
+# WORKERS: pytest-xdist worker processes (auto: one per core).
+WORKERS ?= auto
 PYTEST := $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile
 
 lint: $(STAMP)
@@ -64,9 +62,9 @@ layers: $(STAMP)
 # clone (no mypy cache) it needs half a minute of one core. It starts first, on the core
 # that the kernels' compilation (one process) leaves free, and goes on beside the test
 # workers, which leave CPU free while they wait on service processes. Its report follows
-# the tests'; any step failing fails the target. One worker process per core and one
-# more (three on the CI machine); a test file stays on one worker, so its module-scoped
-# renders and runs are made once.
+# the tests'; any step failing fails the target. One worker process per core (two on the
+# CI machine); a test file stays on one worker, so its module-scoped renders and runs are
+# made once.
 test: $(STAMP)
 	@mkdir -p build; $(MYPY) > build/mypy.log 2>&1 & mypy=$$!; \
 	$(WARM_KERNELS) & warm=$$!; echo "ruff and layers (mypy and the kernels' compilation beside them)"; \
