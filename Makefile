@@ -1,6 +1,13 @@
 # Two entry points for a fresh clone: `make demo` and `make test`.
 # Both create .venv when it is missing and install the project into it.
 PYTHON ?= python3
+
+# Python writes the bytecode of what it imports (the project's modules, pytest's rewritten
+# test modules) in every recipe, even where the environment sets PYTHONDONTWRITEBYTECODE:
+# without it each of the suite's ~100 service, worker and command processes compiles the
+# project's sources again (~0.3 s of CPU each) and each test worker rewrites every test
+# module's assertions again. The files go to __pycache__ (ignored by git).
+unexport PYTHONDONTWRITEBYTECODE
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
