@@ -4,7 +4,7 @@ PYTHON ?= python3
 
 # Python writes the bytecode of what it imports (the project's modules, pytest's rewritten
 # test modules) in every recipe, even where the environment sets PYTHONDONTWRITEBYTECODE:
-# without it each of the suite's ~100 service, worker and command processes compiles the
+# without it each service, worker and command process the suite starts compiles the
 # project's sources again (~0.3 s of CPU each) and each test worker rewrites every test
 # module's assertions again. The files go to __pycache__ (ignored by git).
 unexport PYTHONDONTWRITEBYTECODE
