@@ -63,3 +63,21 @@ def test_cpu_times_print_when_every_row_has_them() -> None:
     assert "| 25 | 1.00 | 2.00 |" in text and "| 120 (bound) | 2.00 | 4.00 |" in text
     old = {**result, "budgets": {"25": _stats(2.0)}}  # a row saved before cpu existed
     assert "cpu median ms" not in format_bench(old)
+
+
+def test_the_readme_form_keeps_the_stages_and_budgets_and_leaves_the_detail() -> None:
+    from monoslam.tools.bench.report import ENTRIES
+
+    def with_cpu(ms: float) -> dict[str, float]:
+        return {**_stats(ms), "cpu_median_ms": ms, "cpu_p99_ms": ms}
+
+    result = {"frames": 3, "size": "8x8", "default": with_cpu(1.0),
+              "budgets": {"25": with_cpu(2.0)}, "bound": {"features": 120, **with_cpu(4.0)},
+              "state_size": cost_by_state_size([_run([0, 30, 30], [0, 4, 6], [9.0, 1.5, 2.5])])}
+    entry = next(e for e in ENTRIES if e.name == "frontend")
+    assert entry.headline and entry.headline_render is not None
+    brief, full = entry.headline_render(result), entry.render(result)
+    assert full.startswith(brief)
+    assert "| predict | 1.00 | 1.00 |" in brief and "| 120 (bound) |" in brief
+    for detail in ("cpu median ms", "per stage by feature budget", "state size"):
+        assert detail in full and detail not in brief

@@ -154,9 +154,11 @@ def stage_table(rows: list[tuple[str, dict[str, Any]]]) -> list[str]:
     ]
 
 
-def format_bench(result: dict[str, Any]) -> str:
+def format_bench(result: dict[str, Any], detail: bool = True) -> str:
     """Markdown tables of a :func:`bench_frontend` result (results saved before the bound
-    row and the state-size table existed print without them)."""
+    row and the state-size table existed print without them): the stages of the default
+    run and the feature budgets; with ``detail`` also the budgets' CPU times, their
+    stages and the cost against state size."""
     d = result["default"]
     lines = [
         f"front end on {result['frames']} synthetic frames, {result['size']}, BLAS 1 thread",
@@ -178,6 +180,8 @@ def format_bench(result: dict[str, Any]) -> str:
     if "bound" in result:
         budget_rows.append((f"{result['bound']['features']} (bound)", result["bound"]))
     lines += [_row(label, s) for label, s in budget_rows]
+    if not detail:
+        return "\n".join(lines)
     if all("cpu_median_ms" in s for _, s in budget_rows):
         lines += [
             "",

@@ -55,6 +55,8 @@ class Entry:
     needs_data: bool = False
     about: str = ""
     headline: bool = field(default=False)
+    headline_render: Renderer | None = None
+    """The README's shorter form of ``render`` (None: the same as in RESULTS.md)."""
 
 
 # ---------------------------------------------------------------- renderers
@@ -62,6 +64,12 @@ def _render_frontend(result: dict[str, Any]) -> str:
     from monoslam.tools.bench.frontend import format_bench
 
     return format_bench(result)
+
+
+def _render_frontend_headline(result: dict[str, Any]) -> str:
+    from monoslam.tools.bench.frontend import format_bench
+
+    return format_bench(result, detail=False)
 
 
 def _render_consistency(result: dict[str, Any]) -> str:
@@ -178,6 +186,7 @@ ENTRIES: tuple[Entry, ...] = (
             JSON_PLACEHOLDER),), _render_accuracy),
     Entry("frontend", "Front-end cost per frame (rendered 640x480)",
           (("bench", "frontend", "--json"),), _render_frontend, headline=True,
+          headline_render=_render_frontend_headline,
           about="Frontend.process only, rendering excluded; one BLAS thread."),
     Entry("consistency", "Filter consistency (NEES, rendered, known target)",
           (("bench", "consistency", "--json"),), _render_consistency,
@@ -345,7 +354,8 @@ def render_document(records: dict[str, dict[str, Any]]) -> str:
 
 
 def render_headline(records: dict[str, dict[str, Any]]) -> str:
-    """The README's results block: the headline entries, rendered as in RESULTS.md."""
+    """The README's results block: the headline entries, rendered as in RESULTS.md or in
+    their shorter form (``Entry.headline_render``)."""
     parts = [BEGIN, ""]
     for entry in ENTRIES:
         if entry.headline and entry.name in records:
@@ -353,7 +363,7 @@ def render_headline(records: dict[str, dict[str, Any]]) -> str:
             parts += [f"**{entry.title}** (`{record['commands'][0]}`"
                       + (" and the other datasets" if len(record["commands"]) > 1 else "")
                       + f"; commit `{record['commit']}`):", "",
-                      entry.render(record["result"]), ""]
+                      (entry.headline_render or entry.render)(record["result"]), ""]
     parts += ["All results, with their commands: [tools/docs/RESULTS.md](tools/docs/RESULTS.md).",
               "", END]
     return "\n".join(parts)
