@@ -119,7 +119,7 @@ def extrapolate_cameras(x_v: np.ndarray, t_s: np.ndarray, with_jacobians: bool
     Returns:
         r_w (N, 3), q_wc (N, 4) (not normalised: |q(t)| = |q|), and with Jacobians
         dpose_dxv (N, 7, 13) = d(r, q)(t) / dx_v (``motion.df_dxv`` rows 0:7) and
-        dpose_dt (N, 7) = d(r, q)(t) / dt; without them those two are empty (0,).
+        dpose_dt (N, 7) = d(r, q)(t) / dt; without them those two have no rows.
     """
     x_v = np.ascontiguousarray(x_v, dtype=np.float64).reshape(-1, 13)
     t_s = np.ascontiguousarray(t_s, dtype=np.float64).reshape(x_v.shape[0])
@@ -129,8 +129,6 @@ def extrapolate_cameras(x_v: np.ndarray, t_s: np.ndarray, with_jacobians: bool
     dpose_dxv = np.zeros((m, 7, 13))
     dpose_dt = np.empty((m, 7))
     _extrapolation_kernel(x_v, t_s, pose, dpose_dxv, dpose_dt)
-    if not with_jacobians:
-        return pose[:, 0:3], pose[:, 3:7], np.zeros((0,)), np.zeros((0,))
     return pose[:, 0:3], pose[:, 3:7], dpose_dxv, dpose_dt
 
 
