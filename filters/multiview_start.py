@@ -49,7 +49,7 @@ rule); the caller gives up after ``max_wait_s`` and starts as without this modul
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -69,6 +69,7 @@ from .corner_tracks import CornerTrackConfig, CornerTracks
 from .gating import chi2_quantile
 from .geometry import invert_pose
 from .klt import KltConfig
+from .start_rolling_shutter import corrected_pixels
 from .start_state import camera_state, inverse_depth_from_points
 from .state import CAMERA_DIM, FeatureKind
 from .triangulation import (
@@ -105,6 +106,10 @@ class MultiViewStartConfig:
         0.025, low=1e-4, high=1.0,
         doc="XYZ points only below this depth std / depth (Civera 2008's linearity "
             "index 0.1 / 4)")
+    rolling_shutter_passes: int = setting(
+        2, low=0, high=10,
+        doc="a rolling-shutter camera: corrections of the tracks to a global shutter, "
+            "each followed by the reconstruction again (start_rolling_shutter)")
     corners: CornerTrackConfig = field(default_factory=CornerTrackConfig)
     two_view: TwoViewConfig = field(default_factory=TwoViewConfig)
     bundle: BundleConfig = field(default_factory=BundleConfig)
@@ -292,6 +297,14 @@ def reconstruct(uv_px: np.ndarray, timestamps_s: np.ndarray, frame_indices: np.n
     """The start from tracks seen in every view (module docstring), or the reason why
     not (a failure string of ``two_view_model`` or of this module).
 
+    With a rolling shutter the tracks are corrected to the global-shutter camera of
+    each view and reconstructed again, ``rolling_shutter_passes`` times
+    (``start_rolling_shutter``); when a pass fails, so does the start (the parallax a
+    rolling shutter fakes under rotation is gone from the corrected tracks).
+    The result's ``uv_px`` and ``uv_other_px`` are the tracked pixels all the same:
+    they are where the features' patches are in the image, and the filter's own
+    rolling-shutter model predicts them from the poses at the frames' timestamps.
+
     Args:
         uv_px: (F, K, 2) distorted pixels of K tracks in F >= 2 views, reference first.
         timestamps_s: (F,) times of the views, s, increasing.
@@ -300,6 +313,29 @@ def reconstruct(uv_px: np.ndarray, timestamps_s: np.ndarray, frame_indices: np.n
         config: settings.
         median_depth_m: the scale convention (module docstring), m.
     """
+    found = _reconstruct_global_shutter(uv_px, timestamps_s, frame_indices, camera, config,
+                                        median_depth_m)
+    if not camera.rolling_shutter:
+        return found
+    for _ in range(config.rolling_shutter_passes):
+        if isinstance(found, str):
+            return found
+        uv_gs = corrected_pixels(uv_px, found.T_w_c, np.asarray(timestamps_s), camera)
+        found = _reconstruct_global_shutter(uv_gs, timestamps_s, frame_indices, camera,
+                                            config, median_depth_m)
+    if isinstance(found, str):
+        return found
+    tracked = np.asarray(uv_px, dtype=np.float64)[-1]
+    others = np.setdiff1d(np.arange(tracked.shape[0]), found.track_index)
+    return replace(found, uv_px=tracked[found.track_index].copy(),
+                   uv_other_px=tracked[others].copy())
+
+
+def _reconstruct_global_shutter(uv_px: np.ndarray, timestamps_s: np.ndarray,
+                                frame_indices: np.ndarray, camera: CameraModel,
+                                config: MultiViewStartConfig, median_depth_m: float
+                                ) -> MultiViewStart | str:
+    """:func:`reconstruct` of tracks seen by a global shutter (arguments as there)."""
     n_views, n_tracks = uv_px.shape[:2]
     rays, _ = camera.unproject(uv_px.reshape(-1, 2))
     m = rays[:, :2].reshape(n_views, n_tracks, 2)
