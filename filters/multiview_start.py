@@ -190,30 +190,39 @@ class MultiViewStart:
         n = self.points_w.shape[0]
         return np.asarray(self.P[CAMERA_DIM:, :CAMERA_DIM].reshape(n, 3, CAMERA_DIM))
 
-    def filter_coordinates(self) -> FilterCoordinates:
+    def filter_coordinates(self, points: np.ndarray | None = None) -> FilterCoordinates:
         """The start as EKF state and covariance: XYZ points as they are, the others in
         inverse depth anchored at the first view's centre (``start_state``), the joint
-        covariance carried through the (block-diagonal) Jacobian of that change."""
+        covariance carried through the (block-diagonal) Jacobian of that change.
+
+        ``points`` (K,) indices into ``points_w``: only those points, in that order (the
+        rows of the others are not formed; the filter carries a few dozen of the
+        hundreds adjusted); None: all of them."""
         n = self.points_w.shape[0]
-        Y, J_y = inverse_depth_from_points(self.points_w, self.T_w_c[0, :3, 3])
-        kinds = tuple(FeatureKind.XYZ if k else FeatureKind.INVERSE_DEPTH for k in self.xyz)
+        chosen = np.arange(n) if points is None else np.asarray(points, dtype=np.intp)
+        Y, J_y = inverse_depth_from_points(self.points_w[chosen], self.T_w_c[0, :3, 3])
+        kinds = tuple(FeatureKind.XYZ if self.xyz[i] else FeatureKind.INVERSE_DEPTH
+                      for i in chosen)
         sizes = np.array([k.value for k in kinds], dtype=np.intp)
         dim = CAMERA_DIM + int(sizes.sum())
-        J = np.zeros((dim, CAMERA_DIM + 3 * n))
+        k = chosen.size
+        J = np.zeros((dim, CAMERA_DIM + 3 * k))
         J[:CAMERA_DIM, :CAMERA_DIM] = np.eye(CAMERA_DIM)
         x = np.zeros(dim)
         x[:CAMERA_DIM] = self.x_v
         row = CAMERA_DIM
-        for i, kind in enumerate(kinds):
-            col = CAMERA_DIM + 3 * i
+        for j, (i, kind) in enumerate(zip(chosen, kinds, strict=True)):
+            col = CAMERA_DIM + 3 * j
             if kind == FeatureKind.XYZ:
                 x[row:row + 3] = self.points_w[i]
                 J[row:row + 3, col:col + 3] = np.eye(3)
             else:
-                x[row:row + 6] = Y[i]
-                J[row:row + 6, col:col + 3] = J_y[i]
+                x[row:row + 6] = Y[j]
+                J[row:row + 6, col:col + 3] = J_y[j]
             row += kind.value
-        P = J @ self.P @ J.T
+        rows = np.concatenate([np.arange(CAMERA_DIM),
+                               (CAMERA_DIM + 3 * chosen[:, None] + np.arange(3)).ravel()])
+        P = J @ self.P[np.ix_(rows, rows)] @ J.T
         return FilterCoordinates(kinds, x, 0.5 * (P + P.T))
 
 

@@ -97,28 +97,21 @@ def start_store(start: MultiViewStart, gray: np.ndarray, camera: CameraModel,
                    for uv in start.uv_px]
     chosen = choose_points(start, n_max, (camera.width, camera.height),
                            np.array([a is not None for a in appearances], dtype=bool))
-    coords = start.filter_coordinates()
-    sizes = np.array([k.value for k in coords.kinds], dtype=np.intp)
-    offsets = CAMERA_DIM + np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.intp)
-    rows = [np.arange(CAMERA_DIM)]
+    coords = start.filter_coordinates(chosen)  # the chosen points, in that order
     capacity = CAMERA_DIM + 6 * config.map.max_features + 16
     state = FilterState(coords.x[:CAMERA_DIM], np.eye(CAMERA_DIM), capacity=capacity,
                         first_feature_id=first_feature_id)
     store = FeatureStore(state, delayed)
-    for i in chosen:
+    row = CAMERA_DIM
+    for i, kind in zip(chosen, coords.kinds, strict=True):
         appearance = appearances[i]
         assert appearance is not None
-        kind = coords.kinds[i]
         k = kind.value
-        start_row = int(offsets[i])
-        block = np.arange(start_row, start_row + k)
-        store.add(kind, coords.x[block], np.zeros((k, CAMERA_DIM)), np.eye(k), np.eye(k),
-                  appearance, start.uv_px[i], frame_no)
-        rows.append(block)
-    idx = np.concatenate(rows)
+        store.add(kind, coords.x[row:row + k], np.zeros((k, CAMERA_DIM)), np.eye(k),
+                  np.eye(k), appearance, start.uv_px[i], frame_no)
+        row += k
     # P is the identity now (unit blocks, no cross terms): x -> x0 + L z sets P = L L^T
-    state.apply_change_of_coordinates(coords.x[idx],
-                                      _square_root(coords.P[np.ix_(idx, idx)]))
+    state.apply_change_of_coordinates(coords.x, _square_root(coords.P))
     if not np.allclose(T_w_ref, np.eye(4)):
         store.change_frame(Sim3(1.0, T_w_ref[:3, :3], T_w_ref[:3, 3]))
     return store
