@@ -265,7 +265,10 @@ class Frontend:
         if health == TrackingState.LOST and self.store is not None:
             self._lose(timestamp_s, frame_index, blind=not informative)
         if self.relocaliser is not None:
-            self.relocaliser.observe(gray, estimate)
+            # a map pending a multi-view start is provisional (the reconstruction replaces
+            # it and its frames' poses): none of its frames becomes a keyframe
+            if self._multiview is None:
+                self.relocaliser.observe(gray, estimate)
             self._change_frame()
         return estimate
 

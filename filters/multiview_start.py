@@ -89,7 +89,7 @@ FEW_POINTS_AFTER_BA = "few points after bundle adjustment"
 class MultiViewStartConfig:
     """The multi-view start (the ``frontend.multiview_start`` section)."""
 
-    enabled: bool = setting(False, doc="start a targetless map from a multi-view "
+    enabled: bool = setting(True, doc="start a targetless map from a multi-view "
                                        "reconstruction (multiview_start)")
     max_wait_s: float = setting(
         2.0, low=0.0, high=60.0,

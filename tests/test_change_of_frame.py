@@ -135,16 +135,17 @@ def test_a_bad_frame_change_is_refused() -> None:
 
 class OffersOnce:
     """A map that holds nothing to relocalise against and asks for one change of frame
-    after ``at_frame`` observed frames (the relocalisation contract's
-    ``take_frame_change``)."""
+    after ``at_frame`` processed frames (the relocalisation contract's
+    ``take_frame_change``, which the front end calls after every frame; ``observe`` is
+    not called while a multi-view start is pending)."""
 
     def __init__(self, change: Sim3, at_frame: int) -> None:
         self.change: Sim3 | None = change
         self.at_frame = at_frame
-        self.observed = 0
+        self.processed = 0
 
     def observe(self, gray: np.ndarray, estimate: object) -> None:
-        self.observed += 1
+        pass
 
     def can_relocalise(self) -> bool:
         return False
@@ -153,7 +154,8 @@ class OffersOnce:
         return None
 
     def take_frame_change(self) -> Sim3 | None:
-        if self.observed < self.at_frame:
+        self.processed += 1
+        if self.processed < self.at_frame:
             return None
         change, self.change = self.change, None
         return change

@@ -174,6 +174,14 @@ def test_per_feature_noise_reaches_the_state_and_the_gates(smooth: InMemorySeque
                                * np.eye(2), rtol=1e-9, atol=1e-12)
 
 
+def _single_frame_start(config: FrontendConfig) -> FrontendConfig:
+    """``config`` with the single-frame start only: a multi-view start flags the frame on
+    which it replaces the first map as a re-initialisation, which the tests that count
+    the restarts after a loss would count with them."""
+    return dataclasses.replace(config, multiview_start=dataclasses.replace(
+        config.multiview_start, enabled=False))
+
+
 def _blindness_off(config: FrontendConfig) -> FrontendConfig:
     """``config`` without the frames-without-information checks (``health.py``): blank
     frames are then only bad frames, lost after ``frames_to_lose`` (those checks are
@@ -319,7 +327,9 @@ def test_frame_index_is_only_a_label(disturbance: InMemorySequence,
     with threadpool_limits(limits=1):  # as run_frontend: the same sums in the same order
         estimates = [fe.process(f.gray, f.timestamp_s, label)
                      for f, label in zip(frames, holes)]
-    b = np.array([e.T_w_c[:3, 3] for e in estimates])
+    # the frames before a multi-view start get its poses, as run_frontend gives them
+    b = np.array([fe.start_poses.get(label, e.T_w_c)[:3, 3]
+                  for e, label in zip(estimates, holes)])
     np.testing.assert_array_equal(a, b)
     assert [e.frame_index for e in estimates] == holes and fe.n_processed == len(frames)
 
@@ -477,7 +487,7 @@ def test_lost_in_an_unmapped_place_starts_a_new_map_after_its_queries(
     starts it, with the same states."""
     frames = smooth.frames
     blank = np.full_like(frames[0].gray, 128)
-    config = dataclasses.replace(_blindness_off(FrontendConfig()),
+    config = dataclasses.replace(_single_frame_start(_blindness_off(FrontendConfig())),
                                  relocalisation=RelocalisationConfig(queries=queries))
 
     def run(relocaliser: NeverRecognises | None) -> tuple[Frontend, list[Estimate]]:
@@ -519,7 +529,7 @@ def test_an_empty_map_is_not_waited_for(smooth: InMemorySequence) -> None:
     blank = np.full_like(frames[0].gray, 128)
 
     def run(relocaliser: NeverRecognises | None) -> tuple[Frontend, list[Estimate]]:
-        fe = Frontend(smooth.camera, _blindness_off(FrontendConfig()),
+        fe = Frontend(smooth.camera, _single_frame_start(_blindness_off(FrontendConfig())),
                       relocaliser=relocaliser)
         out = [fe.process(blank if 40 <= f.index < 70 else f.gray, f.timestamp_s, f.index)
                for f in frames[:70]]

@@ -127,8 +127,9 @@ def test_the_live_stream_of_an_inline_map_is_causal_and_reproduced_offline() -> 
         assert pose.keyframe_frame in sent
         assert pose.keyframe_frame <= est.frame_index
         assert pose.keyframe_stamp_s is not None and pose.keyframe_stamp_s <= est.timestamp
-    # an inline map answers within the frame: the live stream is the offline one
-    offline = causal_optimised_poses(run.estimates, updates)
+    # an inline map answers within the frame: the live stream is the offline one, from
+    # the estimates as published (before a multi-view start replaced the first frames')
+    offline = causal_optimised_poses(run.as_published(), updates)
     assert [p.source for p in offline] == [p.source for p in live]
     assert all(np.allclose(a.T_w_c, b.T_w_c) for a, b in zip(offline, live))
     assert any(p.source == "local_ba" for p in live)

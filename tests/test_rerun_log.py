@@ -86,10 +86,14 @@ def test_offline_run_recording(tmp_path: Path) -> None:
     recorder = OfflineRecorder(str(path), seq.camera, map_every=4)
     run = run_frontend(seq, FrontendConfig(), progress=False, on_estimate=recorder)
     out = recorder.finish(seq.groundtruth)
-    started = [e for e in run.estimates if e.n_features_in_state > 0]
+    # the recording holds each frame's pose as it was published (a multi-view start's
+    # reconstruction replaces the first frames' poses in the run afterwards)
+    started = [e for e in run.as_published() if e.n_features_in_state > 0]
     assert len(started) >= 20 and out["aligned"]
+    published = Trajectory.from_poses(np.array([e.timestamp for e in started]),
+                                      np.stack([e.T_w_c for e in started]))
     assert out["ate_rmse_m"] == pytest.approx(
-        evaluate(seq.groundtruth, run.trajectory, align="sim3").ate_rmse_m)
+        evaluate(seq.groundtruth, published, align="sim3").ate_rmse_m)
 
     rows = rows_by_entity(path)
     n = len(started)

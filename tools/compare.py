@@ -122,7 +122,10 @@ def compare_run(run: Any, groundtruth: Trajectory | None, backend: BackendConfig
             entry.update(_evaluate(groundtruth, traj))
             result[method] = entry
             continue
-        smoothed = smooth_estimates(estimates, run.camera, backend, method)
+        # the frames before a multi-view start carry the features of the provisional
+        # map it replaced (never seen again): no keyframe of the smoother among them
+        smoothed = smooth_estimates(_keyframe_candidates(run, estimates), run.camera,
+                                    backend, method)
         timing = smoothed.timing.summary()
         entry.update(_evaluate(groundtruth, _trajectory(
             stamps, corrected_poses(estimates, smoothed))))
@@ -190,12 +193,21 @@ def causal_isam2_updates(estimates: Sequence[Any], camera: Any, backend: Backend
     return updates, ms
 
 
+def _keyframe_candidates(run: Any, estimates: list[Any]) -> list[Any]:
+    """The estimates a smoother may take keyframes from: not the frames before a
+    multi-view start, which carry the features of the provisional map it replaced
+    (never seen again) under the reconstruction's poses."""
+    skip: set[int] = getattr(run, "reconstructed_frames", set())
+    return [e for e in estimates if e.frame_index not in skip]
+
+
 def _live_isam2(run: Any, estimates: list[Any], stamps: np.ndarray, backend: BackendConfig,
                 entry: dict[str, Any], n_frames: int) -> Trajectory:
     """Every frame's causal iSAM2 pose (:func:`causal_isam2_updates`). Fills ``entry``."""
     from monoslam.backends.mapping.optimised import causal_optimised_poses
 
-    updates, ms = causal_isam2_updates(estimates, run.camera, backend)
+    updates, ms = causal_isam2_updates(_keyframe_candidates(run, estimates), run.camera,
+                                       backend)
     total = float(sum(ms))
     entry.update(keyframes=len(ms), backend_ms_total=total,
                  backend_update_ms_median=float(np.median(ms)) if ms else None,
@@ -231,9 +243,13 @@ def _map_method(run: Any, estimates: list[Any], stamps: np.ndarray, method: str,
     if method == "live_optimised":
         from monoslam.backends.mapping.optimised import causal_optimised_poses
 
-        live = causal_optimised_poses(estimates, getattr(run, "map_updates", None) or [],
+        # as published (the frames before a multi-view start had the provisional map's
+        # pose then), as the run's summary scores it (offline.live_optimised_trajectory)
+        published = [e for e in run.as_published() if e.n_features_in_state > 0]
+        live = causal_optimised_poses(published, getattr(run, "map_updates", None) or [],
                                       changes)
-        return _trajectory(stamps, np.stack([p.T_w_c for p in live]))
+        return _trajectory(np.array([e.timestamp for e in published]),
+                           np.stack([p.T_w_c for p in live]))
     t0 = time.perf_counter()
     poses, error, n_points = bundle_adjusted_poses(estimates, arrays, run.camera, backend,
                                                    changes)

@@ -58,6 +58,9 @@ class OfflineRun:
             (``frontend.multiview_start``).
         reconstructed_frames: labels of the frames before such a start, whose Estimates
             were replaced by the reconstruction's poses (:func:`apply_start_poses`).
+        published: the Estimates so replaced as the front end gave them at their frame
+            (by position in ``estimates``), for what a live user got
+            (:meth:`as_published`).
         map_updates: the keyframe map's optimised keyframe poses in the order it made
             them (``backends/mapping/optimised.KeyframeUpdate``), for the causal optimised
             poses (:func:`live_optimised_trajectory`).
@@ -78,12 +81,19 @@ class OfflineRun:
     klt_recoveries: int = 0
     multiview_starts: int = 0
     reconstructed_frames: set[int] = field(default_factory=set)
+    published: dict[int, Estimate] = field(default_factory=dict)
 
     def started(self) -> list[Estimate]:
         """The Estimates of frames with a pose: a map was running (not waiting for a
         target), or a multi-view start reconstructed them."""
         return [e for e in self.estimates
                 if e.n_features_in_state > 0 or e.frame_index in self.reconstructed_frames]
+
+    def as_published(self) -> list[Estimate]:
+        """One Estimate per processed frame as the front end gave it at that frame: the
+        frames before a multi-view start keep the pose they were published with (the
+        single-frame map's), not the reconstruction's that replaced it afterwards."""
+        return [self.published.get(i, e) for i, e in enumerate(self.estimates)]
 
     @property
     def trajectory(self) -> Trajectory:
@@ -178,6 +188,7 @@ def apply_start_poses(run: OfflineRun, start_poses: dict[int, np.ndarray]) -> No
         T_w_c = start_poses.get(int(e.frame_index))
         if T_w_c is None:
             continue
+        run.published.setdefault(i, e)
         run.estimates[i] = dataclasses.replace(e, T_w_c=np.array(T_w_c, dtype=np.float64),
                                                state=TrackingState.TRACKING)
         run.reconstructed_frames.add(int(e.frame_index))
@@ -266,7 +277,9 @@ def live_optimised_trajectory(run: OfflineRun) -> Trajectory | None:
         return None
     from monoslam.backends.mapping.optimised import causal_optimised_poses
 
-    started = run.started()
+    # as published: a frame before a multi-view start had the single-frame map's pose
+    # then (the reconstruction's came later); frames without a map then have none
+    started = [e for e in run.as_published() if e.n_features_in_state > 0]
     if not started:
         return None
     kmap = run.keyframe_map or {}
