@@ -185,6 +185,8 @@ class Frontend:
         self._at_rest_since: int | None = None  # targetless map started on this frame
         self._multiview: MultiViewInitialiser | None = None  # a multi-view start pending
         self._multiview_poses: dict[int, np.ndarray] = {}  # label -> T_w_c while pending
+        # (reinitialised, relocalised) of frames the map did not see (_observe)
+        self._unobserved_restart = (False, False)
 
     def _drop_map(self) -> None:
         """No filter until a later frame starts one (reset, or tracking lost)."""
@@ -265,12 +267,28 @@ class Frontend:
         if health == TrackingState.LOST and self.store is not None:
             self._lose(timestamp_s, frame_index, blind=not informative)
         if self.relocaliser is not None:
-            # a map pending a multi-view start is provisional (the reconstruction replaces
-            # it and its frames' poses): none of its frames becomes a keyframe
-            if self._multiview is None:
-                self.relocaliser.observe(gray, estimate)
+            self._observe(gray, estimate)
             self._change_frame()
         return estimate
+
+    def _observe(self, gray: np.ndarray, estimate: Estimate) -> None:
+        """Hand the frame to the map. A map pending a multi-view start is provisional
+        (the reconstruction replaces it and its frames' poses): none of its frames
+        becomes a keyframe. A restart flagged meanwhile (the provisional map's own start)
+        is carried to the next frame the map sees, so that the map still learns of a new
+        map when the start expires and the provisional map goes on."""
+        assert self.relocaliser is not None
+        if self._multiview is not None:
+            self._unobserved_restart = (self._unobserved_restart[0] or estimate.reinitialised,
+                                        self._unobserved_restart[1] or estimate.relocalised)
+            return
+        reinitialised, relocalised = self._unobserved_restart
+        if reinitialised or relocalised:
+            estimate = dataclasses.replace(
+                estimate, reinitialised=estimate.reinitialised or reinitialised,
+                relocalised=estimate.relocalised or relocalised)
+            self._unobserved_restart = (False, False)
+        self.relocaliser.observe(gray, estimate)
 
     def _change_frame(self) -> None:
         """The map re-anchored the filter (``relocalisation.py``): the whole state, the
@@ -282,6 +300,8 @@ class Frontend:
         if self.store is not None:
             self.store.change_frame(change)
         self._last_T_w_c = transform_pose(change, self._last_T_w_c)
+        self._multiview_poses = {label: transform_pose(change, T)
+                                 for label, T in self._multiview_poses.items()}
         self.n_frame_changes += 1
 
     def _lose(self, timestamp_s: float, frame_index: int, blind: bool = False) -> None:

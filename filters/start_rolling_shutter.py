@@ -5,8 +5,8 @@ a global shutter: every pixel of a view is seen by one camera pose. With a rolli
 shutter (``CameraModel.rolling_shutter_readout_s`` = T > 0) row v of view k was exposed
 at t_k + t(v), t(v) = (v - (H - 1) / 2) T / H (``rolling_shutter.row_times_s``), by the
 camera moved on from its pose at t_k; a hand-held camera turning at 1 rad/s with a 20 ms
-readout shifts the top and bottom rows by 5 px of a 500 px focal length against each
-other, which the global-shutter reconstruction absorbs as wrong depths and poses.
+readout shifts the top row against the bottom one by 10 px at a 500 px focal length, which
+the global-shutter reconstruction absorbs as wrong depths and poses.
 
 The correction (:func:`corrected_pixels`) takes a reconstruction of the same tracks and
 moves every observation to where the global-shutter camera of its view, the pose at
@@ -42,7 +42,10 @@ def view_velocities(T_w_c: np.ndarray, timestamps_s: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Velocities of F >= 2 views (F, 4, 4) T_w_c at times (F,) s, by central differences
     (one-sided at the first and last view): v_w (F, 3) in the world, and omega_c (F, 3)
-    rad/s in each view's own camera frame."""
+    rad/s in each view's own camera frame. Raises ValueError unless the times
+    increase."""
+    if not np.all(np.diff(timestamps_s) > 0):
+        raise ValueError("view velocities: the views' times must increase")
     n = T_w_c.shape[0]
     k = np.arange(n)
     prev, nxt = np.maximum(k - 1, 0), np.minimum(k + 1, n - 1)

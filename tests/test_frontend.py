@@ -545,3 +545,45 @@ def test_an_empty_map_is_not_waited_for(smooth: InMemorySequence) -> None:
     assert restarts[:2] == [0, 50]
     assert [e.state for e in with_map] == [e.state for e in without]
     assert fake.queries == [] and fe_map.n_reinitialisations == fe_none.n_reinitialisations
+
+
+class RecordsObserved(EmptyMap):
+    """An empty map that keeps the estimates the front end hands it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: list[Estimate] = []
+
+    def observe(self, gray: np.ndarray, estimate: object) -> None:
+        assert isinstance(estimate, Estimate)
+        self.seen.append(estimate)
+
+
+@pytest.mark.parametrize("max_wait_s", [0.0, 10.0])
+def test_the_map_learns_of_every_new_map_around_a_multi_view_start(
+        smooth: InMemorySequence, max_wait_s: float) -> None:
+    """While a multi-view start is pending the map is not handed the provisional map's
+    frames; the restart of that map (the first start, the new map after a loss) reaches
+    the map with the next frame it is handed, whether the start completes (its own frame
+    is a restart) or expires at once (``max_wait_s`` 0: the provisional map goes on)."""
+    frames = smooth.frames
+    blank = np.full_like(frames[0].gray, 128)
+    base = _blindness_off(FrontendConfig())
+    config = dataclasses.replace(base, multiview_start=dataclasses.replace(
+        base.multiview_start, max_wait_s=max_wait_s))
+    fake = RecordsObserved()
+    fe = Frontend(smooth.camera, config, relocaliser=fake)
+    out = [fe.process(blank if 40 <= f.index < 70 else f.gray, f.timestamp_s, f.index)
+           for f in frames[:110]]
+    restarts = [e.frame_index for e in out if e.reinitialised]
+    assert fe.n_reinitialisations >= 1 and len(restarts) >= 2
+    seen = [e.frame_index for e in fake.seen]
+    # every restart of the run reaches the map: on its frame, or on the next one it sees
+    for frame in restarts:
+        following = [e for e in fake.seen if e.frame_index >= frame]
+        assert following and following[0].reinitialised, (frame, seen[:5])
+    if max_wait_s == 0.0:  # expired on the frame after each start: one frame unseen
+        assert fe.n_multiview_starts == 0
+        assert set(range(110)) - set(seen) == {r for r in restarts}
+    else:  # completed: the provisional map's frames were not handed over
+        assert fe.n_multiview_starts >= 2 and len(seen) < 110 - 2 * 5

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 from monoslam.filters.camera import CameraModel
 from monoslam.filters.geometry import quat_to_rotmat, rotvec_to_quat
 from monoslam.filters.multiview_start import MultiViewStart, MultiViewStartConfig, reconstruct
@@ -24,6 +25,9 @@ ROLLING = CameraModel(640, 480, 500.0, 500.0, 319.5, 239.5, "radtan",
                       (-0.25, 0.07, 0.001, -0.0015), rolling_shutter_readout_s=0.02)
 GLOBAL = dataclasses.replace(ROLLING, rolling_shutter_readout_s=0.0)
 OMEGA_C = np.array([0.3, 1.0, 0.1])  # rad/s, constant in the camera frame
+# the first view's orientation: with it the world-frame rate R0 omega_c differs from the
+# camera-frame one, so a velocity in the wrong frame shows
+R0 = quat_to_rotmat(rotvec_to_quat(np.array([0.2, -0.3, 0.1])))
 V_W = np.array([0.3, 0.05, 0.1])  # m/s
 FPS = 30.0
 N_VIEWS = 12
@@ -33,7 +37,7 @@ def pose_at(t_s: np.ndarray) -> np.ndarray:
     """(N, 4, 4) T_w_c of the constant-velocity path at times (N,) s."""
     t_s = np.atleast_1d(t_s)
     T = np.tile(np.eye(4), (t_s.size, 1, 1))
-    T[:, :3, :3] = quat_to_rotmat(rotvec_to_quat(OMEGA_C[None] * t_s[:, None]))
+    T[:, :3, :3] = R0 @ quat_to_rotmat(rotvec_to_quat(OMEGA_C[None] * t_s[:, None]))
     T[:, :3, 3] = V_W[None] * t_s[:, None]
     return T
 
@@ -46,7 +50,7 @@ def project_at(T_w_c: np.ndarray, points_w: np.ndarray) -> np.ndarray:
 
 def observe() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rolling-shutter pixels (F, K, 2), global-shutter pixels (F, K, 2) and view times."""
-    points = scene_points(np.random.default_rng(0), 300)
+    points = scene_points(np.random.default_rng(0), 300) @ R0.T  # in front of view 0
     times = np.arange(N_VIEWS) / FPS
     row_s = ROLLING.rolling_shutter_readout_s / ROLLING.height
     rolling = np.empty((N_VIEWS, points.shape[0], 2))
@@ -67,6 +71,9 @@ def test_velocities_of_a_constant_velocity_path_are_exact() -> None:
     v_w, omega_c = view_velocities(pose_at(times), times)
     np.testing.assert_allclose(v_w, np.broadcast_to(V_W, v_w.shape), atol=1e-12)
     np.testing.assert_allclose(omega_c, np.broadcast_to(OMEGA_C, omega_c.shape), atol=1e-9)
+    assert np.linalg.norm(R0 @ OMEGA_C - OMEGA_C) > 0.1  # the frames differ
+    with pytest.raises(ValueError, match="increase"):
+        view_velocities(pose_at(times), np.zeros(N_VIEWS))
 
 
 def test_correction_with_the_true_poses_gives_the_global_shutter_pixels() -> None:
@@ -85,7 +92,7 @@ def test_correction_with_the_true_poses_gives_the_global_shutter_pixels() -> Non
 def _errors(start: MultiViewStart, times: np.ndarray) -> tuple[float, float]:
     """Largest rotation error (deg) over the views, and the angle (deg) between the
     estimated and true direction of the last view's centre (the scale is free)."""
-    truth = pose_at(times)
+    truth = np.linalg.inv(pose_at(times[:1])) @ pose_at(times)  # the first view's world
     cos = (np.einsum("kij,kij->k", start.T_w_c[:, :3, :3], truth[:, :3, :3]) - 1.0) / 2.0
     rot_deg = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).max())
     a, b = start.T_w_c[-1, :3, 3], truth[-1, :3, 3]
