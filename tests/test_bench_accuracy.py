@@ -42,9 +42,11 @@ def test_rendered_suite_runs_every_sequence_and_seed(suite: list) -> None:
         ates = sorted(r["ate_percent_of_path"] for r in runs)
         assert p["failures"] == 0 and p["runs"] == 2
         assert p["worst_ate"] == ates[-1] and p["median_ate"] == pytest.approx(sum(ates) / 2)
-        # 40 frames of a slow hand-held start, single-frame start (the default): worst
-        # 12.3 % (clean) and 4.7 % (realistic) measured; 2x that
-        assert p["worst_ate"] < 25.0
+        # 40 frames of a slow hand-held start from the multi-view start (the default):
+        # worst 0.30 % (clean) and 1.03 % (realistic) measured, 2x that (the single-frame
+        # start gives 12.3 % and 5.0 %)
+        bound = 0.6 if "clean" in p["sequence"] else 2.1
+        assert p["worst_ate"] < bound, p
         assert p["min_tracked"] >= 0.9 and p["reinitialisations"] == 0
     # the overall line: median over the sequences' medians, worst over all runs
     medians = sorted(p["median_ate"] for p in result["sequences"])
