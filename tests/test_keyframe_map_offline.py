@@ -236,8 +236,9 @@ def test_a_new_map_that_recognises_the_old_one_is_merged_into_it(
 
     base = FrontendConfig()
     # a kidnap: the filter lost in the dark is not resumed (health.resume_after_dark).
-    # The single-frame start: with the multi-view start the new map's keyframes (from
-    # its start on frame 80) do not recognise the old map here (no merge), an open issue
+    # The single-frame start: with the multi-view start the new map's keyframes begin at
+    # its start on frame 80, and the revisit (frames 75-120) holds one keyframe fewer than
+    # the two agreeing anchors of a merge need here (no merge; README, known limitations)
     frontend = dataclasses.replace(
         base, relocalisation=RelocalisationConfig(timeout_s=0.0),
         health=dataclasses.replace(base.health, resume_after_dark=False),
