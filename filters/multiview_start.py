@@ -328,7 +328,7 @@ def reconstruct(uv_px: np.ndarray, timestamps_s: np.ndarray, frame_indices: np.n
         return found
     for _ in range(config.rolling_shutter_passes):
         if isinstance(found, str):
-            return found
+            break
         uv_gs = corrected_pixels(uv_px, found.T_w_c, np.asarray(timestamps_s), camera)
         found = _reconstruct_global_shutter(uv_gs, timestamps_s, frame_indices, camera,
                                             config, median_depth_m)

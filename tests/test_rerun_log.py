@@ -88,7 +88,7 @@ def test_offline_run_recording(tmp_path: Path) -> None:
     out = recorder.finish(seq.groundtruth)
     # the recording holds each frame's pose as it was published (a multi-view start's
     # reconstruction replaces the first frames' poses in the run afterwards)
-    started = [e for e in run.as_published() if e.n_features_in_state > 0]
+    started = run.started_as_published()
     assert len(started) >= 20 and out["aligned"]
     published = Trajectory.from_poses(np.array([e.timestamp for e in started]),
                                       np.stack([e.T_w_c for e in started]))

@@ -245,7 +245,7 @@ def _map_method(run: Any, estimates: list[Any], stamps: np.ndarray, method: str,
 
         # as published (the frames before a multi-view start had the provisional map's
         # pose then), as the run's summary scores it (offline.live_optimised_trajectory)
-        published = [e for e in run.as_published() if e.n_features_in_state > 0]
+        published = run.started_as_published()
         live = causal_optimised_poses(published, getattr(run, "map_updates", None) or [],
                                       changes)
         return _trajectory(np.array([e.timestamp for e in published]),

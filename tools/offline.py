@@ -95,6 +95,11 @@ class OfflineRun:
         single-frame map's), not the reconstruction's that replaced it afterwards."""
         return [self.published.get(i, e) for i, e in enumerate(self.estimates)]
 
+    def started_as_published(self) -> list[Estimate]:
+        """The Estimates of frames that had a pose when they were published
+        (:meth:`as_published` with a map running): the causal stream a live user got."""
+        return [e for e in self.as_published() if e.n_features_in_state > 0]
+
     @property
     def trajectory(self) -> Trajectory:
         """Camera-to-world poses of the frames that were started (:meth:`started`)."""
@@ -278,8 +283,8 @@ def live_optimised_trajectory(run: OfflineRun) -> Trajectory | None:
     from monoslam.backends.mapping.optimised import causal_optimised_poses
 
     # as published: a frame before a multi-view start had the single-frame map's pose
-    # then (the reconstruction's came later); frames without a map then have none
-    started = [e for e in run.as_published() if e.n_features_in_state > 0]
+    # then (the reconstruction's came later)
+    started = run.started_as_published()
     if not started:
         return None
     kmap = run.keyframe_map or {}
