@@ -73,20 +73,6 @@ class BundleConfig:
 
 
 @dataclass(frozen=True)
-class Observations:
-    """Pixels of N points in F views: uv_px (F, N, 2) distorted pixels as seen, NaN where
-    not seen; seen (F, N) bool."""
-
-    uv_px: np.ndarray
-    seen: np.ndarray
-
-    def indices(self) -> tuple[np.ndarray, np.ndarray]:
-        """View and point index (K,) of every observation, view-major."""
-        f, i = np.nonzero(self.seen)
-        return f, i
-
-
-@dataclass(frozen=True)
 class BundleResult:
     """Adjusted views and points.
 
@@ -113,34 +99,37 @@ def exp_rotations(phi: np.ndarray) -> np.ndarray:
     return np.asarray(quat_to_rotmat(rotvec_to_quat(np.asarray(phi, dtype=np.float64))))
 
 
-def residuals_px(T_c_w: np.ndarray, points_w: np.ndarray, obs: Observations,
+def _project_all(T_c_w: np.ndarray, points_w: np.ndarray, camera: CameraModel
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """R p (F, N, 3), p_c (F, N, 3), pixels (F, N, 2) and d uv / d p_c (F, N, 2, 3) of
+    every point in every view."""
+    n_views, n_points = T_c_w.shape[0], points_w.shape[0]
+    Rp = points_w @ T_c_w[:, :3, :3].transpose(0, 2, 1)
+    p_c = Rp + T_c_w[:, None, :3, 3]
+    uv, duv_dpc = camera.project(p_c.reshape(-1, 3))
+    return (Rp, p_c, uv.reshape(n_views, n_points, 2),
+            duv_dpc.reshape(n_views, n_points, 2, 3))
+
+
+def residuals_px(T_c_w: np.ndarray, points_w: np.ndarray, uv_px: np.ndarray,
                  camera: CameraModel) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel residuals pi(p_c) - uv (K, 2) of every observation (``obs.indices`` order)
-    and the points' depths (K,) in the views that see them."""
-    f, i = obs.indices()
-    p_c = np.einsum("kij,kj->ki", T_c_w[f, :3, :3], points_w[i]) + T_c_w[f, :3, 3]
-    uv, _ = camera.project(p_c)
-    return uv - obs.uv_px[f, i], p_c[:, 2]
+    """Pixel residuals pi(p_c) - uv (F, N, 2) of the points (N, 3) in the views
+    T_c_w (F, 4, 4), seen at ``uv_px`` (F, N, 2), and the points' depths (F, N)."""
+    _, p_c, uv, _ = _project_all(T_c_w, points_w, camera)
+    return uv - uv_px, p_c[..., 2]
 
 
-def jacobians(T_c_w: np.ndarray, points_w: np.ndarray, obs: Observations,
+def jacobians(T_c_w: np.ndarray, points_w: np.ndarray, uv_px: np.ndarray,
               camera: CameraModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Residuals (K, 2) px and their Jacobians with respect to the observing view's pose
-    (K, 2, 6) (dtheta, dt) and to the point (K, 2, 3) (module docstring)."""
-    f, i = obs.indices()
-    R = T_c_w[f, :3, :3]
-    Rp = np.einsum("kij,kj->ki", R, points_w[i])
-    p_c = Rp + T_c_w[f, :3, 3]
-    uv, duv_dpc = camera.project(p_c)
-    dpc_dpose = np.zeros((f.size, 3, POSE_DIM))
-    # -[Rp]_x, vectorised
-    dpc_dpose[:, 0, 1], dpc_dpose[:, 0, 2] = Rp[:, 2], -Rp[:, 1]
-    dpc_dpose[:, 1, 0], dpc_dpose[:, 1, 2] = -Rp[:, 2], Rp[:, 0]
-    dpc_dpose[:, 2, 0], dpc_dpose[:, 2, 1] = Rp[:, 1], -Rp[:, 0]
-    dpc_dpose[:, :, 3:] = np.eye(3)
-    J_pose = duv_dpc @ dpc_dpose
-    J_point = duv_dpc @ R
-    return uv - obs.uv_px[f, i], J_pose, J_point
+    """Residuals (F, N, 2) px and their Jacobians with respect to the observing view's
+    pose (F, N, 2, 6) (dtheta, dt) and to the point (F, N, 2, 3) (module docstring)."""
+    Rp, _, uv, duv_dpc = _project_all(T_c_w, points_w, camera)
+    J_pose = np.empty(duv_dpc.shape[:3] + (POSE_DIM,))
+    # j (-[Rp]_x) = Rp x j for each row j of d uv / d p_c
+    J_pose[..., :3] = np.cross(Rp[:, :, None, :], duv_dpc)
+    J_pose[..., 3:] = duv_dpc
+    J_point = duv_dpc @ T_c_w[:, None, :3, :3]
+    return uv - uv_px, J_pose, J_point
 
 
 def update_poses(T_c_w: np.ndarray, delta: np.ndarray) -> np.ndarray:
@@ -173,33 +162,27 @@ class NormalEquations:
     b_p: np.ndarray
 
 
-def _sum_by(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """(n, ...) sums of ``values`` (K, ...) grouped by ``index`` (K,) in [0, n)."""
-    order = np.argsort(index, kind="stable")
-    uniq, starts = np.unique(index[order], return_index=True)
-    out = np.zeros((n,) + values.shape[1:])
-    if uniq.size:
-        out[uniq] = np.add.reduceat(values[order], starts, axis=0)
-    return out
-
-
 def normal_equations(r: np.ndarray, J_pose: np.ndarray, J_point: np.ndarray,
-                     obs: Observations, weights: np.ndarray, sigma_px: float
-                     ) -> NormalEquations:
-    """Blocks of the weighted normal equations; residuals and Jacobians (K, ...) in px,
-    weights (K,) (Huber), whitened by ``sigma_px``. View 0 is held fixed."""
-    f, i = obs.indices()
-    n_views, n_points = obs.seen.shape
+                     weights: np.ndarray, sigma_px: float) -> NormalEquations:
+    """Blocks of the weighted normal equations of residuals (F, N, 2) px with their
+    Jacobians (F, N, 2, 6) and (F, N, 2, 3), weights (F, N) (Huber), whitened by
+    ``sigma_px``. View 0 is held fixed."""
     s = weights / sigma_px**2
-    Jc_wt = (J_pose * s[:, None, None]).transpose(0, 2, 1)  # (K, 6, 2)
-    Jp_wt = (J_point * s[:, None, None]).transpose(0, 2, 1)  # (K, 3, 2)
-    U = _sum_by(f, Jc_wt @ J_pose, n_views)
-    V = _sum_by(i, Jp_wt @ J_point, n_points)
-    W = np.zeros((n_views, n_points, POSE_DIM, 3))
-    W[f, i] = Jc_wt @ J_point
-    b_c = _sum_by(f, (Jc_wt @ r[:, :, None])[:, :, 0], n_views)
-    b_p = _sum_by(i, (Jp_wt @ r[:, :, None])[:, :, 0], n_points)
-    return NormalEquations(U[1:], V, W[1:], b_c[1:], b_p)
+    Jc = J_pose[1:]
+    Jc_wt = Jc * s[1:, :, None, None]
+    Jp_wt = J_point * s[:, :, None, None]
+    n_free, n_points = Jc.shape[:2]
+    # sums over a view's points and a point's views as one matrix product each
+    Jc_rows = Jc.reshape(n_free, 2 * n_points, POSE_DIM)
+    Jc_wt_t = Jc_wt.reshape(n_free, 2 * n_points, POSE_DIM).transpose(0, 2, 1)
+    U = Jc_wt_t @ Jc_rows
+    b_c = (Jc_wt_t @ r[1:].reshape(n_free, 2 * n_points, 1))[..., 0]
+    Jp_rows = J_point.transpose(1, 0, 2, 3).reshape(n_points, -1, 3)
+    Jp_wt_t = Jp_wt.transpose(1, 0, 2, 3).reshape(n_points, -1, 3).transpose(0, 2, 1)
+    V = Jp_wt_t @ Jp_rows
+    b_p = (Jp_wt_t @ r.transpose(1, 0, 2).reshape(n_points, -1, 1))[..., 0]
+    W = Jc_wt.transpose(0, 1, 3, 2) @ J_point[1:]
+    return NormalEquations(U, V, W, b_c, b_p)
 
 
 def _flat_w(W: np.ndarray) -> np.ndarray:
@@ -229,57 +212,69 @@ def _solve_step(ne: NormalEquations, lam: float, G: np.ndarray, g_res: float,
     """LM step (dc (F', 6), dp (N, 3)) of the damped normal equations with the gauge
     prior gamma (g(x) - g0)^2 (Schur complement on the points)."""
     n_f = ne.U.shape[0]
-    V = ne.V + lam * np.einsum("nii->ni", ne.V)[:, :, None] * np.eye(3)
+    V = ne.V * (1.0 + lam * np.eye(3))
     V_inv = np.linalg.inv(V)
     U = _block_diag(ne.U)
     U += lam * np.diag(np.diag(U)) + gamma * np.outer(G, G)
     b_c = ne.b_c.reshape(-1) + gamma * G * g_res
     W = _flat_w(ne.W)
-    Y = _flat_w(np.einsum("fnij,njk->fnik", ne.W, V_inv))  # W V^-1
+    Y = _flat_w(ne.W @ V_inv)  # W V^-1
     S = U - Y @ W.T
     rhs = -(b_c - Y @ ne.b_p.reshape(-1))
     dc = np.linalg.solve(S, rhs)
-    dp = np.einsum("nij,nj->ni", V_inv, -ne.b_p - (W.T @ dc).reshape(-1, 3))
+    dp = (V_inv @ (-ne.b_p - (W.T @ dc).reshape(-1, 3))[:, :, None])[..., 0]
     return dc.reshape(n_f, POSE_DIM), dp
 
 
-def _huber_weights(r: np.ndarray, delta_px: float) -> np.ndarray:
-    norm = np.linalg.norm(r, axis=1)
+def _huber_weights(r: np.ndarray, delta_px: float | None) -> np.ndarray:
+    """Huber's weights rho'(|r|) / 2|r| (F, N) of residuals (F, N, 2); ones without a
+    threshold."""
+    norm = np.linalg.norm(r, axis=-1)
+    if delta_px is None:
+        return np.ones(norm.shape)
     return np.asarray(np.where(norm <= delta_px, 1.0, delta_px / np.maximum(norm, 1e-300)))
 
 
-def _levenberg_marquardt(T_c_w: np.ndarray, points_w: np.ndarray, obs: Observations,
+def _huber_cost(r: np.ndarray, delta_px: float | None) -> float:
+    """Sum of Huber's rho over residuals (F, N, 2): |r|^2 inside the threshold,
+    2 delta |r| - delta^2 outside (plain squares without a threshold)."""
+    norm2 = np.sum(r**2, axis=-1)
+    if delta_px is None:
+        return float(np.sum(norm2))
+    norm = np.sqrt(norm2)
+    return float(np.sum(np.where(norm <= delta_px, norm2, 2 * delta_px * norm - delta_px**2)))
+
+
+def _levenberg_marquardt(T_c_w: np.ndarray, points_w: np.ndarray, uv_px: np.ndarray,
                          camera: CameraModel, iterations: int, huber_px: float | None
                          ) -> tuple[np.ndarray, np.ndarray]:
     """``iterations`` LM iterations (Huber weights when ``huber_px`` is given), the
-    baseline held (module docstring)."""
+    baseline held (module docstring). Each trial step is linearised where it lands (the
+    projection gives its Jacobian with the pixels), so an accepted step's Jacobians are
+    the next iteration's."""
     g0, _ = _gauge_row(T_c_w)
 
-    def cost_of(T: np.ndarray, P: np.ndarray) -> float:
-        r, _ = residuals_px(T, P, obs, camera)
-        w = _huber_weights(r, huber_px) if huber_px is not None else np.ones(len(r))
-        norm = np.linalg.norm(r, axis=1)
-        # Huber's rho: r^2 inside, 2 delta |r| - delta^2 outside (weights w = rho' / 2|r|)
-        rho = np.where(w >= 1.0, norm**2, 2 * (huber_px or 0.0) * norm - (huber_px or 0.0) ** 2)
+    def cost_of(T: np.ndarray, r: np.ndarray) -> float:
         g, _ = _gauge_row(T)
-        return float(np.sum(rho)) + 1e6 * (g - g0) ** 2
+        return _huber_cost(r, huber_px) + 1e6 * (g - g0) ** 2
 
     lam = 1e-4
-    cost = cost_of(T_c_w, points_w)
+    r, J_pose, J_point = jacobians(T_c_w, points_w, uv_px, camera)
+    cost = cost_of(T_c_w, r)
     for _ in range(iterations):
-        r, J_pose, J_point = jacobians(T_c_w, points_w, obs, camera)
-        w = _huber_weights(r, huber_px) if huber_px is not None else np.ones(len(r))
-        ne = normal_equations(r, J_pose, J_point, obs, w, 1.0)
+        ne = normal_equations(r, J_pose, J_point, _huber_weights(r, huber_px), 1.0)
         g, G = _gauge_row(T_c_w)
         converged = False
         for _ in range(10):
             dc, dp = _solve_step(ne, lam, G, g - g0, 1e6)
             T_new = update_poses(T_c_w, np.vstack([np.zeros(POSE_DIM), dc]))
             P_new = points_w + dp
-            new_cost = cost_of(T_new, P_new)
+            lin_new = jacobians(T_new, P_new, uv_px, camera)
+            new_cost = cost_of(T_new, lin_new[0])
             if new_cost < cost:
                 converged = cost - new_cost < 1e-8 * cost
                 T_c_w, points_w, cost = T_new, P_new, new_cost
+                r, J_pose, J_point = lin_new
                 lam = max(lam / 3.0, 1e-9)
                 break
             lam *= 10.0
@@ -290,27 +285,23 @@ def _levenberg_marquardt(T_c_w: np.ndarray, points_w: np.ndarray, obs: Observati
     return T_c_w, points_w
 
 
-def bundle_adjust(T_c_w: np.ndarray, points_w: np.ndarray, obs: Observations,
+def bundle_adjust(T_c_w: np.ndarray, points_w: np.ndarray, uv_px: np.ndarray,
                   camera: CameraModel, config: BundleConfig) -> BundleResult:
-    """Adjust views 1..F-1 (T_c_w (F, 4, 4)) and points (N, 3) to the observations
-    (module docstring): robust iterations, outlier points dropped, plain iterations."""
-    T, P = _levenberg_marquardt(T_c_w, points_w, obs, camera, config.robust_iterations,
+    """Adjust views 1..F-1 (T_c_w (F, 4, 4)) and points (N, 3) to their pixels in every
+    view, uv_px (F, N, 2) (module docstring): robust iterations, outlier points dropped,
+    plain iterations."""
+    T, P = _levenberg_marquardt(T_c_w, points_w, uv_px, camera, config.robust_iterations,
                                 config.huber_px)
-    r, z = residuals_px(T, P, obs, camera)
-    _, i = obs.indices()
-    e2 = np.sum(r**2, axis=1)
+    r, z = residuals_px(T, P, uv_px, camera)
+    e2 = np.sum(r**2, axis=-1)
     # robust scale of the residuals: |r|^2 / sigma^2 is chi2(2), whose median is 2 ln 2
     sigma2 = max(float(np.median(e2)) / (2 * np.log(2.0)), config.outlier_min_sigma_px**2)
-    views = obs.seen.sum(axis=0)
-    bound = np.array([chi2_quantile(1.0 - (1.0 - config.outlier_probability) / max(v, 1))
-                      for v in views])
-    bad = np.zeros(P.shape[0], dtype=bool)
-    np.logical_or.at(bad, i, (e2 / sigma2 > bound[i]) | (z <= 0))
-    kept = ~bad
-    obs_kept = Observations(obs.uv_px[:, kept], obs.seen[:, kept])
-    T, P = _levenberg_marquardt(T, P[kept], obs_kept, camera, config.iterations, None)
-    r, _ = residuals_px(T, P, obs_kept, camera)
-    n_res = 2 * r.shape[0]
+    n_views = uv_px.shape[0]
+    bound = chi2_quantile(1.0 - (1.0 - config.outlier_probability) / n_views)
+    kept = ~np.any((e2 / sigma2 > bound) | (z <= 0), axis=0)
+    T, P = _levenberg_marquardt(T, P[kept], uv_px[:, kept], camera, config.iterations, None)
+    r, _ = residuals_px(T, P, uv_px[:, kept], camera)
+    n_res = r.size
     n_par = POSE_DIM * (T.shape[0] - 1) + 3 * P.shape[0] - 1
     cost = float(np.sum(r**2))
     sigma = max(np.sqrt(cost / max(n_res - n_par, 1)), config.min_sigma_px)
@@ -339,18 +330,19 @@ class BundleCovariance:
         return np.asarray(blocks[idx, :, idx, :])
 
 
-def gauge_covariance(T_c_w: np.ndarray, points_w: np.ndarray, obs: Observations,
+def gauge_covariance(T_c_w: np.ndarray, points_w: np.ndarray, uv_px: np.ndarray,
                      camera: CameraModel, sigma_px: float) -> BundleCovariance:
-    """The covariance M^-1 - gamma w w^T of the module docstring at the estimate, for
-    pixel noise std ``sigma_px``."""
-    r, J_pose, J_point = jacobians(T_c_w, points_w, obs, camera)
-    ne = normal_equations(r, J_pose, J_point, obs, np.ones(len(r)), sigma_px)
+    """The covariance M^-1 - gamma w w^T of the module docstring at the estimate
+    (views T_c_w (F, 4, 4), points (N, 3) seen at uv_px (F, N, 2)), for pixel noise std
+    ``sigma_px``."""
+    r, J_pose, J_point = jacobians(T_c_w, points_w, uv_px, camera)
+    ne = normal_equations(r, J_pose, J_point, np.ones(r.shape[:2]), sigma_px)
     _, G = _gauge_row(T_c_w)
     U = _block_diag(ne.U)
     gamma = float(np.trace(U)) / max(U.shape[0] * float(G @ G), 1e-300)
     V_inv = np.linalg.inv(ne.V)
     W = _flat_w(ne.W)
-    Y = _flat_w(np.einsum("fnij,njk->fnik", ne.W, V_inv))  # W V^-1
+    Y = _flat_w(ne.W @ V_inv)  # W V^-1
     S = U + gamma * np.outer(G, G) - Y @ W.T
     S_inv = np.linalg.inv(S)
     S_inv = 0.5 * (S_inv + S_inv.T)

@@ -341,17 +341,18 @@ class CameraModel:
         z = p_c[:, 2]
         inv_z = 1.0 / np.where(np.abs(z) < 1e-12, 1e-12, z)
         m = p_c[:, :2] * inv_z[:, None]
-        dm_dp = np.zeros((p_c.shape[0], 2, 3))
-        dm_dp[:, 0, 0] = inv_z
-        dm_dp[:, 1, 1] = inv_z
-        dm_dp[:, 0, 2] = -m[:, 0] * inv_z
-        dm_dp[:, 1, 2] = -m[:, 1] * inv_z
         md, dmd_dm = self.distort(m)
         uv = np.empty_like(md)
         uv[:, 0] = self.fx * md[:, 0] + self.cx
         uv[:, 1] = self.fy * md[:, 1] + self.cy
-        duv_dmd = np.array([[self.fx, 0.0], [0.0, self.fy]])
-        duv_dp = duv_dmd @ dmd_dm @ dm_dp
+        # diag(fx, fy) dmd_dm dm_dp, with dm_dp = [[1/z, 0, -x/z^2], [0, 1/z, -y/z^2]],
+        # written out: a stacked product of 2x2 and 2x3 matrices costs several times more
+        duv_dm = dmd_dm * np.array([self.fx, self.fy])[None, :, None]
+        duv_dp = np.empty((p_c.shape[0], 2, 3))
+        duv_dp[:, :, 0] = duv_dm[:, :, 0] * inv_z[:, None]
+        duv_dp[:, :, 1] = duv_dm[:, :, 1] * inv_z[:, None]
+        duv_dp[:, :, 2] = (duv_dm[:, :, 0] * (-m[:, 0] * inv_z)[:, None]
+                           + duv_dm[:, :, 1] * (-m[:, 1] * inv_z)[:, None])
         return uv, duv_dp
 
     def unproject(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

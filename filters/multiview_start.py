@@ -49,7 +49,7 @@ rule); the caller gives up after ``max_wait_s`` and starts as without this modul
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -59,7 +59,6 @@ from .bundle_adjustment import (
     BundleConfig,
     BundleCovariance,
     BundleResult,
-    Observations,
     bundle_adjust,
     gauge_covariance,
 )
@@ -279,8 +278,7 @@ def _adjust(T_c_w: np.ndarray, m: np.ndarray, uv_px: np.ndarray, inliers: np.nda
     idx = np.flatnonzero(ok & inliers & depth_ok & (parallax >= min_parallax))
     if idx.size < config.min_points:
         return None
-    obs = Observations(uv_px[:, idx], np.ones((n_views, idx.size), dtype=bool))
-    ba = bundle_adjust(T_c_w, points[idx], obs, camera, config.bundle)
+    ba = bundle_adjust(T_c_w, points[idx], uv_px[:, idx], camera, config.bundle)
     if int(ba.kept.sum()) < config.min_points:
         return None
     return idx[ba.kept], ba
@@ -300,6 +298,19 @@ def hypothesis_cost(ba: BundleResult, n_tracks: int, n_views: int, sigma_px: flo
     return ba.cost / sigma_px**2 + n_out * bound
 
 
+@dataclass(frozen=True)
+class _Adjusted:
+    """The chosen hypothesis after its adjustment, scaled to the convention: views
+    T_c_w (F, 4, 4), the adjustment's result and the tracks of its points (N,)."""
+
+    T_c_w: np.ndarray
+    points_w: np.ndarray
+    track_index: np.ndarray
+    ba: BundleResult
+    model: str
+    parallax_deg: float
+
+
 def reconstruct(uv_px: np.ndarray, timestamps_s: np.ndarray, frame_indices: np.ndarray,
                 camera: CameraModel, config: MultiViewStartConfig, median_depth_m: float
                 ) -> MultiViewStart | str:
@@ -309,10 +320,11 @@ def reconstruct(uv_px: np.ndarray, timestamps_s: np.ndarray, frame_indices: np.n
     With a rolling shutter the tracks are corrected to the global-shutter camera of
     each view and reconstructed again, ``rolling_shutter_passes`` times
     (``start_rolling_shutter``); when a pass fails, so does the start (the parallax a
-    rolling shutter fakes under rotation is gone from the corrected tracks).
-    The result's ``uv_px`` and ``uv_other_px`` are the tracked pixels all the same:
-    they are where the features' patches are in the image, and the filter's own
-    rolling-shutter model predicts them from the poses at the frames' timestamps.
+    rolling shutter fakes under rotation is gone from the corrected tracks). The
+    covariance is the last pass's, of the tracks it adjusted. The result's ``uv_px``
+    and ``uv_other_px`` are the tracked pixels all the same: they are where the
+    features' patches are in the image, and the filter's own rolling-shutter model
+    predicts them from the poses at the frames' timestamps.
 
     Args:
         uv_px: (F, K, 2) distorted pixels of K tracks in F >= 2 views, reference first.
@@ -322,29 +334,26 @@ def reconstruct(uv_px: np.ndarray, timestamps_s: np.ndarray, frame_indices: np.n
         config: settings.
         median_depth_m: the scale convention (module docstring), m.
     """
-    found = _reconstruct_global_shutter(uv_px, timestamps_s, frame_indices, camera, config,
-                                        median_depth_m)
-    if not camera.rolling_shutter:
-        return found
-    for _ in range(config.rolling_shutter_passes):
+    tracked = np.asarray(uv_px, dtype=np.float64)
+    stamps = np.asarray(timestamps_s, dtype=np.float64)
+    uv_fit = tracked
+    found = _adjust_views(uv_fit, camera, config, median_depth_m)
+    passes = config.rolling_shutter_passes if camera.rolling_shutter else 0
+    for _ in range(passes):
         if isinstance(found, str):
             break
-        uv_gs = corrected_pixels(uv_px, found.T_w_c, np.asarray(timestamps_s), camera)
-        found = _reconstruct_global_shutter(uv_gs, timestamps_s, frame_indices, camera,
-                                            config, median_depth_m)
+        uv_fit = corrected_pixels(tracked, invert_pose(found.T_c_w), stamps, camera)
+        found = _adjust_views(uv_fit, camera, config, median_depth_m)
     if isinstance(found, str):
         return found
-    tracked = np.asarray(uv_px, dtype=np.float64)[-1]
-    others = np.setdiff1d(np.arange(tracked.shape[0]), found.track_index)
-    return replace(found, uv_px=tracked[found.track_index].copy(),
-                   uv_other_px=tracked[others].copy())
+    return _start(found, uv_fit, tracked[-1], stamps, np.asarray(frame_indices), camera,
+                  config, median_depth_m)
 
 
-def _reconstruct_global_shutter(uv_px: np.ndarray, timestamps_s: np.ndarray,
-                                frame_indices: np.ndarray, camera: CameraModel,
-                                config: MultiViewStartConfig, median_depth_m: float
-                                ) -> MultiViewStart | str:
-    """:func:`reconstruct` of tracks seen by a global shutter (arguments as there)."""
+def _adjust_views(uv_px: np.ndarray, camera: CameraModel, config: MultiViewStartConfig,
+                  median_depth_m: float) -> _Adjusted | str:
+    """Steps 1-3 of the module docstring on tracks seen by a global shutter (uv_px
+    (F, K, 2)), scaled to the convention, or the failure."""
     n_views, n_tracks = uv_px.shape[:2]
     rays, _ = camera.unproject(uv_px.reshape(-1, 2))
     m = rays[:, :2].reshape(n_views, n_tracks, 2)
@@ -368,23 +377,31 @@ def _reconstruct_global_shutter(uv_px: np.ndarray, timestamps_s: np.ndarray,
     k = median_depth_m / float(np.median(depth_last))
     T = ba.T_c_w.copy()
     T[:, :3, 3] *= k
-    pts = ba.points_w * k
-    obs = Observations(uv_px[:, idx], np.ones((n_views, idx.size), dtype=bool))
-    cov = gauge_covariance(T, pts, obs, camera, ba.sigma_px)
+    return _Adjusted(T, ba.points_w * k, idx, ba, two_view.model,
+                     two_view.solutions[0].parallax_deg)
+
+
+def _start(adjusted: _Adjusted, uv_fit_px: np.ndarray, uv_last_px: np.ndarray,
+           timestamps_s: np.ndarray, frame_indices: np.ndarray, camera: CameraModel,
+           config: MultiViewStartConfig, median_depth_m: float) -> MultiViewStart:
+    """Step 4 of the module docstring: the covariance of the adjustment to the tracks
+    it fitted (uv_fit_px (F, K, 2)) and the start; ``uv_last_px`` (K, 2) the tracked
+    pixels of the last view."""
+    T, pts, idx, ba = adjusted.T_c_w, adjusted.points_w, adjusted.track_index, adjusted.ba
+    cov = gauge_covariance(T, pts, uv_fit_px[:, idx], camera, ba.sigma_px)
     # linear in XYZ: depth std along the last view's ray (Civera's index with cos a = 1)
     ray_w = pts - camera_centres_w(T[-1:])[0]
     dist = np.linalg.norm(ray_w, axis=1)
     u = ray_w / dist[:, None]
     sigma_d = np.sqrt(np.einsum("ni,nij,nj->n", u, cov.point_blocks(), u))
     x_v, P = _camera_and_points_covariance(T, cov, float(timestamps_s[-1] - timestamps_s[-2]))
+    others = np.setdiff1d(np.arange(uv_last_px.shape[0]), idx)
     return MultiViewStart(
-        frame_indices=np.asarray(frame_indices).copy(),
-        timestamps_s=np.asarray(timestamps_s, dtype=np.float64).copy(),
+        frame_indices=frame_indices.copy(), timestamps_s=timestamps_s.copy(),
         T_w_c=invert_pose(T), x_v=x_v, P=P, points_w=pts,
         xyz=sigma_d < config.max_depth_rel_sigma * dist, track_index=idx,
-        uv_px=uv_px[-1, idx].copy(),
-        uv_other_px=uv_px[-1, np.setdiff1d(np.arange(n_tracks), idx)].copy(),
-        model=two_view.model, parallax_deg=two_view.solutions[0].parallax_deg,
+        uv_px=uv_last_px[idx].copy(), uv_other_px=uv_last_px[others].copy(),
+        model=adjusted.model, parallax_deg=adjusted.parallax_deg,
         sigma_px=ba.sigma_px, rms_px=ba.rms_px, median_depth_m=median_depth_m)
 
 

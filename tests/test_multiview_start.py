@@ -17,7 +17,6 @@ from monoslam.filters.bundle_adjustment import (
     POSE_DIM,
     BundleConfig,
     BundleResult,
-    Observations,
     baseline_gauge,
     gauge_covariance,
     jacobians,
@@ -125,24 +124,23 @@ def test_bundle_jacobians_match_central_differences(camera: CameraModel) -> None
     T_w_c = view_path(4, *SIDEWAYS)
     uv, pts = observe(camera, T_w_c, scene_points(rng, 40), 0.0, rng)
     T_c_w = invert_pose(T_w_c)
-    obs = Observations(uv + 0.3, np.ones(uv.shape[:2], dtype=bool))
-    _, J_pose, J_point = jacobians(T_c_w, pts, obs, camera)
-    f, i = obs.indices()
+    seen = uv + 0.3
+    _, J_pose, J_point = jacobians(T_c_w, pts, seen, camera)
     for view in (1, 3):
         def residual_of_pose(d: np.ndarray, view: int = view) -> np.ndarray:
             delta = np.zeros((T_c_w.shape[0], POSE_DIM))
             delta[view] = d
-            return residuals_px(update_poses(T_c_w, delta), pts, obs, camera)[0][f == view]
+            return residuals_px(update_poses(T_c_w, delta), pts, seen, camera)[0][view]
         numeric = central_jacobian(residual_of_pose, np.zeros(POSE_DIM))
-        analytic = J_pose[f == view].reshape(-1, POSE_DIM)
+        analytic = J_pose[view].reshape(-1, POSE_DIM)
         assert np.allclose(analytic, numeric, atol=1e-5 * np.abs(numeric).max())
     for point in (0, 17):
         def residual_of_point(p: np.ndarray, point: int = point) -> np.ndarray:
             moved = pts.copy()
             moved[point] = p
-            return residuals_px(T_c_w, moved, obs, camera)[0][i == point]
+            return residuals_px(T_c_w, moved, seen, camera)[0][:, point]
         numeric = central_jacobian(residual_of_point, pts[point].copy())
-        analytic = J_point[i == point].reshape(-1, 3)
+        analytic = J_point[:, point].reshape(-1, 3)
         assert np.allclose(analytic, numeric, atol=1e-5 * np.abs(numeric).max())
 
 
@@ -185,17 +183,47 @@ def test_inverse_depth_coordinates_and_their_jacobian() -> None:
         assert np.allclose(J[k], numeric, atol=1e-7)
 
 
+def test_normal_equations_equal_the_sums_over_observations() -> None:
+    """The batched blocks against the straightforward sums, one observation at a time,
+    on random residuals, Jacobians and weights."""
+    rng = np.random.default_rng(11)
+    n_views, n_points = 4, 7
+    r = rng.normal(size=(n_views, n_points, 2))
+    J_pose = rng.normal(size=(n_views, n_points, 2, POSE_DIM))
+    J_point = rng.normal(size=(n_views, n_points, 2, 3))
+    w = rng.uniform(0.1, 1.0, size=(n_views, n_points))
+    sigma = 0.7
+    ne = normal_equations(r, J_pose, J_point, w, sigma)
+    U = np.zeros((n_views, POSE_DIM, POSE_DIM))
+    V = np.zeros((n_points, 3, 3))
+    W = np.zeros((n_views, n_points, POSE_DIM, 3))
+    b_c = np.zeros((n_views, POSE_DIM))
+    b_p = np.zeros((n_points, 3))
+    for f in range(n_views):
+        for i in range(n_points):
+            s = w[f, i] / sigma**2
+            U[f] += s * J_pose[f, i].T @ J_pose[f, i]
+            V[i] += s * J_point[f, i].T @ J_point[f, i]
+            W[f, i] = s * J_pose[f, i].T @ J_point[f, i]
+            b_c[f] += s * J_pose[f, i].T @ r[f, i]
+            b_p[i] += s * J_point[f, i].T @ r[f, i]
+    # view 0 is held fixed: its blocks are not among the unknowns
+    for got, want in ((ne.U, U[1:]), (ne.V, V), (ne.W, W[1:]), (ne.b_c, b_c[1:]),
+                      (ne.b_p, b_p)):
+        assert got.shape == want.shape
+        assert np.allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
 def test_gauge_covariance_is_the_bordered_system_inverse() -> None:
     rng = np.random.default_rng(7)
     T_w_c = view_path(4, *SIDEWAYS)
     uv, pts = observe(PINHOLE, T_w_c, scene_points(rng, 15), 0.0, rng)
     T_c_w = invert_pose(T_w_c)
-    obs = Observations(uv, np.ones(uv.shape[:2], dtype=bool))
     sigma = 0.5
-    cov = gauge_covariance(T_c_w, pts, obs, PINHOLE, sigma)
+    cov = gauge_covariance(T_c_w, pts, uv, PINHOLE, sigma)
     # dense information matrix of the free poses and the points, and the gauge row
-    r, J_pose, J_point = jacobians(T_c_w, pts, obs, PINHOLE)
-    ne = normal_equations(r, J_pose, J_point, obs, np.ones(len(r)), sigma)
+    r, J_pose, J_point = jacobians(T_c_w, pts, uv, PINHOLE)
+    ne = normal_equations(r, J_pose, J_point, np.ones(r.shape[:2]), sigma)
     n_c, n_p = 6 * ne.U.shape[0], 3 * ne.V.shape[0]
     A = np.zeros((n_c + n_p, n_c + n_p))
     for k in range(ne.U.shape[0]):
