@@ -74,7 +74,7 @@ def test_viewer_against_a_loopback_service(net: Net, tmp_path: Path) -> None:  #
         # (a first query that times out on a loaded machine is retried only after 5 s)
         assert wait_until(lambda: viewer.fetch_calibration("cam0", 2.0), 10.0)
         time.sleep(0.5)  # a new session's first samples can be lost (service/README.md)
-        publish_source(publisher, ListSource(30, fps=30.0), PacingOptions(rate_hz=60.0))
+        publish_source(publisher, ListSource(60, fps=30.0), PacingOptions(rate_hz=60.0))
 
         # poses travel with congestion control DROP: on a loaded machine zenoh may drop one
         # on its way to one subscriber and not the other, so each subscriber's drawing is
@@ -110,13 +110,16 @@ def test_viewer_against_a_loopback_service(net: Net, tmp_path: Path) -> None:  #
 
     counts = viewer.counts
     assert counts.cameras == ["cam0"] and counts.dropped == 0
-    assert counts.logged["map"] == len(maps) > 0 and counts.logged["annotated"] > 0
+    # maps travel with congestion control DROP too: the viewer's drawing is checked
+    # against what the viewer received, and both subscribers must have received some
+    assert counts.logged["map"] > 0 and len(maps) > 0 and counts.logged["annotated"] > 0
     rows = rows_by_entity(path)
     assert rows["/world/cam0/camera"] == counts.logged["pose"] >= 20
     assert rows["/plots/cam0/latency_ms/end_to_end"] == counts.logged["pose"]
-    assert rows["/world/cam0/map/xyz"] == len(maps)  # the map at its publish rate
-    # each map drawn in the image at its frame's pose (calibration from the publisher)
-    assert rows["/world/cam0/camera/image/features/predicted"] == len(maps)
+    assert rows["/world/cam0/map/xyz"] == counts.logged["map"]  # at its publish rate
+    # each map drawn in the image at its frame's pose (calibration from the publisher);
+    # a map whose pose this subscriber lost waits for it, undrawn
+    assert 0 < rows["/world/cam0/camera/image/features/predicted"] <= counts.logged["map"]
     assert rows["/world/cam0/camera/image"] == counts.logged["annotated"]
     assert rows["/plots/cam0/rates/fps_in"] == counts.logged["status"] > 0
     assert rows["/world/cam0/backend/keyframes"] == 1
