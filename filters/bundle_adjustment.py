@@ -39,6 +39,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .camera import CameraModel
 from .configuration import setting
@@ -124,12 +125,40 @@ def jacobians(T_c_w: np.ndarray, points_w: np.ndarray, uv_px: np.ndarray,
     """Residuals (F, N, 2) px and their Jacobians with respect to the observing view's
     pose (F, N, 2, 6) (dtheta, dt) and to the point (F, N, 2, 3) (module docstring)."""
     Rp, _, uv, duv_dpc = _project_all(T_c_w, points_w, camera)
+    return (uv - uv_px, *_jacobians_at(Rp, duv_dpc, T_c_w))
+
+
+def _jacobians_at(Rp: np.ndarray, duv_dpc: np.ndarray, T_c_w: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """J_pose (F, N, 2, 6) and J_point (F, N, 2, 3) from R p (F, N, 3) and
+    d uv / d p_c (F, N, 2, 3) (:func:`_project_all`) of the views T_c_w (F, 4, 4)."""
     J_pose = np.empty(duv_dpc.shape[:3] + (POSE_DIM,))
-    # j (-[Rp]_x) = Rp x j for each row j of d uv / d p_c
-    J_pose[..., :3] = np.cross(Rp[:, :, None, :], duv_dpc)
-    J_pose[..., 3:] = duv_dpc
-    J_point = duv_dpc @ T_c_w[:, None, :3, :3]
-    return uv - uv_px, J_pose, J_point
+    J_point = np.empty(duv_dpc.shape[:3] + (3,))
+    _jacobians_kernel(np.ascontiguousarray(Rp), np.ascontiguousarray(duv_dpc),
+                      np.ascontiguousarray(T_c_w[:, :3, :3]), J_pose, J_point)
+    return J_pose, J_point
+
+
+@njit(cache=True, nogil=True)
+def _jacobians_kernel(Rp: np.ndarray, duv: np.ndarray, R: np.ndarray, J_pose: np.ndarray,
+                      J_point: np.ndarray) -> None:
+    """Fills J_pose (F, N, 2, 6) and J_point (F, N, 2, 3): for each row j of
+    d uv / d p_c (F, N, 2, 3), j (-[Rp]_x) = Rp x j, j and j R (module docstring). A
+    compiled loop: as array operations the same products cost a dozen (F, N, 2, 3)
+    temporaries per LM step."""
+    for f in range(Rp.shape[0]):
+        for i in range(Rp.shape[1]):
+            x, y, z = Rp[f, i, 0], Rp[f, i, 1], Rp[f, i, 2]
+            for a in range(2):
+                d0, d1, d2 = duv[f, i, a, 0], duv[f, i, a, 1], duv[f, i, a, 2]
+                J_pose[f, i, a, 0] = y * d2 - z * d1
+                J_pose[f, i, a, 1] = z * d0 - x * d2
+                J_pose[f, i, a, 2] = x * d1 - y * d0
+                J_pose[f, i, a, 3] = d0
+                J_pose[f, i, a, 4] = d1
+                J_pose[f, i, a, 5] = d2
+                for k in range(3):
+                    J_point[f, i, a, k] = d0 * R[f, 0, k] + d1 * R[f, 1, k] + d2 * R[f, 2, k]
 
 
 def update_poses(T_c_w: np.ndarray, delta: np.ndarray) -> np.ndarray:
@@ -167,22 +196,54 @@ def normal_equations(r: np.ndarray, J_pose: np.ndarray, J_point: np.ndarray,
     """Blocks of the weighted normal equations of residuals (F, N, 2) px with their
     Jacobians (F, N, 2, 6) and (F, N, 2, 3), weights (F, N) (Huber), whitened by
     ``sigma_px``. View 0 is held fixed."""
-    s = weights / sigma_px**2
-    Jc = J_pose[1:]
-    Jc_wt = Jc * s[1:, :, None, None]
-    Jp_wt = J_point * s[:, :, None, None]
-    n_free, n_points = Jc.shape[:2]
-    # sums over a view's points and a point's views as one matrix product each
-    Jc_rows = Jc.reshape(n_free, 2 * n_points, POSE_DIM)
-    Jc_wt_t = Jc_wt.reshape(n_free, 2 * n_points, POSE_DIM).transpose(0, 2, 1)
-    U = Jc_wt_t @ Jc_rows
-    b_c = (Jc_wt_t @ r[1:].reshape(n_free, 2 * n_points, 1))[..., 0]
-    Jp_rows = J_point.transpose(1, 0, 2, 3).reshape(n_points, -1, 3)
-    Jp_wt_t = Jp_wt.transpose(1, 0, 2, 3).reshape(n_points, -1, 3).transpose(0, 2, 1)
-    V = Jp_wt_t @ Jp_rows
-    b_p = (Jp_wt_t @ r.transpose(1, 0, 2).reshape(n_points, -1, 1))[..., 0]
-    W = Jc_wt.transpose(0, 1, 3, 2) @ J_point[1:]
+    n_views, n_points = r.shape[:2]
+    U = np.zeros((n_views - 1, POSE_DIM, POSE_DIM))
+    V = np.zeros((n_points, 3, 3))
+    W = np.empty((n_views - 1, n_points, POSE_DIM, 3))
+    b_c = np.zeros((n_views - 1, POSE_DIM))
+    b_p = np.zeros((n_points, 3))
+    s = np.ascontiguousarray(weights, dtype=np.float64) / sigma_px**2
+    _normal_equations_kernel(np.ascontiguousarray(r, dtype=np.float64),
+                             np.ascontiguousarray(J_pose, dtype=np.float64),
+                             np.ascontiguousarray(J_point, dtype=np.float64), s,
+                             U, V, W, b_c, b_p)
     return NormalEquations(U, V, W, b_c, b_p)
+
+
+@njit(cache=True, nogil=True)
+def _normal_equations_kernel(r: np.ndarray, J_pose: np.ndarray, J_point: np.ndarray,
+                             s: np.ndarray, U: np.ndarray, V: np.ndarray, W: np.ndarray,
+                             b_c: np.ndarray, b_p: np.ndarray) -> None:
+    """Accumulates :func:`normal_equations`' blocks (zeroed by the caller; W written) over
+    every observation, weight s (F, N) = w / sigma^2: the 6x6, 3x3 and 6x3 products of
+    its two Jacobian rows. A compiled loop: as batched matrix products the blocks cost
+    several transposed copies of the Jacobians per LM step."""
+    for f in range(r.shape[0]):
+        for i in range(r.shape[1]):
+            w = s[f, i]
+            for p in range(3):
+                for q in range(3):
+                    V[i, p, q] += w * (J_point[f, i, 0, p] * J_point[f, i, 0, q]
+                                       + J_point[f, i, 1, p] * J_point[f, i, 1, q])
+                b_p[i, p] += w * (J_point[f, i, 0, p] * r[f, i, 0]
+                                  + J_point[f, i, 1, p] * r[f, i, 1])
+            if f == 0:
+                continue  # view 0 is held fixed
+            for p in range(6):
+                c0, c1 = w * J_pose[f, i, 0, p], w * J_pose[f, i, 1, p]
+                for q in range(6):
+                    U[f - 1, p, q] += c0 * J_pose[f, i, 0, q] + c1 * J_pose[f, i, 1, q]
+                for q in range(3):
+                    W[f - 1, i, p, q] = c0 * J_point[f, i, 0, q] + c1 * J_point[f, i, 1, q]
+                b_c[f - 1, p] += c0 * r[f, i, 0] + c1 * r[f, i, 1]
+
+
+def compile_kernels() -> None:
+    """Load (or compile) the adjustment's numba kernels now, on a tiny input."""
+    J_pose, J_point = np.empty((2, 1, 2, 6)), np.empty((2, 1, 2, 3))
+    _jacobians_kernel(np.ones((2, 1, 3)), np.ones((2, 1, 2, 3)), np.ones((2, 3, 3)),
+                      J_pose, J_point)
+    normal_equations(np.ones((2, 1, 2)), J_pose, J_point, np.ones((2, 1)), 1.0)
 
 
 def _flat_w(W: np.ndarray) -> np.ndarray:
@@ -249,9 +310,9 @@ def _levenberg_marquardt(T_c_w: np.ndarray, points_w: np.ndarray, uv_px: np.ndar
                          camera: CameraModel, iterations: int, huber_px: float | None
                          ) -> tuple[np.ndarray, np.ndarray]:
     """``iterations`` LM iterations (Huber weights when ``huber_px`` is given), the
-    baseline held (module docstring). Each trial step is linearised where it lands (the
-    projection gives its Jacobian with the pixels), so an accepted step's Jacobians are
-    the next iteration's."""
+    baseline held (module docstring). A trial step's projection keeps d uv / d p_c
+    (``CameraModel.project`` gives it with the pixels), so an accepted step is linearised
+    without projecting again; a rejected one costs its projection only."""
     g0, _ = _gauge_row(T_c_w)
 
     def cost_of(T: np.ndarray, r: np.ndarray) -> float:
@@ -259,9 +320,11 @@ def _levenberg_marquardt(T_c_w: np.ndarray, points_w: np.ndarray, uv_px: np.ndar
         return _huber_cost(r, huber_px) + 1e6 * (g - g0) ** 2
 
     lam = 1e-4
-    r, J_pose, J_point = jacobians(T_c_w, points_w, uv_px, camera)
+    Rp, _, uv, duv_dpc = _project_all(T_c_w, points_w, camera)
+    r = uv - uv_px
     cost = cost_of(T_c_w, r)
     for _ in range(iterations):
+        J_pose, J_point = _jacobians_at(Rp, duv_dpc, T_c_w)
         ne = normal_equations(r, J_pose, J_point, _huber_weights(r, huber_px), 1.0)
         g, G = _gauge_row(T_c_w)
         converged = False
@@ -269,12 +332,13 @@ def _levenberg_marquardt(T_c_w: np.ndarray, points_w: np.ndarray, uv_px: np.ndar
             dc, dp = _solve_step(ne, lam, G, g - g0, 1e6)
             T_new = update_poses(T_c_w, np.vstack([np.zeros(POSE_DIM), dc]))
             P_new = points_w + dp
-            lin_new = jacobians(T_new, P_new, uv_px, camera)
-            new_cost = cost_of(T_new, lin_new[0])
+            Rp_new, _, uv_new, duv_new = _project_all(T_new, P_new, camera)
+            r_new = uv_new - uv_px
+            new_cost = cost_of(T_new, r_new)
             if new_cost < cost:
                 converged = cost - new_cost < 1e-8 * cost
                 T_c_w, points_w, cost = T_new, P_new, new_cost
-                r, J_pose, J_point = lin_new
+                Rp, duv_dpc, r = Rp_new, duv_new, r_new
                 lam = max(lam / 3.0, 1e-9)
                 break
             lam *= 10.0

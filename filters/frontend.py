@@ -48,6 +48,7 @@ import time
 import numpy as np
 
 from . import motion
+from .bundle_adjustment import compile_kernels as compile_bundle_kernels
 from .camera import CameraModel
 from .change_of_frame import transform_pose
 from .config import FrontendConfig
@@ -157,6 +158,7 @@ class Frontend:
         compile_update_kernels()
         compile_gain_kernels()
         compile_patch_kernels()
+        compile_bundle_kernels()  # the multi-view start's adjustment
         self.reset()
 
     @property
