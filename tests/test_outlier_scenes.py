@@ -4,13 +4,13 @@ for a static-world filter, 1-point RANSAC beats a plain gated update by a wide m
 Scene: ``monoslam synth --movers 2`` (two floating boxes sliding sideways in the first
 view), 640x480, 120 frames. Sim(3) ATE, % of the path, seed 2 / seed 5:
 
-    ransac   0.27 / 4.58       gate     4.63 / 13.20       jcbb     3.38 / 11.13
+    ransac   1.38 / 0.77       gate    13.51 / 11.79       jcbb    13.51 / 11.96
 
-The margin below (RANSAC at most half of the gate) is below the smaller ratio (2.9x, seed
-5); the test fails when rejection is switched off (``ransac`` replaced by ``gate``).
+The margin below (RANSAC at most half of the gate) is below the smaller ratio (9.8x, seed
+2); the test fails when rejection is switched off (``ransac`` replaced by ``gate``).
 
-JCBB rejects too little here with the default noise models (its ATE is 0.7-0.85 of the
-gate's): they are pessimistic by a factor of 3-100 in NEES (README, consistency), so most
+JCBB rejects too little here with the default noise models (its ATE is the gate's): they
+are pessimistic by a factor of 3-100 in NEES (README, consistency), so most
 sets of matches are jointly compatible. That test is an expected failure until the noise
 models are consistent (issue 11); when it starts passing, strict xfail makes it fail, so
 that the marker is removed.
