@@ -423,9 +423,17 @@ class PoseLog:
         return sum(1 for a, b in itertools.pairwise(states) if b == "lost" and a != "lost")
 
     def reinitialisations(self, camera: str) -> int:
-        """New maps started after the first one (the pose's ``reinitialised`` is also
-        true on the frame of the first start)."""
-        return max(0, sum(1 for r in self._of(camera) if r[2]) - 1)
+        """New maps started after tracking was lost. The pose's ``reinitialised`` is also
+        true on the frame of the first start, and on the frame where a multi-view start
+        replaces the provisional map that ran while it was pending; neither follows a
+        lost frame."""
+        count, lost = 0, False
+        for state, _, reinitialised, _ in self._of(camera):
+            lost = lost or state == "lost"
+            if reinitialised:
+                count += lost
+                lost = False
+        return count
 
     def relocalisations(self, camera: str) -> int:
         return sum(1 for r in self._of(camera) if r[3])
