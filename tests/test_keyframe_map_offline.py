@@ -324,7 +324,8 @@ def test_the_relocalisation_error_is_aligned_on_the_map_in_use_before_the_dark()
                                          n_features_in_state=12,
                                          reinitialised=k in (0, 10),  # 0: the first map
                                          relocalised=k == 35,
-                                         state=(TrackingState.LOST if 26 <= k < 35
+                                         # lost on frame 9, before the new map
+                                         state=(TrackingState.LOST if 26 <= k < 35 or k == 9
                                                 else TrackingState.TRACKING)))
     out = relocalisation_error(SimpleNamespace(estimates=estimates), gt, 25, 34)
     assert out["reinitialised_before_dark_at"] == 10 and out["alignment_frames"] == [10, 24]
@@ -332,3 +333,23 @@ def test_the_relocalisation_error_is_aligned_on_the_map_in_use_before_the_dark()
     assert out["position_error_m"] < 1e-9 and out["rotation_error_deg"] < 1e-6
     assert out["lost_frame"] == 26 and out["lost_after"] == 1
     assert out["tracking_error_before_dark_m"] < 1e-9
+
+
+def test_a_restart_before_the_dark_is_one_after_a_loss() -> None:
+    """The first start and a multi-view start (no loss before either) are not
+    re-initialisations; a new map after a lost frame is, and the dark run's alignment
+    starts there."""
+    from monoslam.tools.bench.keyframe_map import alignment_estimates, reinitialisations_before
+
+    def estimate(i: int, state: TrackingState, restart: bool) -> Any:
+        return SimpleNamespace(frame_index=i, state=state, reinitialised=restart,
+                               n_features_in_state=0 if state == TrackingState.LOST else 9)
+
+    T, L = TrackingState.TRACKING, TrackingState.LOST
+    run = [estimate(0, T, True), estimate(1, T, False), estimate(2, T, True),  # multi-view
+           estimate(3, T, False), estimate(4, L, False), estimate(5, T, True),  # new map
+           estimate(6, T, False), estimate(7, T, False)]
+    assert reinitialisations_before(run, 7) == [5]
+    assert reinitialisations_before(run, 5) == []
+    assert [e.frame_index for e in alignment_estimates(run, 5)] == [0, 1, 2, 3]
+    assert [e.frame_index for e in alignment_estimates(run, 7)] == [5, 6]
