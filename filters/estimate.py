@@ -74,6 +74,10 @@ class Estimate:
             (on a shared, loaded machine wall times grow with the other processes' load,
             CPU times much less).
         reinitialised: True on the frame where the filter was restarted with a new map.
+        multiview_start: True on the frame where a multi-view start replaced the
+            provisional map that ran while it was pending (``reinitialised`` is True
+            too: the map is new, in the provisional map's frame at the reconstruction's
+            scale; not a loss of tracking).
         relocalised: True on the frame where the filter was restarted from a
             relocalisation in the map's world frame (``filters.relocalisation``).
     """
@@ -89,6 +93,7 @@ class Estimate:
     timing_ms: dict[str, float] = field(default_factory=dict)
     reinitialised: bool = False
     relocalised: bool = False
+    multiview_start: bool = False
 
     @property
     def n_features_in_state(self) -> int:

@@ -214,7 +214,7 @@ class Frontend:
         timing: dict[str, float] = {}
         t0 = time.perf_counter()
         cpu0 = time.thread_time()
-        reinitialised = relocalised = False
+        reinitialised = relocalised = multiview_start = False
         frame: FrameFeatures | None = None
         informative = carries_information(gray, self.config.health)
 
@@ -225,7 +225,7 @@ class Frontend:
             timing["map"] = (time.perf_counter() - t0) * 1e3
         elif self._multiview is not None and self._multiview_step(gray, timestamp_s,
                                                                   frame_no, frame_index):
-            reinitialised = True
+            reinitialised = multiview_start = True
             timing["map"] = (time.perf_counter() - t0) * 1e3
         if self.store is not None and (resumed_dt_s is not None
                                        or not (relocalised or reinitialised)):
@@ -256,6 +256,8 @@ class Frontend:
         t_out = time.perf_counter()
         estimate = self._estimate(timestamp_s, frame_index, frame, health, reinitialised,
                                   relocalised, timing)
+        if multiview_start:
+            estimate = dataclasses.replace(estimate, multiview_start=True)
         # the Estimate holds this very dict: the last entries land in it too
         timing["output"] = (time.perf_counter() - t_out) * 1e3
         timing["total"] = (time.perf_counter() - t0) * 1e3

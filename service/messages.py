@@ -82,6 +82,9 @@ def pose_message(
         "n_features": int(estimate.n_features_in_state),
         "n_matched": int(estimate.n_measured),
         "reinitialised": bool(estimate.reinitialised),
+        # the new map is a multi-view start replacing the provisional one, not a restart
+        # after a loss (``Estimate.multiview_start``; false for other front ends)
+        "multiview_start": bool(estimate.multiview_start),
         # the front end re-found its pose in its map (Williams et al. 2007) on this frame;
         # False for front ends that cannot relocalise
         "relocalised": bool(estimate.relocalised),

@@ -44,16 +44,16 @@ def test_looper_keeps_the_frames_own_stamps_then_shifts_each_pass() -> None:
     assert all(b > a for a, b in itertools.pairwise(stamps))
 
 
-def test_pose_log_counts_losses_and_new_maps_after_them() -> None:
+def test_pose_log_counts_losses_and_new_maps_after_the_first() -> None:
     log = PoseLog()
     states = ["initialising", "tracking", "tracking", "lost", "lost", "initialising",
               "tracking", "lost", "tracking"]
-    # the first start, a multi-view start replacing the provisional map (no loss before
-    # it), and one new map after the loss of frames 3-4
-    reinit = {1, 2, 6}
+    # the first start and its multi-view start, one new map after the loss of frames 3-4
+    # and its multi-view start (the lost frames' messages need not arrive)
+    reinit, multiview = {1, 2, 5, 6}, {2, 6}
     for seq, state in enumerate(states):
         log({"camera": "c", "seq": seq, "state": state, "reinitialised": seq in reinit,
-             "relocalised": seq == 8})
+             "multiview_start": seq in multiview, "relocalised": seq == 8})
     assert log.losses("c") == 2
     assert log.reinitialisations("c") == 1
     assert log.relocalisations("c") == 1

@@ -321,7 +321,7 @@ def test_the_relocalisation_error_is_aligned_on_the_map_in_use_before_the_dark()
         if k >= 10:  # the map restarted at frame 10: another frame, twice the scale
             T[:3, 3] = 2.0 * T[:3, 3] + np.array([5.0, -3.0, 1.0])
         estimates.append(SimpleNamespace(timestamp=stamps[k], frame_index=k, T_w_c=T,
-                                         n_features_in_state=12,
+                                         n_features_in_state=12, multiview_start=False,
                                          reinitialised=k in (0, 10),  # 0: the first map
                                          relocalised=k == 35,
                                          # lost on frame 9, before the new map
@@ -336,20 +336,22 @@ def test_the_relocalisation_error_is_aligned_on_the_map_in_use_before_the_dark()
 
 
 def test_a_restart_before_the_dark_is_one_after_a_loss() -> None:
-    """The first start and a multi-view start (no loss before either) are not
-    re-initialisations; a new map after a lost frame is, and the dark run's alignment
-    starts there."""
+    """The first start and a multi-view start replacing its provisional map are not
+    re-initialisations; a new map after a lost frame is (and its own multi-view start is
+    not another), and the dark run's alignment starts there."""
     from monoslam.tools.bench.keyframe_map import alignment_estimates, reinitialisations_before
 
-    def estimate(i: int, state: TrackingState, restart: bool) -> Any:
+    def estimate(i: int, state: TrackingState, restart: bool = False,
+                 multiview: bool = False) -> Any:
         return SimpleNamespace(frame_index=i, state=state, reinitialised=restart,
+                               multiview_start=multiview,
                                n_features_in_state=0 if state == TrackingState.LOST else 9)
 
     T, L = TrackingState.TRACKING, TrackingState.LOST
-    run = [estimate(0, T, True), estimate(1, T, False), estimate(2, T, True),  # multi-view
-           estimate(3, T, False), estimate(4, L, False), estimate(5, T, True),  # new map
-           estimate(6, T, False), estimate(7, T, False)]
-    assert reinitialisations_before(run, 7) == [5]
+    run = [estimate(0, T, True), estimate(1, T), estimate(2, T, True, True),
+           estimate(3, T), estimate(4, L), estimate(5, T, True),  # a new map after a loss
+           estimate(6, T), estimate(7, T, True, True), estimate(8, T)]
+    assert reinitialisations_before(run, 9) == [5]
     assert reinitialisations_before(run, 5) == []
     assert [e.frame_index for e in alignment_estimates(run, 5)] == [0, 1, 2, 3]
-    assert [e.frame_index for e in alignment_estimates(run, 7)] == [5, 6]
+    assert [e.frame_index for e in alignment_estimates(run, 9)] == [5, 6, 7, 8]

@@ -56,6 +56,8 @@ def test_run_starts_from_the_reconstruction(motion: str, seed: int) -> None:
     assert start >= 2 and seq.stamps_s[start] - seq.stamps_s[0] <= 1.0
     assert run.reconstructed_frames == set(range(start))
     assert run.estimates[start].reinitialised
+    # that frame, and only it, says that the new map is the reconstruction's
+    assert [e.frame_index for e in run.estimates if e.multiview_start] == [start]
     truth = np.array([seq.pose(i)[:3, 3] for i in range(FRAMES)])
     est = np.array([e.T_w_c[:3, 3] for e in run.estimates])
     sim = umeyama(est, truth, with_scale=True)

@@ -204,20 +204,18 @@ def dark_span(frames: list[Any]) -> tuple[int, int]:
 
 def reinitialisations_before(estimates: list[Any], first_dark: int) -> list[int]:
     """Positions in ``estimates`` of the re-initialisations before ``first_dark``: frames
-    flagged ``reinitialised`` with a lost frame since the previous start. The first
-    map's start is flagged too, and so is the frame where a multi-view start replaces
-    the provisional map that ran while it was pending (the frames before it take the
-    reconstruction's poses, in the same map); neither follows a loss."""
+    flagged ``reinitialised`` after an earlier frame had a map. The first map's start is
+    flagged too, and so is the frame where a multi-view start replaces the provisional
+    map (``multiview_start``: the frames before it take the reconstruction's poses, in
+    the same map); neither is one."""
     out: list[int] = []
-    lost = False
+    started = False
     for n, e in enumerate(estimates):
         if e.frame_index >= first_dark:
             break
-        lost = lost or e.state == TrackingState.LOST
-        if e.reinitialised:
-            if lost:
-                out.append(n)
-            lost = False
+        if e.reinitialised and not e.multiview_start and started:
+            out.append(n)
+        started = started or e.n_features_in_state > 0
     return out
 
 
