@@ -132,6 +132,9 @@ def _jacobians_at(Rp: np.ndarray, duv_dpc: np.ndarray, T_c_w: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray]:
     """J_pose (F, N, 2, 6) and J_point (F, N, 2, 3) from R p (F, N, 3) and
     d uv / d p_c (F, N, 2, 3) (:func:`_project_all`) of the views T_c_w (F, 4, 4)."""
+    n_views, n_points = Rp.shape[:2]
+    if duv_dpc.shape != (n_views, n_points, 2, 3) or T_c_w.shape != (n_views, 4, 4):
+        raise ValueError(f"shapes {Rp.shape}, {duv_dpc.shape}, {T_c_w.shape} do not match")
     J_pose = np.empty(duv_dpc.shape[:3] + (POSE_DIM,))
     J_point = np.empty(duv_dpc.shape[:3] + (3,))
     _jacobians_kernel(np.ascontiguousarray(Rp), np.ascontiguousarray(duv_dpc),
@@ -197,6 +200,12 @@ def normal_equations(r: np.ndarray, J_pose: np.ndarray, J_point: np.ndarray,
     Jacobians (F, N, 2, 6) and (F, N, 2, 3), weights (F, N) (Huber), whitened by
     ``sigma_px``. View 0 is held fixed."""
     n_views, n_points = r.shape[:2]
+    # the kernel reads without bounds checks: a mismatch must not reach it
+    if (r.shape != (n_views, n_points, 2) or J_pose.shape != (n_views, n_points, 2, POSE_DIM)
+            or J_point.shape != (n_views, n_points, 2, 3)
+            or np.shape(weights) != (n_views, n_points)):
+        raise ValueError(f"shapes {r.shape}, {J_pose.shape}, {J_point.shape}, "
+                         f"{np.shape(weights)} do not match")
     U = np.zeros((n_views - 1, POSE_DIM, POSE_DIM))
     V = np.zeros((n_points, 3, 3))
     W = np.empty((n_views - 1, n_points, POSE_DIM, 3))

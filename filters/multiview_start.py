@@ -300,8 +300,17 @@ def hypothesis_cost(ba: BundleResult, n_tracks: int, n_views: int, sigma_px: flo
 
 @dataclass(frozen=True)
 class _Adjusted:
-    """The chosen hypothesis after its adjustment, scaled to the convention: views
-    T_c_w (F, 4, 4), the adjustment's result and the tracks of its points (N,)."""
+    """The chosen hypothesis after its adjustment.
+
+    Attributes:
+        T_c_w: (F, 4, 4) views, scaled to the convention (module docstring).
+        points_w: (N, 3) the kept points, scaled alike.
+        track_index: (N,) each point's track (column of the tracks given).
+        ba: the adjustment's result, in its own (unscaled) units: its sigma_px, rms_px
+            and cost are what the start reports.
+        model: the two-view model ("essential" or "homography").
+        parallax_deg: its parallax.
+    """
 
     T_c_w: np.ndarray
     points_w: np.ndarray

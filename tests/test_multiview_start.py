@@ -18,6 +18,7 @@ from monoslam.filters.bundle_adjustment import (
     BundleConfig,
     BundleResult,
     baseline_gauge,
+    bundle_adjust,
     gauge_covariance,
     jacobians,
     normal_equations,
@@ -183,6 +184,31 @@ def test_inverse_depth_coordinates_and_their_jacobian() -> None:
         assert np.allclose(J[k], numeric, atol=1e-7)
 
 
+def test_the_adjustment_ends_where_the_gradient_vanishes() -> None:
+    """On noisy tracks (0.5 px, radtan lens) the adjusted views and points are a
+    stationary point: the gradient J^T r over the free poses and the points ends more
+    than 1e5 times below where it started (each LM step linearised at the state it
+    accepted; linearised at a stale one, it ends only ~1e4 below)."""
+    rng = np.random.default_rng(13)
+    T_w_c = view_path(6, *SIDEWAYS)
+    uv, pts = observe(RADTAN, T_w_c, scene_points(rng, 60), 0.5, rng)
+    T_c_w = invert_pose(T_w_c)
+    start_w = pts + rng.normal(0.0, 0.01, pts.shape)
+
+    def gradient(T: np.ndarray, points: np.ndarray, seen: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        r, J_pose, J_point = jacobians(T, points, seen, RADTAN)
+        ne = normal_equations(r, J_pose, J_point, np.ones(r.shape[:2]), 1.0)
+        return ne.b_c, ne.b_p
+
+    b_c0, b_p0 = gradient(T_c_w, start_w, uv)
+    ba = bundle_adjust(T_c_w, start_w, uv, RADTAN, BundleConfig())
+    assert ba.kept.sum() >= 0.9 * len(pts)
+    b_c, b_p = gradient(ba.T_c_w, ba.points_w, uv[:, ba.kept])
+    assert np.abs(b_c).max() < 1e-5 * np.abs(b_c0).max()
+    assert np.abs(b_p).max() < 1e-5 * np.abs(b_p0).max()
+
+
 def test_normal_equations_equal_the_sums_over_observations() -> None:
     """The batched blocks against the straightforward sums, one observation at a time,
     on random residuals, Jacobians and weights."""
@@ -212,6 +238,9 @@ def test_normal_equations_equal_the_sums_over_observations() -> None:
                       (ne.b_p, b_p)):
         assert got.shape == want.shape
         assert np.allclose(got, want, rtol=1e-12, atol=1e-12)
+    # the compiled accumulation reads without bounds checks: mismatched shapes are refused
+    with pytest.raises(ValueError, match="do not match"):
+        normal_equations(r, J_pose[:, :-1], J_point, w, sigma)
 
 
 def test_gauge_covariance_is_the_bordered_system_inverse() -> None:
