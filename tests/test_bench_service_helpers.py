@@ -49,15 +49,40 @@ def test_pose_log_counts_losses_and_new_maps_after_the_first() -> None:
     states = ["initialising", "tracking", "tracking", "lost", "lost", "initialising",
               "tracking", "lost", "tracking"]
     # the first start and its multi-view start, one new map after the loss of frames 3-4
-    # and its multi-view start (the lost frames' messages need not arrive)
+    # and its multi-view start
     reinit, multiview = {1, 2, 5, 6}, {2, 6}
     for seq, state in enumerate(states):
         log({"camera": "c", "seq": seq, "state": state, "reinitialised": seq in reinit,
-             "multiview_start": seq in multiview, "relocalised": seq == 8})
+             "multiview_start": seq in multiview, "relocalised": seq == 8,
+             "valid": state != "lost" and seq >= 1})
     assert log.losses("c") == 2
     assert log.reinitialisations("c") == 1
     assert log.relocalisations("c") == 1
     assert log.losses("other") == 0 and log.reinitialisations("other") == 0
+
+
+@pytest.mark.parametrize("missing", [set(), {1}, {3, 4}, {2, 3, 4}])
+def test_pose_log_counts_new_maps_from_the_messages_that_arrived(missing: set[int]) -> None:
+    """Poses go with congestion control DROP: without the first start's message, the
+    lost frames', or the multi-view start's and the lost frames', one new map is still
+    one (and a map loaded at start-up, relocalised rather than started, is not a new
+    map)."""
+    rows = [("initialising", False, False, False), ("tracking", True, False, True),
+            ("tracking", True, True, True), ("lost", False, False, False),
+            ("lost", False, False, False), ("initialising", True, False, True),
+            ("tracking", True, True, True), ("tracking", False, False, True)]
+    log = PoseLog()
+    for seq, (state, reinit, multiview, valid) in enumerate(rows):
+        if seq not in missing:
+            log({"camera": "c", "seq": seq, "state": state, "reinitialised": reinit,
+                 "multiview_start": multiview, "relocalised": False, "valid": valid})
+    assert log.reinitialisations("c") == 1
+    loaded = PoseLog()
+    for seq, (state, relocalised) in enumerate([("initialising", False), ("tracking", True),
+                                                ("tracking", False)]):
+        loaded({"camera": "c", "seq": seq, "state": state, "reinitialised": False,
+                "relocalised": relocalised, "valid": relocalised or seq > 1})
+    assert loaded.reinitialisations("c") == 0
 
 
 def test_frame_indices_match_stamps_to_the_microsecond() -> None:

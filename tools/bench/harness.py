@@ -394,13 +394,14 @@ class PoseLog:
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._rows: dict[str, list[tuple[str, int, bool, bool, bool]]] = {}
+        # (state, seq, reinitialised, relocalised, multiview_start, valid)
+        self._rows: dict[str, list[tuple[str, int, bool, bool, bool, bool]]] = {}
         self._latency: dict[str, list[tuple[int, float, float]]] = {}
 
     def __call__(self, message: dict[str, Any]) -> None:
         row = (str(message.get("state")), int(message.get("seq", -1)),
                bool(message.get("reinitialised")), bool(message.get("relocalised")),
-               bool(message.get("multiview_start")))
+               bool(message.get("multiview_start")), bool(message.get("valid")))
         lat = message.get("latency_ms") or {}
         timing = (row[1], _ms_or_nan(lat.get("receive_to_start")),
                   _ms_or_nan(lat.get("frontend")))
@@ -414,7 +415,7 @@ class PoseLog:
         with self._lock:
             return list(self._latency.get(camera, ())[:n])
 
-    def _of(self, camera: str) -> list[tuple[str, int, bool, bool, bool]]:
+    def _of(self, camera: str) -> list[tuple[str, int, bool, bool, bool, bool]]:
         with self._lock:
             return list(self._rows.get(camera, ()))
 
@@ -424,11 +425,17 @@ class PoseLog:
         return sum(1 for a, b in itertools.pairwise(states) if b == "lost" and a != "lost")
 
     def reinitialisations(self, camera: str) -> int:
-        """New maps started after the first one. The pose's ``reinitialised`` is also
-        true on the frame of the first start, and on the frame where a multi-view start
-        replaces the provisional map (``multiview_start``), which is not counted."""
-        starts = sum(1 for r in self._of(camera) if r[2] and not r[4])
-        return max(0, starts - 1)
+        """New maps started after an earlier message had a pose (a map), counted from
+        what arrived (poses go with congestion control DROP: any message may be missing).
+        The pose's ``reinitialised`` is also true on the frame of the first start, and
+        on the frame where a multi-view start replaces the provisional map
+        (``multiview_start``); neither is counted."""
+        count, had_map = 0, False
+        for _, _, reinitialised, _, multiview_start, valid in self._of(camera):
+            if reinitialised and not multiview_start and had_map:
+                count += 1
+            had_map = had_map or valid
+        return count
 
     def relocalisations(self, camera: str) -> int:
         return sum(1 for r in self._of(camera) if r[3])
