@@ -133,7 +133,8 @@ def _jacobians_at(Rp: np.ndarray, duv_dpc: np.ndarray, T_c_w: np.ndarray
     """J_pose (F, N, 2, 6) and J_point (F, N, 2, 3) from R p (F, N, 3) and
     d uv / d p_c (F, N, 2, 3) (:func:`_project_all`) of the views T_c_w (F, 4, 4)."""
     n_views, n_points = Rp.shape[:2]
-    if duv_dpc.shape != (n_views, n_points, 2, 3) or T_c_w.shape != (n_views, 4, 4):
+    if (Rp.shape != (n_views, n_points, 3) or duv_dpc.shape != (n_views, n_points, 2, 3)
+            or T_c_w.shape != (n_views, 4, 4)):
         raise ValueError(f"shapes {Rp.shape}, {duv_dpc.shape}, {T_c_w.shape} do not match")
     J_pose = np.empty(duv_dpc.shape[:3] + (POSE_DIM,))
     J_point = np.empty(duv_dpc.shape[:3] + (3,))

@@ -335,7 +335,7 @@ def test_the_relocalisation_error_is_aligned_on_the_map_in_use_before_the_dark()
     assert out["tracking_error_before_dark_m"] < 1e-9
 
 
-def test_a_restart_before_the_dark_is_one_after_a_loss() -> None:
+def test_a_multi_view_start_before_the_dark_is_not_a_restart() -> None:
     """The first start and a multi-view start replacing its provisional map are not
     re-initialisations; a new map after a lost frame is (and its own multi-view start is
     not another), and the dark run's alignment starts there."""

@@ -17,6 +17,7 @@ from monoslam.filters.bundle_adjustment import (
     POSE_DIM,
     BundleConfig,
     BundleResult,
+    _jacobians_at,
     baseline_gauge,
     bundle_adjust,
     gauge_covariance,
@@ -187,8 +188,8 @@ def test_inverse_depth_coordinates_and_their_jacobian() -> None:
 def test_the_adjustment_ends_where_the_gradient_vanishes() -> None:
     """On noisy tracks (0.5 px, radtan lens) the adjusted views and points are a
     stationary point: the gradient J^T r over the free poses and the points ends more
-    than 1e5 times below where it started (each LM step linearised at the state it
-    accepted; linearised at a stale one, it ends only ~1e4 below)."""
+    than 1e5 times below where it started, which needs each LM step linearised at the
+    state it accepted."""
     rng = np.random.default_rng(13)
     T_w_c = view_path(6, *SIDEWAYS)
     uv, pts = observe(RADTAN, T_w_c, scene_points(rng, 60), 0.5, rng)
@@ -241,6 +242,9 @@ def test_normal_equations_equal_the_sums_over_observations() -> None:
     # the compiled accumulation reads without bounds checks: mismatched shapes are refused
     with pytest.raises(ValueError, match="do not match"):
         normal_equations(r, J_pose[:, :-1], J_point, w, sigma)
+    T_c_w = np.tile(np.eye(4), (n_views, 1, 1))
+    with pytest.raises(ValueError, match="do not match"):
+        _jacobians_at(np.zeros((n_views, n_points, 2)), J_point, T_c_w)
 
 
 def test_gauge_covariance_is_the_bordered_system_inverse() -> None:

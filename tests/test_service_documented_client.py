@@ -35,7 +35,8 @@ MONO8, PNG = 1, 5
 WIDTH, HEIGHT = 64, 48
 POSE_FIELDS = {"schema", "camera", "seq", "stamp_s", "valid", "position_w", "q_wc_wxyz",
                "pose_cov_w", "v_w", "omega_c", "state", "n_features", "n_matched",
-               "reinitialised", "relocalised", "nis", "latency_ms", "sent_ns"}
+               "reinitialised", "multiview_start", "relocalised", "nis", "latency_ms",
+               "sent_ns"}
 
 
 def header(encoding: int, seq: int, stamp_ns: int, width: int = WIDTH, height: int = HEIGHT,
