@@ -96,6 +96,12 @@ def _render_keyframe_map(result: dict[str, Any]) -> str:
     return format_bench(result)
 
 
+def _render_keyframe_maps(runs: list[dict[str, Any]]) -> str:
+    """One dark-gap table per dataset of a ``per_dataset`` keyframe-map entry."""
+    return "\n\n".join(f"**{run['dataset']}**\n\n{_render_keyframe_map(run['summary'])}"
+                       for run in runs)
+
+
 def _render_compare(result: dict[str, Any]) -> str:
     from monoslam.tools.compare import format_table
 
@@ -217,6 +223,12 @@ ENTRIES: tuple[Entry, ...] = (
           about="Relocalisation queries against a map built from the ground-truth poses, "
                 "and TUM teddy with frames 100-114 black: map off, on, and on without the "
                 "blackout."),
+    Entry("keyframe_map_dark_data", "Keyframe map: five black frames on every real sequence",
+          (("bench", "keyframe-map", "--dark", DATA_PLACEHOLDER, "--blackout", "20:5",
+            "--clean", "--json"),),
+          _render_keyframe_maps, per_dataset=True, needs_data=True,
+          about="Frames 20-24 of each real sequence black (the KITTI clips have 51 frames): "
+                "map off, on, and on without the blackout (front-end seed 0)."),
 )
 
 
