@@ -43,8 +43,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timings", metavar="FILE.csv",
                         help="write one row per processed frame: frame,ms,features_in_state,"
                              "features_measured,cpu_ms (ms: the front end's wall time of that "
-                             "frame; cpu_ms: its thread's CPU time, which other processes on "
-                             "the machine do not inflate)")
+                             "frame, with the keyframe map on including any wait for the map "
+                             "worker's full queue, which an offline run makes to stay "
+                             "reproducible; cpu_ms: its thread's CPU time, which neither that "
+                             "wait nor other processes on the machine inflate)")
     parser.add_argument("--video", metavar="OUT.mp4", help="write an annotated video")
     parser.add_argument("--video-fps", type=float, default=30.0, help="frame rate of --video")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
