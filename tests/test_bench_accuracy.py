@@ -14,6 +14,7 @@ from monoslam.tools.bench.accuracy import (
     bench_accuracy,
     find_datasets,
     format_table,
+    load_compare,
     parse_int_ranges,
     render,
     rendered_suite,
@@ -125,3 +126,17 @@ def test_the_render_cache_key_follows_the_written_format(monkeypatch: pytest.Mon
     assert key == accuracy.cache_key(options)
     monkeypatch.setattr(synth, "WRITTEN_FORMAT", synth.WRITTEN_FORMAT + 1)
     assert accuracy.cache_key(options) != key
+
+
+def test_compare_reads_its_own_json_and_the_results_record(tmp_path: Path) -> None:
+    """--compare takes this command's --json file or the results document's record of it
+    (the same under ``result``); any other file is a one-line error before the run."""
+    result = {"overall": {"median_ate": 0.5}, "sequences": []}
+    plain, record, other = tmp_path / "a.json", tmp_path / "b.json", tmp_path / "c.json"
+    plain.write_text(json.dumps(result))
+    record.write_text(json.dumps({"commands": ["monoslam bench accuracy"], "result": result}))
+    other.write_text(json.dumps({"frames": 3}))
+    assert load_compare(plain) == result and load_compare(record) == result
+    for bad in (other, tmp_path / "missing.json"):
+        with pytest.raises(ValueError, match="--compare"):
+            load_compare(bad)

@@ -473,6 +473,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="judge these results against an earlier --json file")
 
 
+def load_compare(path: str | Path) -> dict[str, Any]:
+    """The earlier results of ``--compare``: this command's ``--json`` file, or the
+    results document's record of it (``tools/docs/results/accuracy_*.json``, the same
+    under ``result``). Checked before anything runs: a wrong file is a ValueError naming
+    it, not a traceback after the whole judge."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"--compare {path}: cannot read the results: {exc}") from exc
+    if isinstance(data, dict) and "overall" not in data and isinstance(data.get("result"),
+                                                                         dict):
+        data = data["result"]
+    if not isinstance(data, dict) or "overall" not in data:
+        raise ValueError(f"--compare {path}: not the JSON of monoslam bench accuracy "
+                         "(--json) or of its results-document record")
+    return data
+
+
 def run(args: argparse.Namespace) -> int:
     from monoslam.tools.io.synth_motion import ALL_MOTIONS
 
@@ -491,7 +509,7 @@ def run(args: argparse.Namespace) -> int:
                                 args.frames or None, args.size, args.cache)
     if not sequences:
         raise ValueError("nothing to run: give --data folders with ground truth or motions")
-    old = json.loads(Path(args.compare).read_text()) if args.compare else None
+    old = load_compare(args.compare) if args.compare else None
     result = bench_accuracy(config, sequences, args.seeds, jobs=args.jobs,
                             keyframe_map=args.keyframe_map, notes=notes,
                             progress=sys.stderr.isatty())
