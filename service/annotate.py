@@ -156,7 +156,9 @@ def _status_text(estimate: Estimate) -> str:
     ]
     if ms is not None:
         parts.append(f"{ms:.1f} ms")
-    if estimate.reinitialised:
+    if estimate.multiview_start:
+        parts.append("MULTI-VIEW START")
+    elif estimate.reinitialised:
         parts.append("REINIT")
     return "  ".join(parts)
 

@@ -192,8 +192,8 @@ def test_relocalisations_and_reinitialisations_are_marked(tmp_path: Path) -> Non
     path = tmp_path / "events.rrd"
     recording = open_recording(Outputs(save=str(path)))
     logger = RerunLogger(recording.stream)
-    flags = [dict(reinitialised=True), {}, dict(relocalised=True), {},
-             dict(reinitialised=True)]
+    flags = [dict(reinitialised=True), dict(reinitialised=True, multiview_start=True),
+             dict(relocalised=True), {}, dict(reinitialised=True)]
     for i, flag in enumerate(flags):
         T = np.eye(4)
         T[0, 3] = 0.1 * i
@@ -205,3 +205,4 @@ def test_relocalisations_and_reinitialisations_are_marked(tmp_path: Path) -> Non
     assert rows["/world/cam0/camera"] == 5
     assert rows["/world/cam0/events/relocalised"] == 1
     assert rows["/world/cam0/events/reinitialised"] == 1  # the first start is no event
+    assert rows["/world/cam0/events/multiview_start"] == 1  # nor a re-initialisation

@@ -75,6 +75,7 @@ def pose_record(m: dict[str, Any], received_ns: int | None = None) -> PoseRecord
         latency_ms=latency, nis=float(nis) if isinstance(nis, int | float) else None,
         reinitialised=bool(m.get("reinitialised", False)),
         relocalised=bool(m.get("relocalised", False)),
+        multiview_start=bool(m.get("multiview_start", False)),
     )
 
 

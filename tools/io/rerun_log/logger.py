@@ -20,7 +20,7 @@ Entity tree (``<cam>`` is the camera name; every camera's filter has its own wor
 ``world/<cam>/backend/ekf_keyframes``  the EKF's poses of the same frames
 ``world/<cam>/backend/landmarks``      optimised landmarks
 ``world/<cam>/backend/loop_closures``  segments between loop-closed keyframes (when sent)
-``world/<cam>/events/*``               re-initialisations, relocalisations (markers)
+``world/<cam>/events/*``               new maps, multi-view starts, relocalisations (markers)
 ``world/<cam>/groundtruth``            offline: ground truth mapped into the filter's world
 ``plots/<cam>/...``                    latency_ms/*, features/{in_state,measured}, nis,
                                        tracking (2 tracking, 1 initialising, 0 lost),
@@ -254,7 +254,9 @@ class RerunLogger:
             self.rec.log(f"world/{camera}/position_cov", rr.Ellipsoids3D(
                 centers=[p.position_w], half_sizes=half, quaternions=q_xyzw,
                 colors=[EKF_RGB]))
-        if p.reinitialised and self._frames_logged[camera] > 0:  # not the first start
+        if p.multiview_start:  # the provisional map replaced: a start, not a loss
+            self._event(camera, "multiview_start", p, (0, 200, 255))
+        elif p.reinitialised and self._frames_logged[camera] > 0:  # not the first start
             self._event(camera, "reinitialised", p, (255, 0, 255))
         if p.relocalised:
             self._event(camera, "relocalised", p, (255, 220, 0))

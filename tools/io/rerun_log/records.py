@@ -40,6 +40,8 @@ class PoseRecord:
         nis: mean normalised innovation squared per measurement (chi2(2): 2 expected),
             or None when not known.
         reinitialised / relocalised: events of this frame.
+        multiview_start: the new map of this frame is a multi-view start replacing the
+            provisional map (``Estimate.multiview_start``; ``reinitialised`` too).
     """
 
     frame: int
@@ -54,6 +56,7 @@ class PoseRecord:
     nis: float | None = None
     reinitialised: bool = False
     relocalised: bool = False
+    multiview_start: bool = False
 
     @property
     def finite(self) -> bool:
@@ -134,6 +137,7 @@ def pose_from_estimate(estimate: Estimate, latency_ms: dict[str, float] | None =
         n_matched=estimate.n_measured, latency_ms=dict(latency_ms or {}),
         nis=nis_per_measurement(estimate), reinitialised=bool(estimate.reinitialised),
         relocalised=bool(estimate.relocalised),
+        multiview_start=bool(estimate.multiview_start),
     )
 
 
