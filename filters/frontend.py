@@ -255,9 +255,7 @@ class Frontend:
                                         informative)
         t_out = time.perf_counter()
         estimate = self._estimate(timestamp_s, frame_index, frame, health, reinitialised,
-                                  relocalised, timing)
-        if multiview_start:
-            estimate = dataclasses.replace(estimate, multiview_start=True)
+                                  relocalised, timing, multiview_start)
         # the Estimate holds this very dict: the last entries land in it too
         timing["output"] = (time.perf_counter() - t_out) * 1e3
         timing["total"] = (time.perf_counter() - t0) * 1e3
@@ -731,6 +729,7 @@ class Frontend:
         reinitialised: bool,
         relocalised: bool,
         timing: dict[str, float],
+        multiview_start: bool = False,
     ) -> Estimate:
         state = self.state
         if state is None:  # waiting for the target, or relocalising
@@ -774,4 +773,5 @@ class Frontend:
             timing_ms=timing,
             reinitialised=reinitialised,
             relocalised=relocalised,
+            multiview_start=multiview_start,
         )
