@@ -96,22 +96,19 @@ def _render_keyframe_map(result: dict[str, Any]) -> str:
     return format_bench(result)
 
 
-def _render_keyframe_maps(runs: list[dict[str, Any]]) -> str:
-    """One dark-gap table per dataset of a ``per_dataset`` keyframe-map entry."""
-    return "\n\n".join(f"**{run['dataset']}**\n\n{_render_keyframe_map(run['summary'])}"
-                       for run in runs)
-
-
 def _render_compare(result: dict[str, Any]) -> str:
     from monoslam.tools.compare import format_table
 
     return format_table(result)
 
 
-def _render_compares(runs: list[dict[str, Any]]) -> str:
-    """One comparison table (with its sweep) per dataset of a ``per_dataset`` entry."""
-    return "\n\n".join(f"**{run['dataset']}**\n\n{_render_compare(run['summary'])}"
-                       for run in runs)
+def _per_dataset(render: Renderer) -> Renderer:
+    """The renderer of a ``per_dataset`` entry: ``render`` of each dataset's summary under
+    the dataset's name."""
+    def render_runs(runs: list[dict[str, Any]]) -> str:
+        return "\n\n".join(f"**{run['dataset']}**\n\n{render(run['summary'])}"
+                           for run in runs)
+    return render_runs
 
 
 def _render_accuracy(result: dict[str, Any]) -> str:
@@ -210,7 +207,7 @@ ENTRIES: tuple[Entry, ...] = (
                 "live_optimised: each frame's pose as published at that frame)."),
     Entry("sweep_data", "Filter vs smoother per unit of computation on the real sequences",
           (("compare", DATA_PLACEHOLDER, "--sweep", "--json", "--plot", PLOT_PLACEHOLDER),),
-          _render_compares, per_dataset=True, needs_data=True,
+          _per_dataset(_render_compare), per_dataset=True, needs_data=True,
           about="Strasdat et al. 2010's question on real data: feature budgets 15 / 25 / 40 "
                 "x keyframe every 5 / 10 / 20 frames, ATE against the cost per frame of the "
                 "EKF alone and with iSAM2 or batch BA on its keyframes (front-end seed 0)."),
@@ -226,7 +223,7 @@ ENTRIES: tuple[Entry, ...] = (
     Entry("keyframe_map_dark_data", "Keyframe map: five black frames on every real sequence",
           (("bench", "keyframe-map", "--dark", DATA_PLACEHOLDER, "--blackout", "20:5",
             "--clean", "--json"),),
-          _render_keyframe_maps, per_dataset=True, needs_data=True,
+          _per_dataset(_render_keyframe_map), per_dataset=True, needs_data=True,
           about="Frames 20-24 of each real sequence black (the KITTI clips have 51 frames): "
                 "map off, on, and on without the blackout (front-end seed 0)."),
 )
